@@ -1,0 +1,1 @@
+"""Centralized critics: each reads declared tensordict keys and writes ``("agents", "state_value")``."""

@@ -1,0 +1,1 @@
+"""Offroad multi-robot navigation on a procedurally generated traversability map."""

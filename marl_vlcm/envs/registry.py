@@ -1,0 +1,84 @@
+"""Registry of world names: ``make(name, **overrides)`` and ``names()``.
+
+Each name maps to a config dataclass and a world class, both given as import paths so that
+importing the registry pulls in neither ``rware`` nor the offroad simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from dataclasses import dataclass, field
+from typing import Any
+
+from marl_vlcm.envs.base import MultiAgentWorld
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """How to build one registered name: a config class, a world class and name-level defaults."""
+
+    config: str  # "module:ClassName" of the config dataclass
+    world: str  # "module:ClassName" of the MultiAgentWorld subclass
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+_REGISTRY: dict[str, WorldSpec] = {}
+
+
+def _load(path: str) -> Any:
+    module, attr = path.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def register(name: str, config: str, world: str, **defaults: Any) -> None:
+    """Register ``name``; ``defaults`` override the config dataclass defaults for this name."""
+    if name in _REGISTRY:
+        raise ValueError(f"world {name!r} is already registered")
+    _REGISTRY[name] = WorldSpec(config, world, dict(defaults))
+
+
+def names() -> list[str]:
+    """All registered world names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def spec(name: str) -> WorldSpec:
+    """The spec of ``name``; a ``ValueError`` lists the valid names otherwise."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown world {name!r}; valid names: {', '.join(names())}")
+    return _REGISTRY[name]
+
+
+def make_config(name: str, **overrides: Any) -> Any:
+    """The validated config dataclass of ``name`` with ``overrides`` applied."""
+    world_spec = spec(name)
+    config_cls = _load(world_spec.config)
+    valid = [f.name for f in dataclasses.fields(config_cls)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown override(s) {unknown} for world {name!r}; valid keys: {', '.join(valid)}")
+    return config_cls(**{**world_spec.defaults, **overrides})
+
+
+def make(name: str, **overrides: Any) -> MultiAgentWorld:
+    """Build the PettingZoo ``ParallelEnv`` registered as ``name``.
+
+    Raises:
+        ValueError: unknown name or invalid override; the message names the bad value and the
+            valid choices.
+    """
+    config = make_config(name, **overrides)
+    return _load(spec(name).world)(config)
+
+
+_RWARE = ("marl_vlcm.envs.rware.config:RwareConfig", "marl_vlcm.envs.rware.env:RwareWorld")
+for _size, _n in (("tiny", 2), ("tiny", 4), ("small", 2), ("small", 4), ("medium", 4)):
+    for _difficulty in ("easy", "normal", "hard"):
+        _suffix = "" if _difficulty == "normal" else f"-{_difficulty}"
+        register(f"rware-{_size}-{_n}ag{_suffix}", *_RWARE, size=_size, n_agents=_n, difficulty=_difficulty)
+
+_OFFROAD = ("marl_vlcm.envs.offroad.config:OffroadConfig", "marl_vlcm.envs.offroad.env:OffroadWorld")
+for _n in (2, 3, 5):
+    register(f"offroad-{_n}ag", *_OFFROAD, n_agents=_n)
+register("offroad-3ag-discrete", *_OFFROAD, n_agents=3, action_type="discrete")

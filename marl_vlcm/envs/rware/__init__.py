@@ -1,0 +1,1 @@
+"""RWARE through the reference ``rware`` package."""
