@@ -21,6 +21,7 @@ from marl_vlcm.envs import make, make_config
 from marl_vlcm.envs.offroad.world import OffroadBatch
 
 STEPS = 3000
+REPEATS = 7
 
 
 def rware_raw_vs_wrapper(world: str, gym_id: str) -> dict:
@@ -48,9 +49,11 @@ def rware_raw_vs_wrapper(world: str, gym_id: str) -> dict:
                 env.reset()
         return STEPS
 
-    raw_rate, wrapped_rate = best_rate(run_raw), best_rate(run_wrapped)
+    # Alternate the two so that machine noise hits both alike; report the median ratio of the pairs.
+    pairs = [(best_rate(run_raw, 1), best_rate(run_wrapped, 1)) for _ in range(REPEATS)]
+    raw_rate, wrapped_rate = (float(np.median(rates)) for rates in zip(*pairs))
     return {"raw_steps_per_s": raw_rate, "wrapper_steps_per_s": wrapped_rate,
-            "wrapper_overhead": raw_rate / wrapped_rate - 1.0}
+            "wrapper_overhead": float(np.median([raw / wrapped - 1.0 for raw, wrapped in pairs]))}
 
 
 def offroad_throughput(batch: int) -> dict:
@@ -68,7 +71,7 @@ def offroad_throughput(batch: int) -> dict:
                 env.reset()
         return STEPS * n
 
-    worlds = OffroadBatch(make_config("offroad-3ag"), batch_size=batch)
+    worlds = OffroadBatch(make_config("offroad-3ag"), n_worlds=batch)
     batch_steps = STEPS // 10
     batch_actions = rng.uniform(-1, 1, size=(batch_steps, batch, n, 2)).astype(np.float32)
 

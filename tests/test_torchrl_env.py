@@ -20,5 +20,5 @@ def test_check_env_specs(name: str) -> None:
     td = env.rollout(12, break_when_any_done=False)
     n = len(env.group_map["agents"])
     assert td["agents", "observation"].shape[:2] == (12, n)
-    assert td["agents", "reward"].shape == (12, n, 1)
+    assert td["next", "agents", "reward"].shape == (12, n, 1)
     assert td["state"].dtype == torch.float32

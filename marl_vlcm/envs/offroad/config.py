@@ -86,7 +86,8 @@ class OffroadConfig:
             setattr(self, name, float(value))
         self.resolution = check_resolution(self.resolution)
         if self.action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type={self.action_type!r} is invalid: valid choices: {', '.join(ACTION_TYPES)}")
+            raise ValueError(f"action_type={self.action_type!r} is invalid: valid choices: "
+                             f"{', '.join(ACTION_TYPES)}")
         if self.constraint not in CONSTRAINTS:
             raise ValueError(f"constraint={self.constraint!r} is invalid: valid choices: {', '.join(CONSTRAINTS)}")
         if 4 * self.robot_radius >= self.extent / 4:

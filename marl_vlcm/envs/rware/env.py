@@ -6,13 +6,12 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from rware.warehouse import Action, Direction, RewardType, Warehouse
+from rware.warehouse import Action, RewardType, Warehouse
 
 from marl_vlcm.envs.base import MultiAgentWorld, distance_adjacency, number_word
 from marl_vlcm.envs.rware.config import COLUMN_HEIGHT, SIZES, RwareConfig
 from marl_vlcm.envs.rware.render import BevRenderer
 
-_SHELF_LAYER = 1  # rware's _LAYER_SHELFS: shelf ids per cell, 0 where empty
 _STATE_PER_AGENT = 8  # x, y, direction one-hot(4), carrying, carried shelf requested
 
 
@@ -62,10 +61,11 @@ class RwareWorld(MultiAgentWorld):
         n, n_boxes, n_goals = self.config.n_agents, self.config.request_queue_size, len(self.goals)
         height, width = self.grid_shape
         size = "custom" if self.config.layout else self.config.size
-        return (f"{number_word(n, capital=True)} agent{'s' if n > 1 else ''} must coordinate to pick "
-                f"{number_word(n_boxes)} requested box{'es' if n_boxes > 1 else ''} at a time and deliver "
-                f"them to the {number_word(n_goals)} goal location{'s' if n_goals > 1 else ''} of a {size} "
-                f"{width}x{height} warehouse, then return each box to an empty shelf.")
+        boxes = f"{number_word(n_boxes)} requested box{'es' if n_boxes > 1 else ''}"
+        goals = f"{number_word(n_goals)} goal location{'s' if n_goals > 1 else ''}"
+        return (f"{number_word(n, capital=True)} agent{'s' if n > 1 else ''} must coordinate to pick {boxes} "
+                f"and deliver {'them' if n_boxes > 1 else 'it'} to the {goals} of a {size} {width}x{height} "
+                "warehouse, then return each box to an empty shelf.")
 
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
@@ -113,5 +113,3 @@ class RwareWorld(MultiAgentWorld):
     def close(self) -> None:
         """Nothing to release: rware's pyglet viewer is never created."""
 
-
-__all__ = ["Direction", "RwareWorld"]

@@ -1,0 +1,258 @@
+"""Scripted offroad team: weighted-Dijkstra global paths, ORCA local avoidance, unicycle tracking.
+
+As in the paper, an offline planner (weighted Dijkstra on the traversability cost map, one distance
+field per goal) gives each robot a route and ORCA (RVO2 through ``pyrvo``) resolves robot-robot
+conflicts online. Because the expert knows every robot's next command it also brakes any command
+that would make two robots touch or enter untraversable ground, so with zero knobs it is
+collision-free by construction; the knobs then corrupt its output.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyrvo
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
+
+from marl_vlcm.envs.experts import ExpertKnobs
+from marl_vlcm.envs.offroad.env import DISCRETE_ACTIONS, OffroadWorld
+from marl_vlcm.envs.offroad.world import wrap_angle
+
+PLAN_WEIGHT = 4.0  # Dijkstra cost per cell: 1 + PLAN_WEIGHT * rough_weight * (1 - traversability)
+EDGE_COST = 20.0  # extra cost of cells next to untraversable ground, to keep a margin
+LOOKAHEAD = 4  # path cells between a robot and its carrot point
+SPEED_FRACTION = 0.75  # preferred speed as a share of v_max
+TURN_GAIN = 2.5  # rad/s of turn rate per rad of heading error
+ALIGN_COS = 0.5  # drive only when the heading error is below 60 degrees
+ORCA_MARGIN = 0.25  # metres added to the robot radius inside ORCA
+ORCA_HORIZON = 3.0  # seconds
+ORCA_NOISE = 0.1  # m/s of preferred-velocity noise that breaks symmetric deadlocks
+BRAKE_MARGIN = 0.05  # metres of clearance the safety brake keeps between robots
+RAM_STEPS = 15  # a collision attempt lasts up to this many steps (3 s, long enough to reach a robot) ...
+PARKED_COST = 50.0  # extra cost of cells next to a robot parked on its goal
+DECOY_MIN_M = 4.0  # a robot that misses its goal heads to a point at least this far from it
+DECOY_KEEPOUT_M = 1.2  # ... along a route that keeps this far from the goal (beyond the tolerance)
+_STEPS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
+
+
+def _grid_graph(cost: np.ndarray, blocked: np.ndarray, cell_size: float) -> sparse.csr_matrix:
+    """8-connected graph of the unblocked cells; an edge costs its length times the mean cell cost."""
+    size = cost.shape[0]
+    index = np.arange(size * size).reshape(size, size)
+    rows, cols, weights = [], [], []
+    for dr, dc in _STEPS[4:]:  # each undirected edge once
+        src = index[max(0, -dr):size - max(0, dr), max(0, -dc):size - max(0, dc)]
+        dst = src + dr * size + dc
+        ok = ~blocked.ravel()[src] & ~blocked.ravel()[dst]
+        length = cell_size * np.hypot(dr, dc)
+        rows.append(src[ok])
+        cols.append(dst[ok])
+        weights.append(length * 0.5 * (cost.ravel()[src[ok]] + cost.ravel()[dst[ok]]))
+    graph = sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(size * size, size * size))
+    return graph + graph.T
+
+
+class OffroadExpert:
+    """Team expert for an :class:`OffroadWorld`; ``reset`` after every ``env.reset``, then ``act``."""
+
+    def __init__(self, env: OffroadWorld, knobs: ExpertKnobs, seed: int) -> None:
+        self.env = env
+        self.knobs = knobs
+        self.rng = np.random.default_rng(seed)
+        cfg = env.config
+        terrain = env.terrain
+        self.size = terrain.size
+        self.passable = np.asarray(terrain.passable)
+        edge = self.passable & ~ndimage.binary_erosion(self.passable, np.ones((3, 3), bool), border_value=0)
+        self.clear = self.passable & ~edge
+        self.cost = 1.0 + PLAN_WEIGHT * cfg.rough_weight * (1.0 - terrain.traversability) + EDGE_COST * edge
+        self.v_pref = SPEED_FRACTION * cfg.v_max
+        grid_v, grid_w = np.unique(DISCRETE_ACTIONS[:, 0]), np.unique(DISCRETE_ACTIONS[:, 1])
+        iv = np.searchsorted(grid_v, DISCRETE_ACTIONS[:, 0])
+        iw = np.searchsorted(grid_w, DISCRETE_ACTIONS[:, 1])
+        grid_dist = np.abs(iv[:, None] - iv[None]) + np.abs(iw[:, None] - iw[None])
+        self._neighbours = [np.flatnonzero(row == 1) for row in grid_dist]
+        self.centres = (np.indices((self.size, self.size))[::-1].transpose(1, 2, 0) + 0.5) * cfg.cell_size
+
+    def reset(self, seed: int | None = None) -> None:
+        """Plan for the episode the env has just started; ``seed`` re-seeds the knob randomness."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        cfg = self.env.config
+        self.targets = self.env.batch.goal[0].copy()
+        self.missing = self.rng.random(cfg.n_agents) < self.knobs.miss_goal_prob
+        self.ram_left = np.zeros(cfg.n_agents, np.int64)
+        for i in np.flatnonzero(self.missing):
+            self.targets[i] = self._decoy(self.env.batch.goal[0, i])
+        self._plan(np.zeros(cfg.n_agents, bool))
+        self.sim = pyrvo.RVOSimulator(cfg.dt, 4 * ORCA_HORIZON * cfg.v_max, max(cfg.n_agents - 1, 1),
+                                      ORCA_HORIZON, ORCA_HORIZON, cfg.robot_radius + ORCA_MARGIN, self.v_pref)
+        for position in self.env.batch.pos[0]:
+            self.sim.add_agent(tuple(position))
+
+    def _cell_index(self, positions: np.ndarray) -> np.ndarray:
+        row, col, _ = self.env.terrain.cells(positions)
+        return row * self.size + col
+
+    def _decoy(self, goal: np.ndarray) -> np.ndarray:
+        """A random safe point far from ``goal``, for a robot that is to miss it."""
+        far = np.linalg.norm(self.centres - goal, axis=-1) >= DECOY_MIN_M
+        candidates = np.argwhere(np.asarray(self.env.terrain.safe) & far)
+        row, col = candidates[self.rng.integers(len(candidates))]
+        return self.centres[row, col]
+
+    def _plan(self, parked: np.ndarray) -> None:
+        """Distance fields to every target; cells near parked robots cost extra so routes pass around them.
+
+        Robots that miss their goal plan on a graph without the cells near that goal.
+        """
+        cfg, goals = self.env.config, self.env.batch.goal[0]
+        self.parked = parked.copy()
+        cost = self.cost.copy()
+        reach = 2 * cfg.robot_radius + ORCA_MARGIN + cfg.cell_size
+        for position in self.env.batch.pos[0][parked]:
+            cost += PARKED_COST * (np.linalg.norm(self.centres - position, axis=-1) < reach)
+        graph = _grid_graph(cost, ~self.passable, cfg.cell_size)
+        sources = self._cell_index(self.targets)
+        fields = np.zeros((cfg.n_agents, self.size, self.size))
+        plain = np.flatnonzero(~self.missing)
+        if len(plain):
+            fields[plain] = csgraph.dijkstra(graph, indices=sources[plain]).reshape(-1, self.size, self.size)
+        for i in np.flatnonzero(self.missing):
+            keepout = np.linalg.norm(self.centres - goals[i], axis=-1) < cfg.goal_tolerance + DECOY_KEEPOUT_M
+            detour = _grid_graph(cost, ~self.passable | keepout, cfg.cell_size)
+            fields[i] = csgraph.dijkstra(detour, indices=sources[i]).reshape(self.size, self.size)
+        self.next_cell = self._descent(fields)
+
+    def _descent(self, fields: np.ndarray) -> np.ndarray:
+        """``(n, S, S)`` flat index of each cell's steepest-descent neighbour (itself at a minimum)."""
+        n, size = fields.shape[0], self.size
+        padded = np.pad(fields, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
+        shifted = np.stack([padded[:, 1 + dr:1 + dr + size, 1 + dc:1 + dc + size] for dr, dc in _STEPS], 1)
+        best = shifted.argmin(1)
+        improves = np.take_along_axis(shifted, best[:, None], 1)[:, 0] < fields
+        rows, cols = np.indices((size, size))
+        target = (rows + _STEPS[best, 0]) * size + cols + _STEPS[best, 1]
+        return np.where(improves, target, (rows * size + cols)[None].repeat(n, 0))
+
+    def _carrot(self, agent: int, position: np.ndarray) -> np.ndarray:
+        """Farthest point up to ``LOOKAHEAD`` cells along the path that is reachable in a straight line."""
+        cfg = self.env.config
+        flat = self.next_cell[agent].ravel()
+        chain = [int(self._cell_index(position))]
+        for _ in range(LOOKAHEAD):
+            chain.append(int(flat[chain[-1]]))
+        goal_cell = int(self._cell_index(self.targets[agent]))
+        points = (np.stack([np.array(chain) % self.size, np.array(chain) // self.size], 1) + 0.5) * cfg.cell_size
+        for k in range(LOOKAHEAD, 0, -1):
+            point = self.targets[agent] if chain[k] == goal_cell else points[k]
+            samples = position + (point - position) * np.linspace(0, 1, 8)[:, None]
+            cells = self._cell_index(samples)
+            if np.all(self.clear.ravel()[cells] | np.isin(cells, chain[:k + 1])):
+                return point
+        return self.targets[agent] if chain[1] == goal_cell else points[1]
+
+    def _unicycle(self, velocity: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """Normalised ``(v, w)`` tracking world-frame velocities ``(n, 2)`` with a turn-then-drive law."""
+        cfg = self.env.config
+        speed = np.linalg.norm(velocity, axis=-1)
+        error = wrap_angle(np.arctan2(velocity[:, 1], velocity[:, 0]) - heading)
+        moving = speed > 1e-3
+        v = np.where(moving & (np.cos(error) > ALIGN_COS), speed * np.cos(error), 0.0)
+        w = np.where(moving, np.clip(TURN_GAIN * error, -cfg.w_max, cfg.w_max), 0.0)
+        return np.stack([np.clip(v / cfg.v_max, -1, 1), w / cfg.w_max], -1)
+
+    def _brake(self, commands: np.ndarray) -> np.ndarray:
+        """Zero the speed of every command that would enter untraversable ground or touch a robot."""
+        cfg, batch = self.env.config, self.env.batch
+        pos, heading = batch.pos[0], batch.heading[0]
+        commands = commands.copy()
+        for _ in range(cfg.n_agents + 1):
+            mid = heading + 0.5 * commands[:, 1] * cfg.w_max * cfg.dt
+            step = (commands[:, 0] * cfg.v_max * cfg.dt)[:, None] * np.stack([np.cos(mid), np.sin(mid)], -1)
+            nxt = pos + step
+            row, col, inside = self.env.terrain.cells(nxt)
+            unsafe = ~(inside & self.passable[row, col])
+            gap = np.linalg.norm(nxt[:, None] - nxt[None], axis=-1) + np.eye(cfg.n_agents) * 1e9
+            unsafe |= (gap < 2 * cfg.robot_radius + BRAKE_MARGIN).any(1)
+            unsafe &= commands[:, 0] != 0
+            if not unsafe.any():
+                break
+            commands[unsafe, 0] = 0.0
+        return commands
+
+    def _discretise(self, commands: np.ndarray) -> np.ndarray:
+        """Index of the nearest discrete action to each normalised command."""
+        return np.square(commands[:, None] - DISCRETE_ACTIONS[None]).sum(-1).argmin(1)
+
+    def act(self) -> dict[str, np.ndarray | int]:
+        """Commands for the live agents (normalised ``(v, w)`` or discrete indices)."""
+        if not self.env.agents:
+            return {}
+        cfg, batch = self.env.config, self.env.batch
+        n = cfg.n_agents
+        pos, heading, reached = batch.pos[0], batch.heading[0], batch.reached[0]
+        if (reached != self.parked).any():
+            self._plan(reached)
+        velocity = batch.vel[0, :, :1] * np.stack([np.cos(heading), np.sin(heading)], -1)
+        preferred = np.zeros((n, 2))
+        for i in range(n):
+            remaining = np.linalg.norm(self.targets[i] - pos[i])
+            if reached[i] or remaining < cfg.goal_tolerance / 2:
+                continue
+            direction = self._carrot(i, pos[i]) - pos[i]
+            speed = min(self.v_pref, remaining)
+            preferred[i] = direction / max(np.linalg.norm(direction), 1e-9) * speed
+            preferred[i] += self.rng.normal(0.0, ORCA_NOISE, 2)
+        for i in range(n):
+            self.sim.set_agent_position(i, tuple(pos[i]))
+            self.sim.set_agent_velocity(i, tuple(velocity[i]))
+            self.sim.set_agent_pref_velocity(i, tuple(preferred[i]))
+        self.sim.do_step()
+        safe_velocity = np.array([self.sim.get_agent_velocity(i).to_tuple() for i in range(n)])
+        safe_velocity[np.linalg.norm(preferred, axis=-1) == 0] = 0.0
+        commands = self._brake(self._unicycle(safe_velocity, heading))
+        if cfg.action_type == "discrete":
+            commands = self._brake(DISCRETE_ACTIONS[self._discretise(commands)])
+        commands = self._ram(commands, pos, heading)
+        if cfg.action_type == "discrete":
+            actions = self._perturb_discrete(self._discretise(commands))
+            return {agent: int(actions[i]) for i, agent in enumerate(self.env.agents)}
+        actions = self._perturb_continuous(commands).astype(np.float32)
+        return {agent: actions[i] for i, agent in enumerate(self.env.agents)}
+
+    def _ram(self, commands: np.ndarray, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """Collision knob: with probability ``collision_prob`` per step a robot starts steering at full
+        speed toward the nearest other robot, for ``RAM_STEPS`` steps or until it hits one."""
+        n = len(commands)
+        if n < 2 or self.knobs.collision_prob <= 0:
+            return commands
+        start = (self.ram_left == 0) & (self.rng.random(n) < self.knobs.collision_prob)
+        self.ram_left[start] = RAM_STEPS
+        self.ram_left[self.env.batch.robot_hits[0]] = 0  # ... or until the first hit
+        ramming = self.ram_left > 0
+        self.ram_left -= ramming
+        gap = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(n) * 1e9
+        toward = pos[gap.argmin(1)] - pos
+        full = toward / np.maximum(np.linalg.norm(toward, axis=-1, keepdims=True), 1e-9) * self.env.config.v_max
+        return np.where(ramming[:, None], self._unicycle(full, heading), commands)
+
+    def _perturb_continuous(self, commands: np.ndarray) -> np.ndarray:
+        """Gaussian command noise, then uniformly random commands with probability ``epsilon``."""
+        if self.knobs.action_noise > 0:
+            commands = np.clip(commands + self.rng.normal(0.0, self.knobs.action_noise, commands.shape), -1, 1)
+        if self.knobs.epsilon > 0:
+            random = self.rng.random(len(commands)) < self.knobs.epsilon
+            commands = np.where(random[:, None], self.rng.uniform(-1, 1, commands.shape), commands)
+        return commands
+
+    def _perturb_discrete(self, actions: np.ndarray) -> np.ndarray:
+        """Neighbouring actions with probability ``action_noise``, then random ones with ``epsilon``."""
+        if self.knobs.action_noise > 0:
+            swap = self.rng.random(len(actions)) < self.knobs.action_noise
+            actions = np.array([self.rng.choice(self._neighbours[a]) if s else a for a, s in zip(actions, swap)])
+        if self.knobs.epsilon > 0:
+            random = self.rng.random(len(actions)) < self.knobs.epsilon
+            actions = np.where(random, self.rng.integers(len(DISCRETE_ACTIONS), size=len(actions)), actions)
+        return actions

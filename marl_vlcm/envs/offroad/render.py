@@ -1,0 +1,122 @@
+"""BEV rasteriser: the traversability map in grey, each robot's trail, robot blobs and goal rings.
+
+Pure numpy and fast: the background is built once per terrain and resolution, trails are drawn
+incrementally into a persistent layer, and every marker is a precomputed pixel stamp, so a frame
+is one copy plus a few fancy-index writes.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from marl_vlcm.envs.offroad.terrain import Terrain
+
+COLOUR_NAMES = ("red", "green", "blue", "orange", "purple", "cyan", "yellow", "magenta")
+COLOURS = np.array([(230, 25, 25), (20, 170, 40), (30, 90, 230), (255, 140, 0), (150, 40, 200),
+                    (0, 200, 210), (240, 220, 0), (240, 50, 200)], np.uint8)
+TRAIL_SHADE = 0.7  # trails are a darker shade of their robot's colour
+OUTLINE = np.array((0, 0, 0), np.uint8)
+HEADING_TICK = np.array((255, 255, 255), np.uint8)
+
+
+def agent_colours(n_agents: int) -> np.ndarray:
+    """``(n, 3)`` uint8 colours of the robots (cycling beyond eight)."""
+    return COLOURS[np.arange(n_agents) % len(COLOURS)]
+
+
+def _stamp(outer: float, inner: float = -1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel offsets ``(dr, dc)`` of the annulus ``inner < r <= outer`` (a disc for ``inner < 0``)."""
+    span = int(np.ceil(outer))
+    dr, dc = np.mgrid[-span:span + 1, -span:span + 1]
+    radius = np.hypot(dr, dc)
+    keep = (radius <= outer + 0.25) & (radius > inner)
+    return dr[keep], dc[keep]
+
+
+@functools.lru_cache(maxsize=32)
+def background(terrain: Terrain, resolution: int) -> np.ndarray:
+    """``(R, R, 3)`` grey traversability (black = untraversable), north (+y) up; cached, read-only."""
+    idx = np.arange(resolution) * terrain.size // resolution
+    trav = terrain.traversability[idx][:, idx][::-1]
+    grey = np.where(trav > 0, 60 + 195 * trav, 0).astype(np.uint8)
+    image = np.repeat(grey[..., None], 3, -1)
+    image.flags.writeable = False
+    return image
+
+
+class BevRenderer:
+    """Draws frames of one world; call :meth:`reset` at each episode start."""
+
+    def __init__(self, terrain: Terrain, resolution: int, n_agents: int) -> None:
+        self.resolution = resolution
+        self.n_agents = n_agents
+        self.scale = resolution / (terrain.size * terrain.cell_size)  # pixels per metre
+        self.background = background(terrain, resolution)
+        self.colours = agent_colours(n_agents)
+        self.trail_colours = (self.colours * TRAIL_SHADE).astype(np.uint8)
+        blob = max(2.0, resolution / 48)
+        self._robot = _stamp(blob)
+        self._outline = _stamp(blob + 1.0)
+        self._goal_ring = _stamp(blob + 1.5, blob)
+        arm = int(blob + 1.5)
+        self._goal_cross = (np.r_[np.arange(-arm, arm + 1), np.zeros(2 * arm + 1, int)],
+                            np.r_[np.zeros(2 * arm + 1, int), np.arange(-arm, arm + 1)])
+        self._trail = _stamp(max(0.0, resolution / 256 - 0.5))
+        self._tick = np.arange(1, int(blob) + 1)
+        self.layer = self.background.copy()
+        self.drawn = 0
+
+    def reset(self) -> None:
+        """Clear the trails."""
+        self.layer = self.background.copy()
+        self.drawn = 0
+
+    def _pixels(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Integer ``(row, col)`` pixels of metric ``(..., 2)`` positions (row 0 is the north edge)."""
+        col = np.floor(positions[..., 0] * self.scale).astype(np.int64)
+        row = self.resolution - 1 - np.floor(positions[..., 1] * self.scale).astype(np.int64)
+        return row, col
+
+    def _paint(self, image: np.ndarray, row: np.ndarray, col: np.ndarray, stamp: tuple[np.ndarray, np.ndarray],
+               colours: np.ndarray) -> None:
+        """Stamp ``(..., n)`` centres with the per-agent ``(n, 3)`` colours (later agents on top)."""
+        rows = np.clip(row[..., None] + stamp[0], 0, self.resolution - 1)
+        cols = np.clip(col[..., None] + stamp[1], 0, self.resolution - 1)
+        image[rows, cols] = np.broadcast_to(colours[:, None], rows.shape + (3,))
+
+    def draw_trails(self, trail: np.ndarray) -> None:
+        """Add the trail segments not drawn yet; ``trail`` is ``(T, n, 2)``, positions since the start."""
+        start = max(self.drawn - 1, 0)
+        if len(trail) - start < 2:
+            return
+        a, b = trail[start:-1], trail[start + 1:]  # (K, n, 2) segment ends
+        steps = int(np.ceil(np.abs(b - a).max() * self.scale)) + 1
+        u = np.linspace(0.0, 1.0, steps + 1)[:, None, None, None]
+        row, col = self._pixels(a + (b - a) * u)  # (S, K, n)
+        self._paint(self.layer, row, col, self._trail, self.trail_colours)
+        self.drawn = len(trail)
+
+    def frame(self, positions: np.ndarray, headings: np.ndarray, goals: np.ndarray,
+              reached: np.ndarray) -> np.ndarray:
+        """Compose one ``(R, R, 3)`` uint8 frame over the trail layer.
+
+        Goals are rings in the robot's colour, crossed until reached; robots are outlined discs
+        with a white tick along their heading.
+        """
+        image = self.layer.copy()
+        g_row, g_col = self._pixels(goals)
+        self._paint(image, g_row, g_col, self._goal_ring, self.colours)
+        open_goals = ~reached
+        self._paint(image, g_row[open_goals], g_col[open_goals], self._goal_cross,
+                    self.colours[open_goals])
+        row, col = self._pixels(positions)
+        self._paint(image, row, col, self._outline, np.broadcast_to(OUTLINE, (self.n_agents, 3)))
+        self._paint(image, row, col, self._robot, self.colours)
+        t_row = np.clip(row[:, None] - np.round(np.sin(headings)[:, None] * self._tick).astype(np.int64),
+                        0, self.resolution - 1)
+        t_col = np.clip(col[:, None] + np.round(np.cos(headings)[:, None] * self._tick).astype(np.int64),
+                        0, self.resolution - 1)
+        image[t_row, t_col] = HEADING_TICK
+        return image
