@@ -231,3 +231,11 @@ def test_expert_knobs_degrade():
     assert not env.batch.reached.any()
     _, hits, _ = _run_expert(env, 0, ExpertKnobs(collision_prob=1.0))
     assert hits > 0
+
+
+@pytest.mark.slow
+def test_expert_success_rate_over_100_episodes():
+    """The issue's bar: all goals and no collision in at least 95 of 100 seeded episodes."""
+    env = make("offroad-3ag")
+    runs = [_run_expert(env, 1000 + seed) for seed in range(100)]
+    assert sum(reached and hits == 0 for reached, hits, _ in runs) >= 95
