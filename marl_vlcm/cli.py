@@ -1,18 +1,23 @@
 """``marl-vlcm <job> [key=value ...]``: each job is a typed config dataclass composed by Hydra.
 
-Overrides use Hydra syntax (``seed=1``, ``worlds=[offroad-3ag]``, ``-m`` for sweeps); the resolved
-config is saved beside every run under ``<out_dir>/.hydra``.
+Overrides use Hydra syntax (``seed=1``, ``env=vmas/balance``, ``-m seed=0,1,2`` for sweeps). Presets
+are yaml files under ``experiments/preset`` (``preset=<name>``). Every run writes its resolved config
+to ``<run_dir>/config.yaml``.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+from pathlib import Path
 
-# job name -> (module, config class); modules import only when their job runs.
-JOBS: dict[str, tuple[str, str]] = {
-    "demo": ("marl_vlcm.jobs.demo", "DemoConfig"),
+# job name -> module with ``register_configs()`` (stores a config named after the job) and ``run(cfg)``.
+JOBS: dict[str, str] = {
+    "demo": "marl_vlcm.jobs.demo",
+    "train": "marl_vlcm.jobs.train",
+    "evaluate-policy": "marl_vlcm.jobs.evaluate_policy",
 }
+PRESETS = Path(__file__).resolve().parents[1] / "experiments"
 
 
 def _usage() -> str:
@@ -29,20 +34,24 @@ def main(argv: list[str] | None = None) -> None:
     if job not in JOBS:
         raise SystemExit(f"unknown job {job!r}; valid jobs: {', '.join(sorted(JOBS))}")
     import hydra
-    from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    module_name, config_name = JOBS[job]
-    module = importlib.import_module(module_name)
-    config_cls = getattr(module, config_name)
-    ConfigStore.instance().store(name=job, node=config_cls)
+    from marl_vlcm.io import atomic_path
+
+    module = importlib.import_module(JOBS[job])
+    module.register_configs()
 
     @hydra.main(version_base="1.3", config_path=None, config_name=job)
     def _entry(cfg) -> None:
+        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+        with atomic_path(Path(cfg.run_dir) / "config.yaml") as tmp:
+            tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
         module.run(OmegaConf.to_object(cfg))
 
-    sys.argv = [f"marl-vlcm {job}", "hydra.run.dir=${out_dir}", "hydra.sweep.dir=${out_dir}/sweep",
-                "hydra/job_logging=none", "hydra/hydra_logging=none", *overrides]
+    search = [f"hydra.searchpath=[file://{PRESETS}]"] if PRESETS.is_dir() else []
+    sys.argv = [f"marl-vlcm {job}", "hydra.run.dir=${run_dir}", "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
+                "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none", *search,
+                *overrides]
     _entry()
 
 

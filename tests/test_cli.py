@@ -12,14 +12,14 @@ from marl_vlcm import cli
 
 def test_demo_writes_videos_and_config(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "demo"
-    cli.main(["demo", "max_steps=8", "resolution=64", f"out_dir={out}"])
+    cli.main(["demo", "max_steps=8", "resolution=64", f"run_dir={out}"])
     for world in ("rware-tiny-2ag", "offroad-3ag"):
         video = iio.imread(out / f"{world}.gif")
         assert video.shape[0] == 9 and video.shape[1:3] == (64, 64)
-    assert (out / ".hydra" / "config.yaml").exists()
+    assert (out / "config.yaml").exists()
     assert "team return" in capsys.readouterr().out
 
 
 def test_unknown_job_lists_valid_ones() -> None:
-    with pytest.raises(SystemExit, match="valid jobs: demo"):
+    with pytest.raises(SystemExit, match="valid jobs: demo, evaluate-policy, train"):
         cli.main(["dmeo"])

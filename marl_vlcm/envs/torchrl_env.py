@@ -1,27 +1,123 @@
-"""Any marl-vlcm world as a TorchRL env, agents grouped under ``"agents"``."""
+"""marl-vlcm worlds (and VMAS tasks) as TorchRL envs with agents grouped under ``"agents"``.
+
+Every env built here carries the same keys, so MAPPO and the critics never ask which world it is:
+``("agents", "observation")`` ``[*B, n, obs_dim]``, ``("agents", "action")``, ``("agents", "reward")``
+``[*B, n, 1]``, the global ``"state"`` ``[*B, state_dim]``, root ``done``/``terminated``/``truncated``
+``[*B, 1]`` and ``("agents", "episode_reward")`` (the running episode return, from ``RewardSum``).
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
-from torchrl.envs import EnvBase
+from tensordict import TensorDictBase
+from torchrl.envs import (EnvBase, FlattenObservation, RewardSum, SerialEnv, StepCounter, Transform,
+                          TransformedEnv)
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from marl_vlcm.envs.base import MultiAgentWorld
-from marl_vlcm.envs.registry import make
+from marl_vlcm.envs.registry import make, make_config, names
+from marl_vlcm.keys import AGENTS, EPISODE_RETURN, OBSERVATION, REWARD, STATE
 
-AGENTS_GROUP = "agents"
+AGENTS_GROUP = AGENTS
+VMAS_TASKS = ("balance", "navigation")
+VMAS_PREFIX = "vmas/"
+VMAS_MAX_STEPS = 100
+
+
+def train_env_names() -> list[str]:
+    """Every name ``make_train_env`` accepts: the marl-vlcm worlds and ``vmas/<task>``."""
+    return names() + [VMAS_PREFIX + task for task in VMAS_TASKS]
 
 
 def to_torchrl(world: str | MultiAgentWorld, device: str = "cpu", seed: int | None = None,
                **overrides: Any) -> EnvBase:
-    """Wrap a world (a registered name or an instance) with TorchRL's ``PettingZooWrapper``.
-
-    The rollout tensordict carries ``("agents", "observation")``, ``("agents", "action")``,
-    ``("agents", "reward")``, per-agent done flags and the global ``"state"``.
-    """
-    env = make(world, **overrides) if isinstance(world, str) else world
+    """Wrap one world (a registered name or an instance) with TorchRL's ``PettingZooWrapper``."""
     if overrides and not isinstance(world, str):
         raise ValueError(f"overrides {sorted(overrides)} given with a built world; pass a name instead")
+    env = make(world, **overrides) if isinstance(world, str) else world
     return PettingZooWrapper(env, return_state=True, group_map={AGENTS_GROUP: list(env.possible_agents)},
                              categorical_actions=True, use_mask=False, seed=seed, device=device)
+
+
+class TeamReward(Transform):
+    """Replace each agent's reward by the team reward, the mean over agents (the paper's)."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[REWARD], out_keys=[REWARD])
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        reward = next_tensordict.get(REWARD)
+        next_tensordict.set(REWARD, reward.mean(-2, keepdim=True).expand_as(reward))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
+def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | None = None,
+                   team_reward: bool = True, **overrides: Any) -> EnvBase:
+    """A batched TorchRL env of ``num_envs`` copies of world ``name`` for MAPPO.
+
+    Args:
+        name: a registered world or ``vmas/<task>`` (``balance``, ``navigation``).
+        num_envs: parallel copies (batch size of the env).
+        device: torch device of the env's tensors.
+        seed: seeds the env (``None``: fresh entropy).
+        team_reward: train on the mean reward over agents (the paper's team reward).
+        **overrides: world overrides (``max_steps`` included); for VMAS, scenario kwargs.
+    """
+    if name.startswith(VMAS_PREFIX):
+        env = _vmas_env(name, num_envs, device, seed, **overrides)
+    elif name not in names():
+        raise ValueError(f"unknown env {name!r}; valid envs: {', '.join(train_env_names())}")
+    elif name.startswith("offroad"):
+        from marl_vlcm.envs.offroad.torchrl_env import OffroadTorchEnv
+
+        env = OffroadTorchEnv(make_config(name, **overrides), num_envs=num_envs, device=device, seed=seed,
+                              team_reward=team_reward)
+        team_reward = False  # already the team reward
+    else:
+        make_config(name, **overrides)  # fail here, not in a worker, on a bad override
+        env = SerialEnv(num_envs, lambda: to_torchrl(name, device=device, **overrides), device=device)
+        if seed is not None:
+            env.set_seed(seed)
+    env = TransformedEnv(env)
+    if team_reward:
+        env.append_transform(TeamReward())
+    if STATE not in env.observation_spec.keys(True):
+        # VMAS has no global state: the MAPPO convention is all agents' observations, concatenated.
+        env.append_transform(FlattenObservation(-2, -1, in_keys=[OBSERVATION], out_keys=[STATE],
+                                                allow_positive_dim=False))
+    env.append_transform(RewardSum(in_keys=[REWARD], out_keys=[EPISODE_RETURN]))
+    env.append_transform(StepCounter())
+    return env
+
+
+def episode_limit(name: str, overrides: dict[str, Any]) -> int:
+    """The step limit of one episode of ``name`` with ``overrides``."""
+    if name.startswith(VMAS_PREFIX):
+        return int(overrides.get("max_steps", VMAS_MAX_STEPS))
+    return make_config(name, **overrides).max_steps
+
+
+def _vmas_env(name: str, num_envs: int, device: str, seed: int | None, **overrides: Any) -> EnvBase:
+    from torchrl.envs.libs.vmas import VmasEnv
+
+    task = name[len(VMAS_PREFIX):]
+    if task not in VMAS_TASKS:
+        raise ValueError(f"unknown env {name!r}; valid VMAS tasks: "
+                         f"{', '.join(VMAS_PREFIX + t for t in VMAS_TASKS)}")
+    overrides.setdefault("max_steps", VMAS_MAX_STEPS)
+    return VmasEnv(scenario=task, num_envs=num_envs, continuous_actions=True, device=device,
+                   seed=seed, categorical_actions=True, **overrides)
+
+
+def world_info(env: EnvBase, name: str):
+    """Sizes of an env built by :func:`make_train_env`, for the critic registry."""
+    from marl_vlcm.critics.registry import WorldInfo
+
+    obs = env.observation_spec[OBSERVATION]
+    return WorldInfo(name=name, n_agents=obs.shape[-2], obs_dim=obs.shape[-1],
+                     state_dim=env.observation_spec[STATE].shape[-1])
+

@@ -25,7 +25,7 @@ class DemoConfig:
         max_steps: episode length cap per world (``None`` keeps the world's default).
         resolution: BEV frame size in pixels.
         seed: seed of the first episode; episode k uses ``seed + k``.
-        out_dir: where the videos go.
+        run_dir: where the videos go.
         fps: frames per second of the videos.
     """
 
@@ -34,7 +34,7 @@ class DemoConfig:
     max_steps: int | None = 200
     resolution: int = 128
     seed: int = 0
-    out_dir: str = "runs/demo"
+    run_dir: str = "runs/demo"
     fps: int = 10
 
 
@@ -56,8 +56,8 @@ def rollout(world: str, knobs: ExpertKnobs, seed: int, record: bool, **overrides
 
 
 def run(cfg: DemoConfig) -> dict[str, list[float]]:
-    """Roll out every world; write ``<out_dir>/<world>.gif`` and return the team returns per world."""
-    out = Path(cfg.out_dir)
+    """Roll out every world; write ``<run_dir>/<world>.gif`` and return the team returns per world."""
+    out = Path(cfg.run_dir)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {"resolution": cfg.resolution}
     if cfg.max_steps is not None:
@@ -74,3 +74,10 @@ def run(cfg: DemoConfig) -> dict[str, list[float]]:
         print(f"{world}: team return {np.mean(returns[world]):.2f} +- {np.std(returns[world]):.2f} "
               f"over {cfg.episodes} episode(s), {time.perf_counter() - start:.1f} s, video {out / (world + '.gif')}")
     return returns
+
+
+def register_configs() -> None:
+    """Store :class:`DemoConfig` as Hydra's ``demo`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="demo", node=DemoConfig)

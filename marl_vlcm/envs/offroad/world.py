@@ -72,13 +72,16 @@ class OffroadBatch:
         self.trails = np.zeros((config.max_steps + 1,) + shape + (2,), np.float32)
 
     def reset(self, seed: int | Sequence[int] | None = None, starts: np.ndarray | None = None,
-              goals: np.ndarray | None = None, headings: np.ndarray | None = None) -> np.ndarray:
-        """Start new episodes; returns the ``(B, n, obs_dim)`` observations.
+              goals: np.ndarray | None = None, headings: np.ndarray | None = None,
+              mask: np.ndarray | None = None) -> np.ndarray:
+        """Start new episodes; returns the ``(B, n, obs_dim)`` observations of all worlds.
 
         Args:
             seed: an int (world ``b`` gets ``seed + b``), one seed per world, or ``None`` (fresh entropy).
             starts, goals, headings: optional ``(B, n, 2)`` / ``(B, n, 2)`` / ``(B, n)`` overrides of the
                 sampled values, for scripted scenarios.
+            mask: optional ``(B,)`` bools; only the worlds where it is True are reset (the others keep
+                their episodes, and their entries of ``seed`` and the overrides are ignored).
         """
         if seed is None:
             seeds = list(np.random.SeedSequence().generate_state(self.n_worlds))
@@ -88,21 +91,28 @@ class OffroadBatch:
             seeds = list(seed)
             if len(seeds) != self.n_worlds:
                 raise ValueError(f"got {len(seeds)} seeds for {self.n_worlds} worlds")
-        for b, world_seed in enumerate(seeds):
-            rng = np.random.default_rng(int(world_seed))
+        if mask is None:
+            worlds = np.arange(self.n_worlds)
+        else:
+            mask = np.asarray(mask, bool).reshape(-1)
+            if mask.shape != (self.n_worlds,):
+                raise ValueError(f"got a mask of {mask.size} entries for {self.n_worlds} worlds")
+            worlds = np.flatnonzero(mask)
+        for b in worlds:
+            rng = np.random.default_rng(int(seeds[b]))
             self.pos[b], self.goal[b] = self._sample_starts_goals(rng)
             self.heading[b] = rng.uniform(-np.pi, np.pi, self.n_agents)
         for array, override in ((self.pos, starts), (self.goal, goals), (self.heading, headings)):
             if override is not None:
-                array[...] = np.broadcast_to(np.asarray(override, float), array.shape)
-        self.heading[...] = wrap_angle(self.heading)
-        self.vel[...] = 0.0
-        self.reached[...] = False
-        self.robot_hits[...] = False
-        self.terrain_hits[...] = False
-        self.t[...] = 0
-        self.done[...] = False
-        self.trails[0] = self.pos
+                array[worlds] = np.broadcast_to(np.asarray(override, float), array.shape)[worlds]
+        self.heading[worlds] = wrap_angle(self.heading[worlds])
+        self.vel[worlds] = 0.0
+        self.reached[worlds] = False
+        self.robot_hits[worlds] = False
+        self.terrain_hits[worlds] = False
+        self.t[worlds] = 0
+        self.done[worlds] = False
+        self.trails[0, worlds] = self.pos[worlds]
         return self.observations()
 
     def _sample_starts_goals(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,75 @@
+"""Decentralized MAPPO actors: a ``MultiAgentMLP`` per-agent policy and the right action distribution."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Categorical, OneHot
+from torchrl.envs import EnvBase
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torch.distributions import Categorical as CategoricalDist
+
+from marl_vlcm.keys import ACTION, AGENTS, OBSERVATION
+from marl_vlcm.nn import activation_class, orthogonal_init
+
+
+@dataclass
+class ActorConfig:
+    """Decentralized actor.
+
+    Attributes:
+        hidden: hidden layer widths of each agent's MLP.
+        activation: ``tanh`` or ``relu``.
+        share_params: one network for all agents (parameter sharing).
+        agent_id: append a one-hot agent index to each agent's observation.
+        lr: the actor's own learning rate.
+    """
+
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    activation: str = "tanh"
+    share_params: bool = True
+    agent_id: bool = False
+    lr: float = 5e-4
+
+
+class AgentIdObservation(nn.Module):
+    """Concatenate a one-hot agent index to ``[*B, n, d]`` observations."""
+
+    def __init__(self, n_agents: int) -> None:
+        super().__init__()
+        self.register_buffer("ids", torch.eye(n_agents))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.cat([obs, self.ids.expand(*obs.shape[:-1], -1)], dim=-1)
+
+
+def make_actor(cfg: ActorConfig, env: EnvBase) -> ProbabilisticActor:
+    """A ``ProbabilisticActor`` writing ``("agents", "action")``: ``Categorical`` for discrete action
+    specs, a ``TanhNormal`` squashed into the action bounds for continuous ones."""
+    obs_spec, action_spec = env.observation_spec[OBSERVATION], env.full_action_spec[ACTION]
+    n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
+    discrete = isinstance(action_spec, (Categorical, OneHot))
+    n_out = action_spec.space.n if discrete else 2 * action_spec.shape[-1]
+    net = MultiAgentMLP(n_agent_inputs=obs_dim + (n_agents if cfg.agent_id else 0), n_agent_outputs=n_out,
+                        n_agents=n_agents, centralized=False, share_params=cfg.share_params,
+                        num_cells=list(cfg.hidden), activation_class=activation_class(cfg.activation))
+    orthogonal_init(net, math.sqrt(2))
+    for linear in [m for m in net.modules() if isinstance(m, nn.Linear)][-(1 if cfg.share_params else n_agents):]:
+        orthogonal_init(linear, 0.01)  # near-uniform initial policy, as in MAPPO
+    layers: list[nn.Module] = [AgentIdObservation(n_agents)] if cfg.agent_id else []
+    layers.append(net)
+    if discrete:
+        module = TensorDictModule(nn.Sequential(*layers), in_keys=[OBSERVATION], out_keys=[(AGENTS, "logits")])
+        return ProbabilisticActor(module, spec=action_spec, in_keys=[(AGENTS, "logits")], out_keys=[ACTION],
+                                  distribution_class=CategoricalDist, return_log_prob=True)
+    layers.append(NormalParamExtractor())
+    module = TensorDictModule(nn.Sequential(*layers), in_keys=[OBSERVATION],
+                              out_keys=[(AGENTS, "loc"), (AGENTS, "scale")])
+    return ProbabilisticActor(module, spec=action_spec, in_keys=[(AGENTS, "loc"), (AGENTS, "scale")],
+                              out_keys=[ACTION], distribution_class=TanhNormal,
+                              distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+                              return_log_prob=True)

@@ -1,0 +1,113 @@
+"""MAPPO (Yu et al. 2022) from TorchRL parts: ``MAPPOLoss``, ``MultiAgentGAE`` and ``PopArtValueNorm``.
+
+The critic is any :class:`marl_vlcm.critics.base.Critic`; this module never asks which. Values for
+GAE come from one ``critic.estimate_values`` call per batch, without gradient; the loss then
+recomputes values with gradient only on the minibatches it trains on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.modules import PopArtValueNorm, ProbabilisticActor
+from torchrl.objectives.multiagent import MAPPOLoss
+from torchrl.objectives.value import MultiAgentGAE
+
+from marl_vlcm.critics.base import Critic
+from marl_vlcm.keys import ACTION, AGENTS, DONE, REWARD, STATE_VALUE, TERMINATED
+
+
+@dataclass
+class MappoConfig:
+    """MAPPO hyperparameters; defaults follow Yu et al. (2022).
+
+    Attributes:
+        gamma: discount.
+        lmbda: GAE lambda.
+        clip_epsilon: PPO ratio clip.
+        entropy_coef: entropy bonus weight.
+        critic_coef: value-loss weight.
+        loss_critic_type: ``smooth_l1`` (Huber) or ``l2``.
+        value_norm: normalise value targets and predictions by running statistics (PopArt-style).
+        clip_value: clip the value update like the ratio (``clip_epsilon``).
+        epochs: passes over each batch.
+        minibatches: minibatches per pass; must divide ``frames_per_batch``.
+        max_grad_norm: gradient-norm clip.
+        adam_eps: Adam epsilon.
+        normalize_advantage: standardise advantages per minibatch.
+    """
+
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    critic_coef: float = 1.0
+    loss_critic_type: str = "smooth_l1"
+    value_norm: bool = True
+    clip_value: bool = False
+    epochs: int = 5
+    minibatches: int = 4
+    max_grad_norm: float = 10.0
+    adam_eps: float = 1e-5
+    normalize_advantage: bool = True
+
+
+class Mappo(torch.nn.Module):
+    """Loss, advantage estimator, value normaliser and optimiser of one MAPPO learner.
+
+    Args:
+        cfg: hyperparameters.
+        actor: decentralized policy writing ``("agents", "action")`` and its log-probability.
+        critic: centralized critic writing ``("agents", "state_value")``.
+        actor_lr, critic_lr: learning rates of the two parameter groups.
+    """
+
+    def __init__(self, cfg: MappoConfig, actor: ProbabilisticActor, critic: Critic, actor_lr: float,
+                 critic_lr: float) -> None:
+        super().__init__()
+        self.cfg, self.actor, self.critic = cfg, actor, critic
+        self.value_norm = PopArtValueNorm(shape=1) if cfg.value_norm else None
+        self.loss = MAPPOLoss(actor, critic, value_norm=self.value_norm, clip_epsilon=cfg.clip_epsilon,
+                              entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef,
+                              loss_critic_type=cfg.loss_critic_type, clip_value=cfg.clip_value,
+                              normalize_advantage=cfg.normalize_advantage)
+        self.loss.set_keys(reward=REWARD, action=ACTION, value=STATE_VALUE, done=DONE, terminated=TERMINATED,
+                           sample_log_prob=(AGENTS, "action_log_prob"))
+        self.gae = MultiAgentGAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=None, average_gae=False)
+        self.gae.set_keys(reward=REWARD, value=STATE_VALUE, done=DONE, terminated=TERMINATED)
+        groups = [{"params": list(actor.parameters()), "lr": actor_lr}]
+        critic_params = [p for p in critic.parameters() if p.requires_grad]
+        if critic_params:
+            groups.append({"params": critic_params, "lr": critic_lr})
+        self.optimizer = torch.optim.Adam(groups, eps=cfg.adam_eps)
+
+    @torch.no_grad()
+    def advantages(self, batch: TensorDictBase) -> TensorDictBase:
+        """Values (one critic call per batch), then GAE advantages and value targets, in place."""
+        self.critic.estimate_values(batch)
+        return self.gae(batch)
+
+    def update(self, batch: TensorDictBase, generator: torch.Generator) -> dict[str, float]:
+        """``epochs`` passes of ``minibatches`` PPO steps over a ``[*B, T]`` batch that
+        :meth:`advantages` has processed; returns the mean of each loss metric."""
+        flat = batch.reshape(-1)
+        size = flat.numel() // self.cfg.minibatches
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        sums: dict[str, float] = {}
+        steps = 0
+        for _ in range(self.cfg.epochs):
+            for index in torch.randperm(flat.numel(), generator=generator).split(size):
+                out = self.loss(flat[index])
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                self.optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+                self.optimizer.step()
+                for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "explained_variance"):
+                    if key in out.keys():
+                        sums[key] = sums.get(key, 0.0) + float(out[key].detach().mean())
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
+                steps += 1
+        return {key: value / steps for key, value in sums.items()}

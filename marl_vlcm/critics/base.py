@@ -1,0 +1,35 @@
+"""The critic contract.
+
+A critic is a ``TensorDictModuleBase`` that reads the keys it declares in ``in_keys`` and writes
+``("agents", "state_value")`` of shape ``[*B, n_agents, 1]``. MAPPO only ever calls
+:meth:`Critic.forward` (inside the loss, with gradient) and :meth:`Critic.estimate_values` (once per
+collected batch, without gradient, for GAE), so a critic is swapped by config alone.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from marl_vlcm.keys import STATE_VALUE
+
+
+class Critic(TensorDictModuleBase):
+    """Base of every centralized critic; subclasses set ``in_keys`` and implement ``forward``."""
+
+    out_keys = [STATE_VALUE]
+
+    @torch.no_grad()
+    def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
+        """Write ``STATE_VALUE`` at the root and under ``"next"`` of a ``[*B, T]`` rollout, once.
+
+        The default stacks root and next inputs and runs one forward: correct at truncations (the next
+        value is that of the true next state, not of the reset state). Heavy critics override this to
+        reuse work across the steps of a trajectory.
+        """
+        inputs = torch.stack([batch.select(*self.in_keys), batch["next"].select(*self.in_keys)]).contiguous()
+        values = self(inputs)[STATE_VALUE]
+        batch.set(STATE_VALUE, values[0])
+        batch.set(("next", *STATE_VALUE), values[1])
+        return batch

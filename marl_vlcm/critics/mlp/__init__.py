@@ -1,0 +1,1 @@
+"""The learned centralized critic: an MLP on the global state."""

@@ -1,0 +1,45 @@
+"""Critic registry: ``critic=<name>`` picks a config dataclass and a module, imported only when built."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+# name -> (config class, critic class), as import paths so that heavy critics stay unimported.
+CRITICS: dict[str, tuple[str, str]] = {
+    "mlp": ("marl_vlcm.critics.mlp.config:MlpCriticConfig", "marl_vlcm.critics.mlp.model:MlpCritic"),
+}
+
+
+@dataclass(frozen=True)
+class WorldInfo:
+    """What a critic needs to know of the world to size itself."""
+
+    name: str
+    n_agents: int
+    obs_dim: int
+    state_dim: int
+
+
+def _load(path: str) -> Any:
+    module, attr = path.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def critic_names() -> list[str]:
+    """All registered critic names."""
+    return sorted(CRITICS)
+
+
+def critic_config_class(name: str) -> type:
+    """The config dataclass of critic ``name``; a ``ValueError`` lists the valid names otherwise."""
+    if name not in CRITICS:
+        raise ValueError(f"critic={name!r} is invalid; valid critics: {', '.join(critic_names())}")
+    return _load(CRITICS[name][0])
+
+
+def make_critic(cfg: Any, world: WorldInfo):
+    """Build the critic that ``cfg.name`` registers, sized for ``world``."""
+    critic_config_class(cfg.name)
+    return _load(CRITICS[cfg.name][1])(cfg, world)

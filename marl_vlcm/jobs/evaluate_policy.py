@@ -1,0 +1,62 @@
+"""``marl-vlcm evaluate-policy checkpoint=PATH``: deterministic episodes of a trained actor, plus a video."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from omegaconf import MISSING, OmegaConf
+
+from marl_vlcm.algorithms.actor import make_actor
+from marl_vlcm.algorithms.evaluation import evaluate, record_video
+from marl_vlcm.checkpoint import load_checkpoint
+from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
+from marl_vlcm.io import atomic_path
+from marl_vlcm.jobs.train_config import EnvConfig
+from marl_vlcm.algorithms.actor import ActorConfig
+
+
+@dataclass
+class EvaluatePolicyConfig:
+    """Attributes:
+        checkpoint: a ``checkpoint.pt`` written by ``marl-vlcm train``.
+        episodes: deterministic episodes to average.
+        seed: seed of the evaluation envs.
+        video: also write a BEV GIF of one episode.
+        run_dir: where ``evaluation.json`` and ``eval.gif`` go (default: beside the checkpoint).
+    """
+
+    checkpoint: str = MISSING
+    episodes: int = 8
+    seed: int = 20_000
+    video: bool = True
+    run_dir: str = "${oc.env:PWD}/runs/evaluate"
+
+
+def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
+    """Rebuild the actor from the checkpoint's own config and evaluate it."""
+    state = load_checkpoint(cfg.checkpoint)
+    train_cfg = state["config"]
+    env_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EnvConfig), train_cfg["env"]))
+    actor_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ActorConfig), train_cfg["actor"]))
+    env_kwargs = {"team_reward": env_cfg.team_reward, **env_cfg.world_overrides()}
+    actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs))
+    actor.load_state_dict({k[len("actor."):]: v for k, v in state["learner"].items() if k.startswith("actor.")})
+    metrics = evaluate(actor, env_cfg.name, cfg.episodes, cfg.seed, episode_limit(env_cfg.name, env_cfg.world_overrides()),
+                       **env_kwargs)
+    out = Path(cfg.run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.video:
+        record_video(actor, env_cfg.name, out / "eval.gif", seed=cfg.seed, **env_cfg.world_overrides())
+    with atomic_path(out / "evaluation.json") as tmp:
+        tmp.write_text(json.dumps({"checkpoint": cfg.checkpoint, **metrics}, indent=1))
+    print(" ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
+    return metrics
+
+
+def register_configs() -> None:
+    """Store :class:`EvaluatePolicyConfig` as Hydra's ``evaluate-policy`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="evaluate-policy", node=EvaluatePolicyConfig)

@@ -1,0 +1,206 @@
+"""``marl-vlcm train``: MAPPO on a TorchRL collector with the critic the config names.
+
+One iteration = collect ``frames_per_batch`` frames, value them once (``critic.estimate_values``), GAE,
+then ``epochs x minibatches`` PPO steps. Each iteration logs team return, episode length, success,
+losses, explained variance, entropy, frames/s and the time split (collection / critic / training).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torchrl.collectors import Collector, MultiSyncCollector
+from tqdm import tqdm
+
+from marl_vlcm.algorithms.actor import make_actor
+from marl_vlcm.algorithms.evaluation import SUCCESS, evaluate, record_video
+from marl_vlcm.algorithms.mappo import Mappo
+from marl_vlcm.checkpoint import load_checkpoint, save_checkpoint
+from marl_vlcm.critics import critic_names, make_critic
+from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env, train_env_names, world_info
+from marl_vlcm.io import atomic_path
+from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F401  (the CLI's hook)
+from marl_vlcm.keys import DONE, EPISODE_RETURN
+from marl_vlcm.metrics_logger import MetricsLogger
+from marl_vlcm.plots import plot_run
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Fail before any work on a bad value, naming the key and what is valid."""
+    if cfg.env.name not in train_env_names():
+        raise ValueError(f"env={cfg.env.name!r} is invalid; valid envs: {', '.join(train_env_names())}")
+    if cfg.critic.name not in critic_names():
+        raise ValueError(f"critic={cfg.critic.name!r} is invalid; valid critics: {', '.join(critic_names())}")
+    for key in ("total_frames", "frames_per_batch"):
+        if getattr(cfg, key) <= 0:
+            raise ValueError(f"{key}={getattr(cfg, key)} is invalid: expected a positive number of frames")
+    for key, value in (("env.num_envs", cfg.env.num_envs), ("collector.workers", cfg.collector.workers),
+                       ("algorithm.epochs", cfg.algorithm.epochs),
+                       ("algorithm.minibatches", cfg.algorithm.minibatches)):
+        if value <= 0:
+            raise ValueError(f"{key}={value} is invalid: expected a positive integer")
+    envs = cfg.env.num_envs * cfg.collector.workers
+    if cfg.frames_per_batch % envs:
+        raise ValueError(f"frames_per_batch={cfg.frames_per_batch} is invalid: it must be divisible by "
+                         f"env.num_envs * collector.workers = {envs}")
+    if cfg.frames_per_batch % cfg.algorithm.minibatches:
+        raise ValueError(f"frames_per_batch={cfg.frames_per_batch} is invalid: it must be divisible by "
+                         f"algorithm.minibatches={cfg.algorithm.minibatches}")
+    if cfg.total_frames < cfg.frames_per_batch:
+        raise ValueError(f"total_frames={cfg.total_frames} is invalid: less than one batch "
+                         f"(frames_per_batch={cfg.frames_per_batch})")
+
+
+class Trainer:
+    """Everything one run holds: env, actor, critic, learner, collector, logger."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        validate(cfg)
+        self.cfg, self.run_dir = cfg, Path(cfg.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.seed)
+        self.env_kwargs = {"team_reward": cfg.env.team_reward, **cfg.env.world_overrides()}
+        env = self._make_env()
+        self.actor = make_actor(cfg.actor, env)
+        self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name))
+        self.learner = Mappo(cfg.algorithm, self.actor, self.critic, cfg.actor.lr, cfg.critic.lr).to(cfg.device)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.n_iters = cfg.total_frames // cfg.frames_per_batch
+        self.iteration, self.history = 0, []
+        if cfg.resume and (self.run_dir / CHECKPOINT).exists():
+            self._load(load_checkpoint(self.run_dir / CHECKPOINT))
+        self.collector = self._make_collector(env)
+        self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)))
+
+    def _make_env(self):
+        return make_train_env(self.cfg.env.name, self.cfg.env.num_envs, seed=self.cfg.seed, **self.env_kwargs)
+
+    def _make_collector(self, env):
+        cfg = self.cfg
+        if cfg.collector.workers == 1:
+            return Collector(env, self.actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
+                             reset_at_each_iter=True, device=cfg.device)
+        env.close()
+        make = lambda: make_train_env(cfg.env.name, cfg.env.num_envs, **self.env_kwargs)  # noqa: E731
+        collector = MultiSyncCollector([make] * cfg.collector.workers, self.actor, total_frames=-1,
+                                       frames_per_batch=cfg.frames_per_batch, device=cfg.device)
+        collector.set_seed(cfg.seed + 7919 * self.iteration)
+        return collector
+
+    def _collect(self):
+        if isinstance(self.collector, Collector):
+            # Seed each batch from (seed, iteration): a resumed run replays exactly the same data.
+            self.collector.set_seed(self.cfg.seed * 1_000_003 + self.iteration)
+            return self.collector.rollout().clone()
+        if not hasattr(self, "_iterator"):
+            self._iterator = iter(self.collector)
+        return next(self._iterator)
+
+    def train(self) -> dict[str, Any]:
+        """Run the remaining iterations; returns the summary also written to ``summary.json``."""
+        cfg = self.cfg
+        bar = tqdm(total=self.n_iters * cfg.frames_per_batch, initial=self.iteration * cfg.frames_per_batch,
+                   unit="frame", unit_scale=True, desc=f"train {cfg.env.name} critic={cfg.critic.name}")
+        while self.iteration < self.n_iters:
+            metrics = self._iteration()
+            self.history.append(metrics)
+            self.logger.log(metrics, step=metrics["frames"])
+            bar.update(cfg.frames_per_batch)
+            bar.set_postfix(fps=f"{metrics['time/fps']:.0f}", ret=f"{metrics.get('train/team_return', np.nan):.2f}")
+            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == self.n_iters:
+                self._save()
+        bar.close()
+        self.collector.shutdown()
+        return self._finish()
+
+    def _iteration(self) -> dict[str, float]:
+        cfg, start = self.cfg, time.perf_counter()
+        batch = self._collect().to(cfg.device)
+        collected = time.perf_counter()
+        self.learner.advantages(batch)
+        valued = time.perf_counter()
+        losses = self.learner.update(batch, self.generator)
+        if not isinstance(self.collector, Collector):
+            self.collector.update_policy_weights_()
+        trained = time.perf_counter()
+        self.iteration += 1
+        frames = self.iteration * cfg.frames_per_batch
+        metrics = {"iteration": self.iteration, "frames": frames, **episode_metrics(batch),
+                   **{f"train/{k}": v for k, v in losses.items()},
+                   "time/collection_s": collected - start, "time/critic_s": valued - collected,
+                   "time/training_s": trained - valued, "time/fps": cfg.frames_per_batch / (trained - start)}
+        if cfg.eval.every_frames and frames % cfg.eval.every_frames < cfg.frames_per_batch or \
+                self.iteration == self.n_iters:
+            metrics.update(self._evaluate(video=self.iteration == self.n_iters))
+        metrics["time/iteration_s"] = time.perf_counter() - start
+        return metrics
+
+    def _evaluate(self, video: bool) -> dict[str, float]:
+        cfg, start = self.cfg, time.perf_counter()
+        metrics = evaluate(self.actor, cfg.env.name, cfg.eval.episodes, seed=10_000 + cfg.seed,
+                           steps=episode_limit(cfg.env.name, cfg.env.world_overrides()), **self.env_kwargs)
+        if video and cfg.eval.video:
+            record_video(self.actor, cfg.env.name, self.run_dir / "eval.gif", seed=10_000 + cfg.seed,
+                         **cfg.env.world_overrides())
+        return {**metrics, "time/eval_s": time.perf_counter() - start}
+
+    def _state(self) -> dict[str, Any]:
+        return {"iteration": self.iteration, "history": self.history, "learner": self.learner.state_dict(),
+                "optimizer": self.learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+                "generator": self.generator.get_state(), "config": asdict(self.cfg)}
+
+    def _save(self) -> None:
+        save_checkpoint(self.run_dir / CHECKPOINT, self._state())
+
+    def _load(self, state: dict[str, Any]) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.learner.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        self.generator.set_state(state["generator"])
+        self.iteration, self.history = state["iteration"], state["history"]
+
+    def _finish(self) -> dict[str, Any]:
+        cfg, history = self.cfg, self.history
+        frames = history[-1]["frames"]
+        busy = sum(h["time/collection_s"] + h["time/critic_s"] + h["time/training_s"] for h in history)
+        wall = sum(h["time/iteration_s"] for h in history)
+        summary = {"label": f"{cfg.env.name} critic={cfg.critic.name}", "env": cfg.env.name,
+                   "critic": cfg.critic.name, "seed": cfg.seed, "frames": frames, "wall_s": wall,
+                   "train_fps": frames / busy, "fps": frames / wall,
+                   "final_team_return": history[-1].get("train/team_return", float("nan")),
+                   "final_eval_return": history[-1].get("eval/team_return", float("nan")),
+                   "curve": [{k: v for k, v in h.items() if not k.startswith("time/") or k == "time/fps"}
+                             for h in history]}
+        with atomic_path(self.run_dir / "summary.json") as tmp:
+            tmp.write_text(json.dumps(summary, indent=1))
+        plot_run(history, self.run_dir / "curve.png", summary["label"])
+        self.logger.close()
+        return summary
+
+
+def episode_metrics(batch) -> dict[str, float]:
+    """Team return, length and success of the episodes that ended in ``batch``."""
+    done = batch["next", DONE].squeeze(-1)
+    if not done.any():
+        return {}
+    metrics = {"train/team_return": float(batch["next", *EPISODE_RETURN].mean(-2).squeeze(-1)[done].mean()),
+               "train/episodes": float(done.sum())}
+    if "step_count" in batch["next"].keys():
+        metrics["train/episode_length"] = float(batch["next", "step_count"].squeeze(-1)[done].float().mean())
+    if SUCCESS in batch["next"].keys():
+        metrics["train/success"] = float(batch["next", SUCCESS].squeeze(-1)[done].float().mean())
+    return metrics
+
+
+def run(cfg: TrainConfig) -> dict[str, Any]:
+    """Train (or resume) one run; returns its summary."""
+    return Trainer(cfg).train()

@@ -1,0 +1,110 @@
+"""Typed configs of ``marl-vlcm train`` (the single source of truth; yaml presets only override them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+from marl_vlcm.algorithms.actor import ActorConfig
+from marl_vlcm.algorithms.mappo import MappoConfig
+
+
+@dataclass
+class EnvConfig:
+    """The training world.
+
+    Attributes:
+        name: a registered world or ``vmas/<task>`` (selected with ``env=<name>``).
+        num_envs: parallel copies per collector worker.
+        max_steps: episode step limit (``None``: the world's default).
+        team_reward: train on the mean reward over agents (the paper's team reward).
+        overrides: further world overrides, e.g. ``+env.overrides.n_agents=4`` (VMAS: scenario kwargs).
+    """
+
+    name: str = MISSING
+    num_envs: int = 16
+    max_steps: int | None = None
+    team_reward: bool = True
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def world_overrides(self) -> dict[str, Any]:
+        """``overrides`` plus ``max_steps`` when set: what the world builder receives."""
+        return {**self.overrides, **({} if self.max_steps is None else {"max_steps": self.max_steps})}
+
+
+@dataclass
+class CollectorConfig:
+    """Rollout collection. ``workers > 1`` collects in that many processes (``MultiSyncCollector``);
+    exact resume needs ``workers=1``, where every batch starts from envs reset with a seed derived from
+    the run seed and the iteration."""
+
+    workers: int = 1
+
+
+@dataclass
+class LoggerConfig:
+    """CSV always; wandb offline unless ``wandb_mode=online``."""
+
+    wandb: bool = True
+    wandb_mode: str = "offline"
+    project: str = "marl-vlcm"
+
+
+@dataclass
+class EvalConfig:
+    """Deterministic-policy evaluation every ``every_frames`` (0: only at the end), with a BEV video."""
+
+    every_frames: int = 0
+    episodes: int = 4
+    video: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """``marl-vlcm train``: MAPPO with the critic that ``critic=<name>`` selects.
+
+    Attributes:
+        seed: seeds torch, the envs and the minibatch order.
+        total_frames: env frames to train on (a frame is one env step of one env copy).
+        frames_per_batch: frames per MAPPO iteration; divisible by ``env.num_envs * collector.workers``
+            and by ``algorithm.minibatches``.
+        run_dir: where logs, checkpoints, plots and the resolved config go.
+        device: torch device of the learner.
+        checkpoint_every: iterations between checkpoints (a final one is always written).
+        resume: continue from ``<run_dir>/checkpoint.pt``.
+    """
+
+    defaults: list[Any] = field(default_factory=lambda: [
+        "_self_", {"env": "offroad-3ag"}, {"critic": "mlp"}, {"preset": None}])
+    env: EnvConfig = MISSING
+    critic: Any = MISSING
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    algorithm: MappoConfig = field(default_factory=MappoConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    seed: int = 0
+    total_frames: int = 300_000
+    frames_per_batch: int = 6_400
+    run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
+    device: str = "cpu"
+    checkpoint_every: int = 5
+    resume: bool = False
+
+
+def register_configs() -> None:
+    """Register the train config and its groups (``env``, ``critic``) with Hydra's ConfigStore."""
+    from hydra.core.config_store import ConfigStore
+
+    from marl_vlcm.critics.registry import critic_config_class, critic_names
+    from marl_vlcm.envs.torchrl_env import train_env_names
+
+    store = ConfigStore.instance()
+    store.store(name="train", node=TrainConfig)
+    for name in train_env_names():
+        group, _, option = f"env/{name}".rpartition("/")
+        store.store(group=group, name=option, node=EnvConfig(name=name), package="env")
+    for name in critic_names():
+        store.store(group="critic", name=name, node=critic_config_class(name))

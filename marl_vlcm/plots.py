@@ -1,0 +1,58 @@
+"""Learning-curve plots: one PNG per run, one per sweep (mean and spread over seeds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from marl_vlcm.io import atomic_path  # noqa: E402
+
+
+def plot_run(history: list[dict], path: str | Path, title: str) -> Path:
+    """Team return against frames for one run."""
+    frames = [h["frames"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(frames, [h.get("train/team_return", np.nan) for h in history], label="train (stochastic)")
+    evals = [(h["frames"], h["eval/team_return"]) for h in history if "eval/team_return" in h]
+    if evals:
+        ax.plot(*zip(*evals), "o-", label="eval (deterministic)")
+    ax.set(xlabel="frames", ylabel="team return", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "train/team_return") -> Path:
+    """Mean ± std of ``key`` over runs (seeds), grouped by the runs' ``label`` in ``summary.json``."""
+    groups: dict[str, list[list[dict]]] = {}
+    for run in run_dirs:
+        summary = json.loads((Path(run) / "summary.json").read_text())
+        groups.setdefault(summary["label"], []).append(summary["curve"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, curves in sorted(groups.items()):
+        length = min(len(c) for c in curves)
+        frames = np.array([c[i]["frames"] for c in curves[:1] for i in range(length)])
+        values = np.array([[c[i].get(key, np.nan) for i in range(length)] for c in curves])
+        mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+        ax.plot(frames, mean, label=f"{label} ({len(curves)} seeds)")
+        ax.fill_between(frames, mean - std, mean + std, alpha=0.25)
+    ax.set(xlabel="frames", ylabel=key.split("/")[-1].replace("_", " "), title=title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    return path

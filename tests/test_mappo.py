@@ -1,0 +1,126 @@
+"""MAPPO pieces on synthetic tensordicts: GAE, value normalisation, the update, one value call per batch."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+from marl_vlcm.algorithms.actor import ActorConfig, make_actor
+from marl_vlcm.algorithms.mappo import Mappo, MappoConfig
+from marl_vlcm.critics import WorldInfo, make_critic
+from marl_vlcm.critics.mlp.config import MlpCriticConfig
+from marl_vlcm.keys import ACTION, AGENTS, OBSERVATION, REWARD, STATE, STATE_VALUE
+
+B, T, N, OBS, STATE_DIM = 3, 6, 2, 5, 7
+
+
+class FakeEnv:
+    """Just the specs ``make_actor`` reads."""
+
+    def __init__(self, discrete: bool) -> None:
+        self.observation_spec = Composite({AGENTS: Composite({"observation": Unbounded((N, OBS))}, shape=(N,))})
+        action = Categorical(4, shape=(N,)) if discrete else Bounded(-1.0, 1.0, (N, 2))
+        self.full_action_spec = Composite({AGENTS: Composite({"action": action}, shape=(N,))})
+
+
+def synthetic_batch(actor, seed: int = 0) -> TensorDict:
+    """A ``[B, T]`` rollout with random observations, rewards and one episode end per env."""
+    g = torch.Generator().manual_seed(seed)
+    done = torch.zeros(B, T, 1, dtype=torch.bool)
+    done[:, T // 2] = True
+    td = TensorDict({
+        OBSERVATION: torch.randn(B, T, N, OBS, generator=g), STATE: torch.randn(B, T, STATE_DIM, generator=g),
+        "next": {OBSERVATION: torch.randn(B, T, N, OBS, generator=g),
+                 STATE: torch.randn(B, T, STATE_DIM, generator=g),
+                 REWARD: torch.randn(B, T, 1, 1, generator=g).expand(B, T, N, 1).clone(),
+                 "done": done, "terminated": done.clone()},
+    }, batch_size=[B, T])
+    with torch.no_grad():
+        actor(td)
+    return td
+
+
+def make_learner(discrete: bool = False, **overrides) -> Mappo:
+    torch.manual_seed(0)
+    actor = make_actor(ActorConfig(hidden=[16]), FakeEnv(discrete))
+    critic = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM))
+    return Mappo(MappoConfig(**{"epochs": 2, "minibatches": 2, **overrides}), actor, critic, 1e-3, 1e-3)
+
+
+def reference_gae(reward, value, next_value, done, terminated, gamma, lmbda):
+    """Textbook GAE over the last-but-one dim, reset at ``done``, bootstrapping unless ``terminated``."""
+    advantage = torch.zeros_like(value)
+    running = torch.zeros_like(value[:, 0])
+    for t in reversed(range(value.shape[1])):
+        delta = reward[:, t] + gamma * next_value[:, t] * (~terminated[:, t]) - value[:, t]
+        running = delta + gamma * lmbda * (~done[:, t]) * running
+        advantage[:, t] = running
+    return advantage
+
+
+def test_gae_matches_reference_and_broadcasts_team_done() -> None:
+    learner = make_learner()
+    td = synthetic_batch(learner.actor)
+    learner.advantages(td)
+    done = td["next", "done"].unsqueeze(-2).expand(B, T, N, 1)
+    expected = reference_gae(td["next", *REWARD], td[STATE_VALUE], td["next", *STATE_VALUE], done,
+                             td["next", "terminated"].unsqueeze(-2).expand(B, T, N, 1), 0.99, 0.95)
+    torch.testing.assert_close(td["advantage"], expected)
+    torch.testing.assert_close(td["value_target"], expected + td[STATE_VALUE])
+
+
+def test_values_come_from_one_critic_call_per_batch() -> None:
+    learner = make_learner()
+    calls = []
+    learner.critic.register_forward_hook(lambda *_: calls.append(1))
+    td = synthetic_batch(learner.actor)
+    learner.advantages(td)
+    assert len(calls) == 1
+    with torch.no_grad():
+        root = learner.critic(td.select(STATE).clone())[STATE_VALUE]
+        nxt = learner.critic(td["next"].select(STATE).clone())[STATE_VALUE]
+    torch.testing.assert_close(td[STATE_VALUE], root)
+    torch.testing.assert_close(td["next", *STATE_VALUE], nxt)
+
+
+def test_value_norm_normalises_targets_and_predictions() -> None:
+    learner = make_learner()
+    target = torch.full((10, N, 1), 100.0) + torch.randn(10, N, 1)
+    pred = torch.zeros(10, N, 1)
+    norm_target, norm_pred, _ = learner.loss._critic_loss_inputs(target, pred, None)
+    # The running stats moved towards the targets: normalised targets are much smaller than raw ones.
+    assert norm_target.abs().mean() < target.abs().mean() / 2
+    torch.testing.assert_close(learner.value_norm.denormalize(norm_pred), pred, atol=1e-3, rtol=1e-3)
+
+
+def test_update_trains_actor_and_critic_and_reduces_value_loss() -> None:
+    for discrete in (False, True):
+        learner = make_learner(discrete, epochs=20, minibatches=1)
+        td = synthetic_batch(learner.actor)
+        before = {k: v.clone() for k, v in learner.state_dict().items() if "actor" in k or "critic" in k}
+        learner.advantages(td)
+        first = learner.update(td, torch.Generator().manual_seed(0))
+        assert all(key in first for key in ("loss_objective", "loss_critic", "entropy", "grad_norm"))
+        after = learner.state_dict()
+        assert any(not torch.equal(before[k], after[k]) for k in before if "actor" in k)
+        assert any(not torch.equal(before[k], after[k]) for k in before if "critic" in k)
+        again = learner.update(td, torch.Generator().manual_seed(0))
+        assert again["loss_critic"] < first["loss_critic"]
+
+
+def test_actor_and_critic_have_their_own_learning_rates() -> None:
+    learner = make_learner()
+    lrs = [group["lr"] for group in learner.optimizer.param_groups]
+    assert len(lrs) == 2
+    actor_ids = {id(p) for p in learner.actor.parameters()}
+    assert {id(p) for p in learner.optimizer.param_groups[0]["params"]} == actor_ids
+
+
+def test_actor_outputs_match_action_spec() -> None:
+    for discrete, shape in ((True, (B, T, N)), (False, (B, T, N, 2))):
+        actor = make_actor(ActorConfig(hidden=[8], agent_id=True, share_params=False), FakeEnv(discrete))
+        td = synthetic_batch(actor)
+        assert td[ACTION].shape == shape
+        if not discrete:
+            assert td[ACTION].abs().max() <= 1.0

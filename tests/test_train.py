@@ -1,0 +1,84 @@
+"""``marl-vlcm train`` and ``evaluate-policy``: smoke runs per world family, exact resume, bad configs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from marl_vlcm import cli
+from marl_vlcm.critics.mlp.config import MlpCriticConfig
+from marl_vlcm.jobs.train import Trainer, validate
+from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
+
+TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
+        "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
+        "eval.episodes=2"]
+
+
+@pytest.mark.parametrize("env", ["rware-tiny-2ag", "offroad-3ag", "offroad-3ag-discrete", "vmas/balance"])
+def test_train_two_iterations(env: str, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    cli.main(["train", f"env={env}", "critic=mlp", "seed=0", f"run_dir={run_dir}", *TINY])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 160 and len(summary["curve"]) == 2
+    for key in ("train/loss_critic", "train/explained_variance", "train/entropy", "time/fps"):
+        assert key in summary["curve"][-1]
+    assert "eval/team_return" in summary["curve"][-1]
+    for name in ("checkpoint.pt", "curve.png", "config.yaml", "csv/scalars/time/fps.csv"):
+        assert (run_dir / name).exists(), name
+    if not env.startswith("vmas"):
+        assert (run_dir / "eval.gif").exists()
+    out = tmp_path / "evaluation"
+    cli.main(["evaluate-policy", f"checkpoint={run_dir / 'checkpoint.pt'}", "episodes=2", f"run_dir={out}"])
+    assert "eval/team_return" in json.loads((out / "evaluation.json").read_text())
+
+
+def tiny_config(run_dir: Path, **overrides) -> TrainConfig:
+    cfg = OmegaConf.structured(TrainConfig(env=EnvConfig(name="offroad-3ag", num_envs=4, max_steps=10),
+                                           critic=MlpCriticConfig(hidden=[16]), run_dir=str(run_dir),
+                                           total_frames=240, frames_per_batch=80, logger=LoggerConfig(wandb=False),
+                                           checkpoint_every=1))
+    cfg.actor.hidden, cfg.algorithm.minibatches, cfg.algorithm.epochs = [16], 2, 2
+    return OmegaConf.to_object(OmegaConf.merge(cfg, overrides))
+
+
+def test_resume_ends_with_the_same_parameters(tmp_path: Path) -> None:
+    uninterrupted = Trainer(tiny_config(tmp_path / "a"))
+    uninterrupted.train()
+    killed = Trainer(tiny_config(tmp_path / "b"))
+    killed.history.append(killed._iteration())  # one iteration, its checkpoint, then the process "dies"
+    killed._save()
+    killed.collector.shutdown()
+    resumed = Trainer(tiny_config(tmp_path / "b", resume=True))
+    assert resumed.iteration == 1
+    resumed.train()
+    a, b = uninterrupted.learner.state_dict(), resumed.learner.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+@pytest.mark.parametrize(("overrides", "message"), [
+    ({"env": {"name": "rware-huge"}}, "env='rware-huge' is invalid; valid envs:"),
+    ({"critic": {"name": "vlm"}}, "critic='vlm' is invalid; valid critics: mlp"),
+    ({"total_frames": -5}, "total_frames=-5 is invalid"),
+    ({"frames_per_batch": 81}, "frames_per_batch=81 is invalid: it must be divisible by env.num_envs"),
+    ({"frames_per_batch": 84, "algorithm": {"minibatches": 8}}, "divisible by algorithm.minibatches=8"),
+])
+def test_invalid_config_fails_before_work(tmp_path: Path, overrides: dict, message: str) -> None:
+    cfg = tiny_config(tmp_path / "bad")
+    merged = OmegaConf.merge(OmegaConf.structured(cfg), overrides)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        validate(OmegaConf.to_object(merged))
+    assert not (tmp_path / "bad").exists()
+
+
+def test_cli_rejects_unknown_env_group(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["train", "env=nope", f"run_dir={tmp_path}", *TINY])
+    err = capsys.readouterr().err
+    assert "env/nope" in err and "offroad-3ag" in err
