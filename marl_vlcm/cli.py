@@ -16,6 +16,7 @@ JOBS: dict[str, str] = {
     "demo": "marl_vlcm.jobs.demo",
     "train": "marl_vlcm.jobs.train",
     "evaluate-policy": "marl_vlcm.jobs.evaluate_policy",
+    "plot-sweep": "marl_vlcm.jobs.plot_sweep",
 }
 PRESETS = Path(__file__).resolve().parents[1] / "experiments"
 
@@ -49,7 +50,9 @@ def main(argv: list[str] | None = None) -> None:
         module.run(OmegaConf.to_object(cfg))
 
     search = [f"hydra.searchpath=[file://{PRESETS}]"] if PRESETS.is_dir() else []
-    sys.argv = [f"marl-vlcm {job}", "hydra.run.dir=${run_dir}", "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
+    flags = [arg for arg in overrides if arg.startswith("-")]  # e.g. -m: argparse wants them first
+    overrides = [arg for arg in overrides if not arg.startswith("-")]
+    sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=${run_dir}", "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
                 "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none", *search,
                 *overrides]
     _entry()

@@ -37,6 +37,16 @@ def test_train_two_iterations(env: str, tmp_path: Path) -> None:
     assert "eval/team_return" in json.loads((out / "evaluation.json").read_text())
 
 
+def test_multirun_sweep_and_its_plot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "sweep"
+    cli.main(["train", "-m", "env=offroad-3ag", "seed=0,1", f"run_dir={root}/seed${{seed}}", *TINY,
+              "eval.video=false"])
+    assert sorted(p.name for p in root.iterdir()) == ["seed0", "seed1"]
+    cli.main(["plot-sweep", f"root={root}"])
+    assert (root / "sweep.png").stat().st_size > 0
+
+
 def tiny_config(run_dir: Path, **overrides) -> TrainConfig:
     cfg = OmegaConf.structured(TrainConfig(env=EnvConfig(name="offroad-3ag", num_envs=4, max_steps=10),
                                            critic=MlpCriticConfig(hidden=[16]), run_dir=str(run_dir),
