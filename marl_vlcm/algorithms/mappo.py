@@ -16,7 +16,7 @@ from torchrl.objectives.multiagent import MAPPOLoss
 from torchrl.objectives.value import MultiAgentGAE
 
 from marl_vlcm.critics.base import Critic
-from marl_vlcm.keys import ACTION, AGENTS, DONE, REWARD, STATE_VALUE, TERMINATED
+from marl_vlcm.keys import ACTION, ADVANTAGE, AGENTS, DONE, REWARD, STATE_VALUE, TERMINATED, VALUE_TARGET
 
 
 @dataclass
@@ -92,7 +92,9 @@ class Mappo(torch.nn.Module):
     def update(self, batch: TensorDictBase, generator: torch.Generator) -> dict[str, float]:
         """``epochs`` passes of ``minibatches`` PPO steps over a ``[*B, T]`` batch that
         :meth:`advantages` has processed; returns the mean of each loss metric."""
-        flat = batch.reshape(-1)
+        # Only what the loss reads: indexing a minibatch out of the full rollout costs more.
+        keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
+        flat = batch.select(*keys, ADVANTAGE, VALUE_TARGET, STATE_VALUE).reshape(-1)
         size = flat.numel() // self.cfg.minibatches
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         sums: dict[str, float] = {}
