@@ -101,7 +101,7 @@ def test_update_trains_actor_and_critic_and_reduces_value_loss() -> None:
         before = {k: v.clone() for k, v in learner.state_dict().items() if "actor" in k or "critic" in k}
         learner.advantages(td)
         first = learner.update(td, torch.Generator().manual_seed(0))
-        assert all(key in first for key in ("loss_objective", "loss_critic", "entropy", "grad_norm"))
+        assert all(key in first for key in ("loss_objective", "loss_critic", "entropy", "actor_grad_norm", "critic_grad_norm"))
         after = learner.state_dict()
         assert any(not torch.equal(before[k], after[k]) for k in before if "actor" in k)
         assert any(not torch.equal(before[k], after[k]) for k in before if "critic" in k)

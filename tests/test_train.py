@@ -19,7 +19,8 @@ TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_st
         "eval.episodes=2"]
 
 
-@pytest.mark.parametrize("env", ["rware-tiny-2ag", "offroad-3ag", "offroad-3ag-discrete", "vmas/balance"])
+@pytest.mark.parametrize("env", ["rware-tiny-2ag", "offroad-3ag", "offroad-3ag-discrete", "vmas/balance",
+                                 "vmas/navigation"])
 def test_train_two_iterations(env: str, tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     cli.main(["train", f"env={env}", "critic=mlp", "seed=0", f"run_dir={run_dir}", *TINY])
@@ -45,6 +46,13 @@ def test_multirun_sweep_and_its_plot(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert sorted(p.name for p in root.iterdir()) == ["seed0", "seed1"]
     cli.main(["plot-sweep", f"root={root}"])
     assert (root / "sweep.png").stat().st_size > 0
+
+
+def test_multiprocess_collection(tmp_path: Path) -> None:
+    run_dir = tmp_path / "workers"
+    cli.main(["train", "env=offroad-3ag", "collector.workers=2", f"run_dir={run_dir}", *TINY, "eval.episodes=0"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 160 and "train/team_return" in summary["curve"][-1]
 
 
 def tiny_config(run_dir: Path, **overrides) -> TrainConfig:

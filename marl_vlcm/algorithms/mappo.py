@@ -34,7 +34,7 @@ class MappoConfig:
         clip_value: clip the value update like the ratio (``clip_epsilon``).
         epochs: passes over each batch.
         minibatches: minibatches per pass; must divide ``frames_per_batch``.
-        max_grad_norm: gradient-norm clip.
+        max_grad_norm: gradient-norm clip, applied to actor and critic separately (as in MAPPO).
         adam_eps: Adam epsilon.
         normalize_advantage: standardise advantages per minibatch.
     """
@@ -96,20 +96,21 @@ class Mappo(torch.nn.Module):
         keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         flat = batch.select(*keys, ADVANTAGE, VALUE_TARGET, STATE_VALUE).reshape(-1)
         size = flat.numel() // self.cfg.minibatches
-        params = [p for group in self.optimizer.param_groups for p in group["params"]]
         sums: dict[str, float] = {}
         steps = 0
         for _ in range(self.cfg.epochs):
             for index in torch.randperm(flat.numel(), generator=generator).split(size):
                 out = self.loss(flat[index])
-                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+                norms = [torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.max_grad_norm)
+                         for group in self.optimizer.param_groups]
                 self.optimizer.step()
                 for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "explained_variance"):
                     if key in out.keys():
                         sums[key] = sums.get(key, 0.0) + float(out[key].detach().mean())
-                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
+                for name, norm in zip(("actor_grad_norm", "critic_grad_norm"), norms):
+                    sums[name] = sums.get(name, 0.0) + float(norm)
                 steps += 1
         return {key: value / steps for key, value in sums.items()}

@@ -20,7 +20,12 @@ from marl_vlcm.envs.registry import make, make_config, names
 from marl_vlcm.keys import AGENTS, EPISODE_RETURN, OBSERVATION, REWARD, STATE
 
 AGENTS_GROUP = AGENTS
-VMAS_TASKS = ("balance", "navigation")
+# BenchMARL 1.5.2's task configs, so that runs compare with its published ones.
+VMAS_TASKS = {
+    "balance": {"n_agents": 4, "package_mass": 5, "random_package_pos_on_line": True},
+    "navigation": {"n_agents": 3, "collisions": True, "agents_with_same_goal": 1, "observe_all_goals": False,
+                   "shared_rew": False, "split_goals": False, "lidar_range": 0.35, "agent_radius": 0.1},
+}
 VMAS_PREFIX = "vmas/"
 VMAS_MAX_STEPS = 100
 
@@ -108,9 +113,9 @@ def _vmas_env(name: str, num_envs: int, device: str, seed: int | None, **overrid
     if task not in VMAS_TASKS:
         raise ValueError(f"unknown env {name!r}; valid VMAS tasks: "
                          f"{', '.join(VMAS_PREFIX + t for t in VMAS_TASKS)}")
-    overrides.setdefault("max_steps", VMAS_MAX_STEPS)
+    kwargs = {"max_steps": VMAS_MAX_STEPS, **VMAS_TASKS[task], **overrides}
     return VmasEnv(scenario=task, num_envs=num_envs, continuous_actions=True, device=device,
-                   seed=seed, categorical_actions=True, **overrides)
+                   seed=seed, categorical_actions=True, **kwargs)
 
 
 def world_info(env: EnvBase, name: str):

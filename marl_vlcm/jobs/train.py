@@ -68,6 +68,8 @@ class Trainer:
         self.cfg, self.run_dir = cfg, Path(cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
         self.env_kwargs = {"team_reward": cfg.env.team_reward, **cfg.env.world_overrides()}
         env = self._make_env()
         self.actor = make_actor(cfg.actor, env)
@@ -138,8 +140,8 @@ class Trainer:
                    **{f"train/{k}": v for k, v in losses.items()},
                    "time/collection_s": collected - start, "time/critic_s": valued - collected,
                    "time/training_s": trained - valued, "time/fps": cfg.frames_per_batch / (trained - start)}
-        if cfg.eval.every_frames and frames % cfg.eval.every_frames < cfg.frames_per_batch or \
-                self.iteration == self.n_iters:
+        if cfg.eval.episodes and (cfg.eval.every_frames and frames % cfg.eval.every_frames < cfg.frames_per_batch
+                                  or self.iteration == self.n_iters):
             metrics.update(self._evaluate(video=self.iteration == self.n_iters))
         metrics["time/iteration_s"] = time.perf_counter() - start
         return metrics

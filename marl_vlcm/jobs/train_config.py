@@ -54,7 +54,8 @@ class LoggerConfig:
 
 @dataclass
 class EvalConfig:
-    """Deterministic-policy evaluation every ``every_frames`` (0: only at the end), with a BEV video."""
+    """Deterministic-policy evaluation every ``every_frames`` (0: only at the end), with a BEV video;
+    ``episodes=0`` turns evaluation off."""
 
     every_frames: int = 0
     episodes: int = 4
@@ -72,6 +73,7 @@ class TrainConfig:
             and by ``algorithm.minibatches``.
         run_dir: where logs, checkpoints, plots and the resolved config go.
         device: torch device of the learner.
+        threads: torch intra-op threads on CPU (``None``: torch's default).
         checkpoint_every: iterations between checkpoints (a final one is always written).
         resume: continue from ``<run_dir>/checkpoint.pt``.
     """
@@ -90,6 +92,7 @@ class TrainConfig:
     frames_per_batch: int = 6_400
     run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
     device: str = "cpu"
+    threads: int | None = None
     checkpoint_every: int = 5
     resume: bool = False
 
