@@ -34,3 +34,31 @@ def mlp(n_in: int, hidden: list[int], n_out: int, activation: str, out_gain: flo
     orthogonal_init(net, math.sqrt(2))
     orthogonal_init(net[-1], out_gain)
     return net
+
+
+PRECISIONS = {"fp32": None, "bf16": "bfloat16"}
+
+
+def autocast_dtype(precision: str):
+    """``fp32`` -> ``None`` (no autocast), ``bf16`` -> ``torch.bfloat16``; a ``ValueError`` otherwise."""
+    import torch
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} is invalid; valid: {', '.join(PRECISIONS)}")
+    return None if PRECISIONS[precision] is None else getattr(torch, PRECISIONS[precision])
+
+
+class Autocast(nn.Module):
+    """Run ``module`` under autocast (matmuls in ``dtype``, weights and gradients stay fp32) and return
+    fp32 outputs, so that distributions, losses and values downstream are computed in full precision."""
+
+    def __init__(self, module: nn.Module, dtype, device_type: str = "cpu") -> None:
+        super().__init__()
+        self.module, self.dtype, self.device_type = module, dtype, device_type
+
+    def forward(self, *args):
+        import torch
+
+        with torch.autocast(self.device_type, dtype=self.dtype):
+            out = self.module(*args)
+        return out.float()

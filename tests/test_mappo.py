@@ -124,3 +124,19 @@ def test_actor_outputs_match_action_spec() -> None:
         assert td[ACTION].shape == shape
         if not discrete:
             assert td[ACTION].abs().max() <= 1.0
+
+
+def test_mixed_precision_critic_and_actor_write_fp32() -> None:
+    from marl_vlcm.critics.base import AutocastCritic
+
+    torch.manual_seed(0)
+    actor = make_actor(ActorConfig(hidden=[16]), FakeEnv(False), autocast=torch.bfloat16)
+    critic = AutocastCritic(make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM)),
+                            torch.bfloat16)
+    td = synthetic_batch(actor)
+    assert td[(AGENTS, "loc")].dtype == torch.float32
+    critic.estimate_values(td)
+    assert td[STATE_VALUE].dtype == td["next", *STATE_VALUE].dtype == torch.float32
+    exact = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM))
+    exact.load_state_dict(critic.critic.state_dict())
+    torch.testing.assert_close(critic(td.clone())[STATE_VALUE], exact(td.clone())[STATE_VALUE], atol=0.05, rtol=0.05)

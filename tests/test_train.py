@@ -19,11 +19,12 @@ TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_st
         "eval.episodes=2"]
 
 
-@pytest.mark.parametrize("env", ["rware-tiny-2ag", "offroad-3ag", "offroad-3ag-discrete", "vmas/balance",
-                                 "vmas/navigation"])
-def test_train_two_iterations(env: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("env", "precision"), [("rware-tiny-2ag", "fp32"), ("offroad-3ag", "fp32"),
+                                               ("offroad-3ag-discrete", "bf16"), ("vmas/balance", "bf16"),
+                                               ("vmas/navigation", "fp32")])
+def test_train_two_iterations(env: str, precision: str, tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    cli.main(["train", f"env={env}", "critic=mlp", "seed=0", f"run_dir={run_dir}", *TINY])
+    cli.main(["train", f"env={env}", "critic=mlp", "seed=0", f"run_dir={run_dir}", f"precision={precision}", *TINY])
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 160 and len(summary["curve"]) == 2
     for key in ("train/loss_critic", "train/explained_variance", "train/entropy", "time/fps"):

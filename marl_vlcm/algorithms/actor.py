@@ -14,7 +14,7 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torch.distributions import Categorical as CategoricalDist
 
 from marl_vlcm.keys import ACTION, AGENTS, OBSERVATION
-from marl_vlcm.nn import activation_class, orthogonal_init
+from marl_vlcm.nn import Autocast, activation_class, orthogonal_init
 
 
 @dataclass
@@ -47,9 +47,10 @@ class AgentIdObservation(nn.Module):
         return torch.cat([obs, self.ids.expand(*obs.shape[:-1], -1)], dim=-1)
 
 
-def make_actor(cfg: ActorConfig, env: EnvBase) -> ProbabilisticActor:
+def make_actor(cfg: ActorConfig, env: EnvBase, autocast=None) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` writing ``("agents", "action")``: ``Categorical`` for discrete action
-    specs, a ``TanhNormal`` squashed into the action bounds for continuous ones."""
+    specs, a ``TanhNormal`` squashed into the action bounds for continuous ones. ``autocast`` (a dtype)
+    runs the MLP in mixed precision; the distribution is always computed in fp32."""
     obs_spec, action_spec = env.observation_spec[OBSERVATION], env.full_action_spec[ACTION]
     n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
     discrete = isinstance(action_spec, (Categorical, OneHot))
@@ -61,7 +62,7 @@ def make_actor(cfg: ActorConfig, env: EnvBase) -> ProbabilisticActor:
     for linear in [m for m in net.modules() if isinstance(m, nn.Linear)][-(1 if cfg.share_params else n_agents):]:
         orthogonal_init(linear, 0.01)  # near-uniform initial policy, as in MAPPO
     layers: list[nn.Module] = [AgentIdObservation(n_agents)] if cfg.agent_id else []
-    layers.append(net)
+    layers.append(net if autocast is None else Autocast(net, autocast))
     if discrete:
         module = TensorDictModule(nn.Sequential(*layers), in_keys=[OBSERVATION], out_keys=[(AGENTS, "logits")])
         return ProbabilisticActor(module, spec=action_spec, in_keys=[(AGENTS, "logits")], out_keys=[ACTION],

@@ -8,13 +8,13 @@ from pathlib import Path
 
 from omegaconf import MISSING, OmegaConf
 
-from marl_vlcm.algorithms.actor import make_actor
+from marl_vlcm.algorithms.actor import ActorConfig, make_actor
 from marl_vlcm.algorithms.evaluation import evaluate, record_video
 from marl_vlcm.checkpoint import load_checkpoint
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs.train_config import EnvConfig
-from marl_vlcm.algorithms.actor import ActorConfig
+from marl_vlcm.nn import autocast_dtype
 
 
 @dataclass
@@ -41,7 +41,8 @@ def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
     env_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EnvConfig), train_cfg["env"]))
     actor_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ActorConfig), train_cfg["actor"]))
     env_kwargs = {"team_reward": env_cfg.team_reward, **env_cfg.world_overrides()}
-    actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs))
+    actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs),
+                       autocast=autocast_dtype(train_cfg.get("precision", "fp32")))
     actor.load_state_dict({k[len("actor."):]: v for k, v in state["learner"].items() if k.startswith("actor.")})
     metrics = evaluate(actor, env_cfg.name, cfg.episodes, cfg.seed, episode_limit(env_cfg.name, env_cfg.world_overrides()),
                        **env_kwargs)

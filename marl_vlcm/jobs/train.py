@@ -24,11 +24,13 @@ from marl_vlcm.algorithms.evaluation import SUCCESS, evaluate, record_video
 from marl_vlcm.algorithms.mappo import Mappo
 from marl_vlcm.checkpoint import load_checkpoint, save_checkpoint
 from marl_vlcm.critics import critic_names, make_critic
+from marl_vlcm.critics.base import AutocastCritic
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env, train_env_names, world_info
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F401  (the CLI's hook)
 from marl_vlcm.keys import DONE, EPISODE_RETURN
 from marl_vlcm.metrics_logger import MetricsLogger
+from marl_vlcm.nn import autocast_dtype
 from marl_vlcm.plots import plot_run
 
 CHECKPOINT = "checkpoint.pt"
@@ -38,6 +40,7 @@ def validate(cfg: TrainConfig) -> None:
     """Fail before any work on a bad value, naming the key and what is valid."""
     if cfg.env.name not in train_env_names():
         raise ValueError(f"env={cfg.env.name!r} is invalid; valid envs: {', '.join(train_env_names())}")
+    autocast_dtype(cfg.precision)
     if cfg.critic.name not in critic_names():
         raise ValueError(f"critic={cfg.critic.name!r} is invalid; valid critics: {', '.join(critic_names())}")
     for key in ("total_frames", "frames_per_batch"):
@@ -72,8 +75,11 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
         self.env_kwargs = {"team_reward": cfg.env.team_reward, **cfg.env.world_overrides()}
         env = self._make_env()
-        self.actor = make_actor(cfg.actor, env)
+        dtype = autocast_dtype(cfg.precision)
+        self.actor = make_actor(cfg.actor, env, autocast=dtype)
         self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name))
+        if dtype is not None:
+            self.critic = AutocastCritic(self.critic, dtype)
         self.learner = Mappo(cfg.algorithm, self.actor, self.critic, cfg.actor.lr, cfg.critic.lr).to(cfg.device)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.n_iters = cfg.total_frames // cfg.frames_per_batch

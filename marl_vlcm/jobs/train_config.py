@@ -74,6 +74,8 @@ class TrainConfig:
         run_dir: where logs, checkpoints, plots and the resolved config go.
         device: torch device of the learner.
         threads: torch intra-op threads on CPU (``None``: torch's default).
+        precision: ``fp32``, or ``bf16`` for mixed-precision actor and critic networks (weights, gradients,
+            distributions and losses stay fp32; about 3x faster MLP steps on CPUs with AVX512-BF16).
         checkpoint_every: iterations between checkpoints (a final one is always written).
         resume: continue from ``<run_dir>/checkpoint.pt``.
     """
@@ -93,6 +95,7 @@ class TrainConfig:
     run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
     device: str = "cpu"
     threads: int | None = None
+    precision: str = "fp32"
     checkpoint_every: int = 5
     resume: bool = False
 
