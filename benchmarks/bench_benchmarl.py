@@ -1,6 +1,6 @@
 """Side-by-side benchmark: BenchMARL 1.5.2's default MAPPO versus our ``marl-vlcm train`` on VMAS balance.
 
-For every seed the two systems run one after the other (BenchMARL seed 0, ours seed 0, BenchMARL seed 1, ...) so
+For every seed the systems run one after the other (BenchMARL seed 0, ours seed 0, BenchMARL seed 1, ...) so
 that machine noise hits both alike. Each run is 5 iterations of 6,000 frames (30,000 frames).
 
 - BenchMARL runs in its own venv, ``benchmarks/.benchmarl-venv`` (created and filled on first use; it must stay out
@@ -10,7 +10,8 @@ that machine noise hits both alike. Each run is 5 iterations of 6,000 frames (30
   timers, the frame counter and ``collection_agents_reward_episode_reward_mean`` (the episode return, averaged over
   the episodes that ended in that iteration and over the agents; in balance all agents get the same reward, so it
   is the shared team reward, not a sum over the 4 agents).
-- Ours: ``.venv/bin/marl-vlcm train env=vmas/balance critic=mlp seed=S run_dir=DIR preset=benchmarl``, which must
+- Ours, once per ``--ours-precisions`` (default fp32 and bf16, the latter with mixed-precision networks):
+  ``.venv/bin/marl-vlcm train env=vmas/balance critic=mlp seed=S run_dir=DIR preset=benchmarl precision=P``, which must
   write ``DIR/summary.json`` with ``frames``, ``wall_s``, ``train_fps``, ``fps``, ``final_team_return`` and ``curve``.
   When that command fails or its summary is missing, the failure is reported and the BenchMARL half still written.
 
@@ -224,7 +225,7 @@ def table(results: dict) -> str:
     rows = ["| system | seeds | frames/s (collection+training) | frames/s (wall) | wall s | "
             "episode return, last iteration |",
             "|---|---|---|---|---|---|"]
-    for name in ("benchmarl", "ours"):
+    for name in results["systems"]:
         part = results.get(name)
         if part is None:
             continue
@@ -232,9 +233,8 @@ def table(results: dict) -> str:
         seeds = ",".join(str(r["seed"]) for r in part["runs"]) or "none"
         rows.append(f"| {name} | {seeds} | {fmt(s['train_fps'])} | {fmt(s['fps'])} | {fmt(s['wall_s'])} | "
                     f"{fmt(s['final_team_return'], 3)} |")
-    ratio = results.get("ratio_ours_over_benchmarl")
-    if ratio:
-        rows.append(f"| ours / benchmarl | | {ratio['train_fps']:.2f}x | {ratio['fps']:.2f}x | | |")
+    for name, ratio in results.get("ratio_over_benchmarl", {}).items():
+        rows.append(f"| {name} / benchmarl | | {ratio['train_fps']:.2f}x | {ratio['fps']:.2f}x | | |")
     return "\n".join(rows)
 
 
@@ -248,6 +248,8 @@ def main() -> None:
     parser.add_argument("--skip-benchmarl", action="store_true")
     parser.add_argument("--ours-extra", nargs="*", default=[],
                         help="extra key=value overrides for `marl-vlcm train` (e.g. when --iters is not 5)")
+    parser.add_argument("--ours-precisions", nargs="+", default=["fp32", "bf16"],
+                        help="our runs per seed, one per precision (bf16: mixed-precision networks)")
     parser.add_argument("--ours-timeout", type=float, default=3600.0, help="seconds per run of ours")
     parser.add_argument("--runs-dir", type=Path, default=RUNS)
     args = parser.parse_args()
@@ -258,10 +260,11 @@ def main() -> None:
                      "frames_per_iter": FRAMES_PER_ITER, "runs_dir": str(runs_dir)}
     if not args.skip_benchmarl:
         results["benchmarl"] = {"versions": ensure_benchmarl_venv(), "runs": [], "errors": []}
-    if not args.skip_ours:
-        results["ours"] = {"command": f"{OURS_CLI} train env=vmas/balance critic=mlp seed=S run_dir=DIR "
-                                      f"preset=benchmarl {' '.join(args.ours_extra)}".strip(),
-                           "runs": [], "errors": []}
+    ours = {} if args.skip_ours else {f"ours_{p}": [f"precision={p}", *args.ours_extra] for p in args.ours_precisions}
+    results["systems"] = ([] if args.skip_benchmarl else ["benchmarl"]) + list(ours)
+    for name, extra in ours.items():
+        results[name] = {"command": f"{OURS_CLI} train env=vmas/balance critic=mlp seed=S run_dir=DIR "
+                                    f"preset=benchmarl {' '.join(extra)}".strip(), "runs": [], "errors": []}
 
     for seed in args.seeds:
         if not args.skip_benchmarl:
@@ -278,35 +281,36 @@ def main() -> None:
             except RuntimeError as e:
                 results["benchmarl"]["errors"].append({"seed": seed, "error": str(e)})
                 print(f"[benchmarl] seed {seed} FAILED: {e}", flush=True)
-        if not args.skip_ours:
-            print(f"[ours] seed {seed} ...", flush=True)
+        for name, extra in ours.items():
+            print(f"[{name}] seed {seed} ...", flush=True)
             try:
-                r = run_ours(seed, runs_dir / f"ours_seed{seed}", args.ours_extra, args.ours_timeout)
-                results["ours"]["runs"].append(r)
-                print(f"[ours] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
+                r = run_ours(seed, runs_dir / f"{name}_seed{seed}", extra, args.ours_timeout)
+                results[name]["runs"].append(r)
+                print(f"[{name}] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
                       f"(collection+training), {r['fps']:.0f} frames/s wall ({r['wall_s']:.1f} s), "
-                      f"return {r['final_team_return']:.3f}", flush=True)
+                      f"return {[round(c['train/team_return'], 3) for c in r['curve']]}", flush=True)
                 if "benchmarl" in results and r["frames"] != args.iters * FRAMES_PER_ITER:
-                    print(f"[ours] WARNING: {r['frames']} frames, BenchMARL ran {args.iters * FRAMES_PER_ITER}",
-                          flush=True)
+                    print(f"[{name}] WARNING: {r['frames']} frames, BenchMARL ran "
+                          f"{args.iters * FRAMES_PER_ITER}", flush=True)
             except RuntimeError as e:
-                results["ours"]["errors"].append({"seed": seed, "error": str(e)})
-                print(f"[ours] seed {seed} FAILED: {e}", flush=True)
+                results[name]["errors"].append({"seed": seed, "error": str(e)})
+                print(f"[{name}] seed {seed} FAILED: {e}", flush=True)
 
-    for name in ("benchmarl", "ours"):
-        if name in results:
-            results[name]["summary"] = summarize(results[name]["runs"])
-    if results.get("benchmarl", {}).get("runs") and results.get("ours", {}).get("runs"):
-        b, o = results["benchmarl"]["summary"], results["ours"]["summary"]
-        results["ratio_ours_over_benchmarl"] = {k: o[k]["mean"] / b[k]["mean"] for k in ("train_fps", "fps")}
+    for name in results["systems"]:
+        results[name]["summary"] = summarize(results[name]["runs"])
+    if results.get("benchmarl", {}).get("runs"):
+        b = results["benchmarl"]["summary"]
+        results["ratio_over_benchmarl"] = {
+            name: {k: results[name]["summary"][k]["mean"] / b[k]["mean"] for k in ("train_fps", "fps")}
+            for name in ours if results[name]["runs"]}
 
     print()
     print(f"VMAS balance, MAPPO, {args.iters} x {FRAMES_PER_ITER} frames, seeds {args.seeds} "
           f"(mean ± std over seeds; return = episode return averaged over agents)")
     print()
     print(table(results))
-    for name in ("benchmarl", "ours"):
-        for err in results.get(name, {}).get("errors", []):
+    for name in results["systems"]:
+        for err in results[name]["errors"]:
             print(f"\n{name} seed {err['seed']} failed:\n{err['error']}")
     path = write_results("benchmarl", results)
     print(f"\nwrote {path}")

@@ -24,15 +24,17 @@ def orthogonal_init(module: nn.Module, gain: float) -> None:
             nn.init.zeros_(layer.bias)
 
 
-def mlp(n_in: int, hidden: list[int], n_out: int, activation: str, out_gain: float) -> nn.Sequential:
-    """MLP with orthogonal init (hidden gain sqrt(2), output gain ``out_gain``), as in MAPPO."""
+def mlp(n_in: int, hidden: list[int], n_out: int, activation: str, out_gain: float | None) -> nn.Sequential:
+    """MLP with orthogonal init (hidden gain sqrt(2), output gain ``out_gain``) as in MAPPO, or PyTorch's
+    default init when ``out_gain`` is ``None``."""
     act, layers, width = activation_class(activation), [], n_in
     for h in hidden:
         layers += [nn.Linear(width, h), act()]
         width = h
     net = nn.Sequential(*layers, nn.Linear(width, n_out))
-    orthogonal_init(net, math.sqrt(2))
-    orthogonal_init(net[-1], out_gain)
+    if out_gain is not None:
+        orthogonal_init(net, math.sqrt(2))
+        orthogonal_init(net[-1], out_gain)
     return net
 
 

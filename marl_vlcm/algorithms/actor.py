@@ -26,6 +26,7 @@ class ActorConfig:
         activation: ``tanh`` or ``relu``.
         share_params: one network for all agents (parameter sharing).
         agent_id: append a one-hot agent index to each agent's observation.
+        orthogonal_init: MAPPO's orthogonal init (output gain 0.01); ``False`` keeps PyTorch's default.
         lr: the actor's own learning rate.
     """
 
@@ -33,6 +34,7 @@ class ActorConfig:
     activation: str = "tanh"
     share_params: bool = True
     agent_id: bool = False
+    orthogonal_init: bool = True
     lr: float = 5e-4
 
 
@@ -58,9 +60,10 @@ def make_actor(cfg: ActorConfig, env: EnvBase, autocast=None) -> ProbabilisticAc
     net = MultiAgentMLP(n_agent_inputs=obs_dim + (n_agents if cfg.agent_id else 0), n_agent_outputs=n_out,
                         n_agents=n_agents, centralized=False, share_params=cfg.share_params,
                         num_cells=list(cfg.hidden), activation_class=activation_class(cfg.activation))
-    orthogonal_init(net, math.sqrt(2))
-    for linear in [m for m in net.modules() if isinstance(m, nn.Linear)][-(1 if cfg.share_params else n_agents):]:
-        orthogonal_init(linear, 0.01)  # near-uniform initial policy, as in MAPPO
+    if cfg.orthogonal_init:
+        orthogonal_init(net, math.sqrt(2))
+        for linear in [m for m in net.modules() if isinstance(m, nn.Linear)][-(1 if cfg.share_params else n_agents):]:
+            orthogonal_init(linear, 0.01)  # near-uniform initial policy, as in MAPPO
     layers: list[nn.Module] = [AgentIdObservation(n_agents)] if cfg.agent_id else []
     layers.append(net if autocast is None else Autocast(net, autocast))
     if discrete:

@@ -14,6 +14,7 @@ class MlpCriticConfig:
         hidden: hidden layer widths.
         activation: ``tanh`` or ``relu``.
         per_agent_heads: one value per agent (else one team value copied to every agent).
+        orthogonal_init: MAPPO's orthogonal init; ``False`` keeps PyTorch's default.
         lr: the critic's own learning rate.
     """
 
@@ -21,4 +22,5 @@ class MlpCriticConfig:
     hidden: list[int] = field(default_factory=lambda: [256, 256])
     activation: str = "tanh"
     per_agent_heads: bool = False
+    orthogonal_init: bool = True
     lr: float = 5e-4

@@ -21,7 +21,7 @@ class MlpCritic(Critic):
         super().__init__()
         self.n_agents = world.n_agents
         out = world.n_agents if cfg.per_agent_heads else 1
-        self.net = mlp(world.state_dim, cfg.hidden, out, cfg.activation, out_gain=1.0)
+        self.net = mlp(world.state_dim, cfg.hidden, out, cfg.activation, out_gain=1.0 if cfg.orthogonal_init else None)
 
     def forward(self, tensordict):
         value = self.net(tensordict.get(STATE)).unsqueeze(-1)  # [*B, out, 1]
