@@ -7,6 +7,7 @@ losses, explained variance, entropy, frames/s and the time split (collection / c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import asdict
@@ -105,13 +106,14 @@ class Trainer:
         return collector
 
     def _collect(self):
-        if isinstance(self.collector, Collector):
-            # Seed each batch from (seed, iteration): a resumed run replays exactly the same data.
-            self.collector.set_seed(self.cfg.seed * 1_000_003 + self.iteration)
-            return self.collector.rollout().clone()
-        if not hasattr(self, "_iterator"):
-            self._iterator = iter(self.collector)
-        return next(self._iterator)
+        with torch_threads(self.cfg.collector.threads):
+            if isinstance(self.collector, Collector):
+                # Seed each batch from (seed, iteration): a resumed run replays exactly the same data.
+                self.collector.set_seed(self.cfg.seed * 1_000_003 + self.iteration)
+                return self.collector.rollout().clone()
+            if not hasattr(self, "_iterator"):
+                self._iterator = iter(self.collector)
+            return next(self._iterator)
 
     def train(self) -> dict[str, Any]:
         """Run the remaining iterations; returns the summary also written to ``summary.json``."""
@@ -193,6 +195,18 @@ class Trainer:
         plot_run(history, self.run_dir / "curve.png", summary["label"])
         self.logger.close()
         return summary
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None):
+    """Run the block with ``threads`` torch intra-op threads (``None``: leave them as they are)."""
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def episode_metrics(batch) -> dict[str, float]:

@@ -38,9 +38,11 @@ class EnvConfig:
 class CollectorConfig:
     """Rollout collection. ``workers > 1`` collects in that many processes (``MultiSyncCollector``);
     exact resume needs ``workers=1``, where every batch starts from envs reset with a seed derived from
-    the run seed and the iteration."""
+    the run seed and the iteration. ``threads``: torch threads while collecting in this process (env steps
+    and the policy on a few envs are tiny ops that one thread runs fastest; ``None``: unchanged)."""
 
     workers: int = 1
+    threads: int | None = 1
 
 
 @dataclass
