@@ -215,6 +215,20 @@ def summarize(runs: list[dict]) -> dict:
     return {key: mean_std([r[key] for r in runs]) for key in ("train_fps", "fps", "final_team_return", "wall_s")}
 
 
+def return_test(reference: list[dict], runs: list[dict]) -> dict:
+    """Is the final return of ``runs`` no worse than ``reference`` beyond seed noise? Welch's t-test, and
+    the difference of means against twice its standard error."""
+    from scipy import stats
+
+    a = [r["final_team_return"] for r in reference]
+    b = [r["final_team_return"] for r in runs]
+    diff = statistics.fmean(b) - statistics.fmean(a)
+    se = math.sqrt(statistics.variance(a) / len(a) + statistics.variance(b) / len(b)) if min(len(a), len(b)) > 1 \
+        else math.nan
+    p = float(stats.ttest_ind(b, a, equal_var=False).pvalue) if min(len(a), len(b)) > 1 else math.nan
+    return {"difference": diff, "standard_error": se, "welch_p": p, "no_worse_beyond_noise": diff >= -2 * se}
+
+
 def fmt(stat: dict, digits: int = 1) -> str:
     if not stat["n"]:
         return "n/a"
@@ -303,12 +317,18 @@ def main() -> None:
         results["ratio_over_benchmarl"] = {
             name: {k: results[name]["summary"][k]["mean"] / b[k]["mean"] for k in ("train_fps", "fps")}
             for name in ours if results[name]["runs"]}
+        results["return_vs_benchmarl"] = {name: return_test(results["benchmarl"]["runs"], results[name]["runs"])
+                                          for name in ours if results[name]["runs"]}
 
     print()
     print(f"VMAS balance, MAPPO, {args.iters} x {FRAMES_PER_ITER} frames, seeds {args.seeds} "
           f"(mean ± std over seeds; return = episode return averaged over agents)")
     print()
     print(table(results))
+    for name, test in results.get("return_vs_benchmarl", {}).items():
+        print(f"{name} return - benchmarl: {test['difference']:+.3f} (standard error {test['standard_error']:.3f}, "
+              f"Welch p={test['welch_p']:.2f}): {'no worse' if test['no_worse_beyond_noise'] else 'WORSE'} "
+              "beyond seed noise (difference >= -2 SE)")
     for name in results["systems"]:
         for err in results[name]["errors"]:
             print(f"\n{name} seed {err['seed']} failed:\n{err['error']}")

@@ -88,6 +88,7 @@ class Trainer:
         if cfg.resume and (self.run_dir / CHECKPOINT).exists():
             self._load(load_checkpoint(self.run_dir / CHECKPOINT))
         self.collector = self._make_collector(env)
+        self._batches = None if isinstance(self.collector, Collector) else iter(self.collector)
         self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)))
 
     def _make_env(self):
@@ -111,9 +112,7 @@ class Trainer:
                 # Seed each batch from (seed, iteration): a resumed run replays exactly the same data.
                 self.collector.set_seed(self.cfg.seed * 1_000_003 + self.iteration)
                 return self.collector.rollout().clone()
-            if not hasattr(self, "_iterator"):
-                self._iterator = iter(self.collector)
-            return next(self._iterator)
+            return next(self._batches)
 
     def train(self) -> dict[str, Any]:
         """Run the remaining iterations; returns the summary also written to ``summary.json``."""
