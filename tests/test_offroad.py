@@ -7,8 +7,11 @@ import pytest
 from scipy import ndimage
 
 from marl_vlcm.envs import ExpertKnobs, make, make_expert
-from marl_vlcm.envs.offroad.terrain import fractal_heights, make_terrain
-from marl_vlcm.envs.offroad.world import COMPONENTS, OffroadBatch
+from marl_vlcm.envs.offroad.config import OffroadConfig
+from marl_vlcm.envs.offroad.terrain import STEPS, CostToGo, Terrain, fractal_heights, make_terrain
+from marl_vlcm.envs.offroad.world import COMPONENTS, HINT_SCALE, OBS_BOUND, OffroadBatch
+
+HINT = slice(10, 13)  # planner hint entries of an observation: (cos, sin) in the robot frame, cost-to-go
 
 
 def _free_strip(env, length: int, half_width: int = 3) -> tuple[int, int]:
@@ -239,3 +242,86 @@ def test_expert_success_rate_over_100_episodes():
     env = make("offroad-3ag")
     runs = [_run_expert(env, 1000 + seed) for seed in range(100)]
     assert sum(reached and hits == 0 for reached, hits, _ in runs) >= 95
+
+
+def _synthetic_batch(passable: np.ndarray, n_worlds: int = 1) -> OffroadBatch:
+    """A one-robot batch on a flat terrain whose passable cells are ``passable`` (all fully traversable)."""
+    config = OffroadConfig(n_agents=1)
+    batch = OffroadBatch(config, n_worlds)
+    passable = passable.copy()
+    trav = passable.astype(float)
+    safe = ndimage.binary_erosion(passable, np.ones((3, 3), bool), border_value=0)
+    batch.terrain = Terrain(np.zeros_like(trav), trav, passable, safe, config.cell_size)
+    batch.planner = CostToGo(batch.terrain, config.rough_weight, capacity=2)
+    return batch
+
+
+def _hint(batch: OffroadBatch, start, goal, heading: float) -> np.ndarray:
+    obs = batch.reset(0, starts=np.array([[start]]), goals=np.array([[goal]]), headings=np.array([[heading]]))
+    return obs[0, 0, HINT]
+
+
+def test_planner_hint_points_at_goal_on_open_ground():
+    batch = _synthetic_batch(np.ones((64, 64), bool))
+    hint = _hint(batch, (5.25, 16.25), (25.25, 16.25), 0.0)
+    np.testing.assert_allclose(hint[:2], [1.0, 0.0], atol=1e-6)  # straight ahead
+    assert hint[2] == pytest.approx(20.0 / (HINT_SCALE * batch.config.extent), rel=0.05)
+    hint = _hint(batch, (5.25, 16.25), (25.25, 16.25), np.pi / 2)  # facing +y: the goal is to the right
+    np.testing.assert_allclose(hint[:2], [0.0, -1.0], atol=1e-6)
+    hint = _hint(batch, (25.0, 16.1), (25.25, 16.25), 0.0)  # in the goal cell: toward the goal itself
+    np.testing.assert_allclose(hint[:2], np.array([0.25, 0.15]) / np.hypot(0.25, 0.15), atol=1e-5)
+    assert hint[2] == 0.0
+
+
+def test_planner_hint_routes_around_a_wall():
+    passable = np.ones((64, 64), bool)
+    passable[:48, 30:32] = False  # a wall x in [15, 16) m, y in [0, 24) m, open above
+    batch = _synthetic_batch(passable)
+    start, goal = (10.25, 8.25), (25.25, 8.25)
+    hint = _hint(batch, start, goal, 0.0)
+    assert np.hypot(*hint[:2]) == pytest.approx(1.0)
+    assert hint[1] > 0.7  # mostly "left" (+y), toward the gap, not at the goal straight ahead
+    assert hint[2] * HINT_SCALE * batch.config.extent > 2 * (goal[0] - start[0])  # the detour costs more
+    # following the hint cell by cell reaches the goal cell without entering the wall
+    size, (row, col) = batch.terrain.size, (int(start[1] / 0.5), int(start[0] / 0.5))
+    goal_cell = (int(goal[1] / 0.5), int(goal[0] / 0.5))
+    for _ in range(200):
+        step = batch._descent[0, 0, row * size + col]
+        if step == len(STEPS):
+            break
+        row, col = row + STEPS[step, 0], col + STEPS[step, 1]
+        assert passable[row, col]
+    assert (row, col) == goal_cell
+
+
+def test_planner_hint_cache_is_bounded_and_matches_expert():
+    batch = _synthetic_batch(np.ones((64, 64), bool))
+    for goal in ((5.25, 5.25), (20.25, 5.25), (5.25, 20.25)):
+        _hint(batch, (30.25, 30.25), goal, 0.0)
+    assert len(batch.planner._cache) == 2
+    # on the real terrain the hint's descent is the expert's route (one planner implementation)
+    env = make("offroad-3ag")
+    expert = make_expert(env, ExpertKnobs(), seed=0)
+    obs, _ = env.reset(seed=5)
+    expert.reset(seed=5)
+    batch, size = env.batch, env.terrain.size
+    row, col, _ = env.terrain.cells(batch.pos[0])
+    for i in range(env.n_agents):
+        cell = row[i] * size + col[i]
+        step = batch._descent[0, i, cell]
+        assert expert.next_cell[i].ravel()[cell] == (row[i] + STEPS[step, 0]) * size + col[i] + STEPS[step, 1]
+        hint = obs[f"agent_{i}"][HINT]
+        assert np.hypot(*hint[:2]) == pytest.approx(1.0, abs=1e-5) and 0 < hint[2] <= OBS_BOUND
+
+
+def test_traversability_patch_is_in_the_robot_frame():
+    passable = np.ones((64, 64), bool)
+    passable[:48, 30:32] = False  # wall at x in [15, 16) m
+    batch = _synthetic_batch(passable)
+    for heading, blocked in ((0.0, (slice(None), 4)), (np.pi / 2, (0, slice(None))),
+                             (-np.pi / 2, (4, slice(None))), (np.pi, (slice(None), 4))):
+        start = (14.25, 8.25) if heading in (0.0, np.pi / 2, -np.pi / 2) else (16.75, 8.25)
+        obs = batch.reset(0, starts=np.array([[start]]), goals=np.array([[(5.25, 30.25)]]),
+                          headings=np.array([[heading]]))
+        patch = obs[0, 0, -25:].reshape(5, 5)  # rows: right..left, columns: behind..ahead
+        assert (patch[blocked] == 0).all() and patch.sum() == 20, (heading, patch)

@@ -3,8 +3,10 @@
 # Training episodes keep the world's default max_steps=400, so the in-training deterministic eval runs at
 # the same episode settings as the expert. Each of the 128 envs steps 150 frames per batch (all envs are
 # reset at every batch; a cut episode is bootstrapped by the critic). ~9k frames/s on 2 free CPU cores
-# (OMP_NUM_THREADS=1). Best of the settings tried in 2.4M frames, but it does NOT reach 90% of the
-# expert: see benchmarks/results/offroad_mappo.json.
+# (OMP_NUM_THREADS=1). With the global-planner hint in the observations (weighted-Dijkstra cost-to-go
+# direction + value) the *stochastic* policy matches the expert (~25 vs ~26), but the deterministic eval
+# still does NOT reach 90%: 16-22% of episodes end in symmetric robot-robot deadlocks (-1 per step), see
+# benchmarks/results/offroad_mappo.json.
 env:
   num_envs: 128
 frames_per_batch: 19200

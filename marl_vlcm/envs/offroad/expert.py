@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pyrvo
-from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from marl_vlcm.envs.experts import ExpertKnobs
 from marl_vlcm.envs.offroad.env import DISCRETE_ACTIONS, OffroadWorld
+from marl_vlcm.envs.offroad.terrain import descent, edge_cells, grid_graph, plan_cost
 from marl_vlcm.envs.offroad.world import wrap_angle
 
-PLAN_WEIGHT = 4.0  # Dijkstra cost per cell: 1 + PLAN_WEIGHT * rough_weight * (1 - traversability)
-EDGE_COST = 20.0  # extra cost of cells next to untraversable ground, to keep a margin
 LOOKAHEAD = 4  # path cells between a robot and its carrot point
 SPEED_FRACTION = 0.75  # preferred speed as a share of v_max
 TURN_GAIN = 2.5  # rad/s of turn rate per rad of heading error
@@ -32,25 +30,6 @@ RAM_STEPS = 15  # a collision attempt lasts up to this many steps (3 s, long eno
 PARKED_COST = 50.0  # extra cost of cells next to a robot parked on its goal
 DECOY_MIN_M = 4.0  # a robot that misses its goal heads to a point at least this far from it
 DECOY_KEEPOUT_M = 1.2  # ... along a route that keeps this far from the goal (beyond the tolerance)
-_STEPS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
-
-
-def _grid_graph(cost: np.ndarray, blocked: np.ndarray, cell_size: float) -> sparse.csr_matrix:
-    """8-connected graph of the unblocked cells; an edge costs its length times the mean cell cost."""
-    size = cost.shape[0]
-    index = np.arange(size * size).reshape(size, size)
-    rows, cols, weights = [], [], []
-    for dr, dc in _STEPS[4:]:  # each undirected edge once
-        src = index[max(0, -dr):size - max(0, dr), max(0, -dc):size - max(0, dc)]
-        dst = src + dr * size + dc
-        ok = ~blocked.ravel()[src] & ~blocked.ravel()[dst]
-        length = cell_size * np.hypot(dr, dc)
-        rows.append(src[ok])
-        cols.append(dst[ok])
-        weights.append(length * 0.5 * (cost.ravel()[src[ok]] + cost.ravel()[dst[ok]]))
-    graph = sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(size * size, size * size))
-    return graph + graph.T
 
 
 class OffroadExpert:
@@ -64,9 +43,8 @@ class OffroadExpert:
         terrain = env.terrain
         self.size = terrain.size
         self.passable = np.asarray(terrain.passable)
-        edge = self.passable & ~ndimage.binary_erosion(self.passable, np.ones((3, 3), bool), border_value=0)
-        self.clear = self.passable & ~edge
-        self.cost = 1.0 + PLAN_WEIGHT * cfg.rough_weight * (1.0 - terrain.traversability) + EDGE_COST * edge
+        self.clear = self.passable & ~edge_cells(self.passable)
+        self.cost = plan_cost(terrain, cfg.rough_weight)  # the same cost map as the observations' planner hint
         self.v_pref = SPEED_FRACTION * cfg.v_max
         grid_v, grid_w = np.unique(DISCRETE_ACTIONS[:, 0]), np.unique(DISCRETE_ACTIONS[:, 1])
         iv = np.searchsorted(grid_v, DISCRETE_ACTIONS[:, 0])
@@ -113,7 +91,7 @@ class OffroadExpert:
         reach = 2 * cfg.robot_radius + ORCA_MARGIN + cfg.cell_size
         for position in self.env.batch.pos[0][parked]:
             cost += PARKED_COST * (np.linalg.norm(self.centres - position, axis=-1) < reach)
-        graph = _grid_graph(cost, ~self.passable, cfg.cell_size)
+        graph = grid_graph(cost, ~self.passable, cfg.cell_size)
         sources = self._cell_index(self.targets)
         fields = np.zeros((cfg.n_agents, self.size, self.size))
         plain = np.flatnonzero(~self.missing)
@@ -121,20 +99,9 @@ class OffroadExpert:
             fields[plain] = csgraph.dijkstra(graph, indices=sources[plain]).reshape(-1, self.size, self.size)
         for i in np.flatnonzero(self.missing):
             keepout = np.linalg.norm(self.centres - goals[i], axis=-1) < cfg.goal_tolerance + DECOY_KEEPOUT_M
-            detour = _grid_graph(cost, ~self.passable | keepout, cfg.cell_size)
+            detour = grid_graph(cost, ~self.passable | keepout, cfg.cell_size)
             fields[i] = csgraph.dijkstra(detour, indices=sources[i]).reshape(self.size, self.size)
-        self.next_cell = self._descent(fields)
-
-    def _descent(self, fields: np.ndarray) -> np.ndarray:
-        """``(n, S, S)`` flat index of each cell's steepest-descent neighbour (itself at a minimum)."""
-        n, size = fields.shape[0], self.size
-        padded = np.pad(fields, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
-        shifted = np.stack([padded[:, 1 + dr:1 + dr + size, 1 + dc:1 + dc + size] for dr, dc in _STEPS], 1)
-        best = shifted.argmin(1)
-        improves = np.take_along_axis(shifted, best[:, None], 1)[:, 0] < fields
-        rows, cols = np.indices((size, size))
-        target = (rows + _STEPS[best, 0]) * size + cols + _STEPS[best, 1]
-        return np.where(improves, target, (rows * size + cols)[None].repeat(n, 0))
+        self.next_cell = descent(fields)
 
     def _carrot(self, agent: int, position: np.ndarray) -> np.ndarray:
         """Farthest point up to ``LOOKAHEAD`` cells along the path that is reachable in a straight line."""

@@ -12,9 +12,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from marl_vlcm.envs.offroad.config import OffroadConfig
-from marl_vlcm.envs.offroad.terrain import Terrain, make_terrain
+from marl_vlcm.envs.offroad.terrain import STEPS, Terrain, cost_to_go, make_terrain
 
-PATCH = 5  # side in cells of the world-aligned traversability patch in each observation
+PATCH = 5  # side in cells of the robot-frame traversability patch in each observation
+PATCH_HEADINGS = 32  # the patch is rotated into the robot frame at this many discrete headings
+HINT_SCALE = 5.0  # the observed cost-to-go is divided by this many map sides (then clipped to OBS_BOUND)
 OBS_BOUND = 1.5  # every observation entry lies in [-OBS_BOUND, OBS_BOUND]
 SEPARATION_M = 2.0  # least distance between any two starts / goals of different robots
 MIN_TRAVEL_FRACTION = 0.4  # start-goal distance of at least this share of the map side
@@ -56,8 +58,20 @@ class OffroadBatch:
         self._others = (np.arange(n)[:, None] + np.arange(1, n)[None, :]) % n
         half = PATCH // 2
         dr, dc = np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1), indexing="ij")
-        self._patch_rows, self._patch_cols = dr.ravel(), dc.ravel()
-        self.obs_dim = 10 + 4 * (n - 1) + PATCH * PATCH
+        # robot-frame patch (x forward = column offset, y left = row offset) rotated by each of
+        # PATCH_HEADINGS headings and rounded to whole cells: (headings, PATCH^2) row / column offsets
+        angle = 2 * np.pi * np.arange(PATCH_HEADINGS)[:, None] / PATCH_HEADINGS
+        fwd, left = dc.ravel()[None], dr.ravel()[None]
+        self._patch_rows = np.rint(np.sin(angle) * fwd + np.cos(angle) * left).astype(np.int64)
+        self._patch_cols = np.rint(np.cos(angle) * fwd - np.sin(angle) * left).astype(np.int64)
+        # global-planner hint: weighted-Dijkstra cost-to-go of each robot's goal (shared LRU cache of fields)
+        self.planner = cost_to_go(self.terrain, config.rough_weight)
+        cells = self.terrain.size ** 2
+        self._ctg = np.full((n_worlds, n, cells), np.inf, np.float32)
+        self._descent = np.full((n_worlds, n, cells), len(STEPS), np.int8)
+        unit = STEPS[:, ::-1] / np.hypot(STEPS[:, 0], STEPS[:, 1])[:, None]  # (d_row, d_col) -> (x, y)
+        self._step_dirs = np.concatenate([unit, np.zeros((1, 2))])
+        self.obs_dim = 13 + 4 * (n - 1) + PATCH * PATCH
         self.state_dim = 9 * n + 1
         shape = (n_worlds, n)
         self.pos = np.zeros(shape + (2,))
@@ -113,6 +127,11 @@ class OffroadBatch:
         self.t[worlds] = 0
         self.done[worlds] = False
         self.trails[0, worlds] = self.pos[worlds]
+        if len(worlds):
+            row, col, _ = self.terrain.cells(self.goal[worlds])
+            value, step = self.planner.hints((row * self.terrain.size + col).ravel())
+            self._ctg[worlds] = value.reshape(len(worlds), self.n_agents, -1)
+            self._descent[worlds] = step.reshape(len(worlds), self.n_agents, -1)
         return self.observations()
 
     def _sample_starts_goals(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -211,9 +230,11 @@ class OffroadBatch:
         return np.stack([cos * x + sin * y, cos * y - sin * x], -1)
 
     def observations(self) -> np.ndarray:
-        """``(B, n, obs_dim)`` float32: own pose and velocity, goal in the robot frame, the other robots
-        relative to it (positions and velocities, in the robot frame) and a world-aligned local
-        traversability patch."""
+        """``(B, n, obs_dim)`` float32: own pose and velocity, goal in the robot frame, the global planner's
+        hint (see :meth:`planner_hint`), the other robots relative to it (positions and velocities, in the
+        robot frame) and a local traversability patch in the robot frame (``PATCH x PATCH`` cells around the
+        robot's cell, rows to its right..left, columns behind..ahead of it, rotated by the heading rounded to
+        ``PATCH_HEADINGS`` steps; zero off the map)."""
         cfg = self.config
         size = cfg.extent
         velocity = self.vel[..., :1] * np.stack([np.cos(self.heading), np.sin(self.heading)], -1)
@@ -221,17 +242,36 @@ class OffroadBatch:
         own = [self.pos / size, np.cos(self.heading)[..., None], np.sin(self.heading)[..., None],
                self.vel[..., :1] / cfg.v_max, self.vel[..., 1:] / cfg.w_max,
                self._to_robot_frame(to_goal) / size,
-               np.linalg.norm(to_goal, axis=-1, keepdims=True) / size, self.reached[..., None]]
+               np.linalg.norm(to_goal, axis=-1, keepdims=True) / size, self.reached[..., None],
+               self.planner_hint()]
         rel_pos = self._to_robot_frame(self.pos[:, self._others] - self.pos[:, :, None]) / size
         rel_vel = self._to_robot_frame(velocity[:, self._others] - velocity[:, :, None]) / (2 * cfg.v_max)
         others = np.concatenate([rel_pos, rel_vel], -1).reshape(self.n_worlds, self.n_agents, -1)
         row, col, _ = self.terrain.cells(self.pos)
-        rows = row[..., None] + self._patch_rows
-        cols = col[..., None] + self._patch_cols
+        turn = np.rint(self.heading * (PATCH_HEADINGS / (2 * np.pi))).astype(np.int64) % PATCH_HEADINGS
+        rows = row[..., None] + self._patch_rows[turn]
+        cols = col[..., None] + self._patch_cols[turn]
         on_map = (rows >= 0) & (rows < self.terrain.size) & (cols >= 0) & (cols < self.terrain.size)
         patch = self.terrain.traversability[np.clip(rows, 0, self.terrain.size - 1),
                                             np.clip(cols, 0, self.terrain.size - 1)] * on_map
         return np.concatenate(own + [others, patch], -1).astype(np.float32)
+
+    def planner_hint(self) -> np.ndarray:
+        """``(B, n, 3)``: the global planner's guidance at each robot's cell, from the weighted-Dijkstra
+        cost-to-go field of its goal (the expert's cost map): the unit direction toward the cell's lowest
+        8-neighbour as ``(cos, sin)`` of its angle to the heading (toward the goal itself in the goal
+        cell), then the cost-to-go over ``HINT_SCALE`` map sides, clipped to ``OBS_BOUND``."""
+        row, col, _ = self.terrain.cells(self.pos)
+        cell = (row * self.terrain.size + col)[..., None]
+        value = np.take_along_axis(self._ctg, cell, -1)[..., 0]
+        step = np.take_along_axis(self._descent, cell, -1)[..., 0]
+        direction = self._step_dirs[step]
+        to_goal = self.goal - self.pos
+        at_min = (step == len(STEPS))[..., None]
+        direction = np.where(at_min, to_goal / np.maximum(np.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-9),
+                             direction)
+        value = np.minimum(value / (HINT_SCALE * self.config.extent), OBS_BOUND)
+        return np.concatenate([self._to_robot_frame(direction), value[..., None]], -1)
 
     def state(self) -> np.ndarray:
         """``(B, 9 n + 1)`` float32: per robot pose, heading (cos, sin), ``(v, w)``, goal, reached; then
