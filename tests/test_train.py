@@ -101,3 +101,11 @@ def test_cli_rejects_unknown_env_group(tmp_path: Path, capsys: pytest.CaptureFix
         cli.main(["train", "env=nope", f"run_dir={tmp_path}", *TINY])
     err = capsys.readouterr().err
     assert "env/nope" in err and "offroad-3ag" in err
+
+
+def test_wandb_logs_offline_by_default(tmp_path: Path) -> None:
+    run_dir = tmp_path / "wandb_run"
+    cli.main(["train", "env=offroad-3ag", f"run_dir={run_dir}", *[o for o in TINY if not o.startswith("logger.")],
+              "eval.episodes=0"])
+    runs = list((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(runs) == 1 and runs[0].stat().st_size > 0
