@@ -52,7 +52,10 @@ def autocast_dtype(precision: str):
 
 class Autocast(nn.Module):
     """Run ``module`` under autocast (matmuls in ``dtype``, weights and gradients stay fp32) and return
-    fp32 outputs, so that distributions, losses and values downstream are computed in full precision."""
+    fp32 outputs, so that distributions, losses and values downstream are computed in full precision.
+
+    Only passes that track gradients (the training minibatches) are autocast: rollouts and evaluation
+    run the network on a few rows, where autocast's casts cost more than they save."""
 
     def __init__(self, module: nn.Module, dtype, device_type: str = "cpu") -> None:
         super().__init__()
@@ -61,6 +64,6 @@ class Autocast(nn.Module):
     def forward(self, *args):
         import torch
 
-        with torch.autocast(self.device_type, dtype=self.dtype):
+        with torch.autocast(self.device_type, dtype=self.dtype, enabled=torch.is_grad_enabled()):
             out = self.module(*args)
         return out.float()

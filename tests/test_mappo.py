@@ -139,4 +139,8 @@ def test_mixed_precision_critic_and_actor_write_fp32() -> None:
     assert td[STATE_VALUE].dtype == td["next", *STATE_VALUE].dtype == torch.float32
     exact = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM))
     exact.load_state_dict(critic.critic.state_dict())
-    torch.testing.assert_close(critic(td.clone())[STATE_VALUE], exact(td.clone())[STATE_VALUE], atol=0.05, rtol=0.05)
+    mixed = critic(td.clone())[STATE_VALUE]  # with gradient: the autocast (training) path
+    assert mixed.dtype == torch.float32 and mixed.requires_grad
+    torch.testing.assert_close(mixed, exact(td.clone())[STATE_VALUE], atol=0.05, rtol=0.05)
+    with torch.no_grad():  # rollouts and valuation: plain fp32, bit-identical to the unwrapped critic
+        torch.testing.assert_close(critic(td.clone())[STATE_VALUE], exact(td.clone())[STATE_VALUE], rtol=0, atol=0)

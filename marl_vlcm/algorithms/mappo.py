@@ -70,7 +70,8 @@ class Mappo(torch.nn.Module):
         self.cfg, self.actor, self.critic = cfg, actor, critic
         self.value_norm = PopArtValueNorm(shape=1) if cfg.value_norm else None
         self.loss = MAPPOLoss(actor, critic, value_norm=self.value_norm, clip_epsilon=cfg.clip_epsilon,
-                              entropy_coeff=cfg.entropy_coef, critic_coeff=cfg.critic_coef,
+                              entropy_coeff=cfg.entropy_coef, entropy_bonus=cfg.entropy_coef > 0,
+                              critic_coeff=cfg.critic_coef,
                               loss_critic_type=cfg.loss_critic_type, clip_value=cfg.clip_value,
                               normalize_advantage=cfg.normalize_advantage)
         self.loss.set_keys(reward=REWARD, action=ACTION, value=STATE_VALUE, done=DONE, terminated=TERMINATED,

@@ -36,26 +36,24 @@ class Critic(TensorDictModuleBase):
 
 
 class AutocastCritic(Critic):
-    """Any critic in mixed precision: its forward (and batch valuation) runs under autocast and the values
-    it writes are cast back to fp32. A wrapper, so no critic needs to know about precision."""
+    """Any critic in mixed precision: its forward with gradient (the training minibatches) runs under
+    autocast and the values it writes are cast back to fp32; batch valuation for GAE (once per batch, no
+    gradient) stays fp32. A wrapper, so no critic needs to know about precision."""
 
     def __init__(self, critic: Critic, dtype, device_type: str = "cpu") -> None:
         super().__init__()
         self.critic, self.dtype, self.device_type = critic, dtype, device_type
         self.in_keys = critic.in_keys
 
-    def _cast(self, tensordict: TensorDictBase, *keys) -> TensorDictBase:
-        for key in keys:
-            tensordict.set(key, tensordict.get(key).float())
+    def _cast(self, tensordict: TensorDictBase, key) -> TensorDictBase:
+        tensordict.set(key, tensordict.get(key).float())
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with torch.autocast(self.device_type, dtype=self.dtype):
+        with torch.autocast(self.device_type, dtype=self.dtype, enabled=torch.is_grad_enabled()):
             tensordict = self.critic(tensordict)
         return self._cast(tensordict, STATE_VALUE)
 
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
-        with torch.autocast(self.device_type, dtype=self.dtype):
-            batch = self.critic.estimate_values(batch)
-        return self._cast(batch, STATE_VALUE, ("next", *STATE_VALUE))
+        return self.critic.estimate_values(batch)
