@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +15,6 @@ class MetricsLogger:
     def __init__(self, run_dir: Path, cfg: Any, config: dict[str, Any]) -> None:
         self.loggers = [CSVLogger(exp_name="csv", log_dir=str(run_dir))]
         if cfg.wandb:
-            import os
-
             from torchrl.record.loggers.wandb import WandbLogger
 
             os.environ.setdefault("WANDB_SILENT", "true")

@@ -37,7 +37,7 @@ def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "t
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, curves in sorted(groups.items()):
         length = min(len(c) for c in curves)
-        frames = np.array([c[i]["frames"] for c in curves[:1] for i in range(length)])
+        frames = np.array([point["frames"] for point in curves[0][:length]])
         values = np.array([[c[i].get(key, np.nan) for i in range(length)] for c in curves])
         mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
         ax.plot(frames, mean, label=f"{label} ({len(curves)} seeds)")
