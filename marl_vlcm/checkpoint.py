@@ -13,6 +13,7 @@ from marl_vlcm.io import atomic_path
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     """Write ``payload`` (tensors, state dicts, plain Python values) to ``path`` atomically."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 

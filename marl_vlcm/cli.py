@@ -17,7 +17,11 @@ JOBS: dict[str, str] = {
     "train": "marl_vlcm.jobs.train",
     "evaluate-policy": "marl_vlcm.jobs.evaluate_policy",
     "plot-sweep": "marl_vlcm.jobs.plot_sweep",
+    "collect": "marl_vlcm.jobs.collect",
+    "check-data": "marl_vlcm.jobs.check_data",
 }
+# jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.
+POSITIONAL: dict[str, str] = {"check-data": "dir"}
 PRESETS = Path(__file__).resolve().parents[1] / "experiments"
 
 
@@ -34,6 +38,8 @@ def main(argv: list[str] | None = None) -> None:
     job, overrides = argv[0], argv[1:]
     if job not in JOBS:
         raise SystemExit(f"unknown job {job!r}; valid jobs: {', '.join(sorted(JOBS))}")
+    if job in POSITIONAL and overrides and "=" not in overrides[0] and not overrides[0].startswith("-"):
+        overrides = [f"{POSITIONAL[job]}={overrides[0]}", *overrides[1:]]
     import hydra
     from omegaconf import OmegaConf
 

@@ -48,6 +48,25 @@ def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "t
     return _save(fig, path)
 
 
+def plot_return_spectrum(worlds: dict[str, tuple[list, list[dict]]], path: str | Path) -> Path:
+    """Histogram of episode team returns per policy level, one panel per world.
+
+    ``worlds`` maps a world name to ``(levels, records)``: the level configs (with ``name``) and
+    per-episode records with ``level`` and ``return``.
+    """
+    fig, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 4), squeeze=False)
+    for ax, (world, (levels, records)) in zip(axes[0], worlds.items()):
+        returns = np.array([r["return"] for r in records])
+        bins = np.histogram_bin_edges(returns, bins=min(30, max(5, len(returns) // 2)))
+        for lv, level in enumerate(levels):
+            mine = [r["return"] for r in records if r["level"] == lv]
+            ax.hist(mine, bins=bins, alpha=0.55, label=f"L{lv} {level.name} (n={len(mine)})")
+        ax.set(xlabel="episode team return", ylabel="episodes", title=world)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from omegaconf import MISSING, OmegaConf
 
@@ -34,9 +35,10 @@ class EvaluatePolicyConfig:
     run_dir: str = "${oc.env:PWD}/runs/evaluate"
 
 
-def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
-    """Rebuild the actor from the checkpoint's own config and evaluate it."""
-    state = load_checkpoint(cfg.checkpoint)
+def load_actor(checkpoint: str) -> tuple[Any, EnvConfig]:
+    """The trained actor of a ``marl-vlcm train`` checkpoint (rebuilt from the checkpoint's own config)
+    and the env config it was trained on."""
+    state = load_checkpoint(checkpoint)
     train_cfg = state["config"]
     env_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EnvConfig), train_cfg["env"]))
     actor_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ActorConfig), train_cfg["actor"]))
@@ -44,6 +46,13 @@ def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
     actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs),
                        autocast=autocast_dtype(train_cfg.get("precision", "fp32")))
     actor.load_state_dict({k[len("actor."):]: v for k, v in state["learner"].items() if k.startswith("actor.")})
+    return actor, env_cfg
+
+
+def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
+    """Rebuild the actor from the checkpoint's own config and evaluate it."""
+    actor, env_cfg = load_actor(cfg.checkpoint)
+    env_kwargs = {"team_reward": env_cfg.team_reward, **env_cfg.world_overrides()}
     metrics = evaluate(actor, env_cfg.name, cfg.episodes, cfg.seed, episode_limit(env_cfg.name, env_cfg.world_overrides()),
                        **env_kwargs)
     out = Path(cfg.run_dir)

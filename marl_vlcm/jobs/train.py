@@ -168,7 +168,11 @@ class Trainer:
                 "generator": self.generator.get_state(), "config": asdict(self.cfg)}
 
     def _save(self) -> None:
-        save_checkpoint(self.run_dir / CHECKPOINT, self._state())
+        state = self._state()
+        save_checkpoint(self.run_dir / CHECKPOINT, state)
+        if self.cfg.keep_checkpoints:  # policies at several stages of training, e.g. dataset levels
+            frames = self.iteration * self.cfg.frames_per_batch
+            save_checkpoint(self.run_dir / "checkpoints" / f"frames_{frames:010d}.pt", state)
 
     def _load(self, state: dict[str, Any]) -> None:
         self.learner.load_state_dict(state["learner"])

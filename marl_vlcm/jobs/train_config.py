@@ -79,6 +79,8 @@ class TrainConfig:
         precision: ``fp32``, or ``bf16`` for mixed-precision actor and critic networks (weights, gradients,
             distributions and losses stay fp32; about 3x faster MLP steps on CPUs with AVX512-BF16).
         checkpoint_every: iterations between checkpoints (a final one is always written).
+        keep_checkpoints: also keep every checkpoint as ``checkpoints/frames_<frames>.pt`` (policies at
+            several stages of training, for the dataset's levels).
         resume: continue from ``<run_dir>/checkpoint.pt``.
     """
 
@@ -99,6 +101,7 @@ class TrainConfig:
     threads: int | None = None
     precision: str = "fp32"
     checkpoint_every: int = 5
+    keep_checkpoints: bool = False
     resume: bool = False
 
 

@@ -1,0 +1,186 @@
+"""The on-disk episode format of the MA-VLCM dataset: one WebDataset sample per episode.
+
+A sample (key ``<world>-L<level>-E<episode>``) holds:
+
+* ``meta.json``: schema version, world name and config, prompt, policy level (index and name), seed,
+  number of agents, observation and action layout, number of steps ``T``, frame resolution;
+* ``arrays.npz`` (``np.savez_compressed``, loaded with ``allow_pickle=False``): ``obs (T, n, p)`` float32,
+  ``mask (n, p)`` bool (valid agent/dims), ``actions`` int64 ``(T, n)`` (discrete) or float32
+  ``(T, n, d)`` (continuous), ``rewards (n, T)`` float32 (the paper's ``R``), ``adjacency (T, n, n)`` uint8,
+  ``terminated (T,)`` / ``truncated (T,)`` bool (set on the step that ended the episode),
+  ``frame_offsets (T + 1,)`` int64;
+* ``frames.pngs``: the BEV frames ``I_t`` seen before actions ``a_t``, one lossless PNG per step,
+  concatenated (frame ``t`` is bytes ``frame_offsets[t]:frame_offsets[t+1]``). One tar member per
+  episode rather than one per frame: tar pads every member to 512-byte blocks plus a 512-byte header,
+  which more than doubled the size of small frames.
+
+PNG rather than a video codec: BEV rasters are flat colours with one-pixel markers that lossy codecs
+(chroma subsampling, DCT) smear; PNG is lossless, compresses them well, needs no extra dependency
+and lets the loader decode only the frames of the clips it samples.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tarfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+ARRAY_KEYS = ("obs", "mask", "actions", "rewards", "adjacency", "terminated", "truncated")
+ACTION_KINDS = ("discrete", "continuous")
+
+
+class DataError(RuntimeError):
+    """Bad data: the message names the shard and the sample key."""
+
+
+@dataclass
+class Episode:
+    """One recorded episode (see the module docstring for shapes)."""
+
+    meta: dict[str, Any]
+    obs: np.ndarray
+    mask: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    adjacency: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    frames: list[bytes | memoryview] = field(default_factory=list)  # PNG bytes, one per step
+
+    @property
+    def steps(self) -> int:
+        return int(self.obs.shape[0])
+
+    def team_rewards(self) -> np.ndarray:
+        """``(T,)`` team reward: the mean per-agent reward over valid agents (the paper's team reward)."""
+        agents = self.mask.any(-1)
+        return self.rewards[agents].mean(0).astype(np.float64)
+
+    def team_return(self) -> float:
+        """Undiscounted team return of the episode."""
+        return float(self.team_rewards().sum())
+
+
+def encode_png(frame: np.ndarray) -> bytes:
+    """Lossless PNG of a ``(h, w, 3)`` uint8 frame."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(frame).save(buffer, format="PNG", compress_level=6)
+    return buffer.getvalue()
+
+
+def decode_png(data: bytes | memoryview) -> np.ndarray:
+    """``(h, w, 3)`` uint8 frame from PNG bytes."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as image:
+        return np.array(image.convert("RGB"))
+
+
+def encode_episode(key: str, episode: Episode) -> dict[str, Any]:
+    """The WebDataset sample (``__key__`` plus one bytes entry per file) of ``episode``."""
+    if "." in key or "/" in key:
+        raise ValueError(f"sample key {key!r} is invalid: it must not contain '.' or '/'")
+    arrays = io.BytesIO()
+    offsets = np.cumsum([0] + [len(png) for png in episode.frames], dtype=np.int64)
+    np.savez_compressed(arrays, frame_offsets=offsets, **{name: getattr(episode, name) for name in ARRAY_KEYS})
+    return {"__key__": key, "meta.json": json.dumps(episode.meta, sort_keys=True).encode(),
+            "arrays.npz": arrays.getvalue(), "frames.pngs": b"".join(episode.frames)}
+
+
+def decode_episode(sample: dict[str, Any], url: str = "?") -> Episode:
+    """Parse and validate one raw sample; :class:`DataError` names ``url`` and the key on any fault."""
+    key = sample.get("__key__", "?")
+    try:
+        meta = json.loads(sample["meta.json"])
+        version = meta.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise ValueError(f"schema_version {version!r} is not supported (expected {SCHEMA_VERSION})")
+        with np.load(io.BytesIO(sample["arrays.npz"]), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in ARRAY_KEYS}
+            offsets = npz["frame_offsets"]
+        blob = sample["frames.pngs"]
+        if len(offsets) != int(meta["steps"]) + 1 or offsets[-1] != len(blob):
+            raise ValueError(f"frame_offsets do not match frames.pngs ({len(blob)} bytes)")
+        view = memoryview(blob)
+        frames = [view[a:b] for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())]
+        episode = Episode(meta={**meta, "key": key}, frames=frames, **arrays)
+        check_episode(episode)
+    except DataError:
+        raise
+    except KeyError as exc:
+        raise DataError(f"shard {url}: sample {key!r}: missing entry {exc}") from exc
+    except Exception as exc:  # zip CRC, JSON, shape faults
+        raise DataError(f"shard {url}: sample {key!r}: {type(exc).__name__}: {exc}") from exc
+    return episode
+
+
+def check_episode(episode: Episode) -> None:
+    """Raise ``ValueError`` naming the first array whose shape or dtype breaks the schema."""
+    meta = episode.meta
+    steps, n, p = int(meta["steps"]), int(meta["n_agents"]), int(meta["obs_dim"])
+    kind, action_dim = meta["action"]["kind"], int(meta["action"]["dim"])
+    if kind not in ACTION_KINDS:
+        raise ValueError(f"action kind {kind!r} is invalid; valid: {', '.join(ACTION_KINDS)}")
+    expected = {
+        "obs": ((steps, n, p), np.float32), "mask": ((n, p), np.bool_),
+        "actions": ((steps, n) if kind == "discrete" else (steps, n, action_dim),
+                    np.int64 if kind == "discrete" else np.float32),
+        "rewards": ((n, steps), np.float32), "adjacency": ((steps, n, n), np.uint8),
+        "terminated": ((steps,), np.bool_), "truncated": ((steps,), np.bool_),
+    }
+    for name, (shape, dtype) in expected.items():
+        array = getattr(episode, name)
+        if array.shape != shape or array.dtype != dtype:
+            raise ValueError(f"{name} has shape {array.shape} and dtype {array.dtype}; "
+                             f"expected {shape} {np.dtype(dtype)}")
+    if len(episode.frames) != steps:
+        raise ValueError(f"{len(episode.frames)} frames for {steps} steps")
+    ends = episode.terminated | episode.truncated
+    if steps == 0 or not ends[-1] or ends[:-1].any():
+        raise ValueError("terminated/truncated must be set on the last step only")
+
+
+def write_shard(path: str, samples: list[dict[str, Any]]) -> None:
+    """Write ``samples`` as one uncompressed tar (WebDataset layout) at ``path``, sorted within a sample."""
+    with tarfile.open(path, "w", format=tarfile.PAX_FORMAT) as tar:
+        for sample in samples:
+            key = sample["__key__"]
+            for name in sorted(n for n in sample if not n.startswith("__")):
+                data = sample[name]
+                info = tarfile.TarInfo(f"{key}.{name}")
+                info.size, info.mode, info.mtime = len(data), 0o444, 0
+                tar.addfile(info, io.BytesIO(data))
+
+
+def read_samples(url: str) -> Iterator[dict[str, Any]]:
+    """Raw samples of one shard (a local path or any URL WebDataset opens); faults raise
+    :class:`DataError` naming the shard and the last key read."""
+    import webdataset as wds
+
+    key = None
+    try:
+        for sample in wds.tarfile_samples([{"url": url}]):
+            key = sample["__key__"]
+            yield sample
+    except DataError:
+        raise
+    except Exception as exc:
+        where = f"after sample {key!r}" if key else "at its first sample"
+        raise DataError(f"shard {url}: unreadable {where}: {type(exc).__name__}: {exc}") from exc
+
+
+def sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,87 @@
+"""``marl-vlcm check-data DIR``: verify a collected dataset (checksums, schema, counts) and print its
+return statistics; exits non-zero naming the shard and sample key at the first fault."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import MISSING
+
+from marl_vlcm.critics.vlcm.episodes import DataError, decode_episode, decode_png, read_samples, sha256
+
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class CheckDataConfig:
+    """Attributes:
+        dir: a dataset directory written by ``marl-vlcm collect`` (its ``manifest.json`` and shards).
+        decode_frames: also decode every PNG frame (slower; checksums already cover the bytes).
+    """
+
+    dir: str = MISSING
+    decode_frames: bool = False
+    run_dir: str = "runs/check-data"
+
+
+def check_dataset(directory: str | Path, decode_frames: bool = False) -> dict[str, Any]:
+    """Validate every shard listed in the manifest; raises :class:`DataError` on the first fault."""
+    directory = Path(directory)
+    manifest_path = directory / MANIFEST
+    if not manifest_path.is_file():
+        raise DataError(f"{directory}: no {MANIFEST} (not a dataset, or its collection is unfinished)")
+    manifest = json.loads(manifest_path.read_text())
+    returns: dict[int, list[float]] = {}
+    samples = frames = 0
+    for shard in manifest["shards"]:
+        path = directory / shard["name"]
+        if not path.is_file():
+            raise DataError(f"shard {path}: missing")
+        if sha256(str(path)) != shard["sha256"]:
+            raise DataError(f"shard {path}: sha256 mismatch (corrupted or modified)")
+        count = 0
+        for sample in read_samples(str(path)):
+            episode = decode_episode(sample, str(path))
+            if decode_frames:
+                resolution = episode.meta["resolution"]
+                for t, png in enumerate(episode.frames):
+                    try:
+                        shape = decode_png(png).shape
+                    except Exception as exc:
+                        raise DataError(f"shard {path}: sample {episode.meta['key']!r}: frame {t}: {exc}") from exc
+                    if shape != (resolution, resolution, 3):
+                        raise DataError(f"shard {path}: sample {episode.meta['key']!r}: frame {t} has shape {shape}")
+            returns.setdefault(int(episode.meta["level"]), []).append(episode.team_return())
+            count += 1
+            frames += episode.steps
+        if count != shard["samples"]:
+            raise DataError(f"shard {path}: {count} samples, the manifest lists {shard['samples']}")
+        samples += count
+    levels = {lv["level"]: lv["name"] for lv in manifest["levels"]}
+    stats = {levels.get(lv, str(lv)): {"episodes": len(r), "mean": float(np.mean(r)), "std": float(np.std(r))}
+             for lv, r in sorted(returns.items())}
+    return {"dir": str(directory), "world": manifest["world"], "shards": len(manifest["shards"]),
+            "samples": samples, "frames": frames, "levels": stats}
+
+
+def run(cfg: CheckDataConfig) -> dict[str, Any]:
+    try:
+        report = check_dataset(cfg.dir, cfg.decode_frames)
+    except DataError as exc:
+        raise SystemExit(f"check-data: FAILED: {exc}") from exc
+    print(f"{report['dir']}: {report['world']}: {report['shards']} shards, {report['samples']} episodes, "
+          f"{report['frames']} frames: OK")
+    for name, s in report["levels"].items():
+        print(f"  {name:<16} {s['episodes']:5d} episodes  return {s['mean']:8.3f} ± {s['std']:.3f}")
+    return report
+
+
+def register_configs() -> None:
+    """Store :class:`CheckDataConfig` as Hydra's ``check-data`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="check-data", node=CheckDataConfig)

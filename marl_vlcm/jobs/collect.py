@@ -1,0 +1,344 @@
+"""``marl-vlcm collect env=<name> episodes=N out_dir=DIR``: the multi-level-optimality MA-VLCM dataset.
+
+Episodes come from ``K`` policy levels (random, scripted experts with suboptimality knobs, MAPPO
+checkpoints), listed worst to best. Episode ``i`` belongs to level ``i % K`` and is seeded with
+``seed * 1_000_003 + i`` alone, so a shard's content depends on nothing but the config and its index:
+a killed run restarted with the same arguments skips its finished shards and ends with the same files.
+Before collecting, ``pilot_episodes`` per level check that the levels neither collapse to one return
+nor run out of order. ``worlds=[...]`` (the split presets under ``experiments/split``) collects several
+worlds, each into ``out_dir/<name>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import MISSING
+from tqdm import tqdm
+
+from marl_vlcm.critics.vlcm.episodes import SCHEMA_VERSION, Episode, encode_episode, encode_png, sha256, write_shard
+from marl_vlcm.envs import ExpertKnobs, make, make_expert, names
+from marl_vlcm.io import atomic_path
+
+LEVEL_KINDS = ("random", "expert", "policy")
+MANIFEST = "manifest.json"
+FINGERPRINT = "collect.json"
+
+
+@dataclass
+class LevelConfig:
+    """One policy level. ``kind``: ``random``, ``expert`` (the scripted expert with the knobs below) or
+    ``policy`` (the actor of a ``marl-vlcm train`` checkpoint, sampled unless ``deterministic``)."""
+
+    name: str = MISSING
+    kind: str = "expert"
+    action_noise: float = 0.0
+    epsilon: float = 0.0
+    miss_goal_prob: float = 0.0
+    collision_prob: float = 0.0
+    checkpoint: str | None = None
+    deterministic: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in LEVEL_KINDS:
+            raise ValueError(f"level {self.name!r}: kind={self.kind!r} is invalid; valid: {', '.join(LEVEL_KINDS)}")
+        if (self.kind == "policy") != (self.checkpoint is not None):
+            raise ValueError(f"level {self.name!r}: a checkpoint is required for kind=policy and only for it")
+
+
+def default_levels() -> list[LevelConfig]:
+    """Five levels from near-random to the zero-noise expert, ordered on RWARE and Offroad alike."""
+    return [LevelConfig("random", "random"), LevelConfig("epsilon-0.7", epsilon=0.7),
+            LevelConfig("miss-goal-0.5", miss_goal_prob=0.5), LevelConfig("epsilon-0.3", epsilon=0.3),
+            LevelConfig("expert")]
+
+
+@dataclass
+class WorldEntry:
+    """One world of a split: a registered name, its overrides and the sub-directory it goes to."""
+
+    env: str = MISSING
+    overrides: dict[str, Any] = field(default_factory=dict)
+    name: str | None = None  # default: the env name
+    episodes: int | None = None  # default: the job's ``episodes``
+
+
+@dataclass
+class CollectConfig:
+    """Attributes:
+        env: registered world to collect (ignored when ``worlds`` is set).
+        overrides: world overrides (``max_steps``, ``terrain_seed``, ...).
+        worlds: several worlds (a split); each goes to ``out_dir/<name>``.
+        episodes: episodes per world, spread round robin over the levels.
+        max_steps: episode length cap of every world (``None``: each world's own), for small datasets.
+        levels: policy levels, worst to best.
+        resolution: BEV frame side in pixels (64..384).
+        episodes_per_shard: episodes per WebDataset tar shard.
+        seed: dataset seed (episode seeds derive from it).
+        pilot_episodes: episodes per level of the order/collapse check before collection (0: skip).
+        out_dir: dataset directory (shards, sidecars, ``manifest.json``, ``return_spectrum.png``).
+    """
+
+    env: str = "rware-tiny-2ag"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    worlds: list[WorldEntry] = field(default_factory=list)
+    episodes: int = 20
+    max_steps: int | None = None
+    levels: list[LevelConfig] = field(default_factory=default_levels)
+    resolution: int = 64
+    episodes_per_shard: int = 8
+    seed: int = 0
+    pilot_episodes: int = 2
+    out_dir: str = "runs/data/${env}"
+    run_dir: str = "${out_dir}"
+    defaults: list[Any] = field(default_factory=lambda: ["_self_", {"split": None}])
+
+
+class LevelPolicy:
+    """A level as a team policy on a PettingZoo world: ``reset(seed)``, then ``act(obs)`` each step."""
+
+    def __init__(self, level: LevelConfig, env) -> None:
+        self.level, self.env = level, env
+        self.actor = None
+        if level.kind == "policy":
+            from marl_vlcm.jobs.evaluate_policy import load_actor
+
+            self.actor, env_cfg = load_actor(level.checkpoint)
+            if env_cfg.name not in names() or make(env_cfg.name).n_agents != env.n_agents:
+                raise ValueError(f"level {level.name!r}: checkpoint {level.checkpoint} was trained on "
+                                 f"{env_cfg.name!r}, which does not fit this world")
+        else:
+            knobs = ExpertKnobs(epsilon=1.0) if level.kind == "random" else ExpertKnobs(
+                level.action_noise, level.epsilon, level.miss_goal_prob, level.collision_prob)
+            self.expert = make_expert(env, knobs)
+
+    def reset(self, seed: int) -> None:
+        if self.actor is None:
+            self.expert.reset(seed)
+        else:
+            torch.manual_seed(seed)
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
+        if self.actor is None:
+            return self.expert.act()
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        from marl_vlcm.keys import ACTION, OBSERVATION
+
+        agents = self.env.possible_agents
+        td = TensorDict({OBSERVATION: torch.as_tensor(np.stack([obs[a] for a in agents]))})
+        mode = ExplorationType.DETERMINISTIC if self.level.deterministic else ExplorationType.RANDOM
+        with set_exploration_type(mode):
+            actions = self.actor(td)[ACTION].numpy()
+        return dict(zip(agents, actions))
+
+
+def record_episode(env, policy: LevelPolicy, seed: int, frames: bool = True) -> Episode:
+    """Run one seeded episode and record everything the dataset stores (``meta`` without level fields)."""
+    obs, _ = env.reset(seed=seed)
+    policy.reset(seed)
+    agents = env.possible_agents
+    space = env.action_space(agents[0])
+    discrete = hasattr(space, "n")
+    record: dict[str, list] = {name: [] for name in ("obs", "actions", "rewards", "adjacency", "terminated",
+                                                      "truncated", "frames")}
+    prompt = env.prompt
+    while env.agents:
+        record["obs"].append(np.stack([obs[a] for a in agents]).astype(np.float32))
+        record["adjacency"].append(env.adjacency().astype(np.uint8))
+        if frames:
+            record["frames"].append(encode_png(env.render()))
+        actions = policy.act(obs)
+        obs, rewards, terminations, truncations, _ = env.step(actions)
+        stacked = np.stack([np.asarray(actions[a]) for a in agents])
+        record["actions"].append(stacked.astype(np.int64) if discrete else
+                                 np.clip(stacked, space.low, space.high).astype(np.float32))
+        record["rewards"].append([rewards[a] for a in agents])
+        record["terminated"].append(any(terminations.values()))
+        record["truncated"].append(any(truncations.values()) and not any(terminations.values()))
+    steps, p = len(record["obs"]), record["obs"][0].shape[-1]
+    meta = {"schema_version": SCHEMA_VERSION, "world_config": dataclasses.asdict(env.config), "prompt": prompt,
+            "seed": seed, "n_agents": len(agents), "obs_dim": p, "steps": steps,
+            "action": {"kind": "discrete", "dim": int(space.n)} if discrete else
+            {"kind": "continuous", "dim": int(space.shape[-1])},
+            "resolution": env.resolution, "frame_format": "png"}
+    return Episode(meta=meta, obs=np.stack(record["obs"]), mask=np.ones((len(agents), p), bool),
+                   actions=np.stack(record["actions"]), rewards=np.asarray(record["rewards"], np.float32).T.copy(),
+                   adjacency=np.stack(record["adjacency"]), terminated=np.asarray(record["terminated"]),
+                   truncated=np.asarray(record["truncated"]), frames=record["frames"])
+
+
+def level_stats(returns: list[float]) -> dict[str, float]:
+    values = np.asarray(returns, float)
+    return {"episodes": len(values), "mean": float(values.mean()), "std": float(values.std()),
+            "min": float(values.min()), "max": float(values.max()),
+            "sem": float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0}
+
+
+def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world: str) -> list[str]:
+    """Raise when the levels collapse to one return; return warnings for levels out of order
+    (a mean below the previous level's by more than two standard errors)."""
+    means = [s["mean"] for s in stats]
+    table = ", ".join(f"{lv.name}={s['mean']:.3f}±{s['sem']:.3f}" for lv, s in zip(levels, stats))
+    noise = max(s["sem"] for s in stats)
+    if len(levels) < 2 or max(means) - min(means) <= max(1e-6, 2 * noise):
+        raise ValueError(f"{world}: the levels collapse to one return ({table}); a critic dataset needs "
+                         "levels from near-random to near-optimal: add better or worse levels")
+    return [f"{world}: level {b.name!r} (mean {sb['mean']:.3f}) is below level {a.name!r} "
+            f"(mean {sa['mean']:.3f}); list levels worst to best"
+            for a, b, sa, sb in zip(levels, levels[1:], stats, stats[1:])
+            if sb["mean"] < sa["mean"] - 2 * (sa["sem"] + sb["sem"])]
+
+
+class WorldCollector:
+    """Collects one world into ``out_dir``: pilot check, shards with sidecars, manifest and plot."""
+
+    def __init__(self, cfg: CollectConfig, env_name: str, overrides: dict[str, Any], episodes: int,
+                 out_dir: Path) -> None:
+        if env_name not in names():
+            raise ValueError(f"unknown env {env_name!r}; collectable worlds: {', '.join(names())}")
+        if episodes < len(cfg.levels):
+            raise ValueError(f"episodes={episodes} is invalid: expected at least one per level ({len(cfg.levels)})")
+        if cfg.episodes_per_shard < 1:
+            raise ValueError(f"episodes_per_shard={cfg.episodes_per_shard} is invalid: expected >= 1")
+        self.cfg, self.env_name, self.episodes, self.out_dir = cfg, env_name, episodes, out_dir
+        if cfg.max_steps is not None:
+            overrides = {**overrides, "max_steps": cfg.max_steps}
+        self.env = make(env_name, **{**overrides, "resolution": cfg.resolution})
+        self.overrides = overrides
+        self.levels = list(cfg.levels)
+        self.policies = [LevelPolicy(level, self.env) for level in self.levels]
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"schema_version": SCHEMA_VERSION, "env": self.env_name, "overrides": self.overrides,
+                "episodes": self.episodes, "levels": [dataclasses.asdict(lv) for lv in self.levels],
+                "resolution": self.cfg.resolution, "episodes_per_shard": self.cfg.episodes_per_shard,
+                "seed": self.cfg.seed}
+
+    def episode_seed(self, index: int) -> int:
+        return self.cfg.seed * 1_000_003 + index
+
+    def pilot(self) -> list[str]:
+        """Quick per-level returns on seeds disjoint from the data's: raises on a collapsed level list,
+        returns the levels out of order."""
+        k = self.cfg.pilot_episodes
+        if k == 0:
+            return []
+        returns = [[record_episode(self.env, policy, seed=2**31 - 1 - (i * len(self.levels) + lv),
+                                   frames=False).team_return() for i in range(k)]
+                   for lv, policy in enumerate(self.policies)]
+        return check_levels(self.levels, [level_stats(r) for r in returns], self.env_name)
+
+    def run(self) -> dict[str, Any]:
+        out = self.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        fingerprint = self.fingerprint()
+        stamp = out / FINGERPRINT
+        if stamp.exists() and json.loads(stamp.read_text()) != fingerprint:
+            raise ValueError(f"{out} holds a collection with another config ({stamp}); use another out_dir "
+                             "or restart with the same arguments to resume")
+        problems = self.pilot()
+        if problems:
+            raise ValueError("; ".join(problems) + f" (pilot of {self.cfg.pilot_episodes} episodes per level)")
+        with atomic_path(stamp) as tmp:
+            tmp.write_text(json.dumps(fingerprint, indent=1, sort_keys=True))
+        n_shards = -(-self.episodes // self.cfg.episodes_per_shard)
+        sidecars = []
+        bar = tqdm(total=self.episodes, desc=f"collect {self.env_name}", unit="ep", dynamic_ncols=True)
+        for shard in range(n_shards):
+            sidecars.append(self.shard(shard, bar))
+        bar.close()
+        return self.finish(sidecars)
+
+    def shard(self, index: int, bar: tqdm) -> dict[str, Any]:
+        """Write (or, when already finished, reuse) shard ``index``; returns its sidecar."""
+        name = f"shard-{index:05d}.tar"
+        path, sidecar_path = self.out_dir / name, self.out_dir / f"shard-{index:05d}.json"
+        first = index * self.cfg.episodes_per_shard
+        indices = range(first, min(self.episodes, first + self.cfg.episodes_per_shard))
+        if path.exists() and sidecar_path.exists():
+            bar.update(len(indices))
+            return json.loads(sidecar_path.read_text())
+        samples, records = [], []
+        for i in indices:
+            lv = i % len(self.levels)
+            start = time.perf_counter()
+            episode = record_episode(self.env, self.policies[lv], self.episode_seed(i))
+            key = f"{self.env_name}-L{lv:02d}-E{i:06d}"
+            episode.meta.update(world=self.env_name, level=lv, level_name=self.levels[lv].name, episode=i)
+            samples.append(encode_episode(key, episode))
+            records.append({"key": key, "level": lv, "return": episode.team_return(), "steps": episode.steps,
+                            "seconds": time.perf_counter() - start,
+                            "frame_bytes": sum(len(f) for f in episode.frames)})
+            bar.update(1)
+        with atomic_path(path) as tmp:
+            write_shard(str(tmp), samples)
+            sidecar = {"name": name, "samples": len(samples), "bytes": tmp.stat().st_size, "sha256": sha256(str(tmp)),
+                       "episodes": records}
+            with atomic_path(sidecar_path) as side_tmp:  # sidecar first: a shard without one is redone
+                side_tmp.write_text(json.dumps(sidecar, indent=1))
+        return sidecar
+
+    def finish(self, sidecars: list[dict[str, Any]]) -> dict[str, Any]:
+        records = [r for s in sidecars for r in s["episodes"]]
+        per_level = []
+        for lv, level in enumerate(self.levels):
+            mine = [r for r in records if r["level"] == lv]
+            steps, seconds = sum(r["steps"] for r in mine), sum(r["seconds"] for r in mine)
+            per_level.append({"level": lv, "name": level.name, "kind": level.kind,
+                              **level_stats([r["return"] for r in mine]),
+                              "episodes_per_s": len(mine) / seconds, "steps_per_s": steps / seconds})
+        warnings = check_levels(self.levels, per_level, self.env_name)
+        for warning in warnings:
+            print(f"warning: {warning}")
+        frames = sum(r["steps"] for r in records)
+        manifest = {
+            "schema_version": SCHEMA_VERSION, "world": self.env_name, "prompt": self.env.prompt,
+            "config": self.fingerprint(), "world_config": dataclasses.asdict(self.env.config),
+            "shards": [{k: s[k] for k in ("name", "samples", "bytes", "sha256")} for s in sidecars],
+            "episodes": len(records), "frames": frames,
+            "bytes_per_frame": sum(r["frame_bytes"] for r in records) / frames,
+            "bytes_per_step_total": sum(s["bytes"] for s in sidecars) / frames,
+            "levels": per_level, "levels_ordered": not any("below level" in w for w in warnings),
+            "warnings": warnings,
+        }
+        with atomic_path(self.out_dir / MANIFEST) as tmp:
+            tmp.write_text(json.dumps(manifest, indent=1))
+        from marl_vlcm.plots import plot_return_spectrum
+
+        plot_return_spectrum({self.env_name: (self.levels, records)}, self.out_dir / "return_spectrum.png")
+        print(f"{self.env_name}: {len(records)} episodes, {frames} frames, "
+              f"{manifest['bytes_per_frame']:.0f} B/frame (PNG) -> {self.out_dir}")
+        for s in per_level:
+            print(f"  L{s['level']} {s['name']:<16} return {s['mean']:8.3f} ± {s['std']:.3f}  "
+                  f"[{s['min']:.2f}, {s['max']:.2f}]  {s['episodes_per_s']:.2f} ep/s")
+        return manifest
+
+
+def run(cfg: CollectConfig) -> dict[str, dict[str, Any]]:
+    """Collect every world of the config; returns each world's manifest."""
+    entries = cfg.worlds or [WorldEntry(env=cfg.env, overrides=dict(cfg.overrides), name=None)]
+    out = Path(cfg.out_dir)
+    manifests = {}
+    for entry in entries:
+        name = entry.name or entry.env
+        target = out / name if cfg.worlds else out
+        episodes = entry.episodes or cfg.episodes
+        manifests[name] = WorldCollector(cfg, entry.env, dict(entry.overrides), episodes, target).run()
+    return manifests
+
+
+def register_configs() -> None:
+    """Store :class:`CollectConfig` as Hydra's ``collect`` config (splits: ``split=<name>``)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="collect", node=CollectConfig)
