@@ -19,6 +19,8 @@ JOBS: dict[str, str] = {
     "plot-sweep": "marl_vlcm.jobs.plot_sweep",
     "collect": "marl_vlcm.jobs.collect",
     "check-data": "marl_vlcm.jobs.check_data",
+    "pretrain": "marl_vlcm.jobs.pretrain",
+    "evaluate-critic": "marl_vlcm.jobs.evaluate_critic",
 }
 # jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.
 POSITIONAL: dict[str, str] = {"check-data": "dir"}

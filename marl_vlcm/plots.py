@@ -48,11 +48,11 @@ def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "t
     return _save(fig, path)
 
 
-def plot_return_spectrum(worlds: dict[str, tuple[list, list[dict]]], path: str | Path) -> Path:
+def plot_return_spectrum(worlds: dict[str, tuple[list[str], list[dict]]], path: str | Path) -> Path:
     """Histogram of episode team returns per policy level, one panel per world.
 
-    ``worlds`` maps a world name to ``(levels, records)``: the level configs (with ``name``) and
-    per-episode records with ``level`` and ``return``.
+    ``worlds`` maps a world name to ``(level names, records)``, records being per-episode dicts with
+    ``level`` (an index into the names) and ``return``.
     """
     fig, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 4), squeeze=False)
     for ax, (world, (levels, records)) in zip(axes[0], worlds.items()):
@@ -60,10 +60,34 @@ def plot_return_spectrum(worlds: dict[str, tuple[list, list[dict]]], path: str |
         bins = np.histogram_bin_edges(returns, bins=min(30, max(5, len(returns) // 2)))
         for lv, level in enumerate(levels):
             mine = [r["return"] for r in records if r["level"] == lv]
-            ax.hist(mine, bins=bins, alpha=0.55, label=f"L{lv} {level.name} (n={len(mine)})")
+            ax.hist(mine, bins=bins, alpha=0.55, label=f"L{lv} {level} (n={len(mine)})")
         ax.set(xlabel="episode team return", ylabel="episodes", title=world)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_losses(history: list[dict], path: str | Path) -> Path:
+    """Every ``loss/*`` term against the optimizer step (log scale)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    steps = [h["step"] for h in history]
+    for key in sorted({k for h in history for k in h if k.startswith("loss/")}):
+        ax.plot(steps, [max(h.get(key, np.nan), 1e-8) for h in history], label=key[5:])
+    ax.set(xlabel="step", ylabel="loss", yscale="log", title="MA-VLCM pretraining")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_value_scatter(panels: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path) -> Path:
+    """Predicted against true discounted return, one panel per (split, world family)."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4), squeeze=False)
+    for ax, (title, (truth, pred)) in zip(axes[0], panels.items()):
+        ax.scatter(truth, pred, s=8, alpha=0.6)
+        low, high = float(min(truth.min(), pred.min())), float(max(truth.max(), pred.max()))
+        ax.plot([low, high], [low, high], "k--", lw=1)
+        ax.set(xlabel="true return", ylabel="predicted value", title=title)
+        ax.grid(alpha=0.3)
     return _save(fig, path)
 
 

@@ -315,7 +315,7 @@ class WorldCollector:
             tmp.write_text(json.dumps(manifest, indent=1))
         from marl_vlcm.plots import plot_return_spectrum
 
-        plot_return_spectrum({self.env_name: (self.levels, records)}, self.out_dir / "return_spectrum.png")
+        plot_return_spectrum({self.env_name: ([lv.name for lv in self.levels], records)}, self.out_dir / "return_spectrum.png")
         print(f"{self.env_name}: {len(records)} episodes, {frames} frames, "
               f"{manifest['bytes_per_frame']:.0f} B/frame (PNG) -> {self.out_dir}")
         for s in per_level:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDict
+from tensordict import NonTensorStack, TensorDict
 
 from marl_vlcm.critics.vlcm.episodes import DataError, Episode, decode_episode, decode_png, read_samples
 
@@ -308,7 +308,7 @@ def collate_clips(items: list[dict[str, Any]]) -> TensorDict:
     Agents are padded to the largest team, observation and action features to the widest world;
     ``agent_mask [B, n]``, ``obs_mask [B, n, p]`` and ``action_mask [B, a]`` mark what is real, ``valid
     [B, H]`` which steps lie inside the episode. Non-tensor fields (``prompt``, ``world``, ``key``) are
-    lists in the TensorDict's non-tensor entries.
+    ``NonTensorStack`` entries (reading one gives a list; slicing the batch slices them).
     """
     batch = _collate_window(items)
     for name in ("return_h", "terminal", "mc_return", "anchor", "level"):
@@ -317,7 +317,9 @@ def collate_clips(items: list[dict[str, Any]]) -> TensorDict:
     if "bootstrap" in items[0]:
         batch["bootstrap"] = _collate_window([item["bootstrap"] for item in items])
     for name in ("prompt", "world", "key"):
-        batch.set_non_tensor(name, [item[name] for item in items])
+        batch[name] = NonTensorStack.from_list([item[name] for item in items])
+        if "bootstrap" in items[0]:
+            batch["bootstrap", name] = NonTensorStack.from_list([item[name] for item in items])
     return batch
 
 

@@ -177,11 +177,12 @@ class OffroadBatch:
         mid = self.heading + 0.5 * w * cfg.dt
         proposed = self.pos + (v * cfg.dt)[..., None] * np.stack([np.cos(mid), np.sin(mid)], -1)
         moved = v != 0
+        robot_hits = active & self._overlaps(proposed)
+        proposed = np.where(robot_hits[..., None], self._slide(proposed), proposed)
         _, passable = self._traversability_at(proposed)
         terrain_hits = moved & ~passable
-        new = np.where(terrain_hits[..., None], self.pos, proposed)
-        robot_hits = active & self._overlaps(new)
-        moved &= ~terrain_hits
+        new = np.where(terrain_hits[..., None], self._slide_along_terrain(proposed), proposed)
+        moved &= ~terrain_hits | np.any(new != self.pos, -1)
         for _ in range(self.n_agents):  # movers in contact fall back to their (collision-free) old pose
             revert = moved & self._overlaps(new)
             if not revert.any():
@@ -214,6 +215,33 @@ class OffroadBatch:
         truncated = running & ~terminated & (self.t >= cfg.max_steps)
         self.done |= terminated | truncated
         return self.observations(), rewards, terminated, truncated, components
+
+    def _slide(self, proposed: np.ndarray) -> np.ndarray:
+        """Proposed positions with each robot's displacement stripped of its part towards the robot nearest
+        to its proposed position (at that robot's current pose): robots in contact slide past one another
+        instead of stopping dead, so head-on meetings do not freeze into deadlocks."""
+        step = proposed - self.pos
+        gap = proposed[:, :, None, :] - self.pos[:, None, :, :]  # (B, n, n, 2): from others' poses
+        dist = np.linalg.norm(gap, axis=-1)
+        dist[:, np.arange(self.n_agents), np.arange(self.n_agents)] = np.inf
+        nearest = dist.argmin(-1)
+        normal = np.take_along_axis(self.pos[:, None, :, :] - self.pos[:, :, None, :],
+                                    nearest[..., None, None], axis=2)[:, :, 0]  # towards the nearest one
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
+        towards = np.maximum((step * normal).sum(-1, keepdims=True), 0.0)
+        return self.pos + step - towards * normal
+
+    def _slide_along_terrain(self, proposed: np.ndarray) -> np.ndarray:
+        """Where robots whose proposed pose is untraversable end up: the move along the x or the y axis
+        alone when that one is passable (the longer of the two when both are), else their old pose. So a
+        robot pushing into an obstacle slides along its edge instead of sticking to it."""
+        step = proposed - self.pos
+        along_x = self.pos + step * np.array([1.0, 0.0])
+        along_y = self.pos + step * np.array([0.0, 1.0])
+        ok_x, ok_y = self._traversability_at(along_x)[1], self._traversability_at(along_y)[1]
+        prefer_x = ok_x & (~ok_y | (np.abs(step[..., 0]) >= np.abs(step[..., 1])))
+        out = np.where(ok_y[..., None], along_y, self.pos)
+        return np.where(prefer_x[..., None], along_x, out)
 
     def _overlaps(self, positions: np.ndarray) -> np.ndarray:
         """``(B, n)``: whether each robot is closer than two radii to another one."""

@@ -1,0 +1,199 @@
+"""Vision-language backbones of the MA-VLCM, loaded through ``transformers`` from a hub id or a directory.
+
+``tiny`` is an ``LlavaOnevisionForConditionalGeneration`` built from a small config with random weights
+and an offline BPE tokenizer trained on the worlds' prompts (the default on CPU and in tests);
+:func:`save_tiny` writes it with ``save_pretrained`` so it loads through the same path as a hub id.
+The VLCM reads three things from a backbone: per-frame visual tokens (computed once per frame and
+reusable), text embeddings and the language model's last hidden states for ``inputs_embeds``.
+No torchvision: frames are resized and normalised in torch with the checkpoint's preprocessor mean/std.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+SUPPORTED_TYPES = ("llava_onevision", "llava_next_video")
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    """A named backbone: where it loads from and what its frames look like."""
+
+    source: str | None  # hub id, or None for the in-memory tiny model
+    description: str
+
+
+BACKBONES: dict[str, BackboneSpec] = {
+    "tiny": BackboneSpec(None, "random LLaVA-OneVision architecture, 64 px, 16 tokens/frame, 2+2 layers"),
+    "llava-onevision-0.5b": BackboneSpec("llava-hf/llava-onevision-qwen2-0.5b-ov-hf",
+                                         "LLaVA-OneVision-Qwen2-0.5B: 384 px, 196 tokens/frame"),
+    "llava-next-video-7b": BackboneSpec("llava-hf/LLaVA-NeXT-Video-7B-32K-hf", "LLaVA-NeXT-Video-7B: 144 tokens/frame"),
+}
+TINY_IMAGE, TINY_PATCH = 64, 8
+SPECIAL_TOKENS = ("<|pad|>", "<|unk|>", "<image>", "<video>", "<obs>")
+
+
+def tiny_corpus() -> list[str]:
+    """Prompts of every registered world (and constraint variant), the tiny tokenizer's training text."""
+    from marl_vlcm.envs import make, names
+
+    texts = []
+    for name in names():
+        variants = [{}] + ([{"constraint": "avoid_rough"}] if name.startswith("offroad") else [])
+        for overrides in variants:
+            env = make(name, **overrides)
+            env.reset(seed=0)
+            texts.append(env.prompt)
+    return texts
+
+
+def tiny_tokenizer():
+    """A byte-level BPE tokenizer trained offline on :func:`tiny_corpus` (deterministic)."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tokenizer = Tokenizer(models.BPE(unk_token="<|unk|>"))
+    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tokenizer.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=640, special_tokens=list(SPECIAL_TOKENS), show_progress=False,
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
+    tokenizer.train_from_iterator(tiny_corpus(), trainer)
+    return PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token="<|pad|>", unk_token="<|unk|>")
+
+
+def tiny_config(vocab_size: int):
+    """The tiny LLaVA-OneVision config: SigLIP 64 px / 8 px patches (16 tokens per frame after 2x2
+    pooling), Qwen2 with 64 hidden units, 2 layers each."""
+    from transformers import LlavaOnevisionConfig, Qwen2Config, SiglipVisionConfig
+
+    vision = SiglipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                                image_size=TINY_IMAGE, patch_size=TINY_PATCH)
+    text = Qwen2Config(vocab_size=vocab_size, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                       num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=8192,
+                       tie_word_embeddings=True)
+    return LlavaOnevisionConfig(vision_config=vision, text_config=text, image_token_index=SPECIAL_TOKENS.index("<image>"),
+                                video_token_index=SPECIAL_TOKENS.index("<video>"), vision_feature_layer=-1,
+                                vision_feature_select_strategy="full", image_grid_pinpoints=[[TINY_IMAGE, TINY_IMAGE]])
+
+
+def save_tiny(directory: str | Path, seed: int = 0) -> Path:
+    """Write the tiny backbone (random weights from ``seed``), its tokenizer and preprocessor config
+    to ``directory``, as ``from_pretrained`` expects."""
+    from transformers import LlavaOnevisionForConditionalGeneration
+
+    directory = Path(directory)
+    tokenizer = tiny_tokenizer()
+    torch.manual_seed(seed)
+    model = LlavaOnevisionForConditionalGeneration(tiny_config(len(tokenizer)))
+    model.save_pretrained(directory)
+    tokenizer.save_pretrained(directory)
+    (directory / "preprocessor_config.json").write_text(json.dumps(
+        {"image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5], "size": {"height": TINY_IMAGE, "width": TINY_IMAGE}}))
+    return directory
+
+
+def _preprocessor(source: str, local_only: bool) -> dict[str, Any]:
+    from transformers.utils import cached_file
+
+    for name in ("video_preprocessor_config.json", "preprocessor_config.json"):
+        path = cached_file(source, name, local_files_only=local_only, _raise_exceptions_for_missing_entries=False)
+        if path:
+            return json.loads(Path(path).read_text())
+    raise FileNotFoundError(f"{source}: no preprocessor_config.json (needed for the image mean/std)")
+
+
+class Backbone(nn.Module):
+    """A LLaVA-style VLM seen as: ``frame_tokens``, ``embed`` and ``hidden_states``.
+
+    Attributes:
+        model: the ``transformers`` model (``LlavaOnevision...`` or ``LlavaNextVideo...``).
+        tokenizer: its tokenizer.
+        image_size: frame side the vision tower expects; ``mean``/``std``: its normalisation.
+        hidden_size: width of the language model.
+    """
+
+    def __init__(self, model: nn.Module, tokenizer: Any, preprocessor: dict[str, Any], name: str) -> None:
+        super().__init__()
+        self.model, self.tokenizer, self.name = model, tokenizer, name
+        self.model_type = model.config.model_type
+        size = preprocessor.get("size", {})
+        vision = model.config.vision_config
+        self.image_size = int(size.get("height", size.get("shortest_edge", vision.image_size)))
+        self.register_buffer("mean", torch.tensor(preprocessor["image_mean"]).view(3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(preprocessor["image_std"]).view(3, 1, 1), persistent=False)
+        self.hidden_size = int(model.config.text_config.hidden_size)
+        self.max_positions = int(model.config.text_config.max_position_embeddings)
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.model.model.language_model
+
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, h, w)`` uint8 -> normalised float at the vision tower's size (bilinear, antialiased)."""
+        x = frames.float().div_(255.0)
+        if x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
+            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True,
+                              align_corners=False)
+        return ((x - self.mean) / self.std).to(self.dtype)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.model.dtype
+
+    def frame_tokens(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, h, w)`` uint8 frames -> ``(N, k, hidden)`` visual tokens, one frame at a time through
+        the model's own video path (vision tower, projector, pooling); OneVision's per-video newline
+        token is dropped (the VLCM separates frames with its ``<OBS>_t`` tokens instead)."""
+        pixels = self.preprocess(frames)[:, None]
+        tokens = self.model.model.get_video_features(pixel_values_videos=pixels).pooler_output
+        if isinstance(tokens, (list, tuple)):
+            tokens = torch.stack(list(tokens))
+        if self.model_type == "llava_onevision":
+            tokens = tokens[:, :-1]
+        return tokens.reshape(frames.shape[0], -1, self.hidden_size)
+
+    def embed(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return self.model.get_input_embeddings()(input_ids)
+
+    def hidden_states(self, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Last hidden states ``(B, L, hidden)`` of the causal language model (no cache, no logits)."""
+        out = self.language_model(inputs_embeds=inputs_embeds, attention_mask=attention_mask, use_cache=False)
+        return out.last_hidden_state
+
+
+def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_implementation: str = "sdpa",
+                  local_only: bool = False) -> Backbone:
+    """A backbone by registered name (``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``), hub id
+    or local directory, through ``from_pretrained`` (``trust_remote_code`` stays off)."""
+    from transformers import (AutoConfig, AutoTokenizer, LlavaNextVideoForConditionalGeneration,
+                              LlavaOnevisionForConditionalGeneration)
+
+    if name_or_path == "tiny":
+        from transformers import LlavaOnevisionForConditionalGeneration as Tiny
+
+        tokenizer = tiny_tokenizer()
+        torch.manual_seed(0)
+        model = Tiny(tiny_config(len(tokenizer))).to(dtype)
+        model.config._attn_implementation = attn_implementation
+        preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": TINY_IMAGE}}
+        return Backbone(model, tokenizer, preprocessor, "tiny")
+    source = BACKBONES[name_or_path].source if name_or_path in BACKBONES else name_or_path
+    if not Path(source).is_dir() and "/" not in source:
+        raise ValueError(f"unknown backbone {name_or_path!r}; valid: {', '.join(BACKBONES)}, a hub id or a directory")
+    config = AutoConfig.from_pretrained(source, local_files_only=local_only)
+    classes = {"llava_onevision": LlavaOnevisionForConditionalGeneration,
+               "llava_next_video": LlavaNextVideoForConditionalGeneration}
+    if config.model_type not in classes:
+        raise ValueError(f"backbone {source!r} has model_type {config.model_type!r}; supported: "
+                         f"{', '.join(SUPPORTED_TYPES)}")
+    model = classes[config.model_type].from_pretrained(source, dtype=dtype, attn_implementation=attn_implementation,
+                                                       local_files_only=local_only)
+    tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_only)
+    return Backbone(model, tokenizer, _preprocessor(source, local_only), name_or_path)

@@ -1,0 +1,91 @@
+"""MA-VLCM checkpoints: the trainable tensors (graph, heads, adapters, statistics) as safetensors plus a
+JSON card (model config, clip convention, horizon, gamma, backbone fingerprint). The backbone's own
+weights are never saved: they come from the backbone's hub id or directory again. Loading runs no code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+WEIGHTS, CARD = "critic.safetensors", "critic.json"
+
+
+def backbone_fingerprint(backbone) -> dict[str, Any]:
+    """What must match between the backbone a checkpoint was trained on and the one it is loaded into."""
+    config = backbone.model.config
+    return {"name": backbone.name, "model_type": config.model_type, "hidden_size": backbone.hidden_size,
+            "vocab_size": int(config.text_config.vocab_size), "layers": int(config.text_config.num_hidden_layers)}
+
+
+def save_critic(directory: str | Path, model, card: dict[str, Any]) -> Path:
+    """Write ``critic.safetensors`` + ``critic.json`` into ``directory`` atomically (a sibling temp dir
+    renamed into place)."""
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    tmp = directory.with_name(f".{directory.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.trainable_state_dict().items()}
+    save_file(state, str(tmp / WEIGHTS))
+    full = {**card, "model": asdict(model.cfg), "backbone": backbone_fingerprint(model.backbone)}
+    (tmp / CARD).write_text(json.dumps(full, indent=1, sort_keys=True))
+    old = directory.with_name(f".{directory.name}.old{os.getpid()}")
+    if directory.exists():
+        os.replace(directory, old)
+    os.replace(tmp, directory)
+    shutil.rmtree(old, ignore_errors=True)
+    return directory
+
+
+def read_card(directory: str | Path) -> dict[str, Any]:
+    path = Path(directory) / CARD
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory}: not an MA-VLCM checkpoint (no {CARD})")
+    return json.loads(path.read_text())
+
+
+def load_critic(directory: str | Path, backbone=None, **model_overrides: Any):
+    """The :class:`VisionLanguageCritic` of a checkpoint and its card. ``backbone``: an already loaded
+    one to reuse (not yet wrapped with adapters); it must match the checkpoint's fingerprint."""
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+
+    card = read_card(directory)
+    model = VisionLanguageCritic(VlcmModelConfig(**{**card["model"], **model_overrides}), backbone=backbone)
+    load_weights(model, directory)
+    return model, card
+
+
+def load_weights(model, directory: str | Path) -> dict[str, Any]:
+    """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint."""
+    from safetensors.torch import load_file
+
+    card = read_card(directory)
+    found = backbone_fingerprint(model.backbone)
+    if {k: v for k, v in found.items() if k != "name"} != {k: v for k, v in card["backbone"].items() if k != "name"}:
+        raise ValueError(f"checkpoint {directory} was trained on backbone {card['backbone']}, not on {found}")
+    state = load_file(str(Path(directory) / WEIGHTS))
+    missing = set(model.trainable_state_dict()) - set(state)
+    unexpected = set(state) - set(model.state_dict())
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {directory} does not fit the model (mode {card['model']['mode']!r}): missing "
+                         f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
+    model.load_state_dict(state, strict=False)
+    return card
+
+
+def save_trainer_state(path: str | Path, state: dict[str, Any]) -> None:
+    from marl_vlcm.checkpoint import save_checkpoint
+
+    save_checkpoint(path, state)
+
+
+def load_trainer_state(path: str | Path) -> dict[str, Any]:
+    return torch.load(path, map_location="cpu", weights_only=True)

@@ -1,0 +1,278 @@
+"""The MA-VLCM: a graph module over the agents, ``<OBS>_t`` tokens spliced between the frames' visual
+tokens, a causal VLM, and value/interval heads on the hidden state at each ``<OBS>_t``.
+
+Input sequence of a clip of ``L`` steps: ``[prompt] ([frame_t tokens][<OBS>_t]) x L``. The language model
+is causal, so the hidden state at ``<OBS>_t`` has seen frames and observations up to ``t`` only: one
+forward values every step of the clip (:meth:`VisionLanguageCritic.forward` returns all of them).
+Steps outside the episode (``valid`` False) are masked out of attention.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+
+MODES = ("frozen", "lora")
+# LoRA targets, as full-match regexes on module paths: the vision tower's and the LM's attention and MLP
+# projections only, so the VLCM's own modules (graph, projection, heads) never match.
+LORA_TARGETS = (r".*vision_tower.*\.(self_attn\.(q_proj|k_proj|v_proj|out_proj)|mlp\.(fc1|fc2))"
+                r"|.*language_model.*\.(self_attn\.(q_proj|k_proj|v_proj|o_proj)|mlp\.(gate_proj|up_proj|down_proj))")
+QUANTILES = (0.05, 0.95)
+
+
+@dataclass
+class VlcmModelConfig:
+    """Architecture of the MA-VLCM.
+
+    Attributes:
+        backbone: ``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
+        mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
+        lora_rank / lora_alpha / lora_dropout: LoRA settings (the paper's r=16, alpha=32).
+        gat_hidden: width of the graph module (the paper's 256); gat_layers / gat_heads: its depth and heads.
+        max_steps: longest clip (time embeddings); clips up to 64 + 32 steps.
+        obs_width / action_width: per-agent observation / action features the input encoders take
+            (narrower inputs are zero-padded; one encoder per world family).
+        dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
+        gradient_checkpointing: recompute the LM's activations in backward (saves memory).
+    """
+
+    backbone: str = "tiny"
+    mode: str = "frozen"
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0
+    gat_hidden: int = 256
+    gat_layers: int = 2
+    gat_heads: int = 4
+    max_steps: int = 128
+    obs_width: int = 96
+    action_width: int = 8
+    families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
+    dtype: str = "fp32"
+    gradient_checkpointing: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
+
+
+def world_family(world: str) -> str:
+    """``rware-tiny-2ag`` -> ``rware``: worlds of one family share an input encoder."""
+    return world.split("-", 1)[0]
+
+
+def agent_features(obs: torch.Tensor, family: str, n_agents: int) -> torch.Tensor:
+    """Per-agent features whose layout does not depend on the team size: Offroad observations end with a
+    fixed-size terrain patch after ``4 (n - 1)`` other-robot features, so the patch moves forward to keep
+    the same input slots for any team (the other robots come last and are zero-padded)."""
+    if family != "offroad":
+        return obs
+    others = 4 * (n_agents - 1)
+    own, rest = obs[..., :13], obs[..., 13:]
+    return torch.cat([own, rest[..., others:], rest[..., :others]], -1)
+
+
+class GraphEncoder(nn.Module):
+    """``h_t``: GATv2 over each step's communication graph (plus self loops) on node features
+    ``[o_t^i, a_t^i]``, mean-pooled over the valid agents. Masked agents are dropped from the graph, so
+    they influence nothing; GAT and mean pooling make ``h_t`` permutation invariant."""
+
+    def __init__(self, cfg: VlcmModelConfig) -> None:
+        super().__init__()
+        from torch_geometric.nn import GATv2Conv
+
+        width = cfg.obs_width + cfg.action_width
+        self.obs_width, self.action_width = cfg.obs_width, cfg.action_width
+        self.encoders = nn.ModuleDict({f: nn.Sequential(nn.Linear(width, cfg.gat_hidden), nn.GELU())
+                                       for f in cfg.families})
+        self.convs = nn.ModuleList(GATv2Conv(cfg.gat_hidden, cfg.gat_hidden // cfg.gat_heads, heads=cfg.gat_heads,
+                                             add_self_loops=True) for _ in range(cfg.gat_layers))
+        self.norms = nn.ModuleList(nn.LayerNorm(cfg.gat_hidden) for _ in range(cfg.gat_layers))
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, adjacency: torch.Tensor, agent_mask: torch.Tensor,
+                families: list[str]) -> torch.Tensor:
+        """``obs [B, L, n, p]``, ``actions [B, L, n, a]``, ``adjacency [B, L, n, n]``, ``agent_mask [B, L, n]``
+        -> ``h [B, L, hidden]`` (zero where a step has no valid agent)."""
+        b, steps, n = obs.shape[:3]
+        if obs.shape[-1] > self.obs_width or actions.shape[-1] > self.action_width:
+            raise ValueError(f"observations of width {obs.shape[-1]} / actions of width {actions.shape[-1]} exceed "
+                             f"the model's obs_width={self.obs_width} / action_width={self.action_width}")
+        x = torch.cat([F.pad(obs, (0, self.obs_width - obs.shape[-1])),
+                       F.pad(actions, (0, self.action_width - actions.shape[-1]))], -1)
+        family_of = sorted(set(families))
+        unknown = [f for f in family_of if f not in self.encoders]
+        if unknown:
+            raise ValueError(f"no input encoder for world family {unknown}; valid: {', '.join(self.encoders)}")
+        hidden = x.new_zeros(*x.shape[:-1], self.convs[0].in_channels)
+        for family in family_of:
+            rows = torch.tensor([f == family for f in families], device=x.device)
+            hidden[rows] = self.encoders[family](x[rows])
+        mask = agent_mask.reshape(-1)  # [B*L*n]
+        index = torch.cumsum(mask.long(), 0) - 1  # compact node index of each valid node
+        nodes = hidden.reshape(-1, hidden.shape[-1])[mask]
+        graph, src, dst = adjacency.reshape(b * steps, n, n).nonzero(as_tuple=True)
+        base = graph * n
+        keep = mask[base + src] & mask[base + dst]
+        edge_index = torch.stack([index[base + src][keep], index[base + dst][keep]])
+        for conv, norm in zip(self.convs, self.norms):
+            nodes = norm(nodes + F.gelu(conv(nodes, edge_index)))
+        pooled = hidden.new_zeros(b * steps * n, nodes.shape[-1])
+        pooled[mask] = nodes
+        pooled = pooled.view(b, steps, n, -1)
+        weights = agent_mask.float().unsqueeze(-1)
+        return (pooled * weights).sum(2) / weights.sum(2).clamp(min=1.0)
+
+
+class VisionLanguageCritic(nn.Module):
+    """The MA-VLCM. Trainable: graph module, ``W_proj``, ``<OBS>`` and time embeddings, heads (and the
+    LoRA adapters in ``lora`` mode); the backbone's own weights are always frozen."""
+
+    def __init__(self, cfg: VlcmModelConfig, backbone=None) -> None:
+        super().__init__()
+        from marl_vlcm.critics.vlcm.backbones import load_backbone
+
+        self.cfg = cfg
+        dtype = torch.bfloat16 if cfg.dtype == "bf16" else torch.float32
+        self.backbone = backbone if backbone is not None else load_backbone(cfg.backbone, dtype=dtype)
+        self.backbone.requires_grad_(False)
+        if cfg.gradient_checkpointing:
+            self.backbone.model.gradient_checkpointing_enable()
+        if cfg.mode == "lora":
+            self._add_lora()
+        width = self.backbone.hidden_size
+        self.graph = GraphEncoder(cfg)
+        self.obs_proj = nn.Linear(cfg.gat_hidden, width)
+        self.obs_token = nn.Parameter(torch.zeros(width))
+        self.time_embedding = nn.Embedding(cfg.max_steps, width)
+        nn.init.normal_(self.time_embedding.weight, std=0.02)
+        features = width + cfg.gat_hidden  # LM hidden at <OBS>_t and the skip from h_t
+        self.value_head = nn.Linear(features, 1)
+        self.interval_head = nn.Linear(features, len(QUANTILES))
+        # returns are predicted as shift + scale * head (the training data's statistics), and the interval
+        # is widened by the split-conformal margin set at calibration
+        self.register_buffer("value_shift", torch.zeros(()))
+        self.register_buffer("value_scale", torch.ones(()))
+        self.register_buffer("conformal_margin", torch.zeros(()))
+        self._prompt_cache: dict[str, torch.Tensor] = {}
+
+    def _add_lora(self) -> None:
+        from peft import LoraConfig, inject_adapter_in_model
+
+        cfg = self.cfg
+        config = LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
+                            target_modules=LORA_TARGETS, bias="none")
+        inject_adapter_in_model(config, self.backbone.model)
+        for name, param in self.backbone.model.named_parameters():
+            param.requires_grad_("lora_" in name)
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """What a checkpoint holds: every trainable tensor (heads, graph, adapters) and the buffers."""
+        names = {n for n, p in self.named_parameters() if p.requires_grad}
+        state = self.state_dict()
+        return {k: v for k, v in state.items() if k in names or not k.startswith("backbone.")}
+
+    def prompt_embeddings(self, prompt: str) -> torch.Tensor:
+        """``(P, width)`` embeddings of a prompt (token ids cached per prompt)."""
+        if prompt not in self._prompt_cache:
+            self._prompt_cache[prompt] = self.backbone.tokenizer(prompt, return_tensors="pt").input_ids[0]
+        ids = self._prompt_cache[prompt].to(self.obs_token.device)
+        return self.backbone.embed(ids)
+
+    def obs_embeddings(self, clip: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(h [B, L, gat_hidden], e_obs [B, L, width])`` of a clip batch."""
+        worlds = clip.get_non_tensor("world")
+        families = [world_family(w) for w in worlds]
+        n = clip["obs"].shape[-2]
+        obs = torch.stack([agent_features(o, f, int(m.sum())) for o, f, m in
+                           zip(clip["obs"], families, clip["agent_mask"])])
+        valid = clip["valid"]
+        agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], n) & valid[..., None]
+        h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families)
+        steps = torch.arange(valid.shape[1], device=h.device)
+        e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
+        return h, e
+
+    def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Input embeddings ``[B, S, width]``, attention mask ``[B, S]``, positions of ``<OBS>_t``
+        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``."""
+        b, steps, k, width = frame_tokens.shape
+        if steps > self.cfg.max_steps:
+            raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
+        h, e_obs = self.obs_embeddings(clip)
+        body = torch.cat([frame_tokens.to(e_obs.dtype), e_obs[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
+        body_mask = clip["valid"][:, :, None].expand(-1, -1, k + 1).flatten(1)
+        prompts = [self.prompt_embeddings(p) for p in clip.get_non_tensor("prompt")]
+        longest = max(p.shape[0] for p in prompts)
+        total = longest + body.shape[1]
+        if total > self.backbone.max_positions:
+            raise ValueError(f"a clip of {steps} steps needs {total} tokens, more than the backbone's context "
+                             f"of {self.backbone.max_positions}")
+        # prompts are left-padded with the pad token (attended to: a fully masked query row would turn
+        # NaN in SDPA) so that every clip's body starts at the same position
+        pad = self.backbone.embed(torch.tensor([self.backbone.tokenizer.pad_token_id], device=body.device))
+        embeds = pad.to(body.dtype).expand(b, total, width).clone()
+        mask = torch.ones(b, total, dtype=torch.long, device=body.device)
+        for i, p in enumerate(prompts):
+            embeds[i, longest - p.shape[0]:longest] = p.to(body.dtype)
+        embeds[:, longest:] = body
+        mask[:, longest:] = body_mask.long()
+        positions = longest + torch.arange(steps, device=body.device) * (k + 1) + k
+        return embeds, mask, positions.expand(b, -1), h
+
+    def frame_tokens(self, frames: torch.Tensor) -> torch.Tensor:
+        """``[B, L, 3, r, r]`` uint8 -> ``[B, L, k, width]`` visual tokens (each frame independently, so
+        a caller may compute them once per frame and reuse them across overlapping clips)."""
+        b, steps = frames.shape[:2]
+        tokens = self.backbone.frame_tokens(frames.flatten(0, 1))
+        return tokens.view(b, steps, *tokens.shape[1:])
+
+    def forward(self, clip: TensorDict, frame_tokens: torch.Tensor | None = None) -> TensorDict:
+        """Per-step outputs of a clip batch: ``value [B, L]``, ``quantiles [B, L, 2]`` (calibrated
+        interval ``lower``/``upper``), ``embedding [B, L, width]`` (``Phi``) and ``h``."""
+        if frame_tokens is None:
+            frame_tokens = self.frame_tokens(clip["frames"])
+        embeds, mask, positions, h = self.sequence(clip, frame_tokens)
+        hidden = self.backbone.hidden_states(embeds, mask)
+        phi = torch.gather(hidden, 1, positions[..., None].expand(-1, -1, hidden.shape[-1])).float()
+        features = torch.cat([phi, h.float()], -1)
+        raw = self.value_head(features).squeeze(-1)
+        quantiles = self.interval_head(features)
+        value = self.value_shift + self.value_scale * raw
+        q = self.value_shift + self.value_scale * torch.sort(quantiles, -1).values
+        return TensorDict({"value": value, "raw_value": raw, "quantiles": q, "lower": q[..., 0] - self.conformal_margin,
+                           "upper": q[..., 1] + self.conformal_margin, "embedding": phi, "h": h},
+                          batch_size=value.shape)
+
+
+def last_valid(valid: torch.Tensor) -> torch.Tensor:
+    """``[B]`` index of the last valid step of each clip (the step a clip's value refers to)."""
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    return torch.where(valid, steps, -1).max(-1).values.clamp(min=0)
+
+
+def clip_values(outputs: TensorDict, valid: torch.Tensor) -> TensorDict:
+    """The outputs at each clip's last valid step: its value under either convention (``forward``: the
+    whole clip seen, the value of its first step; ``causal``: the value of its last step)."""
+    index = last_valid(valid)
+    return outputs[torch.arange(index.shape[0], device=index.device), index]
+
+
+def trainable_parameters(model: nn.Module) -> dict[str, int]:
+    """Trainable parameter counts by top-level part (``lora`` for the adapters)."""
+    counts: dict[str, int] = {}
+    for name, param in model.named_parameters():
+        if param.requires_grad:
+            part = "lora" if "lora_" in name else name.split(".")[0]
+            counts[part] = counts.get(part, 0) + param.numel()
+    return counts
+
+
+def is_lora_target(path: str) -> bool:
+    return re.fullmatch(LORA_TARGETS, path) is not None
+

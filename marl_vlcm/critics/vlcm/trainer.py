@@ -1,0 +1,293 @@
+"""Pretraining of the MA-VLCM: ``L_value + lambda L_con`` (+ the interval head's pinball loss) with TD
+targets bootstrapped by an EMA copy of the trainable parameters.
+
+Data parallelism: every rank reads the same global stream of micro-batches and takes every
+``world_size``-th one; gradients are summed over ranks (``torch.distributed`` all-reduce: gloo on CPU,
+nccl on GPU, launched by ``torchrun``). So a run on ``W`` processes takes exactly the optimizer steps of a
+1-process run with the same effective batch (tested), at the cost of every rank decoding the whole
+stream (cheap next to the model). Resume replays the stream up to the saved position.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.func import functional_call
+from tqdm import tqdm
+
+from marl_vlcm.critics.vlcm.checkpoint import load_trainer_state, load_weights, read_card, save_critic, save_trainer_state
+from marl_vlcm.critics.vlcm.dataset import ClipDataset, collate_clips
+from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_loss, pinball_loss, ranking_loss,
+                                           value_loss)
+from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values
+
+CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
+
+
+def dataset_dirs(sources: list[str]) -> list[str]:
+    """Dataset directories: each source is one (it has a ``manifest.json``) or a split directory whose
+    sub-directories are (``marl-vlcm collect split=...``)."""
+    dirs = []
+    for source in sources:
+        path = Path(source)
+        if (path / "manifest.json").is_file():
+            dirs.append(str(path))
+            continue
+        found = sorted(str(p.parent) for p in path.glob("*/manifest.json"))
+        if not found:
+            raise FileNotFoundError(f"{source}: no manifest.json in it or its sub-directories (collect data first)")
+        dirs += found
+    return dirs
+
+
+def best_levels(dirs: list[str]) -> dict[str, int]:
+    """Per world, the index of its best policy level (the contrastive positives)."""
+    best: dict[str, int] = {}
+    for d in dirs:
+        manifest = json.loads((Path(d) / "manifest.json").read_text())
+        best[manifest["world"]] = max(best.get(manifest["world"], 0), len(manifest["levels"]) - 1)
+    return best
+
+
+class Distributed:
+    """Rank and world size from ``torchrun``'s environment; initialises the process group when > 1."""
+
+    def __init__(self, device: str) -> None:
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        if self.world_size > 1 and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+
+    def sum_(self, tensors: list[torch.Tensor]) -> None:
+        if self.world_size > 1:
+            flat = torch.cat([t.reshape(-1) for t in tensors])
+            torch.distributed.all_reduce(flat)
+            offset = 0
+            for t in tensors:
+                t.copy_(flat[offset:offset + t.numel()].view_as(t))
+                offset += t.numel()
+
+
+class VlcmTrainer:
+    """Runs ``marl-vlcm pretrain`` (see :class:`marl_vlcm.jobs.pretrain.PretrainConfig`)."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.dist = Distributed(cfg.device)
+        self.run_dir = Path(cfg.run_dir)
+        self.device = torch.device(cfg.device)
+        if cfg.batch_size % (cfg.micro_batch * self.dist.world_size):
+            raise ValueError(f"batch_size={cfg.batch_size} is invalid: expected a multiple of micro_batch x processes "
+                             f"= {cfg.micro_batch} x {self.dist.world_size}")
+        self.accumulation = cfg.batch_size // (cfg.micro_batch * self.dist.world_size)
+        self.dirs = dataset_dirs(list(cfg.data.train))
+        self.best = best_levels(self.dirs)
+        torch.manual_seed(cfg.seed)
+        self.model = VisionLanguageCritic(cfg.model).to(self.device)
+        self.names = [n for n, p in self.model.named_parameters() if p.requires_grad]
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        for param in self.params:  # dense zero gradients: every rank all-reduces the same tensors
+            param.grad = torch.zeros_like(param)
+        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.ema = {n: p.detach().clone() for n, p in zip(self.names, self.params)}
+        self.step = 0
+        self.history: list[dict[str, float]] = []
+        self.logger = None
+        if cfg.resume and (self.run_dir / TRAINER_STATE).exists():
+            self._load()
+        else:
+            self._set_value_statistics()
+
+    # -- schedule and statistics ---------------------------------------------------------------------
+    def _lr_factor(self, step: int) -> float:
+        cfg = self.cfg
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    def _set_value_statistics(self) -> None:
+        """Shift/scale of the value outputs from the Monte-Carlo returns of a sample of training clips."""
+        clip_cfg = self._clip_config(frames=False, bootstrap=False, shuffle_buffer=0)
+        returns = []
+        for clip in ClipDataset(self.dirs, clip_cfg, rank=0, world_size=1):
+            returns.append(float(clip["mc_return"]))
+            if len(returns) >= self.cfg.stats_clips:
+                break
+        values = torch.tensor(returns)
+        self.model.value_shift.fill_(float(values.mean()))
+        self.model.value_scale.fill_(max(float(values.std()), 1e-3))
+
+    def _clip_config(self, **overrides: Any):
+        from dataclasses import replace
+
+        return replace(self.cfg.data.clip, **overrides)
+
+    # -- data ----------------------------------------------------------------------------------------
+    def micro_batches(self, skip: int):
+        """This rank's micro-batches of the global stream, after the first ``skip`` global ones."""
+        dataset = ClipDataset(self.dirs, self.cfg.data.clip, rank=0, world_size=1)
+        loader = torch.utils.data.DataLoader(dataset, batch_size=self.cfg.micro_batch, num_workers=self.cfg.data.workers,
+                                             collate_fn=collate_clips, drop_last=True)
+        index, epoch = 0, 0
+        while True:
+            dataset.set_epoch(epoch)
+            produced = False
+            for batch in loader:
+                produced = True
+                if index >= skip and index % self.dist.world_size == self.dist.rank:
+                    yield batch.to(self.device)
+                index += 1
+            if not produced:
+                raise ValueError(f"the training data {self.dirs} yield no batch of {self.cfg.micro_batch} clips")
+            epoch += 1
+
+    # -- loss ----------------------------------------------------------------------------------------
+    def targets(self, batch) -> torch.Tensor:
+        """The regression target in return units: TD ``G^(H) + gamma^H (1 - rho) Vbar(tau_{t+H})`` or MC."""
+        cfg = self.cfg
+        if cfg.target == "mc":
+            return batch["mc_return"]
+        with torch.no_grad():
+            boot = functional_call(self.model, self.ema, (batch["bootstrap"],), strict=False)
+            boot_value = clip_values(boot, batch["bootstrap", "valid"])["value"]
+        discount = cfg.data.clip.gamma ** cfg.data.clip.horizon
+        return batch["return_h"] + discount * (~batch["terminal"]).float() * boot_value
+
+    def loss(self, batch) -> tuple[torch.Tensor, dict[str, float]]:
+        cfg, model = self.cfg, self.model
+        out = model(batch)
+        last = clip_values(out, batch["valid"])
+        shift, scale = model.value_shift, model.value_scale
+        target = (self.targets(batch) - shift) / scale
+        worlds = batch.get_non_tensor("world")
+        terms = {"value": value_loss(last["raw_value"], target)}
+        if cfg.data.clip.convention == "causal" and cfg.step_loss_weight > 0:  # every step sees only its past
+            valid = batch["valid"]
+            step_target = (batch["step_mc_return"] - shift) / scale
+            terms["steps"] = cfg.step_loss_weight * value_loss(out["raw_value"][valid], step_target[valid])
+        positive = batch["level"] == torch.tensor([self.best.get(w, -1) for w in worlds], device=self.device)
+        terms["rank"] = cfg.con_weight * ranking_loss(last["raw_value"], target, worlds, cfg.rank_margin)
+        terms["latent"] = cfg.con_weight * latent_contrastive_loss(last["embedding"], positive, worlds, cfg.latent_margin)
+        mc = (batch["mc_return"] - shift) / scale
+        terms["interval"] = cfg.interval_weight * pinball_loss((last["quantiles"] - shift) / scale, mc, QUANTILES)
+        total = sum(terms.values())
+        return total, {f"loss/{k}": float(v.detach()) for k, v in terms.items()}
+
+    # -- loop ----------------------------------------------------------------------------------------
+    def train(self) -> dict[str, Any]:
+        cfg = self.cfg
+        if self.dist.rank == 0:
+            from marl_vlcm.metrics_logger import MetricsLogger
+
+            self.logger = MetricsLogger(self.run_dir, cfg.logger, asdict(cfg))
+        per_step = self.accumulation * self.dist.world_size
+        stream = self.micro_batches(skip=self.step * per_step)
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.mode}",
+                   unit="step", disable=self.dist.rank != 0, dynamic_ncols=True)
+        self.model.train()
+        while self.step < cfg.steps:
+            start = time.perf_counter()
+            metrics: dict[str, float] = {}
+            self.optimizer.zero_grad(set_to_none=False)
+            for _ in range(self.accumulation):
+                batch = next(stream)
+                loss, terms = self.loss(batch)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(
+                        f"non-finite loss ({float(loss.detach())}) at step {self.step} ({terms}); stopped. The last good "
+                        f"checkpoint is {self.run_dir / CHECKPOINT} (step {self._saved_step()})")
+                (loss / per_step).backward()
+                for k, v in terms.items():
+                    metrics[k] = metrics.get(k, 0.0) + v / self.accumulation
+            grads = [p.grad for p in self.params]
+            self.dist.sum_(grads)
+            norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+            if not torch.isfinite(norm):
+                raise FloatingPointError(f"non-finite gradient norm at step {self.step}; stopped. The last good "
+                                         f"checkpoint is {self.run_dir / CHECKPOINT} (step {self._saved_step()})")
+            self.optimizer.step()
+            self.scheduler.step()
+            with torch.no_grad():
+                for name, param in zip(self.names, self.params):
+                    self.ema[name].lerp_(param.detach(), 1.0 - cfg.ema)
+            self.step += 1
+            seconds = time.perf_counter() - start
+            metrics.update({"grad_norm": float(norm), "lr": self.scheduler.get_last_lr()[0], "time/s_per_step": seconds,
+                            "time/clips_per_s": cfg.batch_size / seconds, "step": self.step})
+            self.history.append(metrics)
+            if self.logger:
+                self.logger.log(metrics, step=self.step)
+            bar.update(1)
+            bar.set_postfix(loss=f"{sum(v for k, v in metrics.items() if k.startswith('loss/')):.3f}",
+                            clips_s=f"{cfg.batch_size / seconds:.1f}")
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                self.save()
+        bar.close()
+        if cfg.data.calibration:
+            self.calibrate()
+        if self.logger:
+            self.logger.close()
+        return {"steps": self.step, "final": self.history[-1] if self.history else {},
+                "checkpoint": str(self.run_dir / CHECKPOINT)}
+
+    @torch.no_grad()
+    def calibrate(self) -> float:
+        """Split-conformal margin of the interval head on the calibration data (saved with the model)."""
+        cfg = self.cfg
+        self.model.eval()
+        self.model.conformal_margin.zero_()
+        clip_cfg = self._clip_config(bootstrap=False, shuffle_buffer=0, clips_per_episode=cfg.calibration_clips_per_episode)
+        loader = torch.utils.data.DataLoader(ClipDataset(dataset_dirs(list(cfg.data.calibration)), clip_cfg, rank=0,
+                                                         world_size=1),
+                                             batch_size=cfg.micro_batch, collate_fn=collate_clips)
+        lower, upper, truth = [], [], []
+        for batch in loader:
+            last = clip_values(self.model(batch.to(self.device)), batch["valid"])
+            lower.append(last["lower"])
+            upper.append(last["upper"])
+            truth.append(batch["mc_return"])
+        margin = conformal_margin(torch.cat(lower), torch.cat(upper), torch.cat(truth), cfg.coverage)
+        self.model.conformal_margin.fill_(margin)
+        if self.dist.rank == 0:
+            save_critic(self.run_dir / CHECKPOINT, self.model, self._card())
+        return margin
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def _card(self) -> dict[str, Any]:
+        clip = self.cfg.data.clip
+        return {"convention": clip.convention, "horizon": clip.horizon, "gamma": clip.gamma, "target": self.cfg.target,
+                "step": self.step, "coverage": self.cfg.coverage, "worlds": sorted(self.best)}
+
+    def _saved_step(self) -> int | None:
+        try:
+            return read_card(self.run_dir / CHECKPOINT)["step"]
+        except FileNotFoundError:
+            return None
+
+    def save(self) -> None:
+        if self.dist.rank != 0:
+            return
+        save_critic(self.run_dir / CHECKPOINT, self.model, self._card())
+        save_trainer_state(self.run_dir / TRAINER_STATE, {
+            "step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema, "torch_rng": torch.get_rng_state(), "history": self.history})
+
+    def _load(self) -> None:
+        state = load_trainer_state(self.run_dir / TRAINER_STATE)
+        card = load_weights(self.model, self.run_dir / CHECKPOINT)
+        if card["step"] != state["step"]:
+            raise ValueError(f"{self.run_dir}: checkpoint step {card['step']} != trainer state step {state['step']}")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.ema = state["ema"]
+        torch.set_rng_state(state["torch_rng"])
+        self.step, self.history = state["step"], state["history"]

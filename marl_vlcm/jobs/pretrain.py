@@ -1,0 +1,108 @@
+"""``marl-vlcm pretrain data.train=[DIR,...]``: train the MA-VLCM on collected clips (``torchrun`` for DDP)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from marl_vlcm.critics.vlcm.dataset import ClipConfig
+from marl_vlcm.critics.vlcm.model import VlcmModelConfig
+from marl_vlcm.io import atomic_path
+from marl_vlcm.jobs.train_config import LoggerConfig
+
+TARGETS = ("td", "mc")
+
+
+@dataclass
+class VlcmDataConfig:
+    """Attributes:
+        train: dataset directories (or split directories holding several) to train on.
+        calibration: datasets of the split-conformal calibration of the interval head (empty: none).
+        clip: how clips are cut; ``clip.convention`` is saved with the checkpoint (``causal`` for a
+            MAPPO critic, ``forward`` for the paper's protocol).
+        workers: dataloader worker processes.
+    """
+
+    train: list[str] = field(default_factory=lambda: ["runs/data/id-seed0"])
+    calibration: list[str] = field(default_factory=list)
+    clip: ClipConfig = field(default_factory=lambda: ClipConfig(convention="causal"))
+    workers: int = 1
+
+
+@dataclass
+class PretrainConfig:
+    """Attributes:
+        target: ``td`` (EMA-bootstrapped H-step return, the paper's) or ``mc`` (Monte-Carlo return).
+        ema: smoothing ``alpha`` of the target parameters.
+        con_weight: ``lambda`` of ``L_con`` (ranking + latent terms).
+        rank_margin / latent_margin: margins of the ranking (normalised return units) and latent (cosine) terms.
+        step_loss_weight: weight of the per-step Monte-Carlo regression on every step of causal clips.
+        interval_weight: weight of the interval head's pinball loss; coverage: target of its calibration.
+        lr / weight_decay / warmup_steps / min_lr_ratio: AdamW with linear warm-up and cosine decay.
+        batch_size: effective batch (clips per optimizer step) = micro_batch x accumulation x processes.
+        steps: optimizer steps; checkpoint_every: steps between checkpoints; resume: continue run_dir.
+        stats_clips: training clips whose returns set the value head's shift and scale.
+    """
+
+    model: VlcmModelConfig = field(default_factory=VlcmModelConfig)
+    data: VlcmDataConfig = field(default_factory=VlcmDataConfig)
+    logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    target: str = "td"
+    ema: float = 0.99
+    con_weight: float = 0.1
+    rank_margin: float = 0.05
+    latent_margin: float = 0.5
+    step_loss_weight: float = 0.5
+    interval_weight: float = 0.5
+    coverage: float = 0.9
+    calibration_clips_per_episode: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 20
+    min_lr_ratio: float = 0.1
+    max_grad_norm: float = 1.0
+    batch_size: int = 32
+    micro_batch: int = 8
+    steps: int = 200
+    checkpoint_every: int = 50
+    stats_clips: int = 512
+    seed: int = 0
+    device: str = "cpu"
+    threads: int | None = None
+    resume: bool = False
+    run_dir: str = "runs/pretrain/${model.backbone}-${model.mode}-seed${seed}"
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGETS:
+            raise ValueError(f"target={self.target!r} is invalid; valid: {', '.join(TARGETS)}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema={self.ema!r} is invalid: expected a float in [0, 1)")
+        if not 0.0 < self.coverage < 1.0:
+            raise ValueError(f"coverage={self.coverage!r} is invalid: expected a float in (0, 1)")
+
+
+def run(cfg: PretrainConfig) -> dict[str, Any]:
+    import torch
+
+    from marl_vlcm.critics.vlcm.trainer import VlcmTrainer
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    trainer = VlcmTrainer(cfg)
+    result = trainer.train()
+    if trainer.dist.rank == 0:
+        with atomic_path(Path(cfg.run_dir) / "summary.json") as tmp:
+            tmp.write_text(json.dumps({**result, "history": trainer.history}, indent=1))
+        from marl_vlcm.plots import plot_losses
+
+        plot_losses(trainer.history, Path(cfg.run_dir) / "losses.png")
+    return result
+
+
+def register_configs() -> None:
+    """Store :class:`PretrainConfig` as Hydra's ``pretrain`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="pretrain", node=PretrainConfig)

@@ -1,0 +1,293 @@
+"""The MA-VLCM model, its losses, checkpoints, trainer (EMA, resume, DDP) and evaluation."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import NonTensorStack, TensorDict
+
+from marl_vlcm import cli
+from marl_vlcm.critics.vlcm import losses
+from marl_vlcm.critics.vlcm.backbones import load_backbone, save_tiny
+from marl_vlcm.critics.vlcm.checkpoint import load_critic, save_critic
+from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips
+from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, clip_values,
+                                          is_lora_target, trainable_parameters)
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"gat_hidden": 32, "gat_heads": 2}
+
+
+@pytest.fixture(scope="module")
+def backbone_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return save_tiny(tmp_path_factory.mktemp("tiny") / "backbone")
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("vlcm-data") / "offroad"
+    cli.main(["collect", "env=offroad-2ag", f"out_dir={out}", "episodes=4", "+overrides.max_steps=10",
+              "+overrides.map_size=24", "episodes_per_shard=2", "pilot_episodes=0",
+              "levels=[{name: random, kind: random}, {name: expert}]"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def batch(data: Path) -> TensorDict:
+    clips = list(ClipDataset(str(data), ClipConfig(horizon=6, convention="causal", clips_per_episode=2, shuffle_buffer=0)))
+    return collate_clips(clips[:4])
+
+
+def model(mode: str = "frozen", backbone: str = "tiny", **kw) -> VisionLanguageCritic:
+    torch.manual_seed(0)
+    return VisionLanguageCritic(VlcmModelConfig(backbone=backbone, mode=mode, **SMALL, **kw)).eval()
+
+
+def test_offline_loading_path_matches_in_memory_model(backbone_dir: Path) -> None:
+    """The tiny backbone saved with ``save_pretrained`` loads by path (the hub-id code path) to the same
+    outputs as the one built in memory (both from seed 0)."""
+    frames = torch.randint(0, 255, (3, 3, 80, 80), dtype=torch.uint8)  # resized to 64 px in torch
+    loaded = load_backbone(str(backbone_dir), local_only=True)
+    built = load_backbone("tiny")
+    assert loaded.image_size == 64 and loaded.tokenizer("Two agents").input_ids == built.tokenizer("Two agents").input_ids
+    torch.testing.assert_close(loaded.frame_tokens(frames), built.frame_tokens(frames))
+    assert loaded.frame_tokens(frames).shape == (3, 16, 64)
+    embeds = built.embed(torch.tensor([[5, 6, 7]]))
+    torch.testing.assert_close(loaded.hidden_states(embeds), built.hidden_states(embeds))
+    with pytest.raises(ValueError, match="unknown backbone 'nope'; valid: tiny, llava-onevision-0.5b"):
+        load_backbone("nope")
+
+
+@pytest.mark.parametrize("mode", ["frozen", "lora"])
+def test_only_intended_parameters_train(mode: str) -> None:
+    critic = model(mode)
+    counts = trainable_parameters(critic)
+    assert "backbone" not in counts
+    assert ("lora" in counts) == (mode == "lora")
+    for name, param in critic.backbone.named_parameters():
+        assert param.requires_grad == ("lora_" in name), name
+    if mode == "lora":  # every adapted module is an attention/MLP projection of the vision tower or the LM
+        adapted = {n.rsplit(".lora_", 1)[0] for n, _ in critic.backbone.named_parameters() if "lora_" in n}
+        assert adapted and all(is_lora_target(n) for n in adapted)
+        assert any("vision_tower" in n for n in adapted) and any("language_model" in n for n in adapted)
+        assert not any(is_lora_target(n) for n, _ in critic.named_modules() if not n.startswith("backbone"))
+        r = critic.cfg.lora_rank
+        expected = sum(r * (m.in_features + m.out_features) for n, m in critic.backbone.named_modules()
+                       if hasattr(m, "base_layer") and isinstance(m.base_layer, torch.nn.Linear))
+        assert counts["lora"] == expected
+
+
+def test_per_step_values_equal_truncated_clips(batch: TensorDict) -> None:
+    """The causal LM: the value at step k of one forward equals the value of the clip cut after step k."""
+    critic = model()
+    full = batch[:2].clone()
+    full["valid"][:] = True  # compare on fully valid clips
+    with torch.no_grad():
+        values = critic(full)["value"]
+        for k in (0, 2, 5):
+            cut = TensorDict({key: full[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid", "frames")},
+                             batch_size=[2])
+            for key in ("agent_mask", "obs_mask", "action_mask"):
+                cut[key] = full[key]
+            for key in ("prompt", "world"):
+                cut[key] = NonTensorStack.from_list(list(full[key]))
+            torch.testing.assert_close(critic(cut)["value"][:, -1], values[:, k], atol=1e-5, rtol=1e-5)
+
+
+def test_padded_steps_and_masked_agents_have_no_influence(batch: TensorDict) -> None:
+    critic = model()
+    with torch.no_grad():
+        reference = clip_values(critic(batch), batch["valid"])["value"]
+        noisy = batch.clone()
+        invalid = ~noisy["valid"]
+        noisy["frames"][invalid] = 255
+        noisy["obs"][invalid] = 7.0
+        assert torch.allclose(clip_values(critic(noisy), noisy["valid"])["value"], reference, atol=1e-5)
+
+
+def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:
+    torch.manual_seed(0)
+    graph = GraphEncoder(VlcmModelConfig(**SMALL)).eval()
+    obs, actions = torch.randn(2, 3, 4, 10), torch.randn(2, 3, 4, 2)
+    adjacency = (torch.rand(2, 3, 4, 4) > 0.5).to(torch.uint8)
+    mask = torch.ones(2, 3, 4, dtype=torch.bool)
+    mask[:, :, 1] = False  # a hole in the middle (the dense_to_sparse pitfall)
+    h = graph(obs, actions, adjacency, mask, ["offroad", "rware"])
+    perm = torch.tensor([2, 0, 3, 1])
+    h_perm = graph(obs[:, :, perm], actions[:, :, perm], adjacency[:, :, perm][:, :, :, perm], mask[:, :, perm],
+                   ["offroad", "rware"])
+    torch.testing.assert_close(h, h_perm, atol=1e-5, rtol=1e-5)
+    changed = obs.clone()
+    changed[:, :, 1] = 100.0
+    torch.testing.assert_close(graph(changed, actions, adjacency, mask, ["offroad", "rware"]), h)
+    with pytest.raises(ValueError, match="no input encoder for world family"):
+        graph(obs, actions, adjacency, mask, ["vmas", "rware"])
+
+
+@pytest.mark.parametrize("mode", ["frozen", "lora"])
+def test_adapters_and_heads_save_and_reload(mode: str, batch: TensorDict, tmp_path: Path) -> None:
+    critic = model(mode)
+    with torch.no_grad():  # move the trainable weights off their init so the reload means something
+        for p in critic.parameters():
+            if p.requires_grad:
+                p.add_(torch.randn_like(p) * 0.05)
+        critic.value_shift.fill_(3.0)
+    save_critic(tmp_path / "ckpt", critic, {"convention": "causal", "horizon": 6, "gamma": 0.99, "step": 0})
+    saved = set(__import__("safetensors.torch", fromlist=["load_file"]).load_file(str(tmp_path / "ckpt/critic.safetensors")))
+    assert not any(k.startswith("backbone.") and "lora_" not in k for k in saved)
+    reloaded, card = load_critic(tmp_path / "ckpt", **SMALL)
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded.eval()(batch)["value"], critic(batch)["value"])
+    assert card["convention"] == "causal"
+
+
+def test_checkpoint_of_another_backbone_is_refused(tmp_path: Path, backbone_dir: Path) -> None:
+    critic = model()
+    save_critic(tmp_path / "ckpt", critic, {"convention": "causal", "horizon": 6, "gamma": 0.99, "step": 0})
+    card = json.loads((tmp_path / "ckpt/critic.json").read_text())
+    card["backbone"]["hidden_size"] = 896
+    (tmp_path / "ckpt/critic.json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match="was trained on backbone"):
+        load_critic(tmp_path / "ckpt")
+
+
+def test_clip_longer_than_the_context_is_refused(batch: TensorDict) -> None:
+    critic = model(max_steps=4)
+    with pytest.raises(ValueError, match="longer than max_steps=4"):
+        critic(batch)
+    critic = model()
+    critic.backbone.max_positions = 50
+    with pytest.raises(ValueError, match="more than the backbone's context of 50"):
+        critic(batch)
+    with pytest.raises(ValueError, match="mode='full' is invalid; valid: frozen, lora"):
+        VlcmModelConfig(mode="full")
+
+
+def test_loss_terms_on_hand_made_batches() -> None:
+    pred, target = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([1.0, 0.0, -1.0])
+    groups = ["a", "a", "b"]
+    # only the (0, 1) pair is ordered within a group: softplus(-(1 - 0))
+    assert losses.ranking_loss(pred, target, groups).item() == pytest.approx(np.log1p(np.exp(-1.0)))
+    assert losses.ranking_loss(pred, target, ["a", "b", "c"]).item() == 0.0
+    z = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+    positive = torch.tensor([True, True, False, False])
+    # positives coincide (0); negative 2 is at cosine distance 1 >= margin (0); negative 3 at 0 -> margin
+    assert losses.latent_contrastive_loss(z, positive, ["a"] * 4, margin=0.5).item() == pytest.approx(0.25)
+    q = torch.tensor([[0.0, 2.0]])
+    assert losses.pinball_loss(q, torch.tensor([1.0]), (0.1, 0.9)).item() == pytest.approx((0.1 + 0.1) / 2)
+    lower, upper = torch.zeros(9), torch.ones(9)
+    y = torch.tensor([0.5] * 8 + [3.0])  # one point 2 above the upper bound
+    assert losses.conformal_margin(lower, upper, y, 0.9) == pytest.approx(2.0)
+    assert losses.conformal_margin(lower, upper, y, 0.5) == pytest.approx(-0.5)
+
+
+def pretrain_args(data: Path, run_dir: Path, *extra: str) -> list[str]:
+    return ["pretrain", f"data.train=[{data}]", f"run_dir={run_dir}", "data.clip.horizon=6",
+            "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8", "data.workers=0", "batch_size=4",
+            "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=2",
+            "stats_clips=16", *extra]
+
+
+def trainable_state(run_dir: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(run_dir / "checkpoint" / "critic.safetensors"))
+
+
+def test_pretrain_resumes_exactly_and_ema_moves(data: Path, tmp_path: Path) -> None:
+    full, resumed = tmp_path / "full", tmp_path / "resumed"
+    cli.main(pretrain_args(data, full, "steps=4", "checkpoint_every=2"))
+    cli.main(pretrain_args(data, resumed, "steps=2", "checkpoint_every=2"))
+    cli.main(pretrain_args(data, resumed, "steps=4", "checkpoint_every=2", "resume=true"))
+    a, b = trainable_state(full), trainable_state(resumed)
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0, msg=key)
+    state = torch.load(full / "trainer_state.pt", weights_only=True)
+    summary = json.loads((full / "summary.json").read_text())
+    assert summary["steps"] == 4 and {"loss/value", "loss/rank", "loss/latent", "loss/interval"} <= set(summary["final"])
+    assert (full / "losses.png").exists() and (full / "csv").is_dir()
+    # EMA: theta_bar = alpha theta_bar + (1 - alpha) theta after every step: between init and the weights
+    head = "value_head.weight"
+    assert not torch.equal(state["ema"][head], a[head])
+
+
+def test_ema_update_rule(data: Path, tmp_path: Path) -> None:
+    """After one step with alpha = 0.25: theta_bar = 0.25 theta_0 + 0.75 theta_1, for trainable tensors only."""
+    from marl_vlcm.critics.vlcm.trainer import VlcmTrainer
+
+    trainer = VlcmTrainer(OmegaConf.to_object(pretrain_config(data, tmp_path / "ema", steps=1, ema=0.25)))
+    before = {n: p.detach().clone() for n, p in zip(trainer.names, trainer.params)}
+    trainer.train()
+    assert set(trainer.ema) == set(trainer.names) and not any(n.startswith("backbone.") and "lora_" not in n
+                                                                for n in trainer.ema)
+    for name, param in zip(trainer.names, trainer.params):
+        torch.testing.assert_close(trainer.ema[name], 0.25 * before[name] + 0.75 * param.detach())
+
+
+def test_non_finite_loss_stops_with_last_good_checkpoint(data: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    from marl_vlcm.critics.vlcm import trainer as trainer_module
+
+    run_dir = tmp_path / "nan"
+    cli.main(pretrain_args(data, run_dir, "steps=2", "checkpoint_every=1"))
+    good = trainable_state(run_dir)
+    original = trainer_module.VlcmTrainer.loss
+
+    def poisoned(self, batch):
+        loss, terms = original(self, batch)
+        return loss * float("nan"), terms
+
+    monkeypatch.setattr(trainer_module.VlcmTrainer, "loss", poisoned)
+    with pytest.raises(FloatingPointError, match=r"non-finite loss .* last good checkpoint .* \(step 2\)"):
+        trainer_module.VlcmTrainer(OmegaConf.to_object(pretrain_config(data, run_dir, steps=4, resume=True))).train()
+    for key, value in trainable_state(run_dir).items():
+        assert torch.equal(value, good[key])
+
+
+def pretrain_config(data: Path, run_dir: Path, **overrides):
+    from hydra import compose, initialize_config_dir
+
+    from marl_vlcm.jobs import pretrain
+
+    pretrain.register_configs()
+    args = pretrain_args(data, run_dir, *[f"{k}={str(v).lower() if isinstance(v, bool) else v}"
+                                          for k, v in overrides.items()])[1:]
+    with initialize_config_dir(config_dir=str(cli.PRESETS), version_base="1.3"):
+        return compose("pretrain", overrides=args)
+
+
+def test_two_process_torchrun_equals_one_process(data: Path, tmp_path: Path) -> None:
+    one, two = tmp_path / "one", tmp_path / "two"
+    cli.main(pretrain_args(data, one, "steps=2", "batch_size=4", "micro_batch=1"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+                             "-m", "marl_vlcm.cli", *pretrain_args(data, two, "steps=2", "batch_size=4", "micro_batch=1")],
+                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    a, b = trainable_state(one), trainable_state(two)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
+
+
+def test_evaluate_critic_writes_table_ii(data: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    cli.main(pretrain_args(data, run_dir, "steps=2", f"data.calibration=[{data}]"))
+    card = json.loads((run_dir / "checkpoint/critic.json").read_text())
+    assert card["convention"] == "causal" and card["horizon"] == 6
+    out = tmp_path / "eval"
+    cli.main(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}", f"+splits={{id: [{data}], ood: [{data}]}}",
+              "clips=6", f"run_dir={out}"])
+    results = json.loads((out / "evaluation.json").read_text())
+    metrics = results["splits"]["id"]["families"]["offroad"]
+    assert set(metrics) >= {"spearman", "mse", "mae", "mpiw", "picp"} and metrics["clips"] == 6
+    assert 0.0 <= metrics["picp"] <= 1.0 and metrics["mpiw"] > 0
+    assert "| ID | offroad |" in (out / "table.md").read_text() and (out / "values.png").exists()
