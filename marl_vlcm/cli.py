@@ -31,6 +31,23 @@ def _usage() -> str:
     return "usage: marl-vlcm <job> [key=value ...]\njobs: " + ", ".join(sorted(JOBS))
 
 
+_REGISTERED: set[str] = set()  # top-level ConfigStore entries the last job registered
+
+
+def _register(module) -> None:
+    """Register a job's configs after forgetting those of a job run earlier in this process, so that
+    one job's groups (``train``'s ``env``) do not capture another job's plain keys (``collect env=...``)."""
+    from hydra.core.config_store import ConfigStore
+
+    repo = ConfigStore.instance().repo
+    for key in _REGISTERED:
+        repo.pop(key, None)
+    before = set(repo)
+    module.register_configs()
+    _REGISTERED.clear()
+    _REGISTERED.update(set(repo) - before)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Dispatch to a job; unknown jobs exit with the list of valid ones."""
     argv = sys.argv[1:] if argv is None else argv
@@ -48,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     from marl_vlcm.io import atomic_path
 
     module = importlib.import_module(JOBS[job])
-    module.register_configs()
+    _register(module)
 
     @hydra.main(version_base="1.3", config_path=None, config_name=job)
     def _entry(cfg) -> None:

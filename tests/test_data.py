@@ -57,8 +57,12 @@ def test_clip_targets_match_direct_sums(convention: str) -> None:
         assert clip["return_h"].item() == pytest.approx(direct_h, abs=1e-5)
         assert clip["mc_return"].item() == pytest.approx(direct_mc, abs=1e-5)
         assert bool(clip["terminal"]) == (t + horizon >= 11)
-        times = np.arange(t, t + horizon) if convention == "forward" else np.arange(t - horizon + 1, t + 1)
+        start = t if convention == "forward" else max(0, t - horizon + 1)
+        times = np.arange(start, start + horizon)
         valid = (times >= 0) & (times < 11)
+        # the clip's value is read where its anchor sits (causal) or after the whole clip (forward)
+        expected_index = (min(horizon, 11 - t) - 1) if convention == "forward" else t - start
+        assert int(clip["value_index"]) == expected_index and times[expected_index] == (t if convention == "causal" else times[valid][-1])
         assert clip["valid"].tolist() == valid.tolist()
         assert clip["times"].tolist() == np.where(valid, times, -1).tolist()
         # frame t holds the value t in every pixel; padding is zero
@@ -246,3 +250,16 @@ def test_split_presets_compose_to_valid_worlds(split: str) -> None:
     if split == "ood":  # nothing the ID split trains on, except offroad-3ag on other terrain / prompts
         assert "rware-tiny-4ag" in names and "offroad-5ag" in names
         assert any(entry.overrides.get("constraint") == "avoid_rough" for entry in cfg.worlds)
+
+
+def test_previous_actions_shift_by_one_step() -> None:
+    """``actions=previous``: step t carries a_{t-1} (zero at the start), so V(s_t) never sees a_t."""
+    episode = synthetic_episode(steps=6)
+    current = episode_clips(episode, ClipConfig(horizon=3, convention="causal", bootstrap=False), at=[0, 4])
+    previous = episode_clips(episode, ClipConfig(horizon=3, convention="causal", bootstrap=False, actions="previous"),
+                             at=[0, 4])
+    eye = np.eye(4, dtype=np.float32)
+    assert torch.equal(current[1]["actions"][-1], torch.from_numpy(eye[episode.actions[4]]))
+    assert torch.equal(previous[1]["actions"][-1], torch.from_numpy(eye[episode.actions[3]]))
+    assert not previous[0]["actions"][0].any() and torch.equal(previous[0]["actions"][1],
+                                                                torch.from_numpy(eye[episode.actions[0]]))

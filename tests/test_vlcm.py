@@ -105,12 +105,12 @@ def test_per_step_values_equal_truncated_clips(batch: TensorDict) -> None:
 def test_padded_steps_and_masked_agents_have_no_influence(batch: TensorDict) -> None:
     critic = model()
     with torch.no_grad():
-        reference = clip_values(critic(batch), batch["valid"])["value"]
+        reference = clip_values(critic(batch), batch["value_index"])["value"]
         noisy = batch.clone()
         invalid = ~noisy["valid"]
         noisy["frames"][invalid] = 255
         noisy["obs"][invalid] = 7.0
-        assert torch.allclose(clip_values(critic(noisy), noisy["valid"])["value"], reference, atol=1e-5)
+        assert torch.allclose(clip_values(critic(noisy), noisy["value_index"])["value"], reference, atol=1e-5)
 
 
 def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:

@@ -185,8 +185,9 @@ def level_stats(returns: list[float]) -> dict[str, float]:
 
 
 def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world: str) -> list[str]:
-    """Raise when the levels collapse to one return; return warnings for levels out of order
-    (a mean below the previous level's by more than two standard errors)."""
+    """Raise when the levels collapse to one return; return warnings for levels out of order: a mean
+    below the previous level's by more than the noise, two standard errors or a tenth of the spread of
+    the level means, whichever is larger (a few pilot episodes give poor standard errors)."""
     means = [s["mean"] for s in stats]
     table = ", ".join(f"{lv.name}={s['mean']:.3f}±{s['sem']:.3f}" for lv, s in zip(levels, stats))
     noise = max(s["sem"] for s in stats)
@@ -196,7 +197,7 @@ def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world
     return [f"{world}: level {b.name!r} (mean {sb['mean']:.3f}) is below level {a.name!r} "
             f"(mean {sa['mean']:.3f}); list levels worst to best"
             for a, b, sa, sb in zip(levels, levels[1:], stats, stats[1:])
-            if sb["mean"] < sa["mean"] - 2 * (sa["sem"] + sb["sem"])]
+            if sb["mean"] < sa["mean"] - max(2 * (sa["sem"] + sb["sem"]), 0.1 * (max(means) - min(means)))]
 
 
 class WorldCollector:

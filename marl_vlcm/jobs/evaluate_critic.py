@@ -59,6 +59,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
         manifest = json.loads((Path(directory) / "manifest.json").read_text())
         per_episode = max(1, -(-clips // manifest["episodes"]))
         cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
+                         actions=card.get("actions", "current"),
                          clips_per_episode=per_episode, bootstrap=False, shuffle_buffer=0, seed=seed)
         items = list(ClipDataset(directory, cfg, rank=0, world_size=1))
         order = np.random.default_rng(seed).permutation(len(items))[:clips]
@@ -68,7 +69,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
         for i in range(0, len(items), batch_size):
             batch = collate_clips(items[i:i + batch_size])
             start = time.perf_counter()
-            last = clip_values(model(batch), batch["valid"])
+            last = clip_values(model(batch), batch["value_index"])
             seconds += time.perf_counter() - start
             batches += 1
             store["pred"] += last["value"].tolist()

@@ -27,7 +27,7 @@ class VlcmDataConfig:
 
     train: list[str] = field(default_factory=lambda: ["runs/data/id-seed0"])
     calibration: list[str] = field(default_factory=list)
-    clip: ClipConfig = field(default_factory=lambda: ClipConfig(convention="causal"))
+    clip: ClipConfig = field(default_factory=lambda: ClipConfig(convention="causal", actions="previous"))
     workers: int = 1
 
 
@@ -44,6 +44,7 @@ class PretrainConfig:
         batch_size: effective batch (clips per optimizer step) = micro_batch x accumulation x processes.
         steps: optimizer steps; checkpoint_every: steps between checkpoints; resume: continue run_dir.
         stats_clips: training clips whose returns set the value head's shift and scale.
+        time_limit_s: stop (with a checkpoint) after this much training wall-clock (``None``: no limit).
     """
 
     model: VlcmModelConfig = field(default_factory=VlcmModelConfig)
@@ -68,6 +69,7 @@ class PretrainConfig:
     steps: int = 200
     checkpoint_every: int = 50
     stats_clips: int = 512
+    time_limit_s: float | None = None
     seed: int = 0
     device: str = "cpu"
     threads: int | None = None

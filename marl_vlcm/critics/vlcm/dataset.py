@@ -4,9 +4,14 @@ A clip is ``H`` consecutive steps of one episode. Two conventions say which retu
 
 * ``forward`` (the paper's): steps ``t .. t+H-1`` predict the return from ``t``; steps past the episode
   end are padding.
-* ``causal``: steps ``t-H+1 .. t`` predict the return from ``t``; steps before the episode start are
-  padding. A critic inside MAPPO values the state at ``t`` while the episode is running, when the
-  future frames do not exist yet, so it must only see the past: the MAPPO critic is trained causal.
+* ``causal``: steps ``t-H+1 .. t`` predict the return from ``t``. Near the episode start (``t < H-1``) the
+  clip is steps ``0 .. H-1`` and the value is read at position ``t``: the model is causal, so that position
+  sees steps ``0 .. t`` only, exactly as MAPPO's critic sees an episode's first steps. A critic inside
+  MAPPO values the state at ``t`` while the episode is running, when the future frames do not exist
+  yet, so it must only see the past: the MAPPO critic is trained causal.
+
+Each clip's ``value_index`` is the position whose output is the clip's value (``forward``: the last valid
+step; ``causal``: the anchor ``t``).
 
 Targets (team reward ``r_t`` = mean per-agent reward; ``T`` steps; beyond ``T`` rewards are zero):
 
@@ -41,6 +46,7 @@ from marl_vlcm.critics.vlcm.episodes import DataError, Episode, decode_episode, 
 
 CONVENTIONS = ("forward", "causal")
 ON_ERROR = ("raise", "skip")
+ACTIONS = ("current", "previous")
 MAX_BOOTSTRAP = 64
 log = logging.getLogger(__name__)
 
@@ -60,6 +66,9 @@ class ClipConfig:
         resolution: frames are resized to this many pixels in torch (``None``: as stored).
         frames: decode frames (off for critics or probes that read states only).
         bootstrap: cut the bootstrap clips.
+        actions: ``current`` (step ``t`` carries ``a_t``, the paper's) or ``previous`` (``a_{t-1}``, zero at
+            the episode start): a state value ``V(s_t)`` used as MAPPO's baseline must not see the action
+            it is the baseline of, so the MAPPO critic is trained on ``previous``.
         shuffle_buffer: clips held for shuffling (``0``: stream order).
         seed: seeds shard order, anchors and shuffling (with the epoch).
         on_error: ``raise`` on bad data, or ``skip`` the rest of the bad shard (logged and counted in
@@ -75,6 +84,7 @@ class ClipConfig:
     resolution: int | None = None
     frames: bool = True
     bootstrap: bool = True
+    actions: str = "current"
     shuffle_buffer: int = 256
     seed: int = 0
     on_error: str = "raise"
@@ -82,6 +92,8 @@ class ClipConfig:
     def __post_init__(self) -> None:
         if self.convention not in CONVENTIONS:
             raise ValueError(f"convention={self.convention!r} is invalid; valid: {', '.join(CONVENTIONS)}")
+        if self.actions not in ACTIONS:
+            raise ValueError(f"actions={self.actions!r} is invalid; valid: {', '.join(ACTIONS)}")
         if self.on_error not in ON_ERROR:
             raise ValueError(f"on_error={self.on_error!r} is invalid; valid: {', '.join(ON_ERROR)}")
         for name in ("horizon", "stride"):
@@ -214,9 +226,10 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
     for t in at:
         if not 0 <= t < steps:
             raise IndexError(f"anchor {t} outside the episode's {steps} steps")
-        start = t if cfg.convention == "forward" else t - horizon + 1
+        start = t if cfg.convention == "forward" else max(0, t - horizon + 1)
         end = t + horizon  # first step after the H-step return window
         clip = window(episode, start, horizon, mc, frame_cache, cfg)
+        clip["value_index"] = torch.tensor(min(horizon, steps - t) - 1 if cfg.convention == "forward" else t - start)
         clip["return_h"] = torch.tensor(mc[t] - cfg.gamma ** horizon * mc[min(end, steps)], dtype=torch.float32)
         clip["terminal"] = torch.tensor(end >= steps)
         clip["mc_return"] = torch.tensor(mc[t], dtype=torch.float32)
@@ -225,6 +238,8 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
             if end >= steps:  # nothing to bootstrap from: all padding
                 b_start = steps
             clip["bootstrap"] = window(episode, b_start, cfg.bootstrap_steps, mc, frame_cache, cfg)
+            last = min(cfg.bootstrap_steps, steps - b_start) - 1  # forward: the whole clip; causal: t+H
+            clip["bootstrap"]["value_index"] = torch.tensor(max(last, 0))
         clip["anchor"] = torch.tensor(t)
         clips.append(clip)
     return clips
@@ -242,8 +257,9 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
     obs[zero] = 0
     adjacency = episode.adjacency[idx].copy()
     adjacency[zero] = 0
-    actions = action_features(episode.actions[idx], meta)
-    actions[zero] = 0
+    acted = times - 1 if cfg.actions == "previous" else times
+    actions = action_features(episode.actions[np.clip(acted, 0, steps - 1)], meta)
+    actions[zero | (acted < 0)] = 0
     out: dict[str, Any] = {
         "obs": torch.from_numpy(obs), "adjacency": torch.from_numpy(adjacency),
         "actions": torch.from_numpy(actions), "valid": torch.from_numpy(valid),
@@ -297,7 +313,8 @@ def _collate_window(items: list[dict[str, Any]]) -> TensorDict:
              "adjacency": {-2: n, -1: n}, "action_mask": {-1: a}}
     out = {name: torch.stack([_pad(item[name], size) for item in items]) for name, size in sizes.items()}
     out["agent_mask"] = out["obs_mask"].any(-1)
-    for name in ("valid", "times", "step_mc_return") + (("frames",) if "frames" in items[0] else ()):
+    extra = tuple(name for name in ("frames", "value_index") if name in items[0])
+    for name in ("valid", "times", "step_mc_return") + extra:
         out[name] = torch.stack([item[name] for item in items])
     return TensorDict(out, batch_size=[len(items)])
 
@@ -311,7 +328,7 @@ def collate_clips(items: list[dict[str, Any]]) -> TensorDict:
     ``NonTensorStack`` entries (reading one gives a list; slicing the batch slices them).
     """
     batch = _collate_window(items)
-    for name in ("return_h", "terminal", "mc_return", "anchor", "level"):
+    for name in ("return_h", "terminal", "mc_return", "anchor", "level", "value_index"):
         if name in items[0]:
             batch[name] = torch.stack([torch.as_tensor(item[name]) for item in items])
     if "bootstrap" in items[0]:

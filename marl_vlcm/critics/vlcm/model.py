@@ -250,16 +250,8 @@ class VisionLanguageCritic(nn.Module):
                           batch_size=value.shape)
 
 
-def last_valid(valid: torch.Tensor) -> torch.Tensor:
-    """``[B]`` index of the last valid step of each clip (the step a clip's value refers to)."""
-    steps = torch.arange(valid.shape[-1], device=valid.device)
-    return torch.where(valid, steps, -1).max(-1).values.clamp(min=0)
-
-
-def clip_values(outputs: TensorDict, valid: torch.Tensor) -> TensorDict:
-    """The outputs at each clip's last valid step: its value under either convention (``forward``: the
-    whole clip seen, the value of its first step; ``causal``: the value of its last step)."""
-    index = last_valid(valid)
+def clip_values(outputs: TensorDict, index: torch.Tensor) -> TensorDict:
+    """The outputs at each clip's ``value_index`` (``[B]``): its value under either convention."""
     return outputs[torch.arange(index.shape[0], device=index.device), index]
 
 

@@ -158,14 +158,14 @@ class VlcmTrainer:
             return batch["mc_return"]
         with torch.no_grad():
             boot = functional_call(self.model, self.ema, (batch["bootstrap"],), strict=False)
-            boot_value = clip_values(boot, batch["bootstrap", "valid"])["value"]
+            boot_value = clip_values(boot, batch["bootstrap", "value_index"])["value"]
         discount = cfg.data.clip.gamma ** cfg.data.clip.horizon
         return batch["return_h"] + discount * (~batch["terminal"]).float() * boot_value
 
     def loss(self, batch) -> tuple[torch.Tensor, dict[str, float]]:
         cfg, model = self.cfg, self.model
         out = model(batch)
-        last = clip_values(out, batch["valid"])
+        last = clip_values(out, batch["value_index"])
         shift, scale = model.value_shift, model.value_scale
         target = (self.targets(batch) - shift) / scale
         worlds = batch.get_non_tensor("world")
@@ -194,7 +194,12 @@ class VlcmTrainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.mode}",
                    unit="step", disable=self.dist.rank != 0, dynamic_ncols=True)
         self.model.train()
+        began = time.perf_counter()
         while self.step < cfg.steps:
+            if cfg.time_limit_s is not None and time.perf_counter() - began > cfg.time_limit_s:
+                print(f"time limit of {cfg.time_limit_s:.0f} s reached at step {self.step}")
+                self.save()
+                break
             start = time.perf_counter()
             metrics: dict[str, float] = {}
             self.optimizer.zero_grad(set_to_none=False)
@@ -236,7 +241,8 @@ class VlcmTrainer:
             self.calibrate()
         if self.logger:
             self.logger.close()
-        return {"steps": self.step, "final": self.history[-1] if self.history else {},
+        return {"steps": self.step, "train_wall_s": time.perf_counter() - began,
+                "final": self.history[-1] if self.history else {},
                 "checkpoint": str(self.run_dir / CHECKPOINT)}
 
     @torch.no_grad()
@@ -251,7 +257,7 @@ class VlcmTrainer:
                                              batch_size=cfg.micro_batch, collate_fn=collate_clips)
         lower, upper, truth = [], [], []
         for batch in loader:
-            last = clip_values(self.model(batch.to(self.device)), batch["valid"])
+            last = clip_values(self.model(batch.to(self.device)), batch["value_index"])
             lower.append(last["lower"])
             upper.append(last["upper"])
             truth.append(batch["mc_return"])
@@ -264,7 +270,8 @@ class VlcmTrainer:
     # -- checkpoints ---------------------------------------------------------------------------------
     def _card(self) -> dict[str, Any]:
         clip = self.cfg.data.clip
-        return {"convention": clip.convention, "horizon": clip.horizon, "gamma": clip.gamma, "target": self.cfg.target,
+        return {"convention": clip.convention, "horizon": clip.horizon, "gamma": clip.gamma, "actions": clip.actions,
+                "target": self.cfg.target,
                 "step": self.step, "coverage": self.cfg.coverage, "worlds": sorted(self.best)}
 
     def _saved_step(self) -> int | None:
