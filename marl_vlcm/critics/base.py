@@ -20,6 +20,9 @@ class Critic(TensorDictModuleBase):
 
     out_keys = [STATE_VALUE]
 
+    def check_algorithm(self, algorithm) -> None:
+        """Refuse MAPPO settings this critic cannot serve (a ``ValueError`` naming them); most accept all."""
+
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         """Write ``STATE_VALUE`` at the root and under ``"next"`` of a ``[*B, T]`` rollout, once.

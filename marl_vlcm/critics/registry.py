@@ -9,6 +9,7 @@ from typing import Any
 # name -> (config class, critic class), as import paths so that heavy critics stay unimported.
 CRITICS: dict[str, tuple[str, str]] = {
     "mlp": ("marl_vlcm.critics.mlp.config:MlpCriticConfig", "marl_vlcm.critics.mlp.model:MlpCritic"),
+    "vlcm": ("marl_vlcm.critics.vlcm.config:VlcmCriticConfig", "marl_vlcm.critics.vlcm.critic:VlcmCritic"),
 }
 
 
@@ -20,6 +21,9 @@ class WorldInfo:
     n_agents: int
     obs_dim: int
     state_dim: int
+    action_dim: int = 0  # discrete: number of actions; continuous: action size
+    discrete: bool = False
+    overrides: tuple[tuple[str, Any], ...] = ()  # the world's overrides, as sorted (key, value) pairs
 
 
 def _load(path: str) -> Any:
@@ -37,6 +41,12 @@ def critic_config_class(name: str) -> type:
     if name not in CRITICS:
         raise ValueError(f"critic={name!r} is invalid; valid critics: {', '.join(critic_names())}")
     return _load(CRITICS[name][0])
+
+
+def critic_env_kwargs(cfg: Any) -> dict[str, Any]:
+    """What the env must emit for the critic ``cfg`` describes (e.g. BEV frames); ``{}`` for most."""
+    env_kwargs = getattr(cfg, "env_kwargs", None)
+    return env_kwargs() if callable(env_kwargs) else {}
 
 
 def make_critic(cfg: Any, world: WorldInfo):

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
 from tensordict import TensorDictBase
 from torchrl.envs import (EnvBase, FlattenObservation, RewardSum, SerialEnv, StepCounter, Transform,
                           TransformedEnv)
@@ -35,14 +37,45 @@ def train_env_names() -> list[str]:
     return names() + [VMAS_PREFIX + task for task in VMAS_TASKS]
 
 
+class VisualPettingZooWrapper(PettingZooWrapper):
+    """``PettingZooWrapper`` that also emits the world's BEV ``"frame"`` ``[r, r, 3]`` uint8, its
+    ``"adjacency"`` ``[n, n]`` and ``"world_seed"`` ``[1]`` (the episode's prompt is a function of the
+    world and this seed) at every reset and step, for critics that read them."""
+
+    def _make_specs(self, env) -> None:
+        super()._make_specs(env)
+        from marl_vlcm.envs.offroad.torchrl_env import visual_specs
+
+        self.observation_spec.update(visual_specs(0, len(env.possible_agents), env.resolution, self.device))
+
+    def _visual(self, out: TensorDictBase) -> TensorDictBase:
+        out.set("frame", torch.from_numpy(self._env.render()).to(self.device))
+        out.set("adjacency", torch.from_numpy(self._env.adjacency()).to(self.device))
+        out.set("world_seed", torch.tensor([self._episode_seed], device=self.device))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._episode_seed = int(kwargs.get("seed") or 0)
+        return self._visual(super()._reset(tensordict, **kwargs))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._visual(super()._step(tensordict))
+
+
 def to_torchrl(world: str | MultiAgentWorld, device: str = "cpu", seed: int | None = None,
-               **overrides: Any) -> EnvBase:
-    """Wrap one world (a registered name or an instance) with TorchRL's ``PettingZooWrapper``."""
+               bev_resolution: int | None = None, **overrides: Any) -> EnvBase:
+    """Wrap one world (a registered name or an instance) with TorchRL's ``PettingZooWrapper`` (with the
+    visual keys of :class:`VisualPettingZooWrapper` when ``bev_resolution`` is set)."""
     if overrides and not isinstance(world, str):
         raise ValueError(f"overrides {sorted(overrides)} given with a built world; pass a name instead")
+    if bev_resolution is not None:
+        if not isinstance(world, str):
+            raise ValueError("bev_resolution needs a world name (the resolution is a world override)")
+        overrides = {**overrides, "resolution": bev_resolution}
     env = make(world, **overrides) if isinstance(world, str) else world
-    return PettingZooWrapper(env, return_state=True, group_map={AGENTS_GROUP: list(env.possible_agents)},
-                             categorical_actions=True, use_mask=False, seed=seed, device=device)
+    wrapper = PettingZooWrapper if bev_resolution is None else VisualPettingZooWrapper
+    return wrapper(env, return_state=True, group_map={AGENTS_GROUP: list(env.possible_agents)},
+                   categorical_actions=True, use_mask=False, seed=seed, device=device)
 
 
 class TeamReward(Transform):
@@ -61,7 +94,7 @@ class TeamReward(Transform):
 
 
 def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | None = None,
-                   team_reward: bool = True, **overrides: Any) -> EnvBase:
+                   team_reward: bool = True, bev_resolution: int | None = None, **overrides: Any) -> EnvBase:
     """A batched TorchRL env of ``num_envs`` copies of world ``name`` for MAPPO.
 
     Args:
@@ -70,8 +103,12 @@ def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | No
         device: torch device of the env's tensors.
         seed: seeds the env (``None``: fresh entropy).
         team_reward: train on the mean reward over agents (the paper's team reward).
+        bev_resolution: also emit ``"frame"``, ``"adjacency"`` and ``"world_seed"`` (BEV frames of this
+            size) for critics that read them; marl-vlcm worlds only.
         **overrides: world overrides (``max_steps`` included); for VMAS, scenario kwargs.
     """
+    if bev_resolution is not None and name.startswith(VMAS_PREFIX):
+        raise ValueError(f"env={name!r} renders no BEV frames; critics that read frames need a marl-vlcm world")
     if name.startswith(VMAS_PREFIX):
         env = _vmas_env(name, num_envs, device, seed, **overrides)
     elif name not in names():
@@ -80,11 +117,12 @@ def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | No
         from marl_vlcm.envs.offroad.torchrl_env import OffroadTorchEnv
 
         env = OffroadTorchEnv(make_config(name, **overrides), num_envs=num_envs, device=device, seed=seed,
-                              team_reward=team_reward)
+                              team_reward=team_reward, bev_resolution=bev_resolution)
         team_reward = False  # already the team reward
     else:
         make_config(name, **overrides)  # fail here, not in a worker, on a bad override
-        env = SerialEnv(num_envs, lambda: to_torchrl(name, device=device, **overrides), device=device)
+        env = SerialEnv(num_envs, lambda: to_torchrl(name, device=device, bev_resolution=bev_resolution, **overrides),
+                        device=device)
         if seed is not None:
             env.set_seed(seed)
     env = TransformedEnv(env)
@@ -118,11 +156,18 @@ def _vmas_env(name: str, num_envs: int, device: str, seed: int | None, **overrid
                    seed=seed, categorical_actions=True, **kwargs)
 
 
-def world_info(env: EnvBase, name: str):
+def world_info(env: EnvBase, name: str, overrides: dict[str, Any] | None = None):
     """Sizes of an env built by :func:`make_train_env`, for the critic registry."""
+    from torchrl.data import Categorical, OneHot
+
     from marl_vlcm.critics.registry import WorldInfo
+    from marl_vlcm.keys import ACTION
 
     obs = env.observation_spec[OBSERVATION]
+    action = env.full_action_spec[ACTION]
+    discrete = isinstance(action, (Categorical, OneHot))
     return WorldInfo(name=name, n_agents=obs.shape[-2], obs_dim=obs.shape[-1],
-                     state_dim=env.observation_spec[STATE].shape[-1])
+                     state_dim=env.observation_spec[STATE].shape[-1],
+                     action_dim=int(action.space.n) if discrete else int(action.shape[-1]), discrete=discrete,
+                     overrides=tuple(sorted((overrides or {}).items())))
 

@@ -26,6 +26,7 @@ from marl_vlcm.algorithms.mappo import Mappo
 from marl_vlcm.checkpoint import load_checkpoint, save_checkpoint
 from marl_vlcm.critics import critic_names, make_critic
 from marl_vlcm.critics.base import AutocastCritic
+from marl_vlcm.critics.registry import critic_env_kwargs
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env, train_env_names, world_info
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F401  (the CLI's hook)
@@ -75,10 +76,13 @@ class Trainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.env_kwargs = {"team_reward": cfg.env.team_reward, **cfg.env.world_overrides()}
+        # collection envs also emit what the critic reads (BEV frames for critic=vlcm); evaluation ones do not
+        self.collect_kwargs = {**self.env_kwargs, **critic_env_kwargs(cfg.critic)}
         env = self._make_env()
         dtype = autocast_dtype(cfg.precision)
         self.actor = make_actor(cfg.actor, env, autocast=dtype)
-        self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name))
+        self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name, cfg.env.world_overrides()))
+        self.critic.check_algorithm(cfg.algorithm)
         if dtype is not None:
             self.critic = AutocastCritic(self.critic, dtype)
         self.learner = Mappo(cfg.algorithm, self.actor, self.critic, cfg.actor.lr, cfg.critic.lr).to(cfg.device)
@@ -92,7 +96,7 @@ class Trainer:
         self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)))
 
     def _make_env(self):
-        return make_train_env(self.cfg.env.name, self.cfg.env.num_envs, seed=self.cfg.seed, **self.env_kwargs)
+        return make_train_env(self.cfg.env.name, self.cfg.env.num_envs, seed=self.cfg.seed, **self.collect_kwargs)
 
     def _make_collector(self, env):
         cfg = self.cfg
@@ -100,7 +104,7 @@ class Trainer:
             return Collector(env, self.actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
                              reset_at_each_iter=True, device=cfg.device)
         env.close()
-        make = lambda: make_train_env(cfg.env.name, cfg.env.num_envs, **self.env_kwargs)  # noqa: E731
+        make = lambda: make_train_env(cfg.env.name, cfg.env.num_envs, **self.collect_kwargs)  # noqa: E731
         collector = MultiSyncCollector([make] * cfg.collector.workers, self.actor, total_frames=-1,
                                        frames_per_batch=cfg.frames_per_batch, device=cfg.device)
         collector.set_seed(cfg.seed + 7919 * self.iteration)

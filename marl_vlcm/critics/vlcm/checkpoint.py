@@ -55,7 +55,8 @@ def read_card(directory: str | Path) -> dict[str, Any]:
 def load_critic(directory: str | Path, backbone=None, **model_overrides: Any):
     """The :class:`VisionLanguageCritic` of a checkpoint and its card. ``backbone``: an already loaded
     one to reuse (not yet wrapped with adapters); it must match the checkpoint's fingerprint."""
-    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+    from marl_vlcm.critics.vlcm.config import VlcmModelConfig
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic
 
     card = read_card(directory)
     model = VisionLanguageCritic(VlcmModelConfig(**{**card["model"], **model_overrides}), backbone=backbone)
@@ -63,8 +64,10 @@ def load_critic(directory: str | Path, backbone=None, **model_overrides: Any):
     return model, card
 
 
-def load_weights(model, directory: str | Path) -> dict[str, Any]:
-    """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint."""
+def load_weights(model, directory: str | Path, allow_new_adapters: bool = False) -> dict[str, Any]:
+    """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint.
+    ``allow_new_adapters``: a ``frozen`` checkpoint may seed a ``lora`` model (its fresh adapters start
+    as the identity: LoRA's B matrices are zero)."""
     from safetensors.torch import load_file
 
     card = read_card(directory)
@@ -73,6 +76,8 @@ def load_weights(model, directory: str | Path) -> dict[str, Any]:
         raise ValueError(f"checkpoint {directory} was trained on backbone {card['backbone']}, not on {found}")
     state = load_file(str(Path(directory) / WEIGHTS))
     missing = set(model.trainable_state_dict()) - set(state)
+    if allow_new_adapters:
+        missing = {k for k in missing if "lora_" not in k}
     unexpected = set(state) - set(model.state_dict())
     if missing or unexpected:
         raise ValueError(f"checkpoint {directory} does not fit the model (mode {card['model']['mode']!r}): missing "

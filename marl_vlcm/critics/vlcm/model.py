@@ -10,56 +10,18 @@ Steps outside the episode (``valid`` False) are masked out of attention.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-MODES = ("frozen", "lora")
+from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig  # noqa: F401  (re-exported)
+
 # LoRA targets, as full-match regexes on module paths: the vision tower's and the LM's attention and MLP
 # projections only, so the VLCM's own modules (graph, projection, heads) never match.
 LORA_TARGETS = (r".*vision_tower.*\.(self_attn\.(q_proj|k_proj|v_proj|out_proj)|mlp\.(fc1|fc2))"
                 r"|.*language_model.*\.(self_attn\.(q_proj|k_proj|v_proj|o_proj)|mlp\.(gate_proj|up_proj|down_proj))")
 QUANTILES = (0.05, 0.95)
-
-
-@dataclass
-class VlcmModelConfig:
-    """Architecture of the MA-VLCM.
-
-    Attributes:
-        backbone: ``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
-        mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
-        lora_rank / lora_alpha / lora_dropout: LoRA settings (the paper's r=16, alpha=32).
-        gat_hidden: width of the graph module (the paper's 256); gat_layers / gat_heads: its depth and heads.
-        max_steps: longest clip (time embeddings); clips up to 64 + 32 steps.
-        obs_width / action_width: per-agent observation / action features the input encoders take
-            (narrower inputs are zero-padded; one encoder per world family).
-        dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
-        gradient_checkpointing: recompute the LM's activations in backward (saves memory).
-    """
-
-    backbone: str = "tiny"
-    mode: str = "frozen"
-    lora_rank: int = 16
-    lora_alpha: int = 32
-    lora_dropout: float = 0.0
-    gat_hidden: int = 256
-    gat_layers: int = 2
-    gat_heads: int = 4
-    max_steps: int = 128
-    obs_width: int = 96
-    action_width: int = 8
-    families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
-    dtype: str = "fp32"
-    gradient_checkpointing: bool = False
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
-        if self.dtype not in ("fp32", "bf16"):
-            raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
 
 
 def world_family(world: str) -> str:
@@ -213,13 +175,13 @@ class VisionLanguageCritic(nn.Module):
         if total > self.backbone.max_positions:
             raise ValueError(f"a clip of {steps} steps needs {total} tokens, more than the backbone's context "
                              f"of {self.backbone.max_positions}")
-        # prompts are left-padded with the pad token (attended to: a fully masked query row would turn
-        # NaN in SDPA) so that every clip's body starts at the same position
-        pad = self.backbone.embed(torch.tensor([self.backbone.tokenizer.pad_token_id], device=body.device))
-        embeds = pad.to(body.dtype).expand(b, total, width).clone()
-        mask = torch.ones(b, total, dtype=torch.long, device=body.device)
+        # prompts are left-padded (masked out, positions counted from each clip's first real token), so a
+        # clip's values do not depend on the other clips of its batch
+        embeds = body.new_zeros(b, total, width)
+        mask = torch.zeros(b, total, dtype=torch.long, device=body.device)
         for i, p in enumerate(prompts):
             embeds[i, longest - p.shape[0]:longest] = p.to(body.dtype)
+            mask[i, longest - p.shape[0]:longest] = 1
         embeds[:, longest:] = body
         mask[:, longest:] = body_mask.long()
         positions = longest + torch.arange(steps, device=body.device) * (k + 1) + k
@@ -238,7 +200,8 @@ class VisionLanguageCritic(nn.Module):
         if frame_tokens is None:
             frame_tokens = self.frame_tokens(clip["frames"])
         embeds, mask, positions, h = self.sequence(clip, frame_tokens)
-        hidden = self.backbone.hidden_states(embeds, mask)
+        position_ids = (mask.cumsum(-1) - 1).clamp(min=0)
+        hidden = self.backbone.hidden_states(embeds, mask, position_ids)
         phi = torch.gather(hidden, 1, positions[..., None].expand(-1, -1, hidden.shape[-1])).float()
         features = torch.cat([phi, h.float()], -1)
         raw = self.value_head(features).squeeze(-1)

@@ -8,12 +8,21 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from marl_vlcm.envs.base import distance_adjacency
 from marl_vlcm.envs.offroad.config import OffroadConfig
 from marl_vlcm.envs.offroad.env import DISCRETE_ACTIONS
 from marl_vlcm.envs.offroad.world import OBS_BOUND, OffroadBatch
 from marl_vlcm.keys import AGENTS
 
 _SEED_LIMIT = 2**31  # per-world seeds lie in [0, _SEED_LIMIT)
+
+
+def visual_specs(num_envs: int, n_agents: int, resolution: int, device) -> dict:
+    """Specs of the visual keys a world emits for critics that read them (``bev_resolution``)."""
+    lead = (num_envs,) if num_envs else ()
+    return {"frame": Bounded(0, 255, lead + (resolution, resolution, 3), dtype=torch.uint8, device=device),
+            "adjacency": Bounded(0, 1, lead + (n_agents, n_agents), dtype=torch.uint8, device=device),
+            "world_seed": Unbounded(lead + (1,), dtype=torch.int64, device=device)}
 
 
 class OffroadTorchEnv(EnvBase):
@@ -33,12 +42,15 @@ class OffroadTorchEnv(EnvBase):
         seed: seed of the per-world seed generator (``None``: fresh entropy).
         team_reward: give every robot the mean reward of its world (the paper's team reward) instead
             of its own.
+        bev_resolution: also emit each world's BEV ``"frame"`` ``[B, r, r, 3]`` uint8, its ``"adjacency"``
+            ``[B, n, n]`` and ``"world_seed"`` ``[B, 1]`` (for critics that read them; rendering costs).
     """
 
     def __init__(self, config: OffroadConfig, num_envs: int, device: str | torch.device = "cpu",
-                 seed: int | None = None, team_reward: bool = True) -> None:
+                 seed: int | None = None, team_reward: bool = True, bev_resolution: int | None = None) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config
+        self.bev_resolution = bev_resolution
         self.team_reward = team_reward
         self.batch = OffroadBatch(config, n_worlds=num_envs)
         self.n_agents = n = config.n_agents
@@ -55,6 +67,11 @@ class OffroadTorchEnv(EnvBase):
                               device=self.device),
              "episode_success": Categorical(2, (num_envs, 1), dtype=torch.bool, device=self.device)},
             shape=self.batch_size, device=self.device)
+        if bev_resolution is not None:
+            from marl_vlcm.envs.offroad.render import BevRenderer
+
+            self.renderers = [BevRenderer(self.batch.terrain, bev_resolution, n) for _ in range(num_envs)]
+            self.observation_spec.update(visual_specs(num_envs, n, bev_resolution, self.device))
         if self._discrete:
             action = Categorical(len(DISCRETE_ACTIONS), agents_shape, dtype=torch.int64, device=self.device)
         else:
@@ -80,8 +97,8 @@ class OffroadTorchEnv(EnvBase):
         return torch.from_numpy(array).to(self.device)
 
     def _observe(self, obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray) -> TensorDict:
-        """Observation, state, success and done entries of all worlds."""
-        return TensorDict(
+        """Observation, state, success and done entries of all worlds (and the visual ones)."""
+        out = TensorDict(
             {AGENTS: TensorDict({"observation": self._tensor(obs)}, batch_size=obs.shape[:2]),
              "state": self._tensor(self.batch.state()),
              "episode_success": self._tensor(self.batch.reached.all(-1)[:, None]),
@@ -89,6 +106,16 @@ class OffroadTorchEnv(EnvBase):
              "terminated": self._tensor(terminated[:, None]),
              "truncated": self._tensor(truncated[:, None])},
             batch_size=self.batch_size, device=self.device)
+        if self.bev_resolution is not None:
+            batch = self.batch
+            frames = []
+            for b, renderer in enumerate(self.renderers):
+                renderer.draw_trails(batch.trails[:batch.t[b] + 1, b])
+                frames.append(renderer.frame(batch.pos[b], batch.heading[b], batch.goal[b], batch.reached[b]))
+            out["frame"] = self._tensor(np.stack(frames))
+            out["adjacency"] = self._tensor(distance_adjacency(batch.pos, self.config.comm_radius))
+            out["world_seed"] = self._tensor(self.world_seeds[:, None].copy())
+        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         """Reset the worlds selected by ``tensordict["_reset"]`` (all of them without it)."""
@@ -97,6 +124,9 @@ class OffroadTorchEnv(EnvBase):
             mask = tensordict.get("_reset").reshape(-1).cpu().numpy()
         self.world_seeds[mask] = self._rng.integers(_SEED_LIMIT, size=int(mask.sum()))
         obs = self.batch.reset(self.world_seeds, mask=mask)
+        if self.bev_resolution is not None:
+            for b in np.flatnonzero(mask):
+                self.renderers[b].reset()
         not_done = np.zeros(self.batch.n_worlds, bool)
         return self._observe(obs, not_done, not_done)
 

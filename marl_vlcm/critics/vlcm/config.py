@@ -1,0 +1,82 @@
+"""Configs of the MA-VLCM (light: no torch import, so Hydra can compose them cheaply)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+MODES = ("frozen", "lora")
+
+
+@dataclass
+class VlcmModelConfig:
+    """Architecture of the MA-VLCM.
+
+    Attributes:
+        backbone: ``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
+        mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
+        lora_rank / lora_alpha / lora_dropout: LoRA settings (the paper's r=16, alpha=32).
+        gat_hidden: width of the graph module (the paper's 256); gat_layers / gat_heads: its depth and heads.
+        max_steps: longest clip (time embeddings); clips up to 64 + 32 steps.
+        obs_width / action_width: per-agent observation / action features the input encoders take
+            (narrower inputs are zero-padded; one encoder per world family).
+        dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
+        gradient_checkpointing: recompute the LM's activations in backward (saves memory).
+    """
+
+    backbone: str = "tiny"
+    mode: str = "frozen"
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0
+    gat_hidden: int = 256
+    gat_layers: int = 2
+    gat_heads: int = 4
+    max_steps: int = 128
+    obs_width: int = 96
+    action_width: int = 8
+    families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
+    dtype: str = "fp32"
+    gradient_checkpointing: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
+
+
+@dataclass
+class VlcmCriticConfig:
+    """``critic=vlcm``: a pretrained MA-VLCM as MAPPO's centralized critic, served in-process.
+
+    Attributes:
+        name: registry name.
+        checkpoint: a ``marl-vlcm pretrain`` checkpoint directory (``None``: an untrained model from
+            ``model``, for smoke tests only). Must be trained on ``causal`` clips with ``previous`` actions.
+        mode: ``frozen`` (fixed: MAPPO trains only the actors) or ``lora`` (adapters and heads keep
+            training on MAPPO's value targets, at ``lr``; the visual tokens stay cached without gradient).
+        lr: learning rate of the trainable critic parameters in ``lora`` mode.
+        backbone: load the backbone from here instead of the checkpoint's (a local copy).
+        model: the architecture when there is no checkpoint.
+        horizon: clip length when there is no checkpoint (else the checkpoint's).
+        bev_resolution: side of the BEV frames the env renders for the critic.
+        window_batch: windows per forward.
+    """
+
+    name: str = "vlcm"
+    checkpoint: str | None = None
+    mode: str = "frozen"
+    lr: float = 1e-4
+    backbone: str | None = None
+    model: VlcmModelConfig = field(default_factory=VlcmModelConfig)
+    horizon: int = 32
+    bev_resolution: int = 64
+    window_batch: int = 16
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"critic.mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+
+    def env_kwargs(self) -> dict:
+        """What the env must emit for this critic: BEV frames, the graph and the episode seed."""
+        return {"bev_resolution": self.bev_resolution}

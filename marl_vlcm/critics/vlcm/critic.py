@@ -1,0 +1,233 @@
+"""``critic=vlcm``: a pretrained MA-VLCM as MAPPO's centralized critic, served in-process.
+
+Per collected batch (:meth:`VlcmCritic.estimate_values`, once, no gradient):
+
+1. the batch's states are laid out per env as episodes (cut at resets): every root state, plus the
+   ``next`` state where an episode ends or the batch does (terminal / bootstrap states);
+2. every state's BEV frame goes through the vision tower once (the frame cache);
+3. each episode is tiled into windows of ``H`` consecutive states (the last one shorter); one causal
+   forward of a window gives the value of each of its states, seen with the window's past only (between
+   1 and ``H`` steps of context: the value the pretrained critic learned for every step of a causal clip);
+4. windows are batched, and the values land in ``("agents", "state_value")`` (root and ``next``).
+
+Windows never cross an episode boundary, and no state sees a later one. Node features carry the
+previous action (zero at an episode start), as in the ``previous``-action clips the critic is trained on.
+In ``frozen`` mode the loss reads these values back; in ``lora`` mode the loss recomputes the windows of
+its minibatch with gradient (visual tokens stay cached, without gradient).
+
+Scale: the VLCM predicts discounted returns of the team reward on the dataset's scale, which is the
+scale of MAPPO's value targets when MAPPO trains on the same team reward and discount, without value
+normalisation; :meth:`check_algorithm` refuses a different discount or PopArt normalisation.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+
+from marl_vlcm.critics.base import Critic
+from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE
+
+WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
+
+
+class VlcmCritic(Critic):
+    """The MA-VLCM behind the critic contract (see the module docstring)."""
+
+    def __init__(self, cfg, world) -> None:
+        super().__init__()
+        from marl_vlcm.critics.vlcm.checkpoint import load_weights, read_card
+        from marl_vlcm.critics.vlcm.model import VisionLanguageCritic
+
+        self.cfg, self.world = cfg, world
+        model_cfg, self.horizon, self.gamma = cfg.model, cfg.horizon, None
+        if cfg.checkpoint is not None:
+            card = read_card(cfg.checkpoint)
+            if card["convention"] != "causal":
+                raise ValueError(f"critic.checkpoint={cfg.checkpoint} was trained on {card['convention']!r} clips: "
+                                 "those read the H frames after a step, which do not exist while MAPPO collects; "
+                                 "pretrain with data.clip.convention=causal for a MAPPO critic")
+            if card.get("actions", "current") != "previous":
+                raise ValueError(f"critic.checkpoint={cfg.checkpoint} was trained with each step's own action: "
+                                 "a baseline V(s_t) must not see a_t; pretrain with data.clip.actions=previous")
+            from marl_vlcm.critics.vlcm.config import VlcmModelConfig
+
+            model_cfg = VlcmModelConfig(**card["model"])
+            self.horizon, self.gamma = card["horizon"], card["gamma"]
+        model_cfg.mode = cfg.mode
+        if cfg.backbone:
+            model_cfg.backbone = cfg.backbone
+        self.model = VisionLanguageCritic(model_cfg)
+        if cfg.checkpoint is not None:
+            load_weights(self.model, cfg.checkpoint, allow_new_adapters=True)
+        if cfg.mode == "frozen":
+            self.model.requires_grad_(False)
+        self.model.eval()
+        self.in_keys = [OBSERVATION, ACTION, "frame", "adjacency", "world_seed", WINDOW, POSITION, CACHED]
+        self._prompts: dict[int, str] = {}
+        self._windows: TensorDict | None = None
+
+    # -- the contract ---------------------------------------------------------------------------------
+    def check_algorithm(self, algorithm) -> None:
+        if algorithm.value_norm:
+            raise ValueError("algorithm.value_norm=true is invalid with critic=vlcm: the VLCM predicts returns on "
+                             "the dataset's scale, which PopArt normalisation would misread; set "
+                             "algorithm.value_norm=false (preset=vlcm does)")
+        if self.gamma is not None and abs(algorithm.gamma - self.gamma) > 1e-9:
+            raise ValueError(f"algorithm.gamma={algorithm.gamma} is invalid with critic.checkpoint={self.cfg.checkpoint}:"
+                             f" it predicts returns discounted with gamma={self.gamma}")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Values of a minibatch of states valued by :meth:`estimate_values`: recomputed from their
+        windows with gradient when the critic trains (``lora``), read back otherwise."""
+        if torch.is_grad_enabled() and self.cfg.mode == "lora":
+            value = self._window_values(tensordict.get(WINDOW), tensordict.get(POSITION))
+        else:
+            value = tensordict.get(CACHED)
+        tensordict.set(STATE_VALUE, value[..., None, None].expand(*value.shape, self.world.n_agents, 1))
+        return tensordict
+
+    @torch.no_grad()
+    def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
+        """Values of every root and ``next`` state of a ``[E, T]`` rollout (module docstring)."""
+        states, root_index, next_index = self._layout(batch)
+        windows, window_of, position_of = self._tile(batch, states)
+        values = torch.cat([self.model(windows[i:i + self.cfg.window_batch],
+                                       frame_tokens=windows["frame_tokens"][i:i + self.cfg.window_batch])["value"]
+                            for i in range(0, windows.batch_size[0], self.cfg.window_batch)])
+        per_state = values[window_of, position_of]
+        n = self.world.n_agents
+        root_value, next_value = per_state[root_index], per_state[next_index]
+        batch.set(STATE_VALUE, root_value[..., None, None].expand(*root_value.shape, n, 1).clone())
+        batch.set(("next", *STATE_VALUE), next_value[..., None, None].expand(*next_value.shape, n, 1).clone())
+        batch.set(CACHED, root_value)
+        batch.set(WINDOW, window_of[root_index])
+        batch.set(POSITION, position_of[root_index])
+        self._windows = windows
+        return batch
+
+    # -- layout ---------------------------------------------------------------------------------------
+    @staticmethod
+    def _layout(batch: TensorDictBase) -> tuple[list[list[tuple[int, int, int]]], torch.Tensor, torch.Tensor]:
+        """Episodes of states ``(source, env, t)`` (source 0: root, 1: next) and the state index of every
+        root and next entry of the batch."""
+        envs, steps = batch.batch_size
+        done = batch.get(("next", DONE)).reshape(envs, steps).tolist()
+        episodes: list[list[tuple[int, int, int]]] = []
+        root_index = torch.empty(envs, steps, dtype=torch.long)
+        next_index = torch.empty(envs, steps, dtype=torch.long)
+        count = 0
+        for e in range(envs):
+            episode: list[tuple[int, int, int]] = []
+            for t in range(steps):
+                root_index[e, t] = count
+                episode.append((0, e, t))
+                count += 1
+                if done[e][t] or t == steps - 1:  # the episode's last state (terminal, truncated or cut)
+                    next_index[e, t] = count
+                    episode.append((1, e, t))
+                    count += 1
+                    episodes.append(episode)
+                    episode = []
+                else:
+                    next_index[e, t] = count  # the next root state
+        return episodes, root_index, next_index
+
+    def _tile(self, batch: TensorDictBase, episodes: list[list[tuple[int, int, int]]]
+              ) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
+        """Windows ``[W, H]`` of consecutive states of one episode, with their cached visual tokens, and
+        each state's (window, position)."""
+        horizon = self.horizon
+        source, env, time = (torch.tensor(x) for x in zip(*[s for ep in episodes for s in ep]))
+        stacked = torch.stack([batch.select(OBSERVATION, "frame", "adjacency", "world_seed"),
+                               batch["next"].select(OBSERVATION, "frame", "adjacency", "world_seed")])
+        states = stacked[source, env, time]  # [S]
+        actions = self._action_features(batch.get(ACTION))[env, time]
+        previous = torch.zeros_like(actions)  # a_{t-1}: the action taken at the state before, in its episode
+        window_of = torch.empty(len(source), dtype=torch.long)
+        position_of = torch.empty(len(source), dtype=torch.long)
+        rows, index, w, offset = [], [], 0, 0
+        for episode in episodes:
+            ids = torch.arange(offset, offset + len(episode))
+            previous[ids[1:]] = actions[ids[:-1]]
+            for start in range(0, len(episode), horizon):
+                chunk = ids[start:start + horizon]
+                window_of[chunk] = w
+                position_of[chunk] = torch.arange(len(chunk))
+                rows.append(chunk)
+                w += 1
+            offset += len(episode)
+        tokens = torch.cat([self.model.frame_tokens(states["frame"][i:i + 256].movedim(-1, -3)[:, None])[:, 0]
+                            for i in range(0, len(source), 256)])
+        padded = torch.nn.utils.rnn.pad_sequence(rows, batch_first=True, padding_value=-1)[:, :horizon]
+        if padded.shape[1] < horizon:
+            padded = torch.nn.functional.pad(padded, (0, horizon - padded.shape[1]), value=-1)
+        valid = padded >= 0
+        take = padded.clamp(min=0)
+        n, p = self.world.n_agents, self.world.obs_dim
+        windows = TensorDict({
+            "obs": states[OBSERVATION][take] * valid[..., None, None], "actions": previous[take] * valid[..., None, None],
+            "adjacency": states["adjacency"][take] * valid[..., None, None], "valid": valid,
+            "frame_tokens": tokens[take] * valid[..., None, None],
+            "agent_mask": torch.ones(len(rows), n, dtype=torch.bool), "obs_mask": torch.ones(len(rows), n, p, dtype=torch.bool),
+            "action_mask": torch.ones(len(rows), actions.shape[-1], dtype=torch.bool)}, batch_size=[len(rows)])
+        seeds = states["world_seed"][take[:, 0], 0].tolist()
+        windows["prompt"] = NonTensorStack.from_list([self.prompt(int(s)) for s in seeds])
+        windows["world"] = NonTensorStack.from_list([self.world.name] * len(rows))
+        return windows, window_of, position_of
+
+    def _action_features(self, actions: torch.Tensor) -> torch.Tensor:
+        if self.world.discrete:
+            return torch.nn.functional.one_hot(actions.long(), self.world.action_dim).float()
+        return actions.float()
+
+    def _window_values(self, window: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """Values (with gradient) of states given by (window, position): each needed window once."""
+        if self._windows is None:
+            raise RuntimeError("critic=vlcm: forward before estimate_values on the batch")
+        unique, inverse = torch.unique(window, return_inverse=True)
+        chosen = self._windows[unique]
+        values = torch.cat([self.model(chosen[i:i + self.cfg.window_batch],
+                                       frame_tokens=chosen["frame_tokens"][i:i + self.cfg.window_batch])["value"]
+                            for i in range(0, len(unique), self.cfg.window_batch)])
+        return values[inverse, position]
+
+    def prompt(self, seed: int) -> str:
+        """The world's prompt for the episode seeded ``seed`` (built once per seed)."""
+        if seed not in self._prompts:
+            from marl_vlcm.envs import make
+
+            env = make(self.world.name, **dict(self.world.overrides))
+            env.reset(seed=seed)
+            self._prompts[seed] = env.prompt
+        return self._prompts[seed]
+
+    def naive_values(self, batch: TensorDictBase) -> torch.Tensor:
+        """Reference values of the root states, each from its own forward on its own window (frames
+        through the vision tower every time): what :meth:`estimate_values` computes once per frame."""
+        states, root_index, _ = self._layout(batch)
+        windows, window_of, position_of = self._tile(batch, states)
+        out = torch.empty(root_index.shape)
+        for e in range(root_index.shape[0]):
+            for t in range(root_index.shape[1]):
+                state = root_index[e, t]
+                w, k = int(window_of[state]), int(position_of[state])
+                clip = windows[w:w + 1].clone()
+                # this state's context: its window up to it
+                steps = {key: clip[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid")}
+                context = TensorDict({**steps, **{key: clip[key] for key in ("agent_mask", "obs_mask", "action_mask")}},
+                                     batch_size=[1])
+                context["prompt"] = NonTensorStack.from_list(list(clip["prompt"]))
+                context["world"] = NonTensorStack.from_list(list(clip["world"]))
+                tokens = self.model.frame_tokens(self._frames_of(batch, states, w, k))
+                out[e, t] = self.model(context, frame_tokens=tokens)["value"][0, k]
+        return out
+
+    def _frames_of(self, batch: TensorDictBase, episodes, w: int, k: int) -> torch.Tensor:
+        """``[1, k + 1, 3, r, r]`` frames of window ``w`` up to position ``k``."""
+        flat = [s for ep in episodes for start in range(0, len(ep), self.horizon) for s in [ep[start:start + self.horizon]]]
+        frames = [batch["frame"][e, t] if src == 0 else batch["next", "frame"][e, t] for src, e, t in flat[w][:k + 1]]
+        return torch.stack(frames).movedim(-1, -3)[None]
+
+    def extra_repr(self) -> str:
+        return f"mode={self.cfg.mode}, horizon={self.horizon}, checkpoint={self.cfg.checkpoint}"
