@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/marl-vlcm demo
+	$(BIN)/marl-vlcm pipeline
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2

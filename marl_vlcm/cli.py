@@ -21,6 +21,8 @@ JOBS: dict[str, str] = {
     "check-data": "marl_vlcm.jobs.check_data",
     "pretrain": "marl_vlcm.jobs.pretrain",
     "evaluate-critic": "marl_vlcm.jobs.evaluate_critic",
+    "compare": "marl_vlcm.jobs.compare",
+    "pipeline": "marl_vlcm.jobs.pipeline",
 }
 # jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.
 POSITIONAL: dict[str, str] = {"check-data": "dir"}

@@ -91,6 +91,23 @@ def plot_value_scatter(panels: dict[str, tuple[np.ndarray, np.ndarray]], path: s
     return _save(fig, path)
 
 
+def plot_curves(groups: dict[str, list[list[dict]]], path: str | Path, title: str,
+                key: str = "train/team_return") -> Path:
+    """Mean ± std over seeds of ``key`` against frames, one line per group (e.g. per critic)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, curves in groups.items():
+        length = min(len(c) for c in curves)
+        frames = np.array([p["frames"] for p in curves[0][:length]])
+        values = np.array([[p.get(key, np.nan) for p in c[:length]] for c in curves])
+        mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+        ax.plot(frames, mean, label=f"{label} (n={len(curves)})")
+        ax.fill_between(frames, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="frames", ylabel=key, title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

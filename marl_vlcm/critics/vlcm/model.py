@@ -116,11 +116,13 @@ class VisionLanguageCritic(nn.Module):
         features = width + cfg.gat_hidden  # LM hidden at <OBS>_t and the skip from h_t
         self.value_head = nn.Linear(features, 1)
         self.interval_head = nn.Linear(features, len(QUANTILES))
-        # returns are predicted as shift + scale * head (the training data's statistics), and the interval
-        # is widened by the split-conformal margin set at calibration
-        self.register_buffer("value_shift", torch.zeros(()))
-        self.register_buffer("value_scale", torch.ones(()))
-        self.register_buffer("conformal_margin", torch.zeros(()))
+        # returns are predicted as shift + scale * head with the training data's statistics per world
+        # family (their reward scales differ by 30x), and intervals are widened by a split-conformal margin
+        # per family, set at calibration
+        families = len(cfg.families)
+        self.register_buffer("value_shift", torch.zeros(families))
+        self.register_buffer("value_scale", torch.ones(families))
+        self.register_buffer("conformal_margin", torch.zeros(families))
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
     def _add_lora(self) -> None:
@@ -206,11 +208,24 @@ class VisionLanguageCritic(nn.Module):
         features = torch.cat([phi, h.float()], -1)
         raw = self.value_head(features).squeeze(-1)
         quantiles = self.interval_head(features)
-        value = self.value_shift + self.value_scale * raw
-        q = self.value_shift + self.value_scale * torch.sort(quantiles, -1).values
-        return TensorDict({"value": value, "raw_value": raw, "quantiles": q, "lower": q[..., 0] - self.conformal_margin,
-                           "upper": q[..., 1] + self.conformal_margin, "embedding": phi, "h": h},
+        family = self.family_index(clip.get_non_tensor("world"))[:, None]
+        shift, scale, margin = self.value_shift[family], self.value_scale[family], self.conformal_margin[family]
+        value = shift + scale * raw
+        q = shift[..., None] + scale[..., None] * torch.sort(quantiles, -1).values
+        return TensorDict({"value": value, "raw_value": raw, "quantiles": q, "lower": q[..., 0] - margin,
+                           "upper": q[..., 1] + margin, "embedding": phi, "h": h, "family": family.expand_as(raw)},
                           batch_size=value.shape)
+
+    def family_index(self, worlds) -> torch.Tensor:
+        """``[B]`` index into ``cfg.families`` of each clip's world."""
+        families = self.cfg.families
+        index = []
+        for world in worlds:
+            family = world_family(world)
+            if family not in families:
+                raise ValueError(f"world {world!r} is of family {family!r}; valid: {', '.join(families)}")
+            index.append(families.index(family))
+        return torch.tensor(index, device=self.value_shift.device)
 
 
 def clip_values(outputs: TensorDict, index: torch.Tensor) -> TensorDict:

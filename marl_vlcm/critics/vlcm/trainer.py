@@ -115,16 +115,18 @@ class VlcmTrainer:
         return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
     def _set_value_statistics(self) -> None:
-        """Shift/scale of the value outputs from the Monte-Carlo returns of a sample of training clips."""
-        clip_cfg = self._clip_config(frames=False, bootstrap=False, shuffle_buffer=0)
-        returns = []
+        """Shift/scale of the value outputs per world family, from the Monte-Carlo returns of up to
+        ``stats_clips`` training clips of each family (two per episode, over every shard)."""
+        clip_cfg = self._clip_config(frames=False, bootstrap=False, shuffle_buffer=0, clips_per_episode=2)
+        returns: dict[int, list[float]] = {}
         for clip in ClipDataset(self.dirs, clip_cfg, rank=0, world_size=1):
-            returns.append(float(clip["mc_return"]))
-            if len(returns) >= self.cfg.stats_clips:
-                break
-        values = torch.tensor(returns)
-        self.model.value_shift.fill_(float(values.mean()))
-        self.model.value_scale.fill_(max(float(values.std()), 1e-3))
+            family = int(self.model.family_index([clip["world"]])[0])
+            if len(returns.setdefault(family, [])) < self.cfg.stats_clips:
+                returns[family].append(float(clip["mc_return"]))
+        for family, values in returns.items():
+            values = torch.tensor(values)
+            self.model.value_shift[family] = float(values.mean())
+            self.model.value_scale[family] = max(float(values.std()) if len(values) > 1 else 1.0, 1e-3)
 
     def _clip_config(self, **overrides: Any):
         from dataclasses import replace
@@ -166,19 +168,21 @@ class VlcmTrainer:
         cfg, model = self.cfg, self.model
         out = model(batch)
         last = clip_values(out, batch["value_index"])
-        shift, scale = model.value_shift, model.value_scale
-        target = (self.targets(batch) - shift) / scale
         worlds = batch.get_non_tensor("world")
+        family = model.family_index(worlds)
+        shift, scale = model.value_shift[family], model.value_scale[family]
+        target = (self.targets(batch) - shift) / scale
         terms = {"value": value_loss(last["raw_value"], target)}
         if cfg.data.clip.convention == "causal" and cfg.step_loss_weight > 0:  # every step sees only its past
             valid = batch["valid"]
-            step_target = (batch["step_mc_return"] - shift) / scale
+            step_target = (batch["step_mc_return"] - shift[:, None]) / scale[:, None]
             terms["steps"] = cfg.step_loss_weight * value_loss(out["raw_value"][valid], step_target[valid])
         positive = batch["level"] == torch.tensor([self.best.get(w, -1) for w in worlds], device=self.device)
         terms["rank"] = cfg.con_weight * ranking_loss(last["raw_value"], target, worlds, cfg.rank_margin)
         terms["latent"] = cfg.con_weight * latent_contrastive_loss(last["embedding"], positive, worlds, cfg.latent_margin)
         mc = (batch["mc_return"] - shift) / scale
-        terms["interval"] = cfg.interval_weight * pinball_loss((last["quantiles"] - shift) / scale, mc, QUANTILES)
+        quantiles = (last["quantiles"] - shift[:, None]) / scale[:, None]
+        terms["interval"] = cfg.interval_weight * pinball_loss(quantiles, mc, QUANTILES)
         total = sum(terms.values())
         return total, {f"loss/{k}": float(v.detach()) for k, v in terms.items()}
 
@@ -246,8 +250,9 @@ class VlcmTrainer:
                 "checkpoint": str(self.run_dir / CHECKPOINT)}
 
     @torch.no_grad()
-    def calibrate(self) -> float:
-        """Split-conformal margin of the interval head on the calibration data (saved with the model)."""
+    def calibrate(self) -> dict[str, float]:
+        """Split-conformal margins of the interval head per world family, on the calibration data
+        (saved with the model): coverage holds for each family, not only pooled."""
         cfg = self.cfg
         self.model.eval()
         self.model.conformal_margin.zero_()
@@ -255,17 +260,23 @@ class VlcmTrainer:
         loader = torch.utils.data.DataLoader(ClipDataset(dataset_dirs(list(cfg.data.calibration)), clip_cfg, rank=0,
                                                          world_size=1),
                                              batch_size=cfg.micro_batch, collate_fn=collate_clips)
-        lower, upper, truth = [], [], []
+        lower, upper, truth, family = [], [], [], []
         for batch in loader:
             last = clip_values(self.model(batch.to(self.device)), batch["value_index"])
             lower.append(last["lower"])
             upper.append(last["upper"])
+            family.append(last["family"])
             truth.append(batch["mc_return"])
-        margin = conformal_margin(torch.cat(lower), torch.cat(upper), torch.cat(truth), cfg.coverage)
-        self.model.conformal_margin.fill_(margin)
+        lower, upper, truth, family = (torch.cat(x) for x in (lower, upper, truth, family))
+        margins = {}
+        for index, name in enumerate(cfg.model.families):
+            mine = family == index
+            if mine.any():
+                margins[name] = conformal_margin(lower[mine], upper[mine], truth[mine], cfg.coverage)
+                self.model.conformal_margin[index] = margins[name]
         if self.dist.rank == 0:
             save_critic(self.run_dir / CHECKPOINT, self.model, self._card())
-        return margin
+        return margins
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def _card(self) -> dict[str, Any]:

@@ -1,0 +1,142 @@
+"""``critic=vlcm``: the pretrained MA-VLCM inside MAPPO (frame cache, causal windows, modes, refusals)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from marl_vlcm import cli
+from marl_vlcm.critics import make_critic
+from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
+from marl_vlcm.envs.torchrl_env import make_train_env, world_info
+from marl_vlcm.keys import STATE_VALUE
+
+SMALL_MODEL = ["model.gat_hidden=32", "model.gat_heads=2"]
+TINY_TRAIN = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
+              "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "eval.episodes=0", "preset=vlcm"]
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny MA-VLCM pretrained for two steps on causal clips with previous actions (offroad-3ag)."""
+    root = tmp_path_factory.mktemp("vlcm-critic")
+    data = root / "data"
+    cli.main(["collect", "env=offroad-3ag", f"out_dir={data}", "episodes=4", "+overrides.max_steps=10",
+              "+overrides.map_size=24", "pilot_episodes=0", "levels=[{name: random, kind: random}, {name: expert}]"])
+    run = root / "pretrain"
+    cli.main(["pretrain", f"data.train=[{data}]", f"run_dir={run}", "data.clip.horizon=4", "data.workers=0",
+              "batch_size=4", "micro_batch=2", "steps=2", "stats_clips=16", "logger.wandb=false", *SMALL_MODEL])
+    return run / "checkpoint"
+
+
+def critic_for(name: str, checkpoint: Path | None = None, mode: str = "frozen", **env_overrides):
+    env = make_train_env(name, 2, seed=0, bev_resolution=64, **env_overrides)
+    cfg = VlcmCriticConfig(checkpoint=str(checkpoint) if checkpoint else None, mode=mode, horizon=4)
+    cfg.model.gat_hidden, cfg.model.gat_heads = 32, 2
+    return env, make_critic(cfg, world_info(env, name, env_overrides))
+
+
+@pytest.mark.parametrize("name", ["offroad-3ag", "rware-tiny-2ag"])
+def test_cached_values_equal_naive_ones(name: str, pretrained: Path) -> None:
+    env, critic = critic_for(name, pretrained if name.startswith("offroad") else None, max_steps=6)
+    rollout = env.rollout(11, break_when_any_done=False)  # resets inside the batch (max_steps 6)
+    assert rollout["next", "done"].any()
+    critic.estimate_values(rollout)
+    torch.testing.assert_close(critic.naive_values(rollout), rollout["vlcm", "value"], atol=1e-5, rtol=1e-5)
+    assert rollout[STATE_VALUE].shape == (2, 11, env.observation_spec["agents", "observation"].shape[-2], 1)
+
+
+def test_windows_never_cross_episode_boundaries() -> None:
+    env, critic = critic_for("offroad-3ag", max_steps=5)
+    rollout = env.rollout(10, break_when_any_done=False)  # episodes: steps 0-4 and 5-9 of each env
+    critic.estimate_values(rollout)
+    windows = rollout["vlcm", "window"]
+    assert not (set(windows[:, :5].flatten().tolist()) & set(windows[:, 5:].flatten().tolist()))
+    after = rollout["vlcm", "value"][:, 5:].clone()
+    changed = rollout.clone()
+    changed["frame"][:, :5] = 255 - changed["frame"][:, :5]  # the first episode only
+    changed["agents", "observation"][:, :5] += 1.0
+    changed["next", "frame"][:, :5] = 0
+    critic.estimate_values(changed)
+    torch.testing.assert_close(changed["vlcm", "value"][:, 5:], after)
+    assert not torch.allclose(changed["vlcm", "value"][:, :5], rollout["vlcm", "value"][:, :5])
+
+
+def test_values_depend_on_the_past_only() -> None:
+    env, critic = critic_for("offroad-3ag", max_steps=50)
+    rollout = env.rollout(8, break_when_any_done=False)
+    critic.estimate_values(rollout)
+    before = rollout["vlcm", "value"].clone()
+    changed = rollout.clone()
+    changed["frame"][:, 6:] = 0
+    changed["agents", "observation"][:, 6:] = 0
+    critic.estimate_values(changed)
+    torch.testing.assert_close(changed["vlcm", "value"][:, :6], before[:, :6])
+
+
+def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_path: Path) -> None:
+    from safetensors.torch import load_file
+
+    run_dir = tmp_path / "frozen"
+    cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", f"run_dir={run_dir}",
+              *TINY_TRAIN])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 160 and "train/loss_critic" in summary["curve"][-1]
+    learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
+    saved = load_file(str(pretrained / "critic.safetensors"))
+    for key, value in saved.items():
+        assert torch.equal(learner[f"critic.model.{key}"], value), key
+
+
+def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "lora"
+    cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=lora",
+              f"run_dir={run_dir}", *TINY_TRAIN])
+    learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
+    from safetensors.torch import load_file
+
+    saved = load_file(str(pretrained / "critic.safetensors"))
+    assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
+    adapters = [k for k in learner if "lora_B" in k]
+    assert adapters and any(learner[k].abs().sum() > 0 for k in adapters)  # B starts at zero
+
+
+def test_bad_critic_settings_are_refused(pretrained: Path, tmp_path: Path) -> None:
+    env = make_train_env("offroad-3ag", 2, bev_resolution=64)
+    world = world_info(env, "offroad-3ag")
+    card_path = pretrained / "critic.json"
+    card = json.loads(card_path.read_text())
+    forward = tmp_path / "forward"
+    forward.mkdir()
+    (forward / "critic.safetensors").write_bytes((pretrained / "critic.safetensors").read_bytes())
+    (forward / "critic.json").write_text(json.dumps({**card, "convention": "forward"}))
+    with pytest.raises(ValueError, match="trained on 'forward' clips: those read the H frames after a step"):
+        make_critic(VlcmCriticConfig(checkpoint=str(forward)), world)
+    (forward / "critic.json").write_text(json.dumps({**card, "actions": "current"}))
+    with pytest.raises(ValueError, match="must not see a_t"):
+        make_critic(VlcmCriticConfig(checkpoint=str(forward)), world)
+    with pytest.raises(ValueError, match="algorithm.value_norm=true is invalid with critic=vlcm"):
+        cli_train_error(pretrained, [])
+    with pytest.raises(ValueError, match="algorithm.gamma=0.9 is invalid"):
+        cli_train_error(pretrained, ["algorithm.value_norm=false", "algorithm.gamma=0.9"])
+    with pytest.raises(ValueError, match="renders no BEV frames"):
+        make_train_env("vmas/balance", 2, bev_resolution=64)
+    with pytest.raises(ValueError, match="critic.mode='full' is invalid"):
+        VlcmCriticConfig(mode="full")
+
+
+def cli_train_error(checkpoint: Path, overrides: list[str]) -> None:
+    """Build the trainer directly (Hydra would turn the error into an exit code)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from marl_vlcm.jobs import train
+
+    cli._register(train)
+    args = ["env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={checkpoint}", "run_dir=/tmp/unused",
+            *[a for a in TINY_TRAIN if not a.startswith("preset")], *overrides]
+    with initialize_config_dir(config_dir=str(cli.PRESETS), version_base="1.3"):
+        train.Trainer(OmegaConf.to_object(compose("train", overrides=args)))
