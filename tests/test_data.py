@@ -263,3 +263,11 @@ def test_previous_actions_shift_by_one_step() -> None:
     assert torch.equal(previous[1]["actions"][-1], torch.from_numpy(eye[episode.actions[3]]))
     assert not previous[0]["actions"][0].any() and torch.equal(previous[0]["actions"][1],
                                                                 torch.from_numpy(eye[episode.actions[0]]))
+
+
+def test_loader_order_is_reproducible_with_workers(dataset: Path) -> None:
+    """Two loaders with the same seed and epoch yield the same clips in the same order (exact resume)."""
+    cfg = ClipConfig(horizon=4, clips_per_episode=2, frames=False, bootstrap=False, shuffle_buffer=4)
+    runs = [[(k, int(a)) for b in clip_loader(str(dataset), cfg, batch_size=2, workers=2)
+             for k, a in zip(b["key"], b["anchor"])] for _ in range(2)]
+    assert runs[0] == runs[1] and len(runs[0]) == 12

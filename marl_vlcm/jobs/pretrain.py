@@ -49,7 +49,7 @@ class PretrainConfig:
 
     model: VlcmModelConfig = field(default_factory=VlcmModelConfig)
     data: VlcmDataConfig = field(default_factory=VlcmDataConfig)
-    logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
     target: str = "td"
     ema: float = 0.99
     con_weight: float = 0.1

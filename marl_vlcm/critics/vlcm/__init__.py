@@ -1,2 +1,3 @@
-"""The MA-VLCM: its dataset format and clip loader (light: numpy, torch, webdataset) and, in later
-modules, the vision-language critic model. Import submodules directly; nothing heavy loads here."""
+"""The MA-VLCM: dataset format and clip loader (``episodes``, ``dataset``: numpy, torch, webdataset only),
+backbones (``backbones``: transformers), the model (``model``: torch-geometric, peft), its losses, trainer,
+checkpoints, and the MAPPO critic (``critic``). Import submodules directly; nothing heavy loads here."""

@@ -191,7 +191,9 @@ class ClipDataset(torch.utils.data.IterableDataset):
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         cfg = self.config
-        rng = random.Random(f"{cfg.seed}/{self.epoch}/{self.rank}/{torch.utils.data.get_worker_info()}")
+        info = torch.utils.data.get_worker_info()
+        worker = f"{info.id}/{info.num_workers}" if info else "main"
+        rng = random.Random(f"{cfg.seed}/{self.epoch}/{self.rank}/{worker}")
         buffer: list[dict[str, Any]] = []
         for url, episode in self.episodes():
             for clip in episode_clips(episode, cfg, anchor_seed=zlib.crc32(
