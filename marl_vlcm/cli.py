@@ -69,18 +69,20 @@ def main(argv: list[str] | None = None) -> None:
     module = importlib.import_module(JOBS[job])
     _register(module)
 
-    @hydra.main(version_base="1.3", config_path=None, config_name=job)
+    # The presets folder is the primary config path: with none, Hydra would take this package's folder,
+    # whose sub-packages (critics, envs, ...) would then pass for config groups and capture overrides
+    # such as ``compare critics=[...]``.
+    @hydra.main(version_base="1.3", config_path=str(PRESETS) if PRESETS.is_dir() else None, config_name=job)
     def _entry(cfg) -> None:
         Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
         with atomic_path(Path(cfg.run_dir) / "config.yaml") as tmp:
             tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
         module.run(OmegaConf.to_object(cfg))
 
-    search = [f"hydra.searchpath=[file://{PRESETS}]"] if PRESETS.is_dir() else []
     flags = [arg for arg in overrides if arg.startswith("-")]  # e.g. -m: argparse wants them first
     overrides = [arg for arg in overrides if not arg.startswith("-")]
     sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=${run_dir}", "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
-                "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none", *search,
+                "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none",
                 *overrides]
     _entry()
 
