@@ -271,3 +271,18 @@ def test_loader_order_is_reproducible_with_workers(dataset: Path) -> None:
     runs = [[(k, int(a)) for b in clip_loader(str(dataset), cfg, batch_size=2, workers=2)
              for k, a in zip(b["key"], b["anchor"])] for _ in range(2)]
     assert runs[0] == runs[1] and len(runs[0]) == 12
+
+
+def test_skipped_samples_reach_the_training_metrics(dataset: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for path in dataset.iterdir():
+        (bad / path.name).write_bytes(path.read_bytes())
+    corrupt(dataset / "shard-00001.tar", bad / "shard-00001.tar", "flip")
+    run_dir = tmp_path / "run"
+    cli.main(["pretrain", f"data.train=[{bad}]", f"run_dir={run_dir}", "data.clip.horizon=4", "data.clip.on_error=skip",
+              "data.clip.shuffle_buffer=0", "data.clip.clips_per_episode=1", "data.workers=2", "batch_size=2", "micro_batch=2",
+              "steps=6", "stats_clips=8",
+              "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=1"])
+    history = json.loads((run_dir / "summary.json").read_text())["history"]
+    assert max(h["data/skipped_samples"] for h in history) >= 1

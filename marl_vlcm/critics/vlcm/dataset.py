@@ -161,6 +161,13 @@ class ClipDataset(torch.utils.data.IterableDataset):
         self.rank, self.world_size = rank or 0, world_size or 1
         self.epoch = 0
         self.skipped: dict[str, int] = {}  # shard -> samples skipped (``on_error=skip``), in this process
+        # the total over this process and its dataloader workers (forked: they share it)
+        self._skipped_total = torch.multiprocessing.get_context("fork").Value("l", 0)
+
+    @property
+    def skipped_total(self) -> int:
+        """Samples skipped on bad shards so far, by this process and its dataloader workers."""
+        return int(self._skipped_total.value)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -187,6 +194,8 @@ class ClipDataset(torch.utils.data.IterableDataset):
                     raise
                 lost = max((expected or count + 1) - count, 1)
                 self.skipped[url] = self.skipped.get(url, 0) + lost
+                with self._skipped_total.get_lock():
+                    self._skipped_total.value += lost
                 log.warning("skipping %d sample(s) of %s: %s", lost, url, exc)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:

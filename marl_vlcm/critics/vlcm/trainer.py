@@ -136,7 +136,7 @@ class VlcmTrainer:
     # -- data ----------------------------------------------------------------------------------------
     def micro_batches(self, skip: int):
         """This rank's micro-batches of the global stream, after the first ``skip`` global ones."""
-        dataset = ClipDataset(self.dirs, self.cfg.data.clip, rank=0, world_size=1)
+        self.dataset = dataset = ClipDataset(self.dirs, self.cfg.data.clip, rank=0, world_size=1)
         loader = torch.utils.data.DataLoader(dataset, batch_size=self.cfg.micro_batch, num_workers=self.cfg.data.workers,
                                              collate_fn=collate_clips, drop_last=True)
         index, epoch = 0, 0
@@ -230,7 +230,8 @@ class VlcmTrainer:
                     self.ema[name].lerp_(param.detach(), 1.0 - cfg.ema)
             self.step += 1
             seconds = time.perf_counter() - start
-            metrics.update({"grad_norm": float(norm), "lr": self.scheduler.get_last_lr()[0], "time/s_per_step": seconds,
+            metrics.update({"data/skipped_samples": self.dataset.skipped_total, "grad_norm": float(norm),
+                            "lr": self.scheduler.get_last_lr()[0], "time/s_per_step": seconds,
                             "time/clips_per_s": cfg.batch_size / seconds, "step": self.step})
             self.history.append(metrics)
             if self.logger:
