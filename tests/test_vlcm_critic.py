@@ -89,6 +89,10 @@ def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_pat
     saved = load_file(str(pretrained / "critic.safetensors"))
     for key, value in saved.items():
         assert torch.equal(learner[f"critic.model.{key}"], value), key
+    assert not any(".backbone." in key for key in learner)  # frozen backbone weights are not saved
+    cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", f"run_dir={run_dir}",
+              *TINY_TRAIN, "total_frames=240", "resume=true"])  # and a resumed run loads without them
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] == 240
 
 
 def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_path: Path) -> None:
@@ -102,6 +106,7 @@ def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_pat
     assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
     adapters = [k for k in learner if "lora_B" in k]
     assert adapters and any(learner[k].abs().sum() > 0 for k in adapters)  # B starts at zero
+    assert not any(".backbone." in k and "lora_" not in k for k in learner)
 
 
 def test_bad_critic_settings_are_refused(pretrained: Path, tmp_path: Path) -> None:

@@ -83,6 +83,22 @@ class Mappo(torch.nn.Module):
         if critic_params:
             groups.append({"params": critic_params, "lr": critic_lr})
         self.optimizer = torch.optim.Adam(groups, eps=cfg.adam_eps)
+        # The loss keeps functional views of the actor's and critic's parameters (the same tensors): leave
+        # them out of checkpoints, which hold each tensor once (a frozen VLCM backbone not at all).
+        self._register_state_dict_hook(Mappo._drop_loss_views)
+        self.register_load_state_dict_post_hook(Mappo._allow_missing_loss_views)
+
+    LOSS_VIEWS = ("loss.actor_network_params.", "loss.critic_network_params.")
+
+    @staticmethod
+    def _drop_loss_views(module, state_dict, prefix, local_metadata) -> None:
+        for key in [k for k in state_dict if k.startswith(tuple(prefix + v for v in Mappo.LOSS_VIEWS))]:
+            del state_dict[key]
+
+    @staticmethod
+    def _allow_missing_loss_views(module, incompatible) -> None:
+        incompatible.missing_keys[:] = [k for k in incompatible.missing_keys
+                                        if not any(v in k for v in Mappo.LOSS_VIEWS)]
 
     @torch.no_grad()
     def advantages(self, batch: TensorDictBase) -> TensorDictBase:

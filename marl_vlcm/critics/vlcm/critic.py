@@ -64,8 +64,24 @@ class VlcmCritic(Critic):
             self.model.requires_grad_(False)
         self.model.eval()
         self.in_keys = [OBSERVATION, ACTION, "frame", "adjacency", "world_seed", WINDOW, POSITION, CACHED]
+        # MAPPO checkpoints hold the critic's trainable tensors only: the frozen backbone weights come from the
+        # backbone's source again (a real one has 0.9-7B of them)
+        self._frozen = {f"model.backbone.{n}" for n, p in self.model.backbone.named_parameters(remove_duplicate=False)
+                        if not p.requires_grad}
+        self._register_state_dict_hook(VlcmCritic._drop_frozen)
+        self.register_load_state_dict_post_hook(VlcmCritic._allow_missing_frozen)
         self._prompts: dict[int, str] = {}
         self._windows: TensorDict | None = None
+
+    @staticmethod
+    def _drop_frozen(module, state_dict, prefix, local_metadata) -> None:
+        for name in module._frozen:
+            state_dict.pop(prefix + name, None)
+
+    @staticmethod
+    def _allow_missing_frozen(module, incompatible) -> None:
+        frozen = tuple(module._frozen)
+        incompatible.missing_keys[:] = [k for k in incompatible.missing_keys if not k.endswith(frozen)]
 
     # -- the contract ---------------------------------------------------------------------------------
     def check_algorithm(self, algorithm) -> None:
