@@ -159,13 +159,14 @@ def test_bad_level_lists_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="collapse to one return"):
         run_collect(tmp_path, env="rware-tiny-2ag", overrides={"max_steps": 12},
                     levels=[{"name": "a", "kind": "random"}, {"name": "b", "kind": "random"}])
-    with pytest.raises(ValueError, match="list levels worst to best"):
-        run_collect(tmp_path, levels=[{"name": "expert"}, {"name": "random", "kind": "random"}], pilot_episodes=2)
+    manifest = run_collect(tmp_path / "reordered", levels=[{"name": "expert"}, {"name": "random", "kind": "random"}],
+                           pilot_episodes=2)["offroad-2ag"]
+    assert [lv["name"] for lv in manifest["levels"]] == ["random", "expert"] and manifest["levels_ordered"]
     with pytest.raises(ValueError, match="kind='bad' is invalid; valid: random, expert, policy"):
         collect.LevelConfig(name="a", kind="bad")
     with pytest.raises(ValueError, match="unknown env 'nope'; collectable worlds: offroad-2ag"):
         run_collect(tmp_path, env="nope")
-    assert not (tmp_path / "manifest.json").exists()
+    assert not (tmp_path / "manifest.json").exists()  # the refusals wrote nothing
 
 
 def corrupt(src: Path, dst: Path, mode: str) -> None:

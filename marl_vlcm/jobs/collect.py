@@ -4,8 +4,8 @@ Episodes come from ``K`` policy levels (random, scripted experts with suboptimal
 checkpoints), listed worst to best. Episode ``i`` belongs to level ``i % K`` and is seeded with
 ``seed * 1_000_003 + i`` alone, so a shard's content depends on nothing but the config and its index:
 a killed run restarted with the same arguments skips its finished shards and ends with the same files.
-Before collecting, ``pilot_episodes`` per level check that the levels neither collapse to one return
-nor run out of order. ``worlds=[...]`` (the split presets under ``experiments/split``) collects several
+Before collecting, ``pilot_episodes`` per level check that the levels do not collapse to one return
+and order them worst to best. ``worlds=[...]`` (the split presets under ``experiments/split``) collects several
 worlds, each into ``out_dir/<name>``.
 """
 
@@ -82,7 +82,8 @@ class CollectConfig:
         resolution: BEV frame side in pixels (64..384).
         episodes_per_shard: episodes per WebDataset tar shard.
         seed: dataset seed (episode seeds derive from it).
-        pilot_episodes: episodes per level of the order/collapse check before collection (0: skip).
+        pilot_episodes: episodes per level of the collapse check and ordering before collection (0: keep the
+            given order).
         out_dir: dataset directory (shards, sidecars, ``manifest.json``, ``return_spectrum.png``).
     """
 
@@ -186,7 +187,7 @@ def level_stats(returns: list[float]) -> dict[str, float]:
 
 def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world: str) -> list[str]:
     """Raise when the levels collapse to one return; return warnings for levels out of order: a mean
-    below the previous level's by more than the noise, two standard errors or a tenth of the spread of
+    below the previous level's by more than the noise, two standard errors or a quarter of the spread of
     the level means, whichever is larger (a few pilot episodes give poor standard errors)."""
     means = [s["mean"] for s in stats]
     table = ", ".join(f"{lv.name}={s['mean']:.3f}±{s['sem']:.3f}" for lv, s in zip(levels, stats))
@@ -197,7 +198,7 @@ def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world
     return [f"{world}: level {b.name!r} (mean {sb['mean']:.3f}) is below level {a.name!r} "
             f"(mean {sa['mean']:.3f}); list levels worst to best"
             for a, b, sa, sb in zip(levels, levels[1:], stats, stats[1:])
-            if sb["mean"] < sa["mean"] - max(2 * (sa["sem"] + sb["sem"]), 0.1 * (max(means) - min(means)))]
+            if sb["mean"] < sa["mean"] - max(2 * (sa["sem"] + sb["sem"]), 0.25 * (max(means) - min(means)))]
 
 
 class WorldCollector:
@@ -228,16 +229,24 @@ class WorldCollector:
     def episode_seed(self, index: int) -> int:
         return self.cfg.seed * 1_000_003 + index
 
-    def pilot(self) -> list[str]:
-        """Quick per-level returns on seeds disjoint from the data's: raises on a collapsed level list,
-        returns the levels out of order."""
+    def pilot(self) -> None:
+        """Quick per-level returns on seeds disjoint from the data's: raises on a collapsed level list, and
+        orders the levels worst to best by them (a world with another penalty structure, e.g. Offroad's
+        ``avoid_rough``, can rank the knobs differently), saying so when the order changes."""
         k = self.cfg.pilot_episodes
         if k == 0:
-            return []
+            return
         returns = [[record_episode(self.env, policy, seed=2**31 - 1 - (i * len(self.levels) + lv),
                                    frames=False).team_return() for i in range(k)]
                    for lv, policy in enumerate(self.policies)]
-        return check_levels(self.levels, [level_stats(r) for r in returns], self.env_name)
+        stats = [level_stats(r) for r in returns]
+        check_levels(self.levels, stats, self.env_name)
+        order = sorted(range(len(stats)), key=lambda i: stats[i]["mean"])
+        if order != list(range(len(order))):
+            print(f"{self.env_name}: levels ordered worst to best by the pilot: "
+                  + ", ".join(f"{self.levels[i].name} ({stats[i]['mean']:.2f})" for i in order))
+            self.levels = [self.levels[i] for i in order]
+            self.policies = [self.policies[i] for i in order]
 
     def run(self) -> dict[str, Any]:
         out = self.out_dir
@@ -247,9 +256,7 @@ class WorldCollector:
         if stamp.exists() and json.loads(stamp.read_text()) != fingerprint:
             raise ValueError(f"{out} holds a collection with another config ({stamp}); use another out_dir "
                              "or restart with the same arguments to resume")
-        problems = self.pilot()
-        if problems:
-            raise ValueError("; ".join(problems) + f" (pilot of {self.cfg.pilot_episodes} episodes per level)")
+        self.pilot()
         with atomic_path(stamp) as tmp:
             tmp.write_text(json.dumps(fingerprint, indent=1, sort_keys=True))
         n_shards = -(-self.episodes // self.cfg.episodes_per_shard)

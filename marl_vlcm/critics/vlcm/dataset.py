@@ -161,8 +161,9 @@ class ClipDataset(torch.utils.data.IterableDataset):
         self.rank, self.world_size = rank or 0, world_size or 1
         self.epoch = 0
         self.skipped: dict[str, int] = {}  # shard -> samples skipped (``on_error=skip``), in this process
-        # the total over this process and its dataloader workers (forked: they share it)
-        self._skipped_total = torch.multiprocessing.get_context("fork").Value("l", 0)
+        # the total over this process and its dataloader workers (shared memory, in the default start
+        # method's context: the one DataLoader workers are started with)
+        self._skipped_total = torch.multiprocessing.Value("l", 0)
 
     @property
     def skipped_total(self) -> int:
