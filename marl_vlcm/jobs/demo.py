@@ -1,4 +1,4 @@
-"""The main job until the full pipeline lands: roll out each world's scripted expert, save a BEV
+"""`marl-vlcm demo`: roll out each world's scripted expert, save a BEV
 video per world and print team returns."""
 
 from __future__ import annotations
