@@ -37,6 +37,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from marl_vlcm.algorithms.actor import ActorConfig, make_actor
 from marl_vlcm.checkpoint import load_checkpoint
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
+from marl_vlcm.jobs.compare import frames_to
 from marl_vlcm.keys import DONE, EPISODE_RETURN
 
 WORLD = "offroad-3ag"
@@ -99,15 +100,6 @@ def cli(*args: str, log: Path) -> None:
         code = subprocess.run([str(CLI), *args], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env).returncode
     if code:
         raise RuntimeError(f"marl-vlcm {' '.join(args)} exited with {code}:\n{log.read_text()[-3000:]}")
-
-
-def frames_to(curve: list[dict], threshold: float) -> int | None:
-    """Frames of the first eval point at or above ``threshold`` (``None``: never)."""
-    for point in curve:
-        value = point.get("eval/team_return")
-        if value is not None and np.isfinite(value) and value >= threshold:
-            return int(point["frames"])
-    return None
 
 
 def eval_points(curve: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -175,7 +167,7 @@ def main() -> None:
         final = json.loads((run_dir / "final_eval" / "evaluation.json").read_text())
         eval_episodes = int(OmegaConf.load(run_dir / "config.yaml").eval.episodes)
         curve_ref, curve_ref_std = expert_mean(TRAIN_EVAL_SEED + seed, eval_episodes)
-        to_target = frames_to(summary["curve"], TARGET * curve_ref)
+        to_target = frames_to(summary["curve"], TARGET * curve_ref, key="eval/team_return")
         runs[seed] = {
             "final_return": final["eval/team_return"],
             "final_return_stochastic": stochastic_return(run_dir / "checkpoint.pt", args.episodes, args.eval_seed), "final_success": final.get("eval/success"),

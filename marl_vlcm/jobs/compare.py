@@ -94,9 +94,10 @@ def run_one(args: list[str], run_dir: Path) -> dict[str, Any]:
     return json.loads(summary.read_text())
 
 
-def frames_to(curve: list[dict], threshold: float) -> int | None:
+def frames_to(curve: list[dict], threshold: float, key: str = "train/team_return") -> int | None:
+    """Frames of the first curve point whose ``key`` is at or above ``threshold`` (``None``: never)."""
     for point in curve:
-        value = point.get("train/team_return")
+        value = point.get(key)
         if value is not None and np.isfinite(value) and value >= threshold:
             return int(point["frames"])
     return None

@@ -84,13 +84,3 @@ def load_weights(model, directory: str | Path, allow_new_adapters: bool = False)
                          f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
     model.load_state_dict(state, strict=False)
     return card
-
-
-def save_trainer_state(path: str | Path, state: dict[str, Any]) -> None:
-    from marl_vlcm.checkpoint import save_checkpoint
-
-    save_checkpoint(path, state)
-
-
-def load_trainer_state(path: str | Path) -> dict[str, Any]:
-    return torch.load(path, map_location="cpu", weights_only=True)

@@ -149,10 +149,10 @@ class VlcmCritic(Critic):
                     next_index[e, t] = count  # the next root state
         return episodes, root_index, next_index
 
-    def _tile(self, batch: TensorDictBase, episodes: list[list[tuple[int, int, int]]]
+    def _tile(self, batch: TensorDictBase, episodes: list[list[tuple[int, int, int]]], tokens: bool = True
               ) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
-        """Windows ``[W, H]`` of consecutive states of one episode, with their cached visual tokens, and
-        each state's (window, position)."""
+        """Windows ``[W, H]`` of consecutive states of one episode, with their cached visual tokens (unless
+        ``tokens`` is off), and each state's (window, position)."""
         horizon = self.horizon
         source, env, time = (torch.tensor(x) for x in zip(*[s for ep in episodes for s in ep]))
         stacked = torch.stack([batch.select(OBSERVATION, "frame", "adjacency", "world_seed"),
@@ -162,7 +162,7 @@ class VlcmCritic(Critic):
         previous = torch.zeros_like(actions)  # a_{t-1}: the action taken at the state before, in its episode
         window_of = torch.empty(len(source), dtype=torch.long)
         position_of = torch.empty(len(source), dtype=torch.long)
-        rows, index, w, offset = [], [], 0, 0
+        rows, w, offset = [], 0, 0
         for episode in episodes:
             ids = torch.arange(offset, offset + len(episode))
             previous[ids[1:]] = actions[ids[:-1]]
@@ -173,8 +173,6 @@ class VlcmCritic(Critic):
                 rows.append(chunk)
                 w += 1
             offset += len(episode)
-        tokens = torch.cat([self.model.frame_tokens(states["frame"][i:i + 256].movedim(-1, -3)[:, None])[:, 0]
-                            for i in range(0, len(source), 256)])
         padded = torch.nn.utils.rnn.pad_sequence(rows, batch_first=True, padding_value=-1)[:, :horizon]
         if padded.shape[1] < horizon:
             padded = torch.nn.functional.pad(padded, (0, horizon - padded.shape[1]), value=-1)
@@ -184,9 +182,12 @@ class VlcmCritic(Critic):
         windows = TensorDict({
             "obs": states[OBSERVATION][take] * valid[..., None, None], "actions": previous[take] * valid[..., None, None],
             "adjacency": states["adjacency"][take] * valid[..., None, None], "valid": valid,
-            "frame_tokens": tokens[take] * valid[..., None, None],
             "agent_mask": torch.ones(len(rows), n, dtype=torch.bool), "obs_mask": torch.ones(len(rows), n, p, dtype=torch.bool),
             "action_mask": torch.ones(len(rows), actions.shape[-1], dtype=torch.bool)}, batch_size=[len(rows)])
+        if tokens:
+            frame_tokens = torch.cat([self.model.frame_tokens(states["frame"][i:i + 256].movedim(-1, -3)[:, None])[:, 0]
+                                      for i in range(0, len(source), 256)])
+            windows["frame_tokens"] = frame_tokens[take] * valid[..., None, None]
         seeds = states["world_seed"][take[:, 0], 0].tolist()
         windows["prompt"] = NonTensorStack.from_list([self.prompt(int(s)) for s in seeds])
         windows["world"] = NonTensorStack.from_list([self.world.name] * len(rows))
@@ -222,7 +223,8 @@ class VlcmCritic(Critic):
         """Reference values of the root states, each from its own forward on its own window (frames
         through the vision tower every time): what :meth:`estimate_values` computes once per frame."""
         states, root_index, _ = self._layout(batch)
-        windows, window_of, position_of = self._tile(batch, states)
+        windows, window_of, position_of = self._tile(batch, states, tokens=False)
+        window_states = [ep[start:start + self.horizon] for ep in states for start in range(0, len(ep), self.horizon)]
         out = torch.empty(root_index.shape)
         for e in range(root_index.shape[0]):
             for t in range(root_index.shape[1]):
@@ -235,14 +237,14 @@ class VlcmCritic(Critic):
                                      batch_size=[1])
                 context["prompt"] = NonTensorStack.from_list(list(clip["prompt"]))
                 context["world"] = NonTensorStack.from_list(list(clip["world"]))
-                tokens = self.model.frame_tokens(self._frames_of(batch, states, w, k))
+                tokens = self.model.frame_tokens(self._frames_of(batch, window_states[w][:k + 1]))
                 out[e, t] = self.model(context, frame_tokens=tokens)["value"][0, k]
         return out
 
-    def _frames_of(self, batch: TensorDictBase, episodes, w: int, k: int) -> torch.Tensor:
-        """``[1, k + 1, 3, r, r]`` frames of window ``w`` up to position ``k``."""
-        flat = [s for ep in episodes for start in range(0, len(ep), self.horizon) for s in [ep[start:start + self.horizon]]]
-        frames = [batch["frame"][e, t] if src == 0 else batch["next", "frame"][e, t] for src, e, t in flat[w][:k + 1]]
+    @staticmethod
+    def _frames_of(batch: TensorDictBase, states: list[tuple[int, int, int]]) -> torch.Tensor:
+        """``[1, len(states), 3, r, r]`` frames of ``(source, env, t)`` states."""
+        frames = [batch["frame"][e, t] if src == 0 else batch["next", "frame"][e, t] for src, e, t in states]
         return torch.stack(frames).movedim(-1, -3)[None]
 
     def extra_repr(self) -> str:

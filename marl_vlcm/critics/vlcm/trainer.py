@@ -22,7 +22,8 @@ import torch
 from torch.func import functional_call
 from tqdm import tqdm
 
-from marl_vlcm.critics.vlcm.checkpoint import load_trainer_state, load_weights, read_card, save_critic, save_trainer_state
+from marl_vlcm.checkpoint import load_checkpoint, save_checkpoint
+from marl_vlcm.critics.vlcm.checkpoint import load_weights, read_card, save_critic
 from marl_vlcm.critics.vlcm.dataset import ClipDataset, collate_clips
 from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_loss, pinball_loss, ranking_loss,
                                            value_loss)
@@ -296,12 +297,12 @@ class VlcmTrainer:
         if self.dist.rank != 0:
             return
         save_critic(self.run_dir / CHECKPOINT, self.model, self._card())
-        save_trainer_state(self.run_dir / TRAINER_STATE, {
+        save_checkpoint(self.run_dir / TRAINER_STATE, {
             "step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
             "ema": self.ema, "torch_rng": torch.get_rng_state(), "history": self.history})
 
     def _load(self) -> None:
-        state = load_trainer_state(self.run_dir / TRAINER_STATE)
+        state = load_checkpoint(self.run_dir / TRAINER_STATE)
         card = load_weights(self.model, self.run_dir / CHECKPOINT)
         if card["step"] != state["step"]:
             raise ValueError(f"{self.run_dir}: checkpoint step {card['step']} != trainer state step {state['step']}")
