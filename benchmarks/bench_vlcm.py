@@ -1,7 +1,7 @@
 """Tiny MA-VLCM on this CPU: pretrain on the ID split, evaluate value estimation ID and OOD (Table II).
 
 Data (collected when missing, ``marl-vlcm collect``, default five levels, 64 px): ``split=id seed=0``
-(train, 40 episodes per world), ``split=id seed=1`` (ID test), ``split=id seed=3`` (conformal calibration),
+(train, 200 episodes per world), ``split=id seed=1`` (ID test), ``split=id seed=3`` (conformal calibration),
 ``split=ood seed=2`` (OOD test), 20 episodes per world each. Then ``marl-vlcm pretrain`` (tiny backbone,
 causal clips, H=32, effective batch 32) for at most ``--minutes`` and ``marl-vlcm evaluate-critic`` on 100
 clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PICP in [0.85, 0.95].
@@ -21,7 +21,7 @@ from common import write_results
 from marl_vlcm import cli
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = {"train": ("id", 0, 40), "test": ("id", 1, 20), "calib": ("id", 3, 20), "ood": ("ood", 2, 20)}
+DATA = {"train": ("id", 0, 200), "test": ("id", 1, 20), "calib": ("id", 3, 20), "ood": ("ood", 2, 20)}
 
 
 def ensure_data(root: Path) -> dict[str, Path]:

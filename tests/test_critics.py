@@ -28,7 +28,8 @@ def step_keys(g: torch.Generator, shape: tuple[int, ...]) -> dict:
             OBSERVATION: torch.randn(*shape, n, WORLD.obs_dim, generator=g),
             "frame": torch.randint(0, 256, (*shape, 64, 64, 3), generator=g, dtype=torch.uint8),
             "adjacency": torch.randint(0, 2, (*shape, n, n), generator=g, dtype=torch.uint8),
-            "world_seed": torch.full((*shape, 1), 7, dtype=torch.int64)}
+            "world_seed": torch.full((*shape, 1), 7, dtype=torch.int64),
+            "step_count": torch.randint(0, 50, (*shape, 1), generator=g)}
 
 
 def batch(*shape: int) -> TensorDict:

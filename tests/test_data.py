@@ -36,7 +36,8 @@ def synthetic_episode(steps: int, n: int = 2, p: int = 3, terminated: bool = Tru
     ends[-1] = True
     frames = [encode_png(np.full((8, 8, 3), t, np.uint8)) for t in range(steps)]
     meta = {"schema_version": 1, "steps": steps, "n_agents": n, "obs_dim": p, "resolution": 8, "level": 0,
-            "action": {"kind": "discrete", "dim": 4}, "prompt": "test", "world": "synthetic", "key": f"s{seed}"}
+            "action": {"kind": "discrete", "dim": 4}, "prompt": "test", "world": "synthetic", "key": f"s{seed}",
+            "world_config": {"max_steps": steps + 5}}
     return Episode(meta=meta, obs=rng.normal(size=(steps, n, p)).astype(np.float32), mask=np.ones((n, p), bool),
                    actions=rng.integers(0, 4, (steps, n)), rewards=rng.normal(size=(n, steps)).astype(np.float32),
                    adjacency=np.ones((steps, n, n), np.uint8), terminated=ends & terminated,
@@ -65,6 +66,7 @@ def test_clip_targets_match_direct_sums(convention: str) -> None:
         assert int(clip["value_index"]) == expected_index and times[expected_index] == (t if convention == "causal" else times[valid][-1])
         assert clip["valid"].tolist() == valid.tolist()
         assert clip["times"].tolist() == np.where(valid, times, -1).tolist()
+        assert clip["time_left"].tolist() == np.where(valid, 16 - times, 0).tolist()  # max_steps = 11 + 5
         # frame t holds the value t in every pixel; padding is zero
         assert clip["frames"][:, 0, 0, 0].tolist() == np.where(valid, times, 0).tolist()
         assert torch.equal(clip["obs"][valid], torch.from_numpy(episode.obs[times[valid]]))

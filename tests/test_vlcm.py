@@ -93,7 +93,7 @@ def test_per_step_values_equal_truncated_clips(batch: TensorDict) -> None:
     with torch.no_grad():
         values = critic(full)["value"]
         for k in (0, 2, 5):
-            cut = TensorDict({key: full[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid", "frames")},
+            cut = TensorDict({key: full[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid", "time_left", "frames")},
                              batch_size=[2])
             for key in ("agent_mask", "obs_mask", "action_mask"):
                 cut[key] = full[key]
@@ -120,16 +120,20 @@ def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:
     adjacency = (torch.rand(2, 3, 4, 4) > 0.5).to(torch.uint8)
     mask = torch.ones(2, 3, 4, dtype=torch.bool)
     mask[:, :, 1] = False  # a hole in the middle (the dense_to_sparse pitfall)
-    h = graph(obs, actions, adjacency, mask, ["offroad", "rware"])
+    left = torch.tensor([[400.0, 399.0, 398.0], [20.0, 19.0, 18.0]])
+    h = graph(obs, actions, adjacency, mask, ["offroad", "rware"], left)
     perm = torch.tensor([2, 0, 3, 1])
     h_perm = graph(obs[:, :, perm], actions[:, :, perm], adjacency[:, :, perm][:, :, :, perm], mask[:, :, perm],
-                   ["offroad", "rware"])
+                   ["offroad", "rware"], left)
     torch.testing.assert_close(h, h_perm, atol=1e-5, rtol=1e-5)
     changed = obs.clone()
     changed[:, :, 1] = 100.0
-    torch.testing.assert_close(graph(changed, actions, adjacency, mask, ["offroad", "rware"]), h)
+    torch.testing.assert_close(graph(changed, actions, adjacency, mask, ["offroad", "rware"], left), h)
+    assert not torch.allclose(graph(obs, actions, adjacency, mask, ["offroad", "rware"], left.flip(0)), h)
     with pytest.raises(ValueError, match="no input encoder for world family"):
-        graph(obs, actions, adjacency, mask, ["vmas", "rware"])
+        graph(obs, actions, adjacency, mask, ["vmas", "rware"], left)
+    with pytest.raises(ValueError, match="time_left"):
+        graph(obs, actions, adjacency, mask, ["offroad", "rware"])
 
 
 @pytest.mark.parametrize("mode", ["frozen", "lora"])

@@ -52,14 +52,21 @@ def read_card(directory: str | Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def model_config(card: dict[str, Any], **overrides: Any):
+    """The :class:`VlcmModelConfig` of a checkpoint card (cards written before ``time_left`` existed
+    describe models without it)."""
+    from marl_vlcm.critics.vlcm.config import VlcmModelConfig
+
+    return VlcmModelConfig(**{"time_left": False, **card["model"], **overrides})
+
+
 def load_critic(directory: str | Path, backbone=None, **model_overrides: Any):
     """The :class:`VisionLanguageCritic` of a checkpoint and its card. ``backbone``: an already loaded
     one to reuse (not yet wrapped with adapters); it must match the checkpoint's fingerprint."""
-    from marl_vlcm.critics.vlcm.config import VlcmModelConfig
     from marl_vlcm.critics.vlcm.model import VisionLanguageCritic
 
     card = read_card(directory)
-    model = VisionLanguageCritic(VlcmModelConfig(**{**card["model"], **model_overrides}), backbone=backbone)
+    model = VisionLanguageCritic(model_config(card, **model_overrides), backbone=backbone)
     load_weights(model, directory)
     return model, card
 

@@ -19,6 +19,9 @@ class VlcmModelConfig:
         max_steps: longest clip (time embeddings); clips up to 64 + 32 steps.
         obs_width / action_width: per-agent observation / action features the input encoders take
             (narrower inputs are zero-padded; one encoder per world family).
+        time_left: give every node the steps left before the episode's time limit (clips' ``time_left``,
+            scaled by 1/500 and capped at 1): the return-to-go of a time-limited episode depends on it
+            (Pardo et al., 2018, "Time limits in reinforcement learning") and no frame shows it.
         dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
         gradient_checkpointing: recompute the LM's activations in backward (saves memory).
     """
@@ -35,6 +38,7 @@ class VlcmModelConfig:
     obs_width: int = 96
     action_width: int = 8
     families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
+    time_left: bool = True
     dtype: str = "fp32"
     gradient_checkpointing: bool = False
 

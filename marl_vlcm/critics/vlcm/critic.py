@@ -11,7 +11,8 @@ Per collected batch (:meth:`VlcmCritic.estimate_values`, once, no gradient):
 4. windows are batched, and the values land in ``("agents", "state_value")`` (root and ``next``).
 
 Windows never cross an episode boundary, and no state sees a later one. Node features carry the
-previous action (zero at an episode start), as in the ``previous``-action clips the critic is trained on.
+previous action (zero at an episode start), as in the ``previous``-action clips the critic is trained on,
+and the steps left before the env's time limit (from TorchRL's ``step_count``).
 In ``frozen`` mode the loss reads these values back; in ``lora`` mode the loss recomputes the windows of
 its minibatch with gradient (visual tokens stay cached, without gradient).
 
@@ -36,7 +37,7 @@ class VlcmCritic(Critic):
 
     def __init__(self, cfg, world) -> None:
         super().__init__()
-        from marl_vlcm.critics.vlcm.checkpoint import load_weights, read_card
+        from marl_vlcm.critics.vlcm.checkpoint import load_weights, model_config, read_card
         from marl_vlcm.critics.vlcm.model import VisionLanguageCritic
 
         self.cfg, self.world = cfg, world
@@ -50,9 +51,7 @@ class VlcmCritic(Critic):
             if card.get("actions", "current") != "previous":
                 raise ValueError(f"critic.checkpoint={cfg.checkpoint} was trained with each step's own action: "
                                  "a baseline V(s_t) must not see a_t; pretrain with data.clip.actions=previous")
-            from marl_vlcm.critics.vlcm.config import VlcmModelConfig
-
-            model_cfg = VlcmModelConfig(**card["model"])
+            model_cfg = model_config(card)
             self.horizon, self.gamma = card["horizon"], card["gamma"]
         model_cfg.mode = cfg.mode
         if cfg.backbone:
@@ -63,7 +62,10 @@ class VlcmCritic(Critic):
         if cfg.mode == "frozen":
             self.model.requires_grad_(False)
         self.model.eval()
-        self.in_keys = [OBSERVATION, ACTION, "frame", "adjacency", "world_seed", WINDOW, POSITION, CACHED]
+        from marl_vlcm.envs.torchrl_env import episode_limit
+
+        self.time_limit = episode_limit(world.name, dict(world.overrides))
+        self.in_keys = [OBSERVATION, ACTION, "frame", "adjacency", "world_seed", "step_count", WINDOW, POSITION, CACHED]
         # MAPPO checkpoints hold the critic's trainable tensors only: the frozen backbone weights come from the
         # backbone's source again (a real one has 0.9-7B of them)
         self._frozen = {f"model.backbone.{n}" for n, p in self.model.backbone.named_parameters(remove_duplicate=False)
@@ -155,8 +157,8 @@ class VlcmCritic(Critic):
         ``tokens`` is off), and each state's (window, position)."""
         horizon = self.horizon
         source, env, time = (torch.tensor(x) for x in zip(*[s for ep in episodes for s in ep]))
-        stacked = torch.stack([batch.select(OBSERVATION, "frame", "adjacency", "world_seed"),
-                               batch["next"].select(OBSERVATION, "frame", "adjacency", "world_seed")])
+        keys = (OBSERVATION, "frame", "adjacency", "world_seed", "step_count")
+        stacked = torch.stack([batch.select(*keys), batch["next"].select(*keys)])
         states = stacked[source, env, time]  # [S]
         actions = self._action_features(batch.get(ACTION))[env, time]
         previous = torch.zeros_like(actions)  # a_{t-1}: the action taken at the state before, in its episode
@@ -182,6 +184,7 @@ class VlcmCritic(Critic):
         windows = TensorDict({
             "obs": states[OBSERVATION][take] * valid[..., None, None], "actions": previous[take] * valid[..., None, None],
             "adjacency": states["adjacency"][take] * valid[..., None, None], "valid": valid,
+            "time_left": (self.time_limit - states["step_count"][..., 0].float()).clamp(min=0)[take] * valid,
             "agent_mask": torch.ones(len(rows), n, dtype=torch.bool), "obs_mask": torch.ones(len(rows), n, p, dtype=torch.bool),
             "action_mask": torch.ones(len(rows), actions.shape[-1], dtype=torch.bool)}, batch_size=[len(rows)])
         if tokens:
@@ -232,7 +235,7 @@ class VlcmCritic(Critic):
                 w, k = int(window_of[state]), int(position_of[state])
                 clip = windows[w:w + 1].clone()
                 # this state's context: its window up to it
-                steps = {key: clip[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid")}
+                steps = {key: clip[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid", "time_left")}
                 context = TensorDict({**steps, **{key: clip[key] for key in ("agent_mask", "obs_mask", "action_mask")}},
                                      batch_size=[1])
                 context["prompt"] = NonTensorStack.from_list(list(clip["prompt"]))

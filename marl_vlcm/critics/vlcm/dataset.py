@@ -24,6 +24,10 @@ Targets (team reward ``r_t`` = mean per-agent reward; ``T`` steps; beyond ``T`` 
   64``; ``causal``, the window ``t+1 .. t+H`` that ends at ``t+H``;
 * ``mc_return``: the full discounted return from ``t``; ``step_mc_return``: the same for every step
   of the clip (0 on padding), for critics that value every step of a clip at once.
+
+Each step also carries ``times`` (its index in the episode, -1 on padding) and ``time_left`` (steps
+before the world's time limit ``max_steps``, 0 on padding): a return-to-go of a time-limited episode
+depends on it, and nothing in the frames or observations shows it.
 """
 
 from __future__ import annotations
@@ -269,6 +273,9 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
     obs[zero] = 0
     adjacency = episode.adjacency[idx].copy()
     adjacency[zero] = 0
+    limit = meta.get("world_config", {}).get("max_steps")
+    if limit is None:
+        raise DataError(f"sample {meta.get('key', '?')}: meta.json world_config has no max_steps (the time limit)")
     acted = times - 1 if cfg.actions == "previous" else times
     actions = action_features(episode.actions[np.clip(acted, 0, steps - 1)], meta)
     actions[zero | (acted < 0)] = 0
@@ -276,6 +283,7 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
         "obs": torch.from_numpy(obs), "adjacency": torch.from_numpy(adjacency),
         "actions": torch.from_numpy(actions), "valid": torch.from_numpy(valid),
         "times": torch.from_numpy(np.where(valid, times, -1)),
+        "time_left": torch.from_numpy(np.where(valid, np.maximum(int(limit) - times, 0), 0).astype(np.float32)),
         "step_mc_return": torch.from_numpy(np.where(valid, mc[idx], 0.0).astype(np.float32)),
         "obs_mask": torch.from_numpy(episode.mask), "action_mask": torch.ones(actions.shape[-1], dtype=torch.bool),
         "prompt": meta["prompt"], "world": meta["world"],
@@ -326,7 +334,7 @@ def _collate_window(items: list[dict[str, Any]]) -> TensorDict:
     out = {name: torch.stack([_pad(item[name], size) for item in items]) for name, size in sizes.items()}
     out["agent_mask"] = out["obs_mask"].any(-1)
     extra = tuple(name for name in ("frames", "value_index") if name in items[0])
-    for name in ("valid", "times", "step_mc_return") + extra:
+    for name in ("valid", "times", "time_left", "step_mc_return") + extra:
         out[name] = torch.stack([item[name] for item in items])
     return TensorDict(out, batch_size=[len(items)])
 

@@ -22,6 +22,9 @@ from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig  # noqa: F401  
 LORA_TARGETS = (r".*vision_tower.*\.(self_attn\.(q_proj|k_proj|v_proj|out_proj)|mlp\.(fc1|fc2))"
                 r"|.*language_model.*\.(self_attn\.(q_proj|k_proj|v_proj|o_proj)|mlp\.(gate_proj|up_proj|down_proj))")
 QUANTILES = (0.05, 0.95)
+# steps left before the time limit are scaled by this and capped at 1: at gamma = 0.99, rewards more than
+# 500 steps ahead weigh under 0.7%
+TIME_LEFT_SCALE = 500.0
 
 
 def world_family(world: str) -> str:
@@ -42,14 +45,15 @@ def agent_features(obs: torch.Tensor, family: str, n_agents: int) -> torch.Tenso
 
 class GraphEncoder(nn.Module):
     """``h_t``: GATv2 over each step's communication graph (plus self loops) on node features
-    ``[o_t^i, a_t^i]``, mean-pooled over the valid agents. Masked agents are dropped from the graph, so
+    ``[o_t^i, a_t^i]`` (plus the steps left, with ``cfg.time_left``), mean-pooled over the valid agents. Masked agents are dropped from the graph, so
     they influence nothing; GAT and mean pooling make ``h_t`` permutation invariant."""
 
     def __init__(self, cfg: VlcmModelConfig) -> None:
         super().__init__()
         from torch_geometric.nn import GATv2Conv
 
-        width = cfg.obs_width + cfg.action_width
+        width = cfg.obs_width + cfg.action_width + int(cfg.time_left)
+        self.time_left = cfg.time_left
         self.obs_width, self.action_width = cfg.obs_width, cfg.action_width
         self.encoders = nn.ModuleDict({f: nn.Sequential(nn.Linear(width, cfg.gat_hidden), nn.GELU())
                                        for f in cfg.families})
@@ -58,15 +62,20 @@ class GraphEncoder(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(cfg.gat_hidden) for _ in range(cfg.gat_layers))
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, adjacency: torch.Tensor, agent_mask: torch.Tensor,
-                families: list[str]) -> torch.Tensor:
-        """``obs [B, L, n, p]``, ``actions [B, L, n, a]``, ``adjacency [B, L, n, n]``, ``agent_mask [B, L, n]``
-        -> ``h [B, L, hidden]`` (zero where a step has no valid agent)."""
+                families: list[str], time_left: torch.Tensor | None = None) -> torch.Tensor:
+        """``obs [B, L, n, p]``, ``actions [B, L, n, a]``, ``adjacency [B, L, n, n]``, ``agent_mask [B, L, n]``,
+        ``time_left [B, L]`` (steps) -> ``h [B, L, hidden]`` (zero where a step has no valid agent)."""
         b, steps, n = obs.shape[:3]
         if obs.shape[-1] > self.obs_width or actions.shape[-1] > self.action_width:
             raise ValueError(f"observations of width {obs.shape[-1]} / actions of width {actions.shape[-1]} exceed "
                              f"the model's obs_width={self.obs_width} / action_width={self.action_width}")
         x = torch.cat([F.pad(obs, (0, self.obs_width - obs.shape[-1])),
                        F.pad(actions, (0, self.action_width - actions.shape[-1]))], -1)
+        if self.time_left:
+            if time_left is None:
+                raise ValueError("this model reads each step's time_left (model.time_left=true); the clips have none")
+            left = (time_left.to(x.dtype) / TIME_LEFT_SCALE).clamp(max=1.0)
+            x = torch.cat([x, left[..., None, None].expand(*x.shape[:-1], 1)], -1)
         family_of = sorted(set(families))
         unknown = [f for f in family_of if f not in self.encoders]
         if unknown:
@@ -157,7 +166,8 @@ class VisionLanguageCritic(nn.Module):
                            zip(clip["obs"], families, clip["agent_mask"])])
         valid = clip["valid"]
         agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], n) & valid[..., None]
-        h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families)
+        h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families,
+                       clip.get("time_left", None) if self.cfg.time_left else None)
         steps = torch.arange(valid.shape[1], device=h.device)
         e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
         return h, e
