@@ -289,3 +289,14 @@ def test_skipped_samples_reach_the_training_metrics(dataset: Path, tmp_path: Pat
               "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=1"])
     history = json.loads((run_dir / "summary.json").read_text())["history"]
     assert max(h["data/skipped_samples"] for h in history) >= 1
+
+
+def test_family_weights_scale_clips_per_episode() -> None:
+    episode = synthetic_episode(40)  # world "synthetic", family "synthetic"
+    plain = episode_clips(episode, ClipConfig(horizon=4, clips_per_episode=5, bootstrap=False), anchor_seed=1)
+    weighted = episode_clips(episode, ClipConfig(horizon=4, clips_per_episode=5, bootstrap=False,
+                                                 family_weights={"synthetic": 2.0, "rware": 0.5}), anchor_seed=1)
+    assert len(plain) == 5 and len(weighted) == 10
+    assert len({int(c["anchor"]) for c in weighted}) == 10  # still without replacement
+    with pytest.raises(ValueError, match="family_weights"):
+        ClipConfig(family_weights={"rware": 0.0})

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from marl_vlcm.algorithms.actor import ActorConfig, make_actor
-from marl_vlcm.algorithms.mappo import Mappo, MappoConfig
+from marl_vlcm.algorithms.mappo import Mappo, MappoConfig, minibatch_indices
 from marl_vlcm.critics import WorldInfo, make_critic
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.keys import ACTION, AGENTS, OBSERVATION, REWARD, STATE, STATE_VALUE
@@ -144,3 +145,18 @@ def test_mixed_precision_critic_and_actor_write_fp32() -> None:
     torch.testing.assert_close(mixed, exact(td.clone())[STATE_VALUE], atol=0.05, rtol=0.05)
     with torch.no_grad():  # rollouts and valuation: plain fp32, bit-identical to the unwrapped critic
         torch.testing.assert_close(critic(td.clone())[STATE_VALUE], exact(td.clone())[STATE_VALUE], rtol=0, atol=0)
+
+
+def test_minibatches_partition_states_and_keep_critic_groups_whole() -> None:
+    g = torch.Generator().manual_seed(0)
+    plain = minibatch_indices(120, 4, g)
+    assert [len(p) for p in plain] == [30] * 4 and torch.equal(torch.cat(plain).sort().values, torch.arange(120))
+    groups = torch.arange(120) // 7  # 18 groups of 7 states, one of 1
+    parts = minibatch_indices(120, 4, g, groups)
+    assert len(parts) == 4 and torch.equal(torch.cat(parts).sort().values, torch.arange(120))
+    owners = [set(groups[p].tolist()) for p in parts]
+    assert all(not (a & b) for i, a in enumerate(owners) for b in owners[i + 1:])  # no group split
+    assert max(len(p) for p in parts) - min(len(p) for p in parts) <= 2 * 7
+    assert minibatch_indices(120, 4, torch.Generator().manual_seed(1), groups)[0].tolist() != parts[0].tolist()
+    with pytest.raises(ValueError, match="critic groups"):
+        minibatch_indices(120, 40, g, groups)

@@ -2,7 +2,8 @@
 
 The critic is any :class:`marl_vlcm.critics.base.Critic`; this module never asks which. Values for
 GAE come from one ``critic.estimate_values`` call per batch, without gradient; the loss then
-recomputes values with gradient only on the minibatches it trains on.
+recomputes values with gradient only on the minibatches it trains on. A critic that computes groups
+of states together (``critic.minibatch_groups``) gets minibatches made of whole groups.
 """
 
 from __future__ import annotations
@@ -52,6 +53,27 @@ class MappoConfig:
     max_grad_norm: float = 10.0
     adam_eps: float = 1e-5
     normalize_advantage: bool = True
+
+
+def minibatch_indices(size: int, minibatches: int, generator: torch.Generator,
+                      groups: torch.Tensor | None = None) -> list[torch.Tensor]:
+    """One epoch's minibatches over ``size`` states: a random partition into ``minibatches`` parts, of
+    states, or of whole ``groups`` (``[size]`` ids) when given (parts then differ in size by at most
+    the largest group)."""
+    if groups is None:
+        return list(torch.randperm(size, generator=generator).split(size // minibatches))
+    ids, inverse = torch.unique(groups.reshape(-1), return_inverse=True)
+    if len(ids) < minibatches:
+        raise ValueError(f"{len(ids)} critic groups cannot make {minibatches} minibatches; lower "
+                         f"algorithm.minibatches or raise frames_per_batch")
+    rank = torch.empty(len(ids), dtype=torch.long)
+    rank[torch.randperm(len(ids), generator=generator)] = torch.arange(len(ids))
+    order = torch.sort(rank[inverse], stable=True).indices  # states, group after shuffled group
+    sizes = torch.bincount(rank[inverse], minlength=len(ids))
+    ends = torch.cumsum(sizes, 0)
+    # cut after the group whose end is nearest each ideal boundary
+    cuts = [int(ends[(ends - size * k / minibatches).abs().argmin()]) for k in range(1, minibatches)]
+    return [part for part in torch.tensor_split(order, cuts) if len(part)]
 
 
 class Mappo(torch.nn.Module):
@@ -112,11 +134,11 @@ class Mappo(torch.nn.Module):
         # Only what the loss reads: indexing a minibatch out of the full rollout costs more.
         keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         flat = batch.select(*keys, ADVANTAGE, VALUE_TARGET, STATE_VALUE).reshape(-1)
-        size = flat.numel() // self.cfg.minibatches
+        groups = self.critic.minibatch_groups(batch)
         sums: dict[str, float] = {}
         steps = 0
         for _ in range(self.cfg.epochs):
-            for index in torch.randperm(flat.numel(), generator=generator).split(size):
+            for index in minibatch_indices(flat.numel(), self.cfg.minibatches, generator, groups):
                 out = self.loss(flat[index])
                 total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
                 self.optimizer.zero_grad(set_to_none=True)

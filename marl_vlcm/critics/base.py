@@ -23,6 +23,15 @@ class Critic(TensorDictModuleBase):
     def check_algorithm(self, algorithm) -> None:
         """Refuse MAPPO settings this critic cannot serve (a ``ValueError`` naming them); most accept all."""
 
+    def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
+        """``[*B, T]`` group ids of the states of a batch :meth:`estimate_values` has valued, or ``None``.
+
+        A critic whose forward with gradient computes several states at once (the MA-VLCM values a
+        whole window of an episode per forward) groups them, and MAPPO's minibatches then take whole
+        groups, so that an epoch computes each group once rather than once per minibatch. ``None``
+        (most critics): states are drawn independently."""
+        return None
+
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         """Write ``STATE_VALUE`` at the root and under ``"next"`` of a ``[*B, T]`` rollout, once.
@@ -60,3 +69,6 @@ class AutocastCritic(Critic):
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         return self.critic.estimate_values(batch)
+
+    def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
+        return self.critic.minibatch_groups(batch)

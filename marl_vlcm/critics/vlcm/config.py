@@ -7,6 +7,11 @@ from dataclasses import dataclass, field
 MODES = ("frozen", "lora")
 
 
+def world_family(world: str) -> str:
+    """``rware-tiny-2ag`` -> ``rware``: worlds of one family share an input encoder."""
+    return world.split("-", 1)[0]
+
+
 @dataclass
 class VlcmModelConfig:
     """Architecture of the MA-VLCM.

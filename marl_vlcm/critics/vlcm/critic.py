@@ -14,7 +14,8 @@ Windows never cross an episode boundary, and no state sees a later one. Node fea
 previous action (zero at an episode start), as in the ``previous``-action clips the critic is trained on,
 and the steps left before the env's time limit (from TorchRL's ``step_count``).
 In ``frozen`` mode the loss reads these values back; in ``lora`` mode the loss recomputes the windows of
-its minibatch with gradient (visual tokens stay cached, without gradient).
+its minibatch with gradient (visual tokens stay cached, without gradient), and MAPPO's minibatches are
+made of whole windows (:meth:`VlcmCritic.minibatch_groups`), so an epoch computes each window once.
 
 Scale: the VLCM predicts discounted returns of the team reward on the dataset's scale, which is the
 scale of MAPPO's value targets when MAPPO trains on the same team reward and discount, without value
@@ -104,6 +105,11 @@ class VlcmCritic(Critic):
             value = tensordict.get(CACHED)
         tensordict.set(STATE_VALUE, value[..., None, None].expand(*value.shape, self.world.n_agents, 1))
         return tensordict
+
+    def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
+        """In ``lora`` mode, the window of each state: a minibatch recomputes the windows of its states
+        with gradient, so whole windows per minibatch compute each window once per epoch."""
+        return batch.get(WINDOW) if self.cfg.mode == "lora" else None
 
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:

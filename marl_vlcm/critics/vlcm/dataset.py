@@ -37,7 +37,7 @@ import logging
 import random
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import NonTensorStack, TensorDict
 
+from marl_vlcm.critics.vlcm.config import world_family
 from marl_vlcm.critics.vlcm.episodes import DataError, Episode, decode_episode, decode_png, read_samples
 
 CONVENTIONS = ("forward", "causal")
@@ -67,6 +68,8 @@ class ClipConfig:
         clips_per_episode: random anchors drawn per episode and epoch (without replacement);
             ``0`` takes every ``stride``-th anchor instead, deterministically.
         stride: anchor spacing when ``clips_per_episode=0``.
+        family_weights: multiply ``clips_per_episode`` for the episodes of a world family (``{rware: 2}``:
+            twice the clips from each RWARE episode), to give a harder world more of the training stream.
         resolution: frames are resized to this many pixels in torch (``None``: as stored).
         frames: decode frames (off for critics or probes that read states only).
         bootstrap: cut the bootstrap clips.
@@ -85,6 +88,7 @@ class ClipConfig:
     bootstrap_horizon: int | None = None
     clips_per_episode: int = 8
     stride: int = 32
+    family_weights: dict[str, float] = field(default_factory=dict)
     resolution: int | None = None
     frames: bool = True
     bootstrap: bool = True
@@ -105,6 +109,9 @@ class ClipConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} is invalid: expected an int >= 1")
         if self.bootstrap_horizon is not None and not 1 <= self.bootstrap_horizon <= MAX_BOOTSTRAP:
             raise ValueError(f"bootstrap_horizon={self.bootstrap_horizon!r} is invalid: expected 1..{MAX_BOOTSTRAP}")
+        bad = {k: v for k, v in self.family_weights.items() if not v > 0}
+        if bad:
+            raise ValueError(f"family_weights={bad} is invalid: weights must be > 0")
         if self.clips_per_episode < 0 or self.shuffle_buffer < 0:
             raise ValueError("clips_per_episode and shuffle_buffer must be >= 0")
         if not 0.0 < self.gamma <= 1.0:
@@ -222,11 +229,11 @@ class ClipDataset(torch.utils.data.IterableDataset):
         yield from buffer
 
 
-def anchors(steps: int, cfg: ClipConfig, seed: int) -> list[int]:
-    """Anchor steps ``t`` of the clips cut from an episode of ``steps`` steps."""
+def anchors(steps: int, cfg: ClipConfig, seed: int, family: str | None = None) -> list[int]:
+    """Anchor steps ``t`` of the clips cut from an episode of ``steps`` steps (of world ``family``)."""
     if cfg.clips_per_episode == 0:
         return list(range(0, steps, cfg.stride))
-    k = min(cfg.clips_per_episode, steps)
+    k = min(max(1, round(cfg.clips_per_episode * cfg.family_weights.get(family, 1.0))), steps)
     return sorted(random.Random(seed).sample(range(steps), k))
 
 
@@ -236,7 +243,7 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
     steps, horizon = episode.steps, cfg.horizon
     rewards = episode.team_rewards()
     mc = discounted_returns(rewards, cfg.gamma)
-    at = anchors(steps, cfg, anchor_seed) if at is None else list(at)
+    at = anchors(steps, cfg, anchor_seed, world_family(episode.meta["world"])) if at is None else list(at)
     frame_cache: dict[int, torch.Tensor] = {}
     clips = []
     for t in at:

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig  # noqa: F401  (re-exported)
+from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig, world_family  # noqa: F401  (re-exported)
 
 # LoRA targets, as full-match regexes on module paths: the vision tower's and the LM's attention and MLP
 # projections only, so the VLCM's own modules (graph, projection, heads) never match.
@@ -25,11 +25,6 @@ QUANTILES = (0.05, 0.95)
 # steps left before the time limit are scaled by this and capped at 1: at gamma = 0.99, rewards more than
 # 500 steps ahead weigh under 0.7%
 TIME_LEFT_SCALE = 500.0
-
-
-def world_family(world: str) -> str:
-    """``rware-tiny-2ag`` -> ``rware``: worlds of one family share an input encoder."""
-    return world.split("-", 1)[0]
 
 
 def agent_features(obs: torch.Tensor, family: str, n_agents: int) -> torch.Tensor:
