@@ -32,6 +32,34 @@ def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run / "checkpoint"
 
 
+@pytest.fixture(scope="module")
+def pretrained_lora(pretrained: Path) -> Path:
+    """The same, in ``lora`` mode (adapters in the checkpoint)."""
+    run = pretrained.parent.parent / "pretrain-lora"
+    cli.main(["pretrain", f"data.train=[{pretrained.parent.parent / 'data'}]", f"run_dir={run}", "model.mode=lora",
+              "data.clip.horizon=4", "data.workers=0", "batch_size=4", "micro_batch=2", "steps=2", "stats_clips=16",
+              "logger.wandb=false", *SMALL_MODEL])
+    return run / "checkpoint"
+
+
+def test_lora_checkpoint_serves_frozen_and_lora_critics(pretrained_lora: Path) -> None:
+    from safetensors.torch import load_file
+
+    saved = load_file(str(pretrained_lora / "critic.safetensors"))
+    adapters = [k for k in saved if "lora_" in k]
+    assert adapters
+    env, frozen = critic_for("offroad-3ag", pretrained_lora, mode="frozen")
+    assert not any(p.requires_grad for p in frozen.parameters())
+    weights = dict(frozen.model.named_parameters())
+    assert all(torch.equal(weights[k], saved[k]) for k in adapters)  # its adapters, loaded and kept
+    _, tuned = critic_for("offroad-3ag", pretrained_lora, mode="lora")
+    trainable = {n for n, p in tuned.model.named_parameters() if p.requires_grad}
+    assert set(adapters) <= trainable
+    rollout = env.rollout(6, break_when_any_done=False)
+    values = frozen.estimate_values(rollout.clone())["vlcm", "value"]
+    torch.testing.assert_close(tuned.estimate_values(rollout.clone())["vlcm", "value"], values)
+
+
 def critic_for(name: str, checkpoint: Path | None = None, mode: str = "frozen", **env_overrides):
     env = make_train_env(name, 2, seed=0, bev_resolution=64, **env_overrides)
     cfg = VlcmCriticConfig(checkpoint=str(checkpoint) if checkpoint else None, mode=mode, horizon=4)

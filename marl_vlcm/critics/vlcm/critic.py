@@ -54,7 +54,9 @@ class VlcmCritic(Critic):
                                  "a baseline V(s_t) must not see a_t; pretrain with data.clip.actions=previous")
             model_cfg = model_config(card)
             self.horizon, self.gamma = card["horizon"], card["gamma"]
-        model_cfg.mode = cfg.mode
+        if cfg.checkpoint is None or cfg.mode == "lora":
+            model_cfg.mode = cfg.mode  # a frozen checkpoint tuned by MAPPO gets fresh adapters
+        # else the checkpoint's own architecture: a LoRA-pretrained VLCM keeps its adapters, frozen below
         if cfg.backbone:
             model_cfg.backbone = cfg.backbone
         self.model = VisionLanguageCritic(model_cfg)
