@@ -51,13 +51,13 @@ def test_lora_checkpoint_serves_frozen_and_lora_critics(pretrained_lora: Path) -
     env, frozen = critic_for("offroad-3ag", pretrained_lora, mode="frozen")
     assert not any(p.requires_grad for p in frozen.parameters())
     weights = dict(frozen.model.named_parameters())
-    assert all(torch.equal(weights[k], saved[k]) for k in adapters)  # its adapters, loaded and kept
+    assert all(torch.equal(weights[k], saved[k]) for k in adapters)  # its adapters, loaded (and merged)
     _, tuned = critic_for("offroad-3ag", pretrained_lora, mode="lora")
     trainable = {n for n, p in tuned.model.named_parameters() if p.requires_grad}
     assert set(adapters) <= trainable
     rollout = env.rollout(6, break_when_any_done=False)
     values = frozen.estimate_values(rollout.clone())["vlcm", "value"]
-    torch.testing.assert_close(tuned.estimate_values(rollout.clone())["vlcm", "value"], values)
+    torch.testing.assert_close(tuned.estimate_values(rollout.clone())["vlcm", "value"], values, atol=1e-5, rtol=1e-5)
 
 
 def critic_for(name: str, checkpoint: Path | None = None, mode: str = "frozen", **env_overrides):
