@@ -6,7 +6,8 @@ Data (collected when missing, ``marl-vlcm collect``, default five levels, 64 px)
 causal clips, H=32, effective batch 32) for at most ``--minutes`` and ``marl-vlcm evaluate-critic`` on 100
 clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PICP in [0.85, 0.95].
 
-Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``
+Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``; the README
+figures: ``--mode lora --steps 2000 --minutes 28 --extra data.clip.clips_per_episode=32``
 (writes ``benchmarks/results/vlcm_tiny_<mode>.json``).
 """
 
