@@ -21,6 +21,12 @@ OUTLINE = np.array((0, 0, 0), np.uint8)
 HEADING_TICK = np.array((255, 255, 255), np.uint8)
 
 
+def _clamp(x: np.ndarray, high: int) -> np.ndarray:
+    """``x`` clamped to ``[0, high]`` in place (ufuncs: ``np.clip``'s per-call overhead was a quarter of
+    the rendering time)."""
+    return np.minimum(np.maximum(x, 0, out=x), high, out=x)
+
+
 def agent_colours(n_agents: int) -> np.ndarray:
     """``(n, 3)`` uint8 colours of the robots (cycling beyond eight)."""
     return COLOURS[np.arange(n_agents) % len(COLOURS)]
@@ -82,8 +88,8 @@ class BevRenderer:
     def _paint(self, image: np.ndarray, row: np.ndarray, col: np.ndarray, stamp: tuple[np.ndarray, np.ndarray],
                colours: np.ndarray) -> None:
         """Stamp ``(..., n)`` centres with the per-agent ``(n, 3)`` colours (later agents on top)."""
-        rows = np.clip(row[..., None] + stamp[0], 0, self.resolution - 1)
-        cols = np.clip(col[..., None] + stamp[1], 0, self.resolution - 1)
+        rows = _clamp(row[..., None] + stamp[0], self.resolution - 1)
+        cols = _clamp(col[..., None] + stamp[1], self.resolution - 1)
         image[rows, cols] = np.broadcast_to(colours[:, None], rows.shape + (3,))
 
     def draw_trails(self, trail: np.ndarray) -> None:
@@ -114,9 +120,9 @@ class BevRenderer:
         row, col = self._pixels(positions)
         self._paint(image, row, col, self._outline, np.broadcast_to(OUTLINE, (self.n_agents, 3)))
         self._paint(image, row, col, self._robot, self.colours)
-        t_row = np.clip(row[:, None] - np.round(np.sin(headings)[:, None] * self._tick).astype(np.int64),
-                        0, self.resolution - 1)
-        t_col = np.clip(col[:, None] + np.round(np.cos(headings)[:, None] * self._tick).astype(np.int64),
-                        0, self.resolution - 1)
+        t_row = _clamp(row[:, None] - np.round(np.sin(headings)[:, None] * self._tick).astype(np.int64),
+                       self.resolution - 1)
+        t_col = _clamp(col[:, None] + np.round(np.cos(headings)[:, None] * self._tick).astype(np.int64),
+                       self.resolution - 1)
         image[t_row, t_col] = HEADING_TICK
         return image
