@@ -300,3 +300,13 @@ def test_family_weights_scale_clips_per_episode() -> None:
     assert len({int(c["anchor"]) for c in weighted}) == 10  # still without replacement
     with pytest.raises(ValueError, match="family_weights"):
         ClipConfig(family_weights={"rware": 0.0})
+
+
+def test_episodes_without_a_time_limit_are_refused() -> None:
+    from marl_vlcm.critics.vlcm.episodes import check_episode
+
+    episode = synthetic_episode(5)
+    check_episode(episode)
+    del episode.meta["world_config"]
+    with pytest.raises(ValueError, match="max_steps"):
+        check_episode(episode)

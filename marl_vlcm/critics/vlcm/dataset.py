@@ -280,9 +280,7 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
     obs[zero] = 0
     adjacency = episode.adjacency[idx].copy()
     adjacency[zero] = 0
-    limit = meta.get("world_config", {}).get("max_steps")
-    if limit is None:
-        raise DataError(f"sample {meta.get('key', '?')}: meta.json world_config has no max_steps (the time limit)")
+    limit = meta["world_config"]["max_steps"]  # checked when the episode was decoded
     acted = times - 1 if cfg.actions == "previous" else times
     actions = action_features(episode.actions[np.clip(acted, 0, steps - 1)], meta)
     actions[zero | (acted < 0)] = 0
@@ -290,7 +288,7 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
         "obs": torch.from_numpy(obs), "adjacency": torch.from_numpy(adjacency),
         "actions": torch.from_numpy(actions), "valid": torch.from_numpy(valid),
         "times": torch.from_numpy(np.where(valid, times, -1)),
-        "time_left": torch.from_numpy(np.where(valid, np.maximum(int(limit) - times, 0), 0).astype(np.float32)),
+        "time_left": torch.from_numpy(np.where(valid, np.maximum(limit - times, 0), 0).astype(np.float32)),
         "step_mc_return": torch.from_numpy(np.where(valid, mc[idx], 0.0).astype(np.float32)),
         "obs_mask": torch.from_numpy(episode.mask), "action_mask": torch.ones(actions.shape[-1], dtype=torch.bool),
         "prompt": meta["prompt"], "world": meta["world"],

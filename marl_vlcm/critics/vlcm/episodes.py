@@ -2,7 +2,7 @@
 
 A sample (key ``<world>-L<level>-E<episode>``) holds:
 
-* ``meta.json``: schema version, world name and config, prompt, policy level (index and name), seed,
+* ``meta.json``: schema version, world name and config (its ``max_steps`` is the time limit), prompt, policy level (index and name), seed,
   number of agents, observation and action layout, number of steps ``T``, frame resolution;
 * ``arrays.npz`` (``np.savez_compressed``, loaded with ``allow_pickle=False``): ``obs (T, n, p)`` float32,
   ``mask (n, p)`` bool (valid agent/dims), ``actions`` int64 ``(T, n)`` (discrete) or float32
@@ -130,6 +130,8 @@ def check_episode(episode: Episode) -> None:
     kind, action_dim = meta["action"]["kind"], int(meta["action"]["dim"])
     if kind not in ACTION_KINDS:
         raise ValueError(f"action kind {kind!r} is invalid; valid: {', '.join(ACTION_KINDS)}")
+    if not isinstance(meta.get("world_config", {}).get("max_steps"), int):
+        raise ValueError("meta.json world_config has no integer max_steps (the episode's time limit)")
     expected = {
         "obs": ((steps, n, p), np.float32), "mask": ((n, p), np.bool_),
         "actions": ((steps, n) if kind == "discrete" else (steps, n, action_dim),

@@ -40,8 +40,9 @@ def agent_features(obs: torch.Tensor, family: str, n_agents: int) -> torch.Tenso
 
 class GraphEncoder(nn.Module):
     """``h_t``: GATv2 over each step's communication graph (plus self loops) on node features
-    ``[o_t^i, a_t^i]`` (plus the steps left, with ``cfg.time_left``), mean-pooled over the valid agents. Masked agents are dropped from the graph, so
-    they influence nothing; GAT and mean pooling make ``h_t`` permutation invariant."""
+    ``[o_t^i, a_t^i]`` (and the steps left, with ``cfg.time_left``), mean-pooled over the valid agents.
+    Masked agents are dropped from the graph, so they influence nothing; GAT and mean pooling make ``h_t``
+    permutation invariant."""
 
     def __init__(self, cfg: VlcmModelConfig) -> None:
         super().__init__()
@@ -161,8 +162,7 @@ class VisionLanguageCritic(nn.Module):
                            zip(clip["obs"], families, clip["agent_mask"])])
         valid = clip["valid"]
         agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], n) & valid[..., None]
-        h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families,
-                       clip.get("time_left", None) if self.cfg.time_left else None)
+        h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families, clip.get("time_left", None))
         steps = torch.arange(valid.shape[1], device=h.device)
         e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
         return h, e
