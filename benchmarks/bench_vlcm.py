@@ -8,7 +8,7 @@ clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PI
 
 Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``; the README
 figures: ``--mode lora --steps 2000 --minutes 28 --extra data.clip.clips_per_episode=32``
-(writes ``benchmarks/results/vlcm_tiny_<mode>.json``).
+(writes ``benchmarks/results/vlcm_tiny_<mode>[_<tag>].json``; ``--tag`` keeps variants apart, in ``runs/vlcm/tiny-<mode>[-<tag>]``).
 """
 
 from __future__ import annotations
@@ -42,9 +42,11 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=30.0, help="training wall-clock limit")
     parser.add_argument("--data", type=Path, default=ROOT / "runs" / "vlcm" / "data")
     parser.add_argument("--extra", nargs="*", default=[], help="more pretrain overrides")
+    parser.add_argument("--tag", default="", help="name of this variant (run directory and results file)")
     args = parser.parse_args()
     dirs = ensure_data(args.data)
-    run_dir = ROOT / "runs" / "vlcm" / f"tiny-{args.mode}"
+    suffix = f"-{args.tag}" if args.tag else ""
+    run_dir = ROOT / "runs" / "vlcm" / f"tiny-{args.mode}{suffix}"
     start = time.perf_counter()
     cli.main(["pretrain", f"data.train=[{dirs['train']}]", f"data.calibration=[{dirs['calib']}]", f"model.mode={args.mode}",
               f"steps={args.steps}", f"time_limit_s={args.minutes * 60}", f"run_dir={run_dir}", "logger.wandb=false",
@@ -61,12 +63,12 @@ def main() -> None:
             checks[f"{split}/{family}/picp in [0.85, 0.95]"] = 0.85 <= m["picp"] <= 0.95
     results = {"mode": args.mode, "steps": summary["steps"], "train_wall_s": summary.get("train_wall_s", train_s),
                "s_per_step": summary["final"].get("time/s_per_step"), "evaluation": evaluation, "checks": checks,
-               "overrides": args.extra}
+               "overrides": args.extra, "tag": args.tag}
     print((run_dir / "evaluation" / "table.md").read_text())
     print(f"trained {summary['steps']} steps in {results['train_wall_s'] / 60:.1f} min")
     for name, ok in checks.items():
         print(f"  {'PASS' if ok else 'FAIL'} {name}")
-    print(f"wrote {write_results(f'vlcm_tiny_{args.mode}', results)}")
+    print(f"wrote {write_results(f'vlcm_tiny_{args.mode}' + suffix.replace('-', '_'), results)}")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -99,6 +101,35 @@ def test_matches_single_worlds(action_type: str, team_reward: bool) -> None:
             assert bool(td["next", "done"][b]) == (terminated["agent_0"] or truncated["agent_0"])
         td = td["next"].clone()
     assert td["done"].all()
+
+
+def test_frames_match_single_worlds() -> None:
+    """The batched renderer draws every world's frame (trails included, cleared at a reset of that world
+    only) exactly as a single world's ``render`` does."""
+    env = make_env(bev_resolution=64)
+    td = env.reset()
+    worlds = {b: OffroadWorld(replace(env.config, resolution=64)) for b in range(NUM_ENVS)}
+
+    def run(td, steps: int):
+        for _ in range(steps):
+            td = env.step(td.set(("agents", "action"), env.action_spec.rand()["agents", "action"]))
+            for b, world in worlds.items():
+                world.step(dict(zip(world.possible_agents, td["agents", "action"][b].numpy())))
+                np.testing.assert_array_equal(td["next", "frame"][b].numpy(), world.render())
+            td = td["next"].clone()
+        return td
+
+    for b, world in worlds.items():
+        world.reset(seed=int(env.world_seeds[b]))
+        np.testing.assert_array_equal(td["frame"][b].numpy(), world.render())
+    torch.manual_seed(1)
+    td = run(td, env.config.max_steps)  # every world is done: reset worlds 0 and 2 only
+    td = env.reset(td.set("_reset", torch.tensor([True, False, True, False])[:, None]))
+    worlds = {b: worlds[b] for b in (0, 2)}
+    for b, world in worlds.items():
+        world.reset(seed=int(env.world_seeds[b]))
+        np.testing.assert_array_equal(td["frame"][b].numpy(), world.render())
+    run(td, 4)
 
 
 def test_discrete_actions_map_to_commands() -> None:

@@ -111,6 +111,14 @@ def test_padded_steps_and_masked_agents_have_no_influence(batch: TensorDict) -> 
         noisy["frames"][invalid] = 255
         noisy["obs"][invalid] = 7.0
         assert torch.allclose(clip_values(critic(noisy), noisy["value_index"])["value"], reference, atol=1e-5)
+        # steps after a clip's end (a critic window cut by a reset) are left unmasked: still no influence
+        ended = batch[:2].clone()
+        ended["valid"][:] = True
+        ended["valid"][:, -2:] = False
+        noisy = ended.clone()
+        noisy["frames"][:, -2:] = 255
+        noisy["obs"][:, -2:] = 7.0
+        torch.testing.assert_close(critic(noisy)["value"][:, :-2], critic(ended)["value"][:, :-2], atol=1e-5, rtol=1e-5)
 
 
 def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:

@@ -128,9 +128,7 @@ class VlcmCritic(Critic):
         """Values of every root and ``next`` state of a ``[E, T]`` rollout (module docstring)."""
         states, root_index, next_index = self._layout(batch)
         windows, window_of, position_of = self._tile(batch, states)
-        values = torch.cat([self.model(windows[i:i + self.cfg.window_batch],
-                                       frame_tokens=windows["frame_tokens"][i:i + self.cfg.window_batch])["value"]
-                            for i in range(0, windows.batch_size[0], self.cfg.window_batch)])
+        values = self._values(windows)
         per_state = values[window_of, position_of]
         n = self.world.n_agents
         root_value, next_value = per_state[root_index], per_state[next_index]
@@ -224,11 +222,21 @@ class VlcmCritic(Critic):
         if self._windows is None:
             raise RuntimeError("critic=vlcm: forward before estimate_values on the batch")
         unique, inverse = torch.unique(window, return_inverse=True)
-        chosen = self._windows[unique]
-        values = torch.cat([self.model(chosen[i:i + self.cfg.window_batch],
-                                       frame_tokens=chosen["frame_tokens"][i:i + self.cfg.window_batch])["value"]
-                            for i in range(0, len(unique), self.cfg.window_batch)])
-        return values[inverse, position]
+        return self._values(self._windows[unique])[inverse, position]
+
+    def _values(self, windows: TensorDict) -> torch.Tensor:
+        """``[W, H]`` values of windows, in batches of ``window_batch`` windows whose prompts have one
+        length: a batch without padding runs attention on SDPA's causal kernel, without a mask."""
+        lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
+        order = torch.argsort(lengths, stable=True)
+        values = torch.empty(windows.batch_size[0], self.horizon, device=self.model.value_shift.device)
+        for length in torch.unique(lengths):
+            group = order[lengths[order] == length]
+            for i in range(0, len(group), self.cfg.window_batch):
+                index = group[i:i + self.cfg.window_batch]
+                chosen = windows[index]
+                values[index] = self.model(chosen, frame_tokens=chosen["frame_tokens"])["value"]
+        return values
 
     def prompt(self, seed: int) -> str:
         """The world's prompt for the episode seeded ``seed`` (built once per seed)."""

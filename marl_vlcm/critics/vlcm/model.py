@@ -4,7 +4,8 @@ tokens, a causal VLM, and value/interval heads on the hidden state at each ``<OB
 Input sequence of a clip of ``L`` steps: ``[prompt] ([frame_t tokens][<OBS>_t]) x L``. The language model
 is causal, so the hidden state at ``<OBS>_t`` has seen frames and observations up to ``t`` only: one
 forward values every step of the clip (:meth:`VisionLanguageCritic.forward` returns all of them).
-Steps outside the episode (``valid`` False) are masked out of attention.
+Steps outside the episode (``valid`` False) are masked out of attention (those after a clip's last valid step
+need no mask: nothing valid attends to them).
 """
 
 from __future__ import annotations
@@ -146,12 +147,15 @@ class VisionLanguageCritic(nn.Module):
         state = self.state_dict()
         return {k: v for k, v in state.items() if k in names or not k.startswith("backbone.")}
 
-    def prompt_embeddings(self, prompt: str) -> torch.Tensor:
-        """``(P, width)`` embeddings of a prompt (token ids cached per prompt)."""
+    def prompt_ids(self, prompt: str) -> torch.Tensor:
+        """``(P,)`` token ids of a prompt (cached per prompt)."""
         if prompt not in self._prompt_cache:
             self._prompt_cache[prompt] = self.backbone.tokenizer(prompt, return_tensors="pt").input_ids[0]
-        ids = self._prompt_cache[prompt].to(self.obs_token.device)
-        return self.backbone.embed(ids)
+        return self._prompt_cache[prompt]
+
+    def prompt_embeddings(self, prompt: str) -> torch.Tensor:
+        """``(P, width)`` embeddings of a prompt."""
+        return self.backbone.embed(self.prompt_ids(prompt).to(self.obs_token.device))
 
     def obs_embeddings(self, clip: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
         """``(h [B, L, gat_hidden], e_obs [B, L, width])`` of a clip batch."""
@@ -175,7 +179,11 @@ class VisionLanguageCritic(nn.Module):
             raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
         h, e_obs = self.obs_embeddings(clip)
         body = torch.cat([frame_tokens.to(e_obs.dtype), e_obs[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
-        body_mask = clip["valid"][:, :, None].expand(-1, -1, k + 1).flatten(1)
+        # steps outside the episode are masked out, except those after a clip's last valid step: in a
+        # causal LM no valid step attends to them, and a batch without padding takes SDPA's causal kernel
+        valid = clip["valid"]
+        trailing = valid.flip(1).cumsum(1).flip(1) == 0
+        body_mask = (valid | trailing)[:, :, None].expand(-1, -1, k + 1).flatten(1)
         prompts = [self.prompt_embeddings(p) for p in clip.get_non_tensor("prompt")]
         longest = max(p.shape[0] for p in prompts)
         total = longest + body.shape[1]

@@ -101,9 +101,9 @@ class OffroadWorld(MultiAgentWorld):
         return distance_adjacency(self.batch.pos[0], self.config.comm_radius)
 
     def render(self) -> np.ndarray:
-        self.renderer.draw_trails(self.batch.trails[:self.batch.t[0] + 1, 0])
-        return self.renderer.frame(self.batch.pos[0], self.batch.heading[0], self.batch.goal[0],
-                                   self.batch.reached[0])
+        batch = self.batch
+        self.renderer.draw_trails(batch.trails, batch.t)
+        return self.renderer.frames(batch.pos, batch.heading, batch.goal, batch.reached)[0]
 
     def _goal_sentence(self) -> str:
         """Where each robot (by render colour) is headed, as compass regions of the map."""

@@ -1,8 +1,8 @@
 """BEV rasteriser: the traversability map in grey, each robot's trail, robot blobs and goal rings.
 
 Pure numpy and fast: the background is built once per terrain and resolution, trails are drawn
-incrementally into a persistent layer, and every marker is a precomputed pixel stamp, so a frame
-is one copy plus a few fancy-index writes.
+incrementally into a persistent layer, and every marker is a precomputed pixel stamp, so the frames
+of all worlds of a batch are one copy plus a few fancy-index writes.
 """
 
 from __future__ import annotations
@@ -53,9 +53,10 @@ def background(terrain: Terrain, resolution: int) -> np.ndarray:
 
 
 class BevRenderer:
-    """Draws frames of one world; call :meth:`reset` at each episode start."""
+    """Draws the frames of ``n_worlds`` worlds on one terrain, all in the same numpy calls (a batched
+    TorchRL env renders every world of a step at once); call :meth:`reset` at each episode start."""
 
-    def __init__(self, terrain: Terrain, resolution: int, n_agents: int) -> None:
+    def __init__(self, terrain: Terrain, resolution: int, n_agents: int, n_worlds: int = 1) -> None:
         self.resolution = resolution
         self.n_agents = n_agents
         self.scale = resolution / (terrain.size * terrain.cell_size)  # pixels per metre
@@ -71,13 +72,14 @@ class BevRenderer:
                             np.r_[np.zeros(2 * arm + 1, int), np.arange(-arm, arm + 1)])
         self._trail = _stamp(max(0.0, resolution / 256 - 0.5))
         self._tick = np.arange(1, int(blob) + 1)
-        self.layer = self.background.copy()
-        self.drawn = 0
+        self.layer = np.repeat(self.background[None], n_worlds, 0)  # (W, R, R, 3): background and trails
+        self.drawn = np.zeros(n_worlds, np.int64)  # trail points drawn per world
 
-    def reset(self) -> None:
-        """Clear the trails."""
-        self.layer = self.background.copy()
-        self.drawn = 0
+    def reset(self, worlds: np.ndarray | None = None) -> None:
+        """Clear the trails of the selected worlds (a boolean mask or indices; all by default)."""
+        worlds = slice(None) if worlds is None else worlds
+        self.layer[worlds] = self.background
+        self.drawn[worlds] = 0
 
     def _pixels(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integer ``(row, col)`` pixels of metric ``(..., 2)`` positions (row 0 is the north edge)."""
@@ -85,44 +87,57 @@ class BevRenderer:
         row = self.resolution - 1 - np.floor(positions[..., 1] * self.scale).astype(np.int64)
         return row, col
 
-    def _paint(self, image: np.ndarray, row: np.ndarray, col: np.ndarray, stamp: tuple[np.ndarray, np.ndarray],
-               colours: np.ndarray) -> None:
-        """Stamp ``(..., n)`` centres with the per-agent ``(n, 3)`` colours (later agents on top)."""
+    def _paint(self, images: np.ndarray, world: np.ndarray, row: np.ndarray, col: np.ndarray,
+               stamp: tuple[np.ndarray, np.ndarray], colours: np.ndarray) -> None:
+        """Stamp centres ``row``/``col`` (any shape) of the worlds ``world`` (broadcastable to it) with
+        ``colours`` (broadcastable to it plus ``(3,)``); within a world, later centres land on top."""
         rows = _clamp(row[..., None] + stamp[0], self.resolution - 1)
         cols = _clamp(col[..., None] + stamp[1], self.resolution - 1)
-        image[rows, cols] = np.broadcast_to(colours[:, None], rows.shape + (3,))
+        images[np.asarray(world)[..., None], rows, cols] = np.broadcast_to(colours[..., None, :], rows.shape + (3,))
 
-    def draw_trails(self, trail: np.ndarray) -> None:
-        """Add the trail segments not drawn yet; ``trail`` is ``(T, n, 2)``, positions since the start."""
-        start = max(self.drawn - 1, 0)
-        if len(trail) - start < 2:
+    def draw_trails(self, trails: np.ndarray, t: np.ndarray) -> None:
+        """Add the trail segments not drawn yet; ``trails`` is ``(T, W, n, 2)``, world ``w`` holding
+        ``t[w] + 1`` positions since its start. Each segment is sampled densely enough to leave no gap
+        (one sample per pixel of its longest robot move)."""
+        start = np.maximum(self.drawn - 1, 0)
+        count = t - start  # new segments per world
+        world = np.repeat(np.arange(len(t)), np.maximum(count, 0))
+        if not len(world):
             return
-        a, b = trail[start:-1], trail[start + 1:]  # (K, n, 2) segment ends
-        steps = int(np.ceil(np.abs(b - a).max() * self.scale)) + 1
-        u = np.linspace(0.0, 1.0, steps + 1)[:, None, None, None]
-        row, col = self._pixels(a + (b - a) * u)  # (S, K, n)
-        self._paint(self.layer, row, col, self._trail, self.trail_colours)
-        self.drawn = len(trail)
+        first = np.cumsum(np.maximum(count, 0)) - np.maximum(count, 0)
+        segment = start[world] + np.arange(len(world)) - first[world]
+        a, b = trails[segment, world], trails[segment + 1, world]  # (M, n, 2) segment ends
+        steps = np.ceil(np.abs(b - a).max((1, 2)) * self.scale).astype(np.int64) + 1  # (M,)
+        sample = np.arange(steps.max() + 1)
+        # u as np.linspace(0, 1, steps + 1) computes it, samples past a segment's end left out
+        u = np.where(sample <= steps[:, None], sample * (1.0 / steps[:, None]), 0.0)
+        u[np.arange(len(steps)), steps] = 1.0
+        keep = sample <= steps[:, None]  # (M, S)
+        row, col = self._pixels(a[:, None] + (b - a)[:, None] * u[..., None, None])  # (M, S, n)
+        self._paint(self.layer, np.broadcast_to(world[:, None, None], row.shape)[keep], row[keep], col[keep],
+                    self._trail, self.trail_colours)
+        self.drawn[count > 0] = t[count > 0] + 1
 
-    def frame(self, positions: np.ndarray, headings: np.ndarray, goals: np.ndarray,
-              reached: np.ndarray) -> np.ndarray:
-        """Compose one ``(R, R, 3)`` uint8 frame over the trail layer.
+    def frames(self, positions: np.ndarray, headings: np.ndarray, goals: np.ndarray,
+               reached: np.ndarray) -> np.ndarray:
+        """Compose ``(W, R, R, 3)`` uint8 frames over the trail layers from ``(W, n, ...)`` states.
 
         Goals are rings in the robot's colour, crossed until reached; robots are outlined discs
         with a white tick along their heading.
         """
-        image = self.layer.copy()
+        images = self.layer.copy()
+        world = np.arange(len(images))[:, None]  # (W, 1)
         g_row, g_col = self._pixels(goals)
-        self._paint(image, g_row, g_col, self._goal_ring, self.colours)
-        open_goals = ~reached
-        self._paint(image, g_row[open_goals], g_col[open_goals], self._goal_cross,
-                    self.colours[open_goals])
+        self._paint(images, world, g_row, g_col, self._goal_ring, self.colours)
+        open_world, open_agent = np.nonzero(~reached)
+        self._paint(images, open_world, g_row[open_world, open_agent], g_col[open_world, open_agent],
+                    self._goal_cross, self.colours[open_agent])
         row, col = self._pixels(positions)
-        self._paint(image, row, col, self._outline, np.broadcast_to(OUTLINE, (self.n_agents, 3)))
-        self._paint(image, row, col, self._robot, self.colours)
-        t_row = _clamp(row[:, None] - np.round(np.sin(headings)[:, None] * self._tick).astype(np.int64),
+        self._paint(images, world, row, col, self._outline, OUTLINE)
+        self._paint(images, world, row, col, self._robot, self.colours)
+        t_row = _clamp(row[..., None] - np.round(np.sin(headings)[..., None] * self._tick).astype(np.int64),
                        self.resolution - 1)
-        t_col = _clamp(col[:, None] + np.round(np.cos(headings)[:, None] * self._tick).astype(np.int64),
+        t_col = _clamp(col[..., None] + np.round(np.cos(headings)[..., None] * self._tick).astype(np.int64),
                        self.resolution - 1)
-        image[t_row, t_col] = HEADING_TICK
-        return image
+        images[world[..., None], t_row, t_col] = HEADING_TICK
+        return images

@@ -70,7 +70,7 @@ class OffroadTorchEnv(EnvBase):
         if bev_resolution is not None:
             from marl_vlcm.envs.offroad.render import BevRenderer
 
-            self.renderers = [BevRenderer(self.batch.terrain, bev_resolution, n) for _ in range(num_envs)]
+            self.renderer = BevRenderer(self.batch.terrain, bev_resolution, n, n_worlds=num_envs)
             self.observation_spec.update(visual_specs(num_envs, n, bev_resolution, self.device))
         if self._discrete:
             action = Categorical(len(DISCRETE_ACTIONS), agents_shape, dtype=torch.int64, device=self.device)
@@ -108,11 +108,8 @@ class OffroadTorchEnv(EnvBase):
             batch_size=self.batch_size, device=self.device)
         if self.bev_resolution is not None:
             batch = self.batch
-            frames = []
-            for b, renderer in enumerate(self.renderers):
-                renderer.draw_trails(batch.trails[:batch.t[b] + 1, b])
-                frames.append(renderer.frame(batch.pos[b], batch.heading[b], batch.goal[b], batch.reached[b]))
-            out["frame"] = self._tensor(np.stack(frames))
+            self.renderer.draw_trails(batch.trails, batch.t)
+            out["frame"] = self._tensor(self.renderer.frames(batch.pos, batch.heading, batch.goal, batch.reached))
             out["adjacency"] = self._tensor(distance_adjacency(batch.pos, self.config.comm_radius))
             out["world_seed"] = self._tensor(self.world_seeds[:, None].copy())
         return out
@@ -125,8 +122,7 @@ class OffroadTorchEnv(EnvBase):
         self.world_seeds[mask] = self._rng.integers(_SEED_LIMIT, size=int(mask.sum()))
         obs = self.batch.reset(self.world_seeds, mask=mask)
         if self.bev_resolution is not None:
-            for b in np.flatnonzero(mask):
-                self.renderers[b].reset()
+            self.renderer.reset(mask)
         not_done = np.zeros(self.batch.n_worlds, bool)
         return self._observe(obs, not_done, not_done)
 
