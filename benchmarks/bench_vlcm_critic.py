@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -66,7 +67,9 @@ def render_cost(envs: int, steps: int) -> dict:
 
 
 def train_split(run_dir: Path, critic: list[str], iterations: int, envs: int, frames: int) -> dict:
-    """Mean per-iteration seconds of collection, critic and training, from the run's CSV logs."""
+    """Mean per-iteration seconds of collection, critic and training, from the run's CSV logs (the
+    run directory starts empty: the CSV logger appends to the files of an earlier run)."""
+    shutil.rmtree(run_dir, ignore_errors=True)
     args = [str(CLI), "train", f"env={WORLD}", f"run_dir={run_dir}", f"total_frames={iterations * frames}",
             f"frames_per_batch={frames}", f"env.num_envs={envs}", "logger.wandb=false", "eval.episodes=0",
             "algorithm.value_norm=false", *critic]

@@ -69,8 +69,11 @@ def test_resume_ends_with_the_same_parameters(tmp_path: Path) -> None:
     uninterrupted = Trainer(tiny_config(tmp_path / "a"))
     uninterrupted.train()
     killed = Trainer(tiny_config(tmp_path / "b"))
-    killed.history.append(killed._iteration())  # one iteration, its checkpoint, then the process "dies"
+    metrics = killed._iteration()  # one iteration, its checkpoint, then the process "dies"...
+    killed.history.append(metrics)
+    killed.logger.log(metrics, step=metrics["frames"])
     killed._save()
+    killed.logger.log(metrics, step=2 * metrics["frames"])  # ...after logging an iteration it did not save
     killed.collector.shutdown()
     resumed = Trainer(tiny_config(tmp_path / "b", resume=True))
     assert resumed.iteration == 1
@@ -79,6 +82,12 @@ def test_resume_ends_with_the_same_parameters(tmp_path: Path) -> None:
     assert a.keys() == b.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    def logged_steps(run: str) -> list[int]:
+        return [int(row.split(",")[0]) for row in (tmp_path / run / "csv/scalars/time/fps.csv").read_text().split()]
+
+    assert logged_steps("a") == logged_steps("b") == [80, 160, 240]  # no step lost or repeated by the resume
+    Trainer(tiny_config(tmp_path / "a")).train()  # a fresh run in a used directory starts its CSVs empty
+    assert logged_steps("a") == [80, 160, 240]
 
 
 @pytest.mark.parametrize(("overrides", "message"), [

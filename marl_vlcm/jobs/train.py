@@ -93,7 +93,8 @@ class Trainer:
             self._load(load_checkpoint(self.run_dir / CHECKPOINT))
         self.collector = self._make_collector(env)
         self._batches = None if isinstance(self.collector, Collector) else iter(self.collector)
-        self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)))
+        self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)),
+                                    resume_step=self.iteration * cfg.frames_per_batch if self.iteration else None)
 
     def _make_env(self):
         return make_train_env(self.cfg.env.name, self.cfg.env.num_envs, seed=self.cfg.seed, **self.collect_kwargs)

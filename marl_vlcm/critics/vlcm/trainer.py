@@ -193,7 +193,7 @@ class VlcmTrainer:
         if self.dist.rank == 0:
             from marl_vlcm.metrics_logger import MetricsLogger
 
-            self.logger = MetricsLogger(self.run_dir, cfg.logger, asdict(cfg))
+            self.logger = MetricsLogger(self.run_dir, cfg.logger, asdict(cfg), resume_step=self.step or None)
         per_step = self.accumulation * self.dist.world_size
         stream = self.micro_batches(skip=self.step * per_step)
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.mode}",
