@@ -100,19 +100,17 @@ class BevRenderer:
         ``t[w] + 1`` positions since its start. Each segment is sampled densely enough to leave no gap
         (one sample per pixel of its longest robot move)."""
         start = np.maximum(self.drawn - 1, 0)
-        count = t - start  # new segments per world
-        world = np.repeat(np.arange(len(t)), np.maximum(count, 0))
-        if not len(world):
+        count = np.maximum(t - start, 0)  # segments not drawn yet, per world
+        if not count.any():
             return
-        first = np.cumsum(np.maximum(count, 0)) - np.maximum(count, 0)
-        segment = start[world] + np.arange(len(world)) - first[world]
+        world = np.repeat(np.arange(len(t)), count)  # (M,) the world and index of each new segment
+        segment = start[world] + np.arange(len(world)) - np.repeat(np.cumsum(count) - count, count)
         a, b = trails[segment, world], trails[segment + 1, world]  # (M, n, 2) segment ends
         steps = np.ceil(np.abs(b - a).max((1, 2)) * self.scale).astype(np.int64) + 1  # (M,)
         sample = np.arange(steps.max() + 1)
-        # u as np.linspace(0, 1, steps + 1) computes it, samples past a segment's end left out
-        u = np.where(sample <= steps[:, None], sample * (1.0 / steps[:, None]), 0.0)
-        u[np.arange(len(steps)), steps] = 1.0
-        keep = sample <= steps[:, None]  # (M, S)
+        keep = sample <= steps[:, None]  # (M, S): samples past a segment's end are left out
+        u = sample * (1.0 / steps[:, None])  # as np.linspace(0, 1, steps + 1) computes it,
+        u[np.arange(len(steps)), steps] = 1.0  # with its exact end point
         row, col = self._pixels(a[:, None] + (b - a)[:, None] * u[..., None, None])  # (M, S, n)
         self._paint(self.layer, np.broadcast_to(world[:, None, None], row.shape)[keep], row[keep], col[keep],
                     self._trail, self.trail_colours)
