@@ -171,6 +171,42 @@ def test_checkpoint_of_another_backbone_is_refused(tmp_path: Path, backbone_dir:
         load_critic(tmp_path / "ckpt")
 
 
+def test_bf16_backbone_trains_with_fp32_heads(batch: TensorDict) -> None:
+    """``model.dtype=bf16`` (the GPU setting): the LM runs in bf16, graph and heads stay fp32, values are
+    close to the fp32 model's and gradients reach the graph module and the adapters."""
+    reference = model("lora")
+    half = model("lora", dtype="bf16")
+    assert half.backbone.dtype == torch.bfloat16 and half.value_head.weight.dtype == torch.float32
+    half.load_state_dict({k: v.to(half.state_dict()[k].dtype) for k, v in reference.state_dict().items()})
+    out = half(batch)
+    assert out["value"].dtype == torch.float32
+    with torch.no_grad():
+        expected = reference(batch)["value"]
+    torch.testing.assert_close(out["value"], expected, atol=0.05 * float(expected.abs().max()) + 1e-3, rtol=0)
+    out["value"].sum().backward()
+    assert half.graph.encoders["offroad"][0].weight.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in half.named_parameters() if "lora_B" in n)
+
+
+def test_reference_architecture_has_the_published_size() -> None:
+    """``llava-onevision-0.5b`` built from its config in code (what the GPU benchmark times) has the
+    checkpoint's 893.7M parameters and 196 visual tokens per frame."""
+    from transformers import LlavaOnevisionForConditionalGeneration
+
+    from marl_vlcm.critics.vlcm.backbones import reference_backbone, reference_config
+
+    config = reference_config("llava-onevision-0.5b")
+    with torch.device("meta"):
+        vlm = LlavaOnevisionForConditionalGeneration(config)
+    count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
+    assert round(count(vlm) / 1e6, 1) == 893.7
+    assert round(count(vlm.model.vision_tower) / 1e6, 1) == 397.7 and round(count(vlm.model.language_model) / 1e6, 1) == 494.1
+    one_layer = reference_backbone("llava-onevision-0.5b", dtype=torch.float32, layers=1)
+    assert one_layer.frame_tokens(torch.zeros(2, 3, 384, 384, dtype=torch.uint8)).shape == (2, 196, 896)
+    with pytest.raises(ValueError, match="no reference config for backbone 'tiny'; valid: llava-onevision-0.5b"):
+        reference_config("tiny")
+
+
 def test_clip_longer_than_the_context_is_refused(batch: TensorDict) -> None:
     critic = model(max_steps=4)
     with pytest.raises(ValueError, match="longer than max_steps=4"):

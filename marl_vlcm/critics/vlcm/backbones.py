@@ -99,6 +99,41 @@ def save_tiny(directory: str | Path, seed: int = 0) -> Path:
     return directory
 
 
+def reference_config(name: str, layers: int | None = None):
+    """The published architecture of a registered real backbone as a ``transformers`` config, built
+    in code so that it can be timed without downloading anything (``layers``: fewer layers in both
+    towers, for smoke runs). ``llava-onevision-0.5b``: SigLIP-so400m at 384 px (26 layers, 729 patches
+    pooled to 196 tokens per video frame) and Qwen2-0.5B, 893.7M parameters."""
+    from transformers import LlavaOnevisionConfig, Qwen2Config, SiglipVisionConfig
+
+    if name != "llava-onevision-0.5b":
+        raise ValueError(f"no reference config for backbone {name!r}; valid: llava-onevision-0.5b")
+    vision = SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=layers or 26,
+                                num_attention_heads=16, image_size=384, patch_size=14, vision_use_head=False)
+    text = Qwen2Config(vocab_size=152000, hidden_size=896, intermediate_size=4864, num_hidden_layers=layers or 24,
+                       num_attention_heads=14, num_key_value_heads=2, max_position_embeddings=32768,
+                       rope_theta=1000000.0, rms_norm_eps=1e-6, tie_word_embeddings=True)
+    return LlavaOnevisionConfig(vision_config=vision, text_config=text, image_token_index=151646,
+                                video_token_index=151647, vision_feature_layer=-1,
+                                vision_feature_select_strategy="full", vision_aspect_ratio="anyres_max_9",
+                                tie_word_embeddings=True)
+
+
+def reference_backbone(name: str, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu",
+                       layers: int | None = None, attn_implementation: str = "sdpa") -> "Backbone":
+    """A real backbone's architecture (:func:`reference_config`) with random weights on ``device`` and
+    the tiny offline tokenizer (prompts only need ids inside the vocabulary): for timing, not values."""
+    from transformers import LlavaOnevisionForConditionalGeneration
+
+    config = reference_config(name, layers)
+    config._attn_implementation = attn_implementation
+    config.text_config._attn_implementation = config.vision_config._attn_implementation = attn_implementation
+    with torch.device(device):
+        model = LlavaOnevisionForConditionalGeneration(config).to(dtype)
+    preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": 384, "width": 384}}
+    return Backbone(model, tiny_tokenizer(), preprocessor, name)
+
+
 def _preprocessor(source: str, local_only: bool) -> dict[str, Any]:
     from transformers.utils import cached_file
 

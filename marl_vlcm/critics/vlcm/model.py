@@ -178,7 +178,8 @@ class VisionLanguageCritic(nn.Module):
         if steps > self.cfg.max_steps:
             raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
         h, e_obs = self.obs_embeddings(clip)
-        body = torch.cat([frame_tokens.to(e_obs.dtype), e_obs[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
+        dtype = self.backbone.dtype  # the LM's (bf16 on GPU); graph and heads stay fp32
+        body = torch.cat([frame_tokens.to(dtype), e_obs.to(dtype)[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
         # steps outside the episode are masked out, except those after a clip's last valid step: in a
         # causal LM no valid step attends to them, and a batch without padding takes SDPA's causal kernel
         valid = clip["valid"]
