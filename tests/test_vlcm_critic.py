@@ -123,15 +123,17 @@ def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_pat
     assert json.loads((run_dir / "summary.json").read_text())["frames"] == 240
 
 
-def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_path: Path, precision: str) -> None:
     run_dir = tmp_path / "lora"
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=lora",
-              f"run_dir={run_dir}", *TINY_TRAIN])
+              f"run_dir={run_dir}", f"precision={precision}", *TINY_TRAIN])
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     from safetensors.torch import load_file
 
     saved = load_file(str(pretrained / "critic.safetensors"))
-    assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
+    head = next(k for k in learner if k.endswith("model.value_head.weight"))  # bf16 wraps it in AutocastCritic
+    assert not torch.equal(learner[head], saved["value_head.weight"])
     adapters = [k for k in learner if "lora_B" in k]
     assert adapters and any(learner[k].abs().sum() > 0 for k in adapters)  # B starts at zero
     assert not any(".backbone." in k and "lora_" not in k for k in learner)

@@ -80,7 +80,7 @@ class GraphEncoder(nn.Module):
         hidden = x.new_zeros(*x.shape[:-1], self.convs[0].in_channels)
         for family in family_of:
             rows = torch.tensor([f == family for f in families], device=x.device)
-            hidden[rows] = self.encoders[family](x[rows])
+            hidden[rows] = self.encoders[family](x[rows]).to(hidden.dtype)  # bf16 under autocast
         mask = agent_mask.reshape(-1)  # [B*L*n]
         index = torch.cumsum(mask.long(), 0) - 1  # compact node index of each valid node
         nodes = hidden.reshape(-1, hidden.shape[-1])[mask]
@@ -91,7 +91,7 @@ class GraphEncoder(nn.Module):
         for conv, norm in zip(self.convs, self.norms):
             nodes = norm(nodes + F.gelu(conv(nodes, edge_index)))
         pooled = hidden.new_zeros(b * steps * n, nodes.shape[-1])
-        pooled[mask] = nodes
+        pooled[mask] = nodes.to(pooled.dtype)
         pooled = pooled.view(b, steps, n, -1)
         weights = agent_mask.float().unsqueeze(-1)
         return (pooled * weights).sum(2) / weights.sum(2).clamp(min=1.0)
