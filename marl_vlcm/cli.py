@@ -22,6 +22,7 @@ JOBS: dict[str, str] = {
     "pretrain": "marl_vlcm.jobs.pretrain",
     "evaluate-critic": "marl_vlcm.jobs.evaluate_critic",
     "compare": "marl_vlcm.jobs.compare",
+    "critic-grid": "marl_vlcm.jobs.critic_grid",
     "pipeline": "marl_vlcm.jobs.pipeline",
 }
 # jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.

@@ -108,6 +108,22 @@ def plot_curves(groups: dict[str, list[list[dict]]], path: str | Path, title: st
     return _save(fig, path)
 
 
+def plot_variant_boxes(evaluations: dict[str, dict], path: str | Path) -> Path:
+    """Box plots of Spearman and MSE per model variant, each box over the worlds of every split of its
+    ``evaluate-critic`` results (MSE on a log axis: the worlds' reward scales differ 30x)."""
+    fig, axes = plt.subplots(1, 2, figsize=(max(6, 2.2 * len(evaluations)), 4))
+    for ax, key, label in ((axes[0], "spearman", "Spearman rho"), (axes[1], "mse", "MSE")):
+        data = [[m[key] for entry in e["splits"].values() for m in entry["worlds"].values() if np.isfinite(m[key])]
+                for e in evaluations.values()]
+        ax.boxplot(data, showmeans=True)
+        ax.set_xticks(range(1, len(data) + 1), list(evaluations), rotation=20, fontsize=8)
+        ax.set(ylabel=label, title=f"{label} over worlds (ID and OOD)")
+        if key == "mse":
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

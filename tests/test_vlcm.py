@@ -121,6 +121,20 @@ def test_padded_steps_and_masked_agents_have_no_influence(batch: TensorDict) -> 
         torch.testing.assert_close(critic(noisy)["value"][:, :-2], critic(ended)["value"][:, :-2], atol=1e-5, rtol=1e-5)
 
 
+def test_no_gat_ablation_reads_frames_and_prompt_only(batch: TensorDict) -> None:
+    """``model.graph=false``: no graph module, no skip; values ignore the states, not the frames."""
+    critic = model("lora", graph=False)
+    assert critic.graph is None and "graph" not in trainable_parameters(critic)
+    with torch.no_grad():
+        reference = critic(batch)["value"]
+        states = batch.clone()
+        states["obs"] = torch.randn_like(states["obs"])
+        torch.testing.assert_close(critic(states)["value"], reference)
+        frames = batch.clone()
+        frames["frames"] = 255 - frames["frames"]
+        assert not torch.allclose(critic(frames)["value"], reference)
+
+
 def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:
     torch.manual_seed(0)
     graph = GraphEncoder(VlcmModelConfig(**SMALL)).eval()
@@ -237,11 +251,13 @@ def test_loss_terms_on_hand_made_batches() -> None:
     assert losses.conformal_margin(lower, upper, y, 0.5) == pytest.approx(-0.5)
 
 
+TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8", "data.workers=0",
+                 "batch_size=4", "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false",
+                 "warmup_steps=2", "stats_clips=16"]
+
+
 def pretrain_args(data: Path, run_dir: Path, *extra: str) -> list[str]:
-    return ["pretrain", f"data.train=[{data}]", f"run_dir={run_dir}", "data.clip.horizon=6",
-            "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8", "data.workers=0", "batch_size=4",
-            "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=2",
-            "stats_clips=16", *extra]
+    return ["pretrain", f"data.train=[{data}]", f"run_dir={run_dir}", *TINY_PRETRAIN, *extra]
 
 
 def trainable_state(run_dir: Path) -> dict[str, torch.Tensor]:
@@ -324,6 +340,22 @@ def test_two_process_torchrun_equals_one_process(data: Path, tmp_path: Path) -> 
     a, b = trainable_state(one), trainable_state(two)
     for key in a:
         torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
+
+
+def test_critic_grid_trains_evaluates_and_tabulates_variants(data: Path, tmp_path: Path) -> None:
+    shared = [*TINY_PRETRAIN, "steps=2"]
+    out = tmp_path / "grid"
+    cli.main(["critic-grid", f"train=[{data}]", f"calibration=[{data}]", f"+splits={{id: [{data}], ood: [{data}]}}",
+              "clips=4", f"run_dir={out}", "pretrain_overrides=[" + ",".join(f"'{a}'" for a in shared) + "]",
+              "variants=[{name: frozen, overrides: ['model.mode=frozen']}, "
+              "{name: no-gat, overrides: ['model.mode=frozen', 'model.graph=false']}]"])
+    results = json.loads((out / "results.json").read_text())
+    assert list(results) == ["frozen", "no-gat"] and results["no-gat"]["steps"] == 2
+    card = json.loads((out / "no-gat/checkpoint/critic.json").read_text())
+    assert card["model"]["graph"] is False
+    table = (out / "table.md").read_text()
+    assert "| **no-gat** |" in table and "| | Spearman rho |" in table and "ID offroad" in table
+    assert (out / "boxplots.png").stat().st_size > 0
 
 
 def test_evaluate_critic_writes_table_ii(data: Path, tmp_path: Path) -> None:

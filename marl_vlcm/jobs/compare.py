@@ -10,8 +10,6 @@ and which critic won where (Welch's t-test at 5%: a difference within seed noise
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from marl_vlcm.io import atomic_path
+from marl_vlcm.jobs import run_job
 
 CRITICS = {
     "mlp": ["critic=mlp"],  # the learned critic as MAPPO runs it (value normalisation on)
@@ -84,13 +83,7 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
 def run_one(args: list[str], run_dir: Path) -> dict[str, Any]:
     """One ``marl-vlcm train`` subprocess (skipped when its summary exists); its summary."""
     summary = run_dir / "summary.json"
-    if not summary.exists():
-        run_dir.mkdir(parents=True, exist_ok=True)
-        with open(run_dir / "train.log", "w") as log:
-            code = subprocess.run([sys.executable, "-m", "marl_vlcm.cli", "train", *args], stdout=log,
-                                  stderr=subprocess.STDOUT).returncode
-        if code:
-            raise RuntimeError(f"marl-vlcm train {' '.join(args)} failed ({code}); see {run_dir / 'train.log'}")
+    run_job("train", args, summary, run_dir / "train.log")
     return json.loads(summary.read_text())
 
 

@@ -27,6 +27,9 @@ class VlcmModelConfig:
         time_left: give every node the steps left before the episode's time limit (clips' ``time_left``,
             scaled by 1/500 and capped at 1): the return-to-go of a time-limited episode depends on it
             (Pardo et al., 2018, "Time limits in reinforcement learning") and no frame shows it.
+        graph: the graph module over the agents' states (``False``: the no-GAT ablation, whose ``<OBS>_t``
+            tokens are only the learned ``<OBS>`` and time embeddings, so the VLM reads frames and prompt
+            alone, and the value head has no skip from ``h_t``).
         dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
         gradient_checkpointing: recompute the LM's activations in backward (saves memory).
     """
@@ -44,6 +47,7 @@ class VlcmModelConfig:
     action_width: int = 8
     families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
     time_left: bool = True
+    graph: bool = True
     dtype: str = "fp32"
     gradient_checkpointing: bool = False
 

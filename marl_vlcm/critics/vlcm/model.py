@@ -114,12 +114,12 @@ class VisionLanguageCritic(nn.Module):
         if cfg.mode == "lora":
             self._add_lora()
         width = self.backbone.hidden_size
-        self.graph = GraphEncoder(cfg)
-        self.obs_proj = nn.Linear(cfg.gat_hidden, width)
+        self.graph = GraphEncoder(cfg) if cfg.graph else None  # None: the no-GAT ablation
+        self.obs_proj = nn.Linear(cfg.gat_hidden, width) if cfg.graph else None
         self.obs_token = nn.Parameter(torch.zeros(width))
         self.time_embedding = nn.Embedding(cfg.max_steps, width)
         nn.init.normal_(self.time_embedding.weight, std=0.02)
-        features = width + cfg.gat_hidden  # LM hidden at <OBS>_t and the skip from h_t
+        features = width + (cfg.gat_hidden if cfg.graph else 0)  # LM hidden at <OBS>_t and the skip from h_t
         self.value_head = nn.Linear(features, 1)
         self.interval_head = nn.Linear(features, len(QUANTILES))
         # returns are predicted as shift + scale * head with the training data's statistics per world
@@ -158,16 +158,19 @@ class VisionLanguageCritic(nn.Module):
         return self.backbone.embed(self.prompt_ids(prompt).to(self.obs_token.device))
 
     def obs_embeddings(self, clip: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(h [B, L, gat_hidden], e_obs [B, L, width])`` of a clip batch."""
+        """``(h [B, L, gat_hidden], e_obs [B, L, width])`` of a clip batch (``h [B, L, 0]`` without the graph)."""
+        valid = clip["valid"]
+        steps = torch.arange(valid.shape[1], device=valid.device)
+        if self.graph is None:
+            e = (self.obs_token + self.time_embedding(steps)).expand(valid.shape[0], -1, -1)
+            return e.new_zeros(*valid.shape, 0), e
         worlds = clip.get_non_tensor("world")
         families = [world_family(w) for w in worlds]
         n = clip["obs"].shape[-2]
         obs = torch.stack([agent_features(o, f, int(m.sum())) for o, f, m in
                            zip(clip["obs"], families, clip["agent_mask"])])
-        valid = clip["valid"]
         agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], n) & valid[..., None]
         h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families, clip.get("time_left", None))
-        steps = torch.arange(valid.shape[1], device=h.device)
         e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
         return h, e
 

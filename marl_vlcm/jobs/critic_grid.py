@@ -1,0 +1,120 @@
+"""``marl-vlcm critic-grid``: pretrain and evaluate a grid of MA-VLCM variants (the paper's Table II).
+
+Every variant is one ``marl-vlcm pretrain`` run with its own overrides (mode, backbone, the no-GAT ablation)
+on the same data and budget, then ``marl-vlcm evaluate-critic`` on the same ID and OOD test data, in
+``<run_dir>/<variant>/`` (finished runs are reused, so a killed grid resumes). Outputs: ``table.md`` laid out
+like the paper's Table II (a block of metric rows per variant; columns: split x world family),
+``results.json`` and ``boxplots.png`` (Spearman and MSE of each variant over the worlds of all splits).
+The default grid runs on a CPU; ``preset=grid-paper`` is the paper's (two backbone sizes, on a GPU).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from marl_vlcm.io import atomic_path
+from marl_vlcm.jobs import run_job
+
+METRICS = (("spearman", "Spearman rho"), ("mse", "MSE"), ("mae", "MAE"), ("mpiw", "interval width (MPIW)"),
+           ("picp", "coverage (PICP, 90% target)"))
+
+
+@dataclass
+class GridVariant:
+    """One model variant: a name and its ``marl-vlcm pretrain`` overrides."""
+
+    name: str = "tiny-lora"
+    overrides: list[str] = field(default_factory=list)
+
+
+def tiny_grid() -> list[GridVariant]:
+    """The grid on this CPU: the tiny backbone frozen and with LoRA, and LoRA without the graph module."""
+    return [GridVariant("tiny-frozen", ["model.mode=frozen"]), GridVariant("tiny-lora", ["model.mode=lora"]),
+            GridVariant("tiny-lora-no-gat", ["model.mode=lora", "model.graph=false"])]
+
+
+@dataclass
+class CriticGridConfig:
+    """Attributes:
+        variants: the model variants (names must differ).
+        train / calibration: pretraining and conformal-calibration data (dataset or split directories).
+        splits: split name -> test data directories, as ``evaluate-critic`` takes them.
+        pretrain_overrides: overrides shared by every variant (budget, target, device, ...).
+        clips: test clips per world.
+    """
+
+    variants: list[GridVariant] = field(default_factory=tiny_grid)
+    train: list[str] = field(default_factory=lambda: ["runs/data/id-seed0"])
+    calibration: list[str] = field(default_factory=list)
+    splits: dict[str, list[str]] = field(default_factory=lambda: {"id": ["runs/data/id-seed1"],
+                                                                  "ood": ["runs/data/ood-seed2"]})
+    pretrain_overrides: list[str] = field(default_factory=list)
+    clips: int = 100
+    run_dir: str = "runs/critic-grid"
+    defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
+
+
+def _listing(paths: list[str]) -> str:
+    return "[" + ",".join(paths) + "]"
+
+
+def run(cfg: CriticGridConfig) -> dict[str, Any]:
+    from marl_vlcm.plots import plot_variant_boxes
+
+    names = [v.name for v in cfg.variants]
+    if len(set(names)) != len(names) or not names:
+        raise ValueError(f"variants={names} is invalid: expected at least one variant, with distinct names")
+    root = Path(cfg.run_dir)
+    splits = "{" + ", ".join(f"{k}: {_listing(v)}" for k, v in cfg.splits.items()) + "}"
+    results: dict[str, Any] = {}
+    for variant in tqdm(cfg.variants, desc="critic-grid", unit="variant", dynamic_ncols=True):
+        out = root / variant.name
+        run_job("pretrain", [f"data.train={_listing(cfg.train)}", f"data.calibration={_listing(cfg.calibration)}",
+                             f"run_dir={out}", "logger.wandb=false", *cfg.pretrain_overrides, *variant.overrides],
+                out / "summary.json", out / "pretrain.log")
+        run_job("evaluate-critic", [f"checkpoint={out / 'checkpoint'}", f"+splits={splits}", f"clips={cfg.clips}",
+                                    f"run_dir={out / 'evaluation'}"], out / "evaluation" / "evaluation.json",
+                out / "evaluate.log")
+        summary = json.loads((out / "summary.json").read_text())
+        results[variant.name] = {"overrides": list(variant.overrides), "steps": summary["steps"],
+                                 "train_s_per_step": summary["final"].get("time/s_per_step"),
+                                 "evaluation": json.loads((out / "evaluation" / "evaluation.json").read_text())}
+    table = grid_table(results)
+    with atomic_path(root / "table.md") as tmp:
+        tmp.write_text(table + "\n")
+    with atomic_path(root / "results.json") as tmp:
+        tmp.write_text(json.dumps(results, indent=1))
+    plot_variant_boxes({name: r["evaluation"] for name, r in results.items()}, root / "boxplots.png")
+    print(table)
+    return results
+
+
+def grid_table(results: dict[str, Any]) -> str:
+    """Table II: per variant, training s/step and inference s/clip, then one row per metric with a column
+    per (split, world family)."""
+    columns = sorted({(split, family) for r in results.values() for split, entry in r["evaluation"]["splits"].items()
+                      for family in entry["families"]}, key=lambda c: (c[0] != "id", c))
+    lines = ["| variant | metric | " + " | ".join(f"{s.upper()} {f}" for s, f in columns) + " |",
+             "|---|---|" + "---|" * len(columns)]
+    for name, r in results.items():
+        splits = r["evaluation"]["splits"]
+        s_per_clip = sum(e["s_per_clip"] for e in splits.values()) / len(splits)
+        lines.append(f"| **{name}** | train s/step, inference s/clip | {r['train_s_per_step'] or float('nan'):.3f} s/step "
+                     f"({r['steps']} steps), {s_per_clip:.4f} s/clip |" + " |" * (len(columns) - 1))
+        for key, label in METRICS:
+            cells = [splits[s]["families"][f][key] if f in splits.get(s, {}).get("families", {}) else float("nan")
+                     for s, f in columns]
+            lines.append(f"| | {label} | " + " | ".join(f"{v:.3f}" for v in cells) + " |")
+    return "\n".join(lines)
+
+
+def register_configs() -> None:
+    """Store :class:`CriticGridConfig` as Hydra's ``critic-grid`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="critic-grid", node=CriticGridConfig)
