@@ -17,7 +17,7 @@ from tensordict import NonTensorStack, TensorDict
 from marl_vlcm import cli
 from marl_vlcm.critics.vlcm import losses
 from marl_vlcm.critics.vlcm.backbones import load_backbone, save_tiny
-from marl_vlcm.critics.vlcm.checkpoint import load_critic, save_critic
+from marl_vlcm.critics.vlcm.checkpoint import load_critic, model_config, save_critic
 from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips
 from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, clip_values,
                                           is_lora_target, trainable_parameters)
@@ -166,6 +166,7 @@ def test_adapters_and_heads_save_and_reload(mode: str, batch: TensorDict, tmp_pa
             if p.requires_grad:
                 p.add_(torch.randn_like(p) * 0.05)
         critic.value_shift.fill_(3.0)
+        critic.graph.input_scale.fill_(2.0)
     save_critic(tmp_path / "ckpt", critic, {"convention": "causal", "horizon": 6, "gamma": 0.99, "step": 0})
     saved = set(__import__("safetensors.torch", fromlist=["load_file"]).load_file(str(tmp_path / "ckpt/critic.safetensors")))
     assert not any(k.startswith("backbone.") and "lora_" not in k for k in saved)
@@ -363,6 +364,13 @@ def test_evaluate_critic_writes_table_ii(data: Path, tmp_path: Path) -> None:
     cli.main(pretrain_args(data, run_dir, "steps=2", f"data.calibration=[{data}]"))
     card = json.loads((run_dir / "checkpoint/critic.json").read_text())
     assert card["convention"] == "causal" and card["horizon"] == 6
+    # node features are standardised with the training clips' statistics: offroad's (family 1) are set,
+    # rware's (no rware data) stay the identity
+    shift, scale = trainable_state(run_dir)["graph.input_shift"], trainable_state(run_dir)["graph.input_scale"]
+    assert (scale[1] >= 0.1).all() and (scale[1] != 1).any() and (shift[1] != 0).any()
+    assert torch.equal(scale[0], torch.ones_like(scale[0])) and torch.equal(shift[0], torch.zeros_like(shift[0]))
+    old = {**card, "model": {k: v for k, v in card["model"].items() if k not in ("time_left", "input_norm")}}
+    assert not model_config(old).input_norm and not model_config(old).time_left  # cards from before both
     out = tmp_path / "eval"
     cli.main(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}", f"+splits={{id: [{data}], ood: [{data}]}}",
               "clips=6", f"run_dir={out}"])

@@ -53,11 +53,11 @@ def read_card(directory: str | Path) -> dict[str, Any]:
 
 
 def model_config(card: dict[str, Any], **overrides: Any):
-    """The :class:`VlcmModelConfig` of a checkpoint card (cards written before ``time_left`` existed
-    describe models without it)."""
+    """The :class:`VlcmModelConfig` of a checkpoint card (cards written before ``time_left`` or
+    ``input_norm`` existed describe models without them)."""
     from marl_vlcm.critics.vlcm.config import VlcmModelConfig
 
-    return VlcmModelConfig(**{"time_left": False, **card["model"], **overrides})
+    return VlcmModelConfig(**{"time_left": False, "input_norm": False, **card["model"], **overrides})
 
 
 def load_critic(directory: str | Path, backbone=None, **model_overrides: Any):

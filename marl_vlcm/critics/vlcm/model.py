@@ -57,12 +57,13 @@ class GraphEncoder(nn.Module):
         self.convs = nn.ModuleList(GATv2Conv(cfg.gat_hidden, cfg.gat_hidden // cfg.gat_heads, heads=cfg.gat_heads,
                                              add_self_loops=True) for _ in range(cfg.gat_layers))
         self.norms = nn.ModuleList(nn.LayerNorm(cfg.gat_hidden) for _ in range(cfg.gat_layers))
+        self.families = list(cfg.families)
+        if cfg.input_norm:  # per-family standardisation of the node features (set_input_statistics)
+            self.register_buffer("input_shift", torch.zeros(len(cfg.families), width))
+            self.register_buffer("input_scale", torch.ones(len(cfg.families), width))
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor, adjacency: torch.Tensor, agent_mask: torch.Tensor,
-                families: list[str], time_left: torch.Tensor | None = None) -> torch.Tensor:
-        """``obs [B, L, n, p]``, ``actions [B, L, n, a]``, ``adjacency [B, L, n, n]``, ``agent_mask [B, L, n]``,
-        ``time_left [B, L]`` (steps) -> ``h [B, L, hidden]`` (zero where a step has no valid agent)."""
-        b, steps, n = obs.shape[:3]
+    def node_features(self, obs: torch.Tensor, actions: torch.Tensor, time_left: torch.Tensor | None) -> torch.Tensor:
+        """``[..., n, width]`` raw node features ``[o, a, time left]`` (zero-padded to the model's widths)."""
         if obs.shape[-1] > self.obs_width or actions.shape[-1] > self.action_width:
             raise ValueError(f"observations of width {obs.shape[-1]} / actions of width {actions.shape[-1]} exceed "
                              f"the model's obs_width={self.obs_width} / action_width={self.action_width}")
@@ -73,6 +74,23 @@ class GraphEncoder(nn.Module):
                 raise ValueError("this model reads each step's time_left (model.time_left=true); the clips have none")
             left = (time_left.to(x.dtype) / TIME_LEFT_SCALE).clamp(max=1.0)
             x = torch.cat([x, left[..., None, None].expand(*x.shape[:-1], 1)], -1)
+        return x
+
+    @torch.no_grad()
+    def set_input_statistics(self, family: str, features: torch.Tensor) -> None:
+        """Standardise ``family``'s node features with the mean and std of ``features`` ``[N, width]``
+        (the std floored at 0.1, so a rare binary feature is not blown up; standardised features are
+        clipped to +-5 in ``forward``)."""
+        index = self.families.index(family)
+        self.input_shift[index] = features.mean(0)
+        self.input_scale[index] = features.std(0).clamp(min=0.1)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, adjacency: torch.Tensor, agent_mask: torch.Tensor,
+                families: list[str], time_left: torch.Tensor | None = None) -> torch.Tensor:
+        """``obs [B, L, n, p]``, ``actions [B, L, n, a]``, ``adjacency [B, L, n, n]``, ``agent_mask [B, L, n]``,
+        ``time_left [B, L]`` (steps) -> ``h [B, L, hidden]`` (zero where a step has no valid agent)."""
+        b, steps, n = obs.shape[:3]
+        x = self.node_features(obs, actions, time_left)
         family_of = sorted(set(families))
         unknown = [f for f in family_of if f not in self.encoders]
         if unknown:
@@ -80,7 +98,11 @@ class GraphEncoder(nn.Module):
         hidden = x.new_zeros(*x.shape[:-1], self.convs[0].in_channels)
         for family in family_of:
             rows = torch.tensor([f == family for f in families], device=x.device)
-            hidden[rows] = self.encoders[family](x[rows]).to(hidden.dtype)  # bf16 under autocast
+            features = x[rows]
+            if hasattr(self, "input_shift"):
+                index = self.families.index(family)
+                features = ((features - self.input_shift[index]) / self.input_scale[index]).clamp(-5.0, 5.0)
+            hidden[rows] = self.encoders[family](features).to(hidden.dtype)  # bf16 under autocast
         mask = agent_mask.reshape(-1)  # [B*L*n]
         index = torch.cumsum(mask.long(), 0) - 1  # compact node index of each valid node
         nodes = hidden.reshape(-1, hidden.shape[-1])[mask]

@@ -117,17 +117,28 @@ class VlcmTrainer:
 
     def _set_value_statistics(self) -> None:
         """Shift/scale of the value outputs per world family, from the Monte-Carlo returns of up to
-        ``stats_clips`` training clips of each family (two per episode, over every shard)."""
+        ``stats_clips`` training clips of each family (two per episode, over every shard), and of the
+        graph's node features from the same clips (``model.input_norm``)."""
+        from marl_vlcm.critics.vlcm.model import agent_features, world_family
+
         clip_cfg = self._clip_config(frames=False, bootstrap=False, shuffle_buffer=0, clips_per_episode=2)
-        returns: dict[int, list[float]] = {}
+        clips: dict[int, list[dict]] = {}
         for clip in ClipDataset(self.dirs, clip_cfg, rank=0, world_size=1):
             family = int(self.model.family_index([clip["world"]])[0])
-            if len(returns.setdefault(family, [])) < self.cfg.stats_clips:
-                returns[family].append(float(clip["mc_return"]))
-        for family, values in returns.items():
-            values = torch.tensor(values)
+            if len(clips.setdefault(family, [])) < self.cfg.stats_clips:
+                clips[family].append(clip)
+        graph = self.model.graph
+        for family, items in clips.items():
+            values = torch.tensor([float(clip["mc_return"]) for clip in items])
             self.model.value_shift[family] = float(values.mean())
             self.model.value_scale[family] = max(float(values.std()) if len(values) > 1 else 1.0, 1e-3)
+            if graph is not None and hasattr(graph, "input_shift"):
+                batch = collate_clips(items)
+                name = world_family(items[0]["world"])
+                obs = torch.stack([agent_features(o, name, int(m.sum())) for o, m in zip(batch["obs"], batch["agent_mask"])])
+                x = graph.node_features(obs, batch["actions"], batch.get("time_left", None))
+                nodes = batch["agent_mask"][:, None, :] & batch["valid"][..., None]  # [B, H, n] real agents, steps
+                graph.set_input_statistics(name, x[nodes])
 
     def _clip_config(self, **overrides: Any):
         from dataclasses import replace
