@@ -7,7 +7,8 @@ causal clips, H=32, effective batch 32) for at most ``--minutes`` and ``marl-vlc
 clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PICP in [0.85, 0.95].
 
 Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``; the README
-figures: ``--mode lora --steps 2000 --minutes 28 --extra data.clip.clips_per_episode=32``
+figures: ``--mode lora --steps 2400 --minutes 28 --tag mc-lr1e-3-norm --extra data.clip.clips_per_episode=32
+target=mc data.clip.bootstrap=false lr=1e-3``
 (writes ``benchmarks/results/vlcm_tiny_<mode>[_<tag>].json``; ``--tag`` keeps variants apart, in ``runs/vlcm/tiny-<mode>[-<tag>]``).
 """
 
