@@ -57,7 +57,7 @@ class GraphEncoder(nn.Module):
         self.convs = nn.ModuleList(GATv2Conv(cfg.gat_hidden, cfg.gat_hidden // cfg.gat_heads, heads=cfg.gat_heads,
                                              add_self_loops=True) for _ in range(cfg.gat_layers))
         self.norms = nn.ModuleList(nn.LayerNorm(cfg.gat_hidden) for _ in range(cfg.gat_layers))
-        self.families = list(cfg.families)
+        self.families, self.input_norm = list(cfg.families), cfg.input_norm
         if cfg.input_norm:  # per-family standardisation of the node features (set_input_statistics)
             self.register_buffer("input_shift", torch.zeros(len(cfg.families), width))
             self.register_buffer("input_scale", torch.ones(len(cfg.families), width))
@@ -99,7 +99,7 @@ class GraphEncoder(nn.Module):
         for family in family_of:
             rows = torch.tensor([f == family for f in families], device=x.device)
             features = x[rows]
-            if hasattr(self, "input_shift"):
+            if self.input_norm:
                 index = self.families.index(family)
                 features = ((features - self.input_shift[index]) / self.input_scale[index]).clamp(-5.0, 5.0)
             hidden[rows] = self.encoders[family](features).to(hidden.dtype)  # bf16 under autocast
@@ -186,15 +186,21 @@ class VisionLanguageCritic(nn.Module):
         if self.graph is None:
             e = (self.obs_token + self.time_embedding(steps)).expand(valid.shape[0], -1, -1)
             return e.new_zeros(*valid.shape, 0), e
-        worlds = clip.get_non_tensor("world")
-        families = [world_family(w) for w in worlds]
-        n = clip["obs"].shape[-2]
-        obs = torch.stack([agent_features(o, f, int(m.sum())) for o, f, m in
-                           zip(clip["obs"], families, clip["agent_mask"])])
-        agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], n) & valid[..., None]
+        obs, families, agent_mask = self.graph_inputs(clip)
         h = self.graph(obs, clip["actions"], clip["adjacency"], agent_mask, families, clip.get("time_left", None))
         e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
         return h, e
+
+    @staticmethod
+    def graph_inputs(clip: TensorDict) -> tuple[torch.Tensor, list[str], torch.Tensor]:
+        """The graph module's per-agent observations ``[B, L, n, p]`` (:func:`agent_features` layout), each
+        clip's world family and the mask ``[B, L, n]`` of real agents at valid steps."""
+        families = [world_family(w) for w in clip.get_non_tensor("world")]
+        obs = torch.stack([agent_features(o, f, int(m.sum())) for o, f, m in
+                           zip(clip["obs"], families, clip["agent_mask"])])
+        valid = clip["valid"]
+        agent_mask = clip["agent_mask"][:, None, :].expand(-1, valid.shape[1], obs.shape[-2]) & valid[..., None]
+        return obs, families, agent_mask
 
     def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Input embeddings ``[B, S, width]``, attention mask ``[B, S]``, positions of ``<OBS>_t``

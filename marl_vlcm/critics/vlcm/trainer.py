@@ -105,7 +105,7 @@ class VlcmTrainer:
         if cfg.resume and (self.run_dir / TRAINER_STATE).exists():
             self._load()
         else:
-            self._set_value_statistics()
+            self._set_statistics()
 
     # -- schedule and statistics ---------------------------------------------------------------------
     def _lr_factor(self, step: int) -> float:
@@ -115,12 +115,10 @@ class VlcmTrainer:
         progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
         return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
-    def _set_value_statistics(self) -> None:
+    def _set_statistics(self) -> None:
         """Shift/scale of the value outputs per world family, from the Monte-Carlo returns of up to
         ``stats_clips`` training clips of each family (two per episode, over every shard), and of the
         graph's node features from the same clips (``model.input_norm``)."""
-        from marl_vlcm.critics.vlcm.model import agent_features, world_family
-
         clip_cfg = self._clip_config(frames=False, bootstrap=False, shuffle_buffer=0, clips_per_episode=2)
         clips: dict[int, list[dict]] = {}
         for clip in ClipDataset(self.dirs, clip_cfg, rank=0, world_size=1):
@@ -132,13 +130,11 @@ class VlcmTrainer:
             values = torch.tensor([float(clip["mc_return"]) for clip in items])
             self.model.value_shift[family] = float(values.mean())
             self.model.value_scale[family] = max(float(values.std()) if len(values) > 1 else 1.0, 1e-3)
-            if graph is not None and hasattr(graph, "input_shift"):
+            if graph is not None and graph.input_norm:
                 batch = collate_clips(items)
-                name = world_family(items[0]["world"])
-                obs = torch.stack([agent_features(o, name, int(m.sum())) for o, m in zip(batch["obs"], batch["agent_mask"])])
+                obs, families, nodes = self.model.graph_inputs(batch)
                 x = graph.node_features(obs, batch["actions"], batch.get("time_left", None))
-                nodes = batch["agent_mask"][:, None, :] & batch["valid"][..., None]  # [B, H, n] real agents, steps
-                graph.set_input_statistics(name, x[nodes])
+                graph.set_input_statistics(families[0], x[nodes])
 
     def _clip_config(self, **overrides: Any):
         from dataclasses import replace
