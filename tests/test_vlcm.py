@@ -21,6 +21,7 @@ from marl_vlcm.critics.vlcm.checkpoint import load_critic, model_config, save_cr
 from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips
 from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, clip_values,
                                           is_lora_target, trainable_parameters)
+from marl_vlcm.jobs.evaluate_critic import value_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"gat_hidden": 32, "gat_heads": 2}
@@ -285,6 +286,27 @@ def test_pretrain_resumes_exactly_and_ema_moves(data: Path, tmp_path: Path) -> N
     assert not torch.equal(state["ema"][head], a[head])
 
 
+def test_pretrain_seed_sets_initialisation_and_clip_stream(data: Path, tmp_path: Path) -> None:
+    """``seed`` reaches the trainable parameters and the clip stream; the tiny backbone's weights stay
+    fixed and building it leaves the caller's RNG alone (it once reseeded it, so every seed was seed 0)."""
+    from marl_vlcm.critics.vlcm.trainer import VlcmTrainer
+
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    load_backbone("tiny")
+    assert torch.equal(torch.rand(3), expected)
+    trainers = [VlcmTrainer(OmegaConf.to_object(pretrain_config(data, tmp_path / f"s{seed}", steps=1, seed=seed)))
+                for seed in (0, 1)]
+    assert [t.cfg.data.clip.seed for t in trainers] == [0, 1]
+    a, b = (dict(t.model.named_parameters()) for t in trainers)
+    assert not torch.equal(a["value_head.weight"], b["value_head.weight"])
+    backbone = [n for n in a if n.startswith("backbone.") and "lora_" not in n]
+    assert backbone and all(torch.equal(a[n], b[n]) for n in backbone)
+    streams = [next(iter(t.micro_batches(0))) for t in trainers]
+    assert not torch.equal(streams[0]["mc_return"], streams[1]["mc_return"])
+
+
 def test_ema_update_rule(data: Path, tmp_path: Path) -> None:
     """After one step with alpha = 0.25: theta_bar = 0.25 theta_0 + 0.75 theta_1, for trainable tensors only."""
     from marl_vlcm.critics.vlcm.trainer import VlcmTrainer
@@ -379,3 +401,16 @@ def test_evaluate_critic_writes_table_ii(data: Path, tmp_path: Path) -> None:
     assert set(metrics) >= {"spearman", "mse", "mae", "mpiw", "picp"} and metrics["clips"] == 6
     assert 0.0 <= metrics["picp"] <= 1.0 and metrics["mpiw"] > 0
     assert "| ID | offroad |" in (out / "table.md").read_text() and (out / "values.png").exists()
+    rows = (out / "predictions.csv").read_text().splitlines()
+    assert rows[0] == "split,world,truth,pred,lower,upper" and len(rows) == 1 + 2 * 6
+    id_rows = np.array([[float(x) for x in r.split(",")[2:]] for r in rows[1:] if r.startswith("id,")])
+    assert np.isclose(np.mean(id_rows[:, 1] - id_rows[:, 0]), metrics["bias"], atol=1e-4)
+
+
+def test_value_metrics_on_hand_made_predictions() -> None:
+    truth = np.array([0.0, 1.0, 2.0, 3.0])
+    m = value_metrics(truth + 1.0, truth, truth + 0.5, truth + 1.5)  # a constant offset outside the intervals
+    assert m["spearman"] == pytest.approx(1.0) and m["mse"] == m["mae"] == m["bias"] == pytest.approx(1.0)
+    assert m["mpiw"] == pytest.approx(1.0) and m["picp"] == 0.0
+    m = value_metrics(truth[::-1].copy(), truth, truth - 1.0, truth + 1.0)
+    assert m["spearman"] == pytest.approx(-1.0) and m["bias"] == 0.0 and m["picp"] == 1.0

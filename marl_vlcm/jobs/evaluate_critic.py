@@ -38,11 +38,13 @@ class EvaluateCriticConfig:
 
 
 def value_metrics(pred: np.ndarray, truth: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> dict[str, float]:
-    """Spearman rho, MSE, MAE, MPIW and PICP of predictions against ground truth."""
+    """Spearman rho, MSE, MAE, bias (mean of ``pred - truth``: the paper's constant offset), MPIW and PICP
+    of predictions against ground truth."""
     from scipy.stats import spearmanr
 
     rho = float(spearmanr(pred, truth).statistic) if len(pred) > 1 and np.ptp(truth) > 0 else float("nan")
     return {"spearman": rho, "mse": float(np.mean((pred - truth) ** 2)), "mae": float(np.mean(np.abs(pred - truth))),
+            "bias": float(np.mean(pred - truth)),
             "mpiw": float(np.mean(upper - lower)), "picp": float(np.mean((truth >= lower) & (truth <= upper))),
             "clips": int(len(pred))}
 
@@ -91,11 +93,12 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     model.eval()
     results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "backbone": card["model"]["backbone"],
                                "mode": card["model"]["mode"], "convention": card["convention"], "splits": {}}
-    scatter = {}
+    scatter, rows = {}, []
     for split, sources in cfg.splits.items():
         predictions = predict(model, card, dataset_dirs(list(sources)), cfg.clips, cfg.batch_size, cfg.seed)
         families: dict[str, dict[str, list]] = {}
         for name, store in predictions["worlds"].items():
+            rows += [(split, name, *values) for values in zip(*(store[k] for k in ("truth", "pred", "lower", "upper")))]
             fam = families.setdefault(world_family(store["family"]), {k: [] for k in ("pred", "truth", "lower", "upper")})
             for k in fam:
                 fam[k] += store[k]
@@ -111,6 +114,9 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "evaluation.json") as tmp:
         tmp.write_text(json.dumps(results, indent=1))
+    with atomic_path(out / "predictions.csv") as tmp:  # one row per clip, for analyses beyond the table
+        tmp.write_text("split,world,truth,pred,lower,upper\n"
+                       + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g}\n" for s, w, t, p, lo, hi in rows))
     table = table_ii(results)
     with atomic_path(out / "table.md") as tmp:
         tmp.write_text(table + "\n")
@@ -122,12 +128,12 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
 def table_ii(results: dict[str, Any]) -> str:
     """The paper's Table II layout: one row per split and world family."""
     lines = [f"MA-VLCM {results['backbone']} ({results['mode']}, {results['convention']} clips)", "",
-             "| split | world | Spearman | MSE | MAE | MPIW | PICP | clips | s/iteration |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| split | world | Spearman | MSE | MAE | bias | MPIW | PICP | clips | s/iteration |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for split, entry in results["splits"].items():
         for family, m in entry["families"].items():
             lines.append(f"| {split.upper()} | {family} | {m['spearman']:.3f} | {m['mse']:.3f} | {m['mae']:.3f} | "
-                         f"{m['mpiw']:.3f} | {m['picp']:.3f} | {m['clips']} | {entry['s_per_iteration']:.3f} |")
+                         f"{m['bias']:+.3f} | {m['mpiw']:.3f} | {m['picp']:.3f} | {m['clips']} | {entry['s_per_iteration']:.3f} |")
     return "\n".join(lines)
 
 

@@ -21,13 +21,15 @@ class VlcmDataConfig:
         train: dataset directories (or split directories holding several) to train on.
         calibration: datasets of the split-conformal calibration of the interval head (empty: none).
         clip: how clips are cut; ``clip.convention`` is saved with the checkpoint (``causal`` for a
-            MAPPO critic, ``forward`` for the paper's protocol).
+            MAPPO critic, ``forward`` for the paper's protocol); ``clip.seed`` (shard order, anchors,
+            shuffling) is the run's ``seed`` unless set.
         workers: dataloader worker processes.
     """
 
     train: list[str] = field(default_factory=lambda: ["runs/data/id-seed0"])
     calibration: list[str] = field(default_factory=list)
-    clip: ClipConfig = field(default_factory=lambda: ClipConfig(convention="causal", actions="previous"))
+    clip: ClipConfig = field(
+        default_factory=lambda: ClipConfig(convention="causal", actions="previous", seed="${seed}"))
     workers: int = 1
 
 
@@ -45,6 +47,7 @@ class PretrainConfig:
         steps: optimizer steps; checkpoint_every: steps between checkpoints; resume: continue run_dir.
         stats_clips: training clips whose returns set the value head's shift and scale.
         time_limit_s: stop (with a checkpoint) after this much training wall-clock (``None``: no limit).
+        seed: seeds the trainable parameters' initialisation and (``data.clip.seed``) the clip stream.
     """
 
     model: VlcmModelConfig = field(default_factory=VlcmModelConfig)

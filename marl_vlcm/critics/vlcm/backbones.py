@@ -90,8 +90,9 @@ def save_tiny(directory: str | Path, seed: int = 0) -> Path:
 
     directory = Path(directory)
     tokenizer = tiny_tokenizer()
-    torch.manual_seed(seed)
-    model = LlavaOnevisionForConditionalGeneration(tiny_config(len(tokenizer)))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = LlavaOnevisionForConditionalGeneration(tiny_config(len(tokenizer)))
     model.save_pretrained(directory)
     tokenizer.save_pretrained(directory)
     (directory / "preprocessor_config.json").write_text(json.dumps(
@@ -216,8 +217,9 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
         from transformers import LlavaOnevisionForConditionalGeneration as Tiny
 
         tokenizer = tiny_tokenizer()
-        torch.manual_seed(0)
-        model = Tiny(tiny_config(len(tokenizer))).to(dtype)
+        with torch.random.fork_rng(devices=[]):  # the same weights every time, the caller's RNG untouched
+            torch.manual_seed(0)
+            model = Tiny(tiny_config(len(tokenizer))).to(dtype)
         model.config._attn_implementation = attn_implementation
         preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": TINY_IMAGE}}
         return Backbone(model, tokenizer, preprocessor, "tiny")
