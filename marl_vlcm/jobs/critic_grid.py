@@ -20,8 +20,8 @@ from tqdm import tqdm
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs import run_job
 
-METRICS = (("spearman", "Spearman rho"), ("mse", "MSE"), ("mae", "MAE"), ("mpiw", "interval width (MPIW)"),
-           ("picp", "coverage (PICP, 90% target)"))
+METRICS = (("spearman", "Spearman rho"), ("mse", "MSE"), ("mae", "MAE"), ("bias", "bias (mean pred - truth)"),
+           ("mpiw", "interval width (MPIW)"), ("picp", "coverage (PICP, 90% target)"))
 
 
 @dataclass
@@ -107,8 +107,7 @@ def grid_table(results: dict[str, Any]) -> str:
         lines.append(f"| **{name}** | train s/step, inference s/clip | {r['train_s_per_step'] or float('nan'):.3f} s/step "
                      f"({r['steps']} steps), {s_per_clip:.4f} s/clip |" + " |" * (len(columns) - 1))
         for key, label in METRICS:
-            cells = [splits[s]["families"][f][key] if f in splits.get(s, {}).get("families", {}) else float("nan")
-                     for s, f in columns]
+            cells = [splits.get(s, {}).get("families", {}).get(f, {}).get(key, float("nan")) for s, f in columns]
             lines.append(f"| | {label} | " + " | ".join(f"{v:.3f}" for v in cells) + " |")
     return "\n".join(lines)
 

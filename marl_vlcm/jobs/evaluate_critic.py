@@ -126,15 +126,20 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
 
 
 def table_ii(results: dict[str, Any]) -> str:
-    """The paper's Table II layout: one row per split and world family."""
-    lines = [f"MA-VLCM {results['backbone']} ({results['mode']}, {results['convention']} clips)", "",
-             "| split | world | Spearman | MSE | MAE | bias | MPIW | PICP | clips | s/iteration |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for split, entry in results["splits"].items():
-        for family, m in entry["families"].items():
-            lines.append(f"| {split.upper()} | {family} | {m['spearman']:.3f} | {m['mse']:.3f} | {m['mae']:.3f} | "
-                         f"{m['bias']:+.3f} | {m['mpiw']:.3f} | {m['picp']:.3f} | {m['clips']} | {entry['s_per_iteration']:.3f} |")
-    return "\n".join(lines)
+    """The paper's Table II layout, one row per split and world family; then the same metrics per world
+    (where a family's figure comes from)."""
+    header = ["| split | {} | Spearman | MSE | MAE | bias | MPIW | PICP | clips | s/iteration |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"MA-VLCM {results['backbone']} ({results['mode']}, {results['convention']} clips)", ""]
+    for level in ("families", "worlds"):
+        lines += [header[0].format("world" if level == "families" else "world (each)"), header[1]]
+        for split, entry in results["splits"].items():
+            for name, m in entry[level].items():
+                lines.append(f"| {split.upper()} | {name} | {m['spearman']:.3f} | {m['mse']:.3f} | {m['mae']:.3f} | "
+                             f"{m['bias']:+.3f} | {m['mpiw']:.3f} | {m['picp']:.3f} | {m['clips']} | "
+                             f"{entry['s_per_iteration']:.3f} |")
+        lines.append("")
+    return "\n".join(lines[:-1])
 
 
 def register_configs() -> None:
