@@ -37,7 +37,7 @@ def main() -> None:
         shutil.copytree(args.reuse_lora, lora)
     cli.main(["critic-grid", f"train=[{dirs['train']}]", f"calibration=[{dirs['calib']}]",
               f"+splits={{id: [{dirs['test']}], ood: [{dirs['ood']}]}}", "clips=100", f"run_dir={args.run_dir}",
-              "pretrain_overrides=[" + ",".join(BEST) + "]"])
+              "pretrain_overrides=[" + ",".join(f"'{a}'" for a in BEST) + "]"])
     results = json.loads((args.run_dir / "results.json").read_text())
     shutil.copyfile(args.run_dir / "table.md", RESULTS / "vlcm_grid_tiny.md")
     shutil.copyfile(args.run_dir / "boxplots.png", RESULTS / "vlcm_grid_tiny_boxplots.png")
