@@ -20,7 +20,7 @@ clips), the per-seed values with their own CIs, train s/step, and one line per c
 on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_protocol.json`` and ``.md``.
 
 Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each, about 10 min per run on
-one core at ~1 s/step): ``.venv/bin/python benchmarks/critic_protocol.py``. A smoke at tiny scale:
+one core at ~1 s/step): ``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
 ``--tiny --out /tmp/critic_protocol`` (minutes).
 """
 
@@ -32,6 +32,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -82,8 +83,9 @@ def is_offroad(world: dict[str, Any]) -> bool:
     return world_family(world["env"]) == "offroad"
 
 
-def run_logged(args: list[str], log: Path, threads: int | None) -> None:
-    """``marl-vlcm <args>`` in a subprocess, its output both shown (its progress bars) and kept in ``log``."""
+def run_logged(args: list[str], log: Path, threads: int | None, echo: bool = True) -> None:
+    """``marl-vlcm <args>`` in a subprocess, its output kept in ``log`` and, with ``echo``, shown (its progress
+    bars; off when runs go in parallel, whose bars would interleave)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if threads:
@@ -94,8 +96,9 @@ def run_logged(args: list[str], log: Path, threads: int | None) -> None:
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
         while chunk := process.stdout.read1(4096) if process.stdout else b"":
             handle.write(chunk)
-            sys.stderr.buffer.write(chunk)
-            sys.stderr.flush()
+            if echo:
+                sys.stderr.buffer.write(chunk)
+                sys.stderr.flush()
         code = process.wait()
     if code:
         raise RuntimeError(f"marl-vlcm {' '.join(args)} failed ({code}); see {log}")
@@ -108,6 +111,7 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
     sets = {"train": (args.split_id, 0, args.train_episodes), "calib": (args.split_id, 3, args.calib_episodes),
             "test-id": (args.split_id, 1, args.test_episodes), "test-ood": (args.split_ood, 2, args.test_episodes)}
     dirs: dict[str, dict[str, list[str]]] = {hint: {} for hint in args.hints}
+    pending: list[tuple[list[str], Path, Path]] = []  # (command, stamp, log) of each unfinished collection
     for name, (split, seed, episodes) in sets.items():
         worlds = split_worlds(split)
         shared = [w for w in worlds if not is_offroad(w)]
@@ -118,15 +122,21 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
             command = ["collect", f"worlds={hydra_value(mine)}", f"seed={seed}", f"episodes={episodes}", f"out_dir={out}",
                        *([f"max_steps={args.max_steps}"] if args.max_steps else [])]
             done = out / "protocol-collect.json"  # written after a finished collection, with its command
-            if not mine or (done.exists() and json.loads(done.read_text()) == command):
-                continue
-            run_logged(command, root / "logs" / f"collect-hint-{hint}-{name}.log", args.threads)  # resumes
-            done.write_text(json.dumps(command))
+            if mine and not (done.exists() and json.loads(done.read_text()) == command):
+                pending.append((command, done, root / "logs" / f"collect-hint-{hint}-{name}.log"))
         on, off = root / "data" / "hint-on" / name, root / "data" / "hint-off" / name
         if "on" in args.hints:
             dirs["on"][name] = [str(on / w["name"]) for w in worlds]
         if "off" in args.hints:
             dirs["off"][name] = [str(on / w["name"]) for w in shared] + [str(off / w["name"]) for w in unhinted]
+
+    def collect(command: list[str], done: Path, log: Path) -> None:
+        run_logged(command, log, args.threads, echo=args.parallel == 1)  # a killed collection resumes
+        done.write_text(json.dumps(command))
+
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:  # the collections write disjoint directories
+        for future in [pool.submit(collect, *job) for job in pending]:
+            future.result()
     return dirs
 
 
@@ -141,7 +151,7 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data
     return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "pretrain": pretrain, "evaluate": evaluate}
 
 
-def run_one(config: dict[str, Any], run_dir: Path, threads: int | None) -> dict[str, Any]:
+def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bool = True) -> dict[str, Any]:
     """Pretrain and evaluate one run, or reuse it when finished with the same configuration."""
     stamp = run_dir / "protocol.json"
     if stamp.exists():
@@ -154,11 +164,11 @@ def run_one(config: dict[str, Any], run_dir: Path, threads: int | None) -> dict[
     log = run_dir / "run.log"
     if not (run_dir / "summary.json").exists():
         resume = (run_dir / "trainer_state.pt").is_file()
-        run_logged([*config["pretrain"], f"run_dir={run_dir}", f"resume={str(resume).lower()}"], log, threads)
+        run_logged([*config["pretrain"], f"run_dir={run_dir}", f"resume={str(resume).lower()}"], log, threads, echo)
     evaluation = run_dir / "evaluation"
     if not (evaluation / "evaluation.json").exists():
         run_logged(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"],
-                    f"run_dir={evaluation}"], log, threads)
+                    f"run_dir={evaluation}"], log, threads, echo)
     summary = json.loads((run_dir / "summary.json").read_text())
     return {"seed": config["seed"], "steps": summary["steps"], "train_wall_s": summary.get("train_wall_s"),
             "s_per_step": summary["final"].get("time/s_per_step"),
@@ -306,9 +316,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--steps", type=int, default=300, help="optimizer steps of every run (equal for all recipes)")
     parser.add_argument("--mode", default="lora", choices=["frozen", "lora"])
     parser.add_argument("--threads", type=int, default=1, help="torch threads per job (0: torch's default)")
+    parser.add_argument("--parallel", type=int, default=1,
+                        help="collections and runs at a time (each logs to its log file instead of the terminal)")
     parser.add_argument("--split-id", default="id")
     parser.add_argument("--split-ood", default="ood")
-    parser.add_argument("--train-episodes", type=int, default=200)
+    parser.add_argument("--train-episodes", type=int, default=100)
     parser.add_argument("--calib-episodes", type=int, default=50)
     parser.add_argument("--test-episodes", type=int, default=100)
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap of every collected world")
@@ -327,13 +339,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = time.perf_counter()
     data = collect_data(args, root)
     plan = [(recipe, hint, seed) for hint in args.hints for recipe in args.recipes for seed in args.seeds]
+    echo = args.parallel == 1
+
+    def one(key: tuple[str, str, int]) -> dict[str, Any]:
+        recipe, hint, seed = key
+        name = f"{recipe}-hint-{hint}-seed{seed}"
+        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / "runs" / name, args.threads, echo)
+
     runs = {}
-    bar = tqdm(plan, desc="critic protocol", unit="run", dynamic_ncols=True)
-    for recipe, hint, seed in bar:
-        bar.set_postfix(run=f"{recipe}-hint-{hint}-seed{seed}")
-        config = run_config(args, recipe, hint, seed, data[hint])
-        runs[(recipe, hint, seed)] = run_one(config, root / "runs" / f"{recipe}-hint-{hint}-seed{seed}", args.threads)
-    bar.close()
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool, \
+            tqdm(total=len(plan), desc="critic protocol", unit="run", dynamic_ncols=True) as bar:
+        futures = {pool.submit(one, key): key for key in plan}
+        for future in as_completed(futures):
+            runs[futures[future]] = future.result()
+            bar.set_postfix(done="-".join(map(str, futures[future])))
+            bar.update()
+    runs = {key: runs[key] for key in plan}  # the plan's order, which the aggregation keeps
     results = aggregate(runs, args.resamples)
     rows = comparisons(results)
     meta = {"machine": machine(), "command": "python benchmarks/critic_protocol.py " + " ".join(argv or sys.argv[1:]),

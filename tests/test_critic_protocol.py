@@ -64,11 +64,13 @@ def test_comparisons_say_whether_the_intervals_separate(protocol) -> None:
 @pytest.mark.slow
 def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: Path) -> None:
     """Both recipes, one seed, collected data and evaluation; the hint-off sets where the Offroad world has
-    the option. A rerun reuses every finished run; another budget in the same root is refused."""
+    the option, two runs at a time. A rerun reuses every finished run; another budget in the same root is
+    refused."""
     from marl_vlcm.envs.offroad.config import OffroadConfig
 
     hints = ["on", "off"] if "planner_hint" in {f.name for f in dataclasses.fields(OffroadConfig)} else ["on"]
-    args = ["--tiny", "--seeds", "0", "--hints", *hints, "--root", str(tmp_path / "root"), "--out", str(tmp_path / "out")]
+    args = ["--tiny", "--seeds", "0", "--hints", *hints, "--root", str(tmp_path / "root"), "--out", str(tmp_path / "out"),
+            "--parallel", "2"]
     payload = protocol.main(args)
     assert set(payload["results"]) == {f"hint-{h}" for h in hints}
     on = payload["results"]["hint-on"]
