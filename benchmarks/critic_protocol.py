@@ -21,7 +21,8 @@ on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_p
 
 Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each, about 10 min per run on
 one core at ~1 s/step): ``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
-``--tiny --out /tmp/critic_protocol`` (minutes).
+``--tiny --out /tmp/critic_protocol`` (minutes). ``--report`` runs nothing and writes the results of the runs
+finished so far (the same flags select the plan; the files list the finished and unfinished runs).
 """
 
 from __future__ import annotations
@@ -134,6 +135,9 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
         run_logged(command, log, args.threads, echo=args.parallel == 1)  # a killed collection resumes
         done.write_text(json.dumps(command))
 
+    if pending and args.report:
+        raise SystemExit(f"--report: {len(pending)} data sets are not collected yet (first: {pending[0][1].parent}); "
+                         "run without --report first")
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:  # the collections write disjoint directories
         for future in [pool.submit(collect, *job) for job in pending]:
             future.result()
@@ -151,14 +155,18 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data
     return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "pretrain": pretrain, "evaluate": evaluate}
 
 
-def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bool = True) -> dict[str, Any]:
-    """Pretrain and evaluate one run, or reuse it when finished with the same configuration."""
+def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bool = True,
+            report_only: bool = False) -> dict[str, Any] | None:
+    """Pretrain and evaluate one run, or reuse it when finished with the same configuration; with
+    ``report_only``, only read a finished run (``None`` when it is not finished)."""
     stamp = run_dir / "protocol.json"
     if stamp.exists():
         saved = json.loads(stamp.read_text())
         if saved != config:
             raise ValueError(f"{run_dir} holds a run with another configuration ({stamp}); use another --root, or "
                              "delete that run directory to redo it")
+    if report_only and not (stamp.exists() and (run_dir / "evaluation" / "evaluation.json").exists()):
+        return None
     run_dir.mkdir(parents=True, exist_ok=True)
     stamp.write_text(json.dumps(config, indent=1))
     log = run_dir / "run.log"
@@ -268,6 +276,9 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
              f"Command: `{meta['command']}`; {meta['machine']['cores']} cores, {meta['machine']['date']}. "
              "Each cell: mean over seeds [95% CI, one episode bootstrap shared by the seeds]; per seed: value "
              "[its own CI]. A difference whose CIs overlap is not a finding.", ""]
+    if meta["unfinished_runs"]:
+        lines += [f"Partial grid: {len(meta['finished_runs'])} runs finished; not yet: "
+                  f"{', '.join(meta['unfinished_runs'])} (the same command without `--report` continues).", ""]
     for hint, recipes in results.items():
         lines += [f"## Planner hint {hint.removeprefix('hint-')}", ""]
         for recipe, r in recipes.items():
@@ -329,6 +340,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--adapt", nargs="+", type=int, default=[0, 1, 2, 5], help="adaptive conformal k")
     parser.add_argument("--pretrain-extra", nargs="*", default=[], help="more pretrain overrides (every run)")
     parser.add_argument("--tiny", action="store_true", help="a minutes-long smoke at tiny scale (not for results)")
+    parser.add_argument("--report", action="store_true",
+                        help="run nothing: write the results of the runs finished so far (a partial grid)")
     args = parser.parse_args(argv)
     if args.tiny:  # the tiny scale's defaults; arguments given explicitly still win
         parser.set_defaults(**TINY)
@@ -344,7 +357,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     def one(key: tuple[str, str, int]) -> dict[str, Any]:
         recipe, hint, seed = key
         name = f"{recipe}-hint-{hint}-seed{seed}"
-        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / "runs" / name, args.threads, echo)
+        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / "runs" / name, args.threads, echo,
+                       report_only=args.report)
 
     runs = {}
     with ThreadPoolExecutor(max_workers=args.parallel) as pool, \
@@ -354,12 +368,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             runs[futures[future]] = future.result()
             bar.set_postfix(done="-".join(map(str, futures[future])))
             bar.update()
-    runs = {key: runs[key] for key in plan}  # the plan's order, which the aggregation keeps
+    runs = {key: runs[key] for key in plan if runs[key] is not None}  # the plan's order, which aggregate keeps
+    if not runs:
+        raise SystemExit("--report: no run of this plan is finished yet")
     results = aggregate(runs, args.resamples)
     rows = comparisons(results)
     meta = {"machine": machine(), "command": "python benchmarks/critic_protocol.py " + " ".join(argv or sys.argv[1:]),
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "common_overrides": COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
+            "finished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in runs],
+            "unfinished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in plan if (r, h, s) not in runs],
             "wall_s": time.perf_counter() - started}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {**meta, "results": results, "comparisons": rows}

@@ -86,5 +86,9 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     stamp = summary.stat().st_mtime_ns
     again = protocol.main(args)
     assert summary.stat().st_mtime_ns == stamp and again["results"] == payload["results"]
+    partial = protocol.main([*args, "--seeds", "0", "1", "--report"])  # runs nothing; seed 1 is not run
+    assert partial["results"] == payload["results"] and summary.stat().st_mtime_ns == stamp
+    assert "td-hint-on-seed1" in partial["unfinished_runs"] and "td-hint-on-seed0" in partial["finished_runs"]
+    assert not (tmp_path / "root/runs/td-hint-on-seed1").exists()
     with pytest.raises(ValueError, match="holds a run with another configuration"):
         protocol.main([*args, "--pretrain-extra", "lr=1e-4"])
