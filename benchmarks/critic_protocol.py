@@ -19,8 +19,9 @@ a 95% CI from one bootstrap over test episodes shared by all seeds (every run is
 clips), the per-seed values with their own CIs, train s/step, and one line per comparison (TD vs MC, hint
 on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_protocol.json`` and ``.md``.
 
-Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each, about 10 min per run on
-one core at ~1 s/step): ``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
+Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each; on the 2-core machine, two
+runs at a time, a TD run of 300 steps takes ~30 min and an MC run ~21 min, the data collection ~45 min):
+``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
 ``--tiny --out /tmp/critic_protocol`` (minutes). ``--report`` runs nothing and writes the results of the runs
 finished so far (the same flags select the plan; the files list the finished and unfinished runs).
 """
@@ -48,8 +49,8 @@ RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
            "mc": ["target=mc", "data.clip.bootstrap=false"]}
 HINTS = ("on", "off")
 METRICS = ("spearman", "mse", "mae", "bias", "picp", "mpiw")
-# what both recipes share: the paper's forward clips with current actions, the lr and clip density of the
-# README's earlier best tiny runs (benchmarks/results/vlcm_tiny_lora_mc_lr1e_3_norm*.json)
+# what both recipes share: the paper's forward clips with current actions, lr 1e-3 and 32 clips per episode
+# (the best lr and clip density of the tiny model in benchmarks/bench_vlcm.py runs)
 COMMON = ["data.clip.convention=forward", "data.clip.actions=current", "data.clip.clips_per_episode=32", "lr=1e-3",
           "logger.wandb=false"]
 # --tiny: a minutes-long smoke of the whole protocol (not for results)
