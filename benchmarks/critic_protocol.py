@@ -121,10 +121,15 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
         collections = {"on": worlds if "on" in args.hints else shared, "off": unhinted if "off" in args.hints else []}
         for hint, mine in collections.items():
             out = root / "data" / f"hint-{hint}" / name
-            command = ["collect", f"worlds={hydra_value(mine)}", f"seed={seed}", f"episodes={episodes}", f"out_dir={out}",
-                       *([f"max_steps={args.max_steps}"] if args.max_steps else [])]
+            def command_for(chosen: list[dict]) -> list[str]:
+                return ["collect", f"worlds={hydra_value(chosen)}", f"seed={seed}", f"episodes={episodes}",
+                        f"out_dir={out}", *([f"max_steps={args.max_steps}"] if args.max_steps else [])]
+
+            command = command_for(mine)
+            # a finished collection of every world (hints on and off asked for) also serves the RWARE subset
+            accepted = [command, command_for(worlds)] if hint == "on" else [command]
             done = out / "protocol-collect.json"  # written after a finished collection, with its command
-            if mine and not (done.exists() and json.loads(done.read_text()) == command):
+            if mine and not (done.exists() and json.loads(done.read_text()) in accepted):
                 pending.append((command, done, root / "logs" / f"collect-hint-{hint}-{name}.log"))
         on, off = root / "data" / "hint-on" / name, root / "data" / "hint-off" / name
         if "on" in args.hints:
@@ -179,8 +184,15 @@ def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bo
         run_logged(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"],
                     f"run_dir={evaluation}"], log, threads, echo)
     summary = json.loads((run_dir / "summary.json").read_text())
-    return {"seed": config["seed"], "steps": summary["steps"], "train_wall_s": summary.get("train_wall_s"),
-            "s_per_step": summary["final"].get("time/s_per_step"),
+    step_seconds = run_dir / "csv" / "scalars" / "time" / "s_per_step.csv"  # every step, across resumes
+    if step_seconds.exists():
+        seconds = {int(step): float(value) for step, value in
+                   (line.split(",") for line in step_seconds.read_text().splitlines() if line)}
+        # the median: a step that spanned a pause (a stopped or suspended job) does not move it
+        train_wall_s, s_per_step = sum(seconds.values()), float(np.median(list(seconds.values())))
+    else:
+        train_wall_s, s_per_step = summary.get("train_wall_s"), summary["final"].get("time/s_per_step")
+    return {"seed": config["seed"], "steps": summary["steps"], "train_wall_s": train_wall_s, "s_per_step": s_per_step,
             "evaluation": json.loads((evaluation / "evaluation.json").read_text()),
             "predictions": str(evaluation / "predictions.csv")}
 
@@ -216,9 +228,35 @@ def seed_mean_ci(per_seed: list[dict[str, np.ndarray]], resamples: int, seed: in
             "clips": int(len(truth)), "episodes": int(len(np.unique(episodes)))}
 
 
+def adaptive_mean_ci(per_seed: list[dict[str, np.ndarray]], rows: list[list[dict[str, Any]]], resamples: int,
+                     seed: int = 0) -> list[dict[str, Any]]:
+    """Adaptive coverage per k as the mean over seeds with a 95% CI from one episode bootstrap shared by the
+    seeds: each seed's test intervals widened by its recorded margin shift, on the held-out episodes
+    (from ``max(k)`` on) that ``evaluate-critic`` scores every k on."""
+    from marl_vlcm.stats import cluster_bootstrap
+
+    ks = [row["k"] for row in rows[0]]
+    truth, episodes = per_seed[0]["truth"], per_seed[0]["episode"]
+    held = episodes >= max(ks)
+    out = []
+    for i, k in enumerate(ks):
+        shifts = [r[i]["margin_shift"] for r in rows]
+        bounds = [(p["lower"][held] - shift, p["upper"][held] + shift) for p, shift in zip(per_seed, shifts)]
+
+        def figures(j: np.ndarray, bounds=bounds) -> dict[str, float]:
+            y = truth[held][j]
+            return {"picp": float(np.mean([np.mean((y >= lo[j]) & (y <= hi[j])) for lo, hi in bounds])),
+                    "mpiw": float(np.mean([np.mean(hi[j] - lo[j]) for lo, hi in bounds]))}
+
+        ci = cluster_bootstrap(figures, episodes[held], resamples=resamples, seed=seed)
+        out.append({"k": k, **figures(np.arange(int(held.sum()))), "ci": {m: list(v) for m, v in ci.items()},
+                    "per_seed_ci": {m: [r[i]["ci"][m] for r in rows] for m in ("picp", "mpiw")}})
+    return out
+
+
 def aggregate(runs: dict[tuple[str, str, int], dict[str, Any]], resamples: int) -> dict[str, Any]:
     """Per (hint, recipe, split, world): the seed mean with its CI, the per-seed figures with theirs, and the
-    adaptive coverage per k (mean over seeds, per-seed CIs)."""
+    adaptive coverage per k (the seed mean with its CI, and the per-seed CIs)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for (recipe, hint, _), run in runs.items():  # in the plan's order: hint, recipe, seed
         groups.setdefault((hint, recipe), []).append(run)
@@ -232,13 +270,11 @@ def aggregate(runs: dict[tuple[str, str, int], dict[str, Any]], resamples: int) 
         for split, world in predictions[0]:
             per_seed = [r["evaluation"]["splits"][split]["worlds"][world] for r in members]
             adaptive = [r["evaluation"]["splits"][split].get("adaptive", {}).get(world, []) for r in members]
-            ks = [row["k"] for row in adaptive[0]]
             entry["worlds"][f"{split}/{world}"] = {
                 "mean": seed_mean_ci([p[(split, world)] for p in predictions], resamples),
                 "per_seed": [{**{k: m[k] for k in METRICS}, "ci": m["ci"]} for m in per_seed],
-                "adaptive": [{"k": k, **{m: float(np.mean([a[i][m] for a in adaptive])) for m in ("picp", "mpiw")},
-                              "per_seed_ci": {m: [a[i]["ci"][m] for a in adaptive] for m in ("picp", "mpiw")}}
-                             for i, k in enumerate(ks)]}
+                "adaptive": adaptive_mean_ci([p[(split, world)] for p in predictions], adaptive, resamples)
+                if adaptive[0] else []}
     return out
 
 
@@ -284,8 +320,9 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
         lines += [f"## Planner hint {hint.removeprefix('hint-')}", ""]
         for recipe, r in recipes.items():
             lines.append(f"- `{recipe}`: seeds {r['seeds']}, {r['steps'][0]} optimizer steps each, "
-                         f"train {np.mean([s or np.nan for s in r['s_per_step']]):.3f} s/step, "
-                         f"{np.mean([s or np.nan for s in r['train_wall_s']]) / 60:.1f} min per run")
+                         f"train {np.mean([s or np.nan for s in r['s_per_step']]):.3f} s/step (median step), "
+                         f"{np.mean([(s or np.nan) * n for s, n in zip(r['s_per_step'], r['steps'])]) / 60:.1f} "
+                         "min per run at that rate")
         lines += ["", "| world | metric | " + " | ".join(f"{rc} mean [CI] | {rc} per seed" for rc in recipes) + " |",
                   "|---|---|" + "---|---|" * len(recipes)]
         worlds = list(next(iter(recipes.values()))["worlds"])
@@ -300,13 +337,15 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
                     cells += [cell(w["mean"][metric], w["mean"]["ci"][metric]),
                               "; ".join(cell(s[metric], s["ci"][metric]) for s in w["per_seed"])]
                 lines.append(f"| {world} | {metric} | " + " | ".join(cells) + " |")
-        lines += ["", "Coverage (PICP, mean over seeds) after recalibrating the conformal margin on a world's first "
-                  "k episodes; per-seed CIs in the JSON:", "",
+        lines += ["", "Coverage (PICP) and width (MPIW) after recalibrating the conformal margin on a world's first "
+                  "k episodes, mean over seeds [95% CI] on its episodes from the largest k on; per-seed CIs in the "
+                  "JSON:", "",
                   "| world | " + " | ".join(f"{rc} k={a['k']}" for rc, r in recipes.items()
                                            for a in next(iter(r["worlds"].values()))["adaptive"]) + " |",
                   "|---|" + "---|" * sum(len(next(iter(r["worlds"].values()))["adaptive"]) for r in recipes.values())]
         for world in worlds:
-            lines.append(f"| {world} | " + " | ".join(f"{a['picp']:.3f} (MPIW {a['mpiw']:.2f})" for r in recipes.values()
+            lines.append(f"| {world} | " + " | ".join(f"{cell(a['picp'], a['ci']['picp'])}, MPIW {cell(a['mpiw'], a['ci']['mpiw'])}"
+                                                     for r in recipes.values()
                                                      for a in r["worlds"].get(world, {}).get("adaptive", [])) + " |")
         lines.append("")
     lines += ["## Comparisons", "", "One line per comparison, world and metric: do the seed-mean CIs separate?", ""]

@@ -47,6 +47,26 @@ def test_seed_mean_ci_is_the_mean_of_the_seeds_with_a_shared_episode_bootstrap(p
         protocol.seed_mean_ci([seeds[0], shuffled], resamples=10)
 
 
+def test_adaptive_coverage_is_the_seed_mean_on_the_held_out_episodes(protocol, tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    episode = np.repeat(np.arange(10), 4)
+    truth = rng.normal(0, 1, episode.size)
+    seeds = [protocol.read_predictions(write_predictions(tmp_path / f"s{i}.csv", truth,
+                                                         truth + rng.normal(0, 1.0, truth.size), episode))
+             [("id", "w")] for i in range(2)]
+    rows = [[{"k": 0, "margin_shift": 0.0, "ci": {"picp": [0, 1], "mpiw": [0, 1]}},
+             {"k": 2, "margin_shift": shift, "ci": {"picp": [0, 1], "mpiw": [0, 1]}}] for shift in (0.5, -0.25)]
+    out = protocol.adaptive_mean_ci(seeds, rows, resamples=200)
+    held = episode >= 2
+    for row, k in zip(out, (0, 2)):
+        shifts = [r[k // 2]["margin_shift"] for r in rows]
+        picp = np.mean([np.mean(np.abs(s["pred"][held] - truth[held]) <= 1 + shift) for s, shift in zip(seeds, shifts)])
+        assert row["k"] == k and row["picp"] == pytest.approx(picp)
+        assert row["mpiw"] == pytest.approx(np.mean([2 + 2 * shift for shift in shifts]))
+        assert row["ci"]["picp"][0] <= row["picp"] <= row["ci"]["picp"][1]
+        assert row["per_seed_ci"]["picp"] == [[0, 1], [0, 1]]
+
+
 def test_comparisons_say_whether_the_intervals_separate(protocol) -> None:
     def recipe(spearman: float, ci: list[float]) -> dict:
         mean = {m: 0.0 for m in protocol.METRICS} | {"spearman": spearman}
@@ -90,5 +110,8 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     assert partial["results"] == payload["results"] and summary.stat().st_mtime_ns == stamp
     assert "td-hint-on-seed1" in partial["unfinished_runs"] and "td-hint-on-seed0" in partial["finished_runs"]
     assert not (tmp_path / "root/runs/td-hint-on-seed1").exists()
+    if "off" in hints:  # one hint of a grid collected for both: its data are there, nothing is collected again
+        off = protocol.main([*args[:3], "--hints", "off", *args[4 + len(hints):], "--report"])
+        assert off["results"] == {"hint-off": payload["results"]["hint-off"]}
     with pytest.raises(ValueError, match="holds a run with another configuration"):
         protocol.main([*args, "--pretrain-extra", "lr=1e-4"])
