@@ -20,7 +20,7 @@ clips), the per-seed values with their own CIs, train s/step, and one line per c
 on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_protocol.json`` and ``.md``.
 
 Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each; on the 2-core machine, two
-runs at a time, a TD run of 300 steps takes ~30 min and an MC run ~21 min, the data collection ~45 min):
+runs at a time, a TD run of 300 steps takes ~28 min and an MC run ~18 min at the median step, the data collection ~45 min):
 ``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
 ``--tiny --out /tmp/critic_protocol`` (minutes). ``--report`` runs nothing and writes the results of the runs
 finished so far (the same flags select the plan; the files list the finished and unfinished runs).
