@@ -49,10 +49,14 @@ RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
            "mc": ["target=mc", "data.clip.bootstrap=false"]}
 HINTS = ("on", "off")
 METRICS = ("spearman", "mse", "mae", "bias", "picp", "mpiw")
-# what both recipes share: the paper's forward clips with current actions, lr 1e-3 and 32 clips per episode
-# (the best lr and clip density of the tiny model in benchmarks/bench_vlcm.py runs)
-COMMON = ["data.clip.convention=forward", "data.clip.actions=current", "data.clip.clips_per_episode=32", "lr=1e-3",
-          "logger.wandb=false"]
+# the clips a run reads: ``forward`` (the paper's evaluation setting: the H frames from a step on, with its
+# current actions) or ``causal`` (the H frames up to a step, with the previous actions: what MAPPO's
+# ``critic=vlcm`` has during a rollout, and the only checkpoints it accepts)
+CLIPS = {"forward": ["data.clip.convention=forward", "data.clip.actions=current"],
+         "causal": ["data.clip.convention=causal", "data.clip.actions=previous"]}
+# what every run shares besides its clips: lr 1e-3 and 32 clips per episode (the best lr and clip density of
+# the tiny model in benchmarks/bench_vlcm.py runs)
+COMMON = ["data.clip.clips_per_episode=32", "lr=1e-3", "logger.wandb=false"]
 # --tiny: a minutes-long smoke of the whole protocol (not for results)
 TINY = {"split_id": "tiny-id", "split_ood": "tiny-ood", "train_episodes": 5, "calib_episodes": 5, "test_episodes": 6,
         "max_steps": 12, "steps": 2, "seeds": [0, 1], "clips": 6, "resamples": 50, "adapt": [0, 1, 2]}
@@ -154,7 +158,8 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data
     """Everything a run's results depend on (compared on resume)."""
     pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]", f"data.calibration=[{','.join(data['calib'])}]",
                 f"model.mode={args.mode}", f"steps={args.steps}", f"checkpoint_every={max(1, args.steps // 4)}",
-                f"seed={seed}", *([f"threads={args.threads}"] if args.threads else []), *COMMON, *RECIPES[recipe],
+                f"seed={seed}", *([f"threads={args.threads}"] if args.threads else []), *CLIPS[args.clips_kind],
+                *COMMON, *RECIPES[recipe],
                 *args.pretrain_extra]
     evaluate = [f"+splits={{id: [{','.join(data['test-id'])}], ood: [{','.join(data['test-ood'])}]}}",
                 f"clips={args.clips}", f"bootstrap_resamples={args.resamples}", f"adapt_episodes={hydra_value(args.adapt)}"]
@@ -359,13 +364,17 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol", help="data and runs")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "critic_protocol",
-                        help="results path without suffix (.json and .md are written)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="results path without suffix (.json and .md are written); default "
+                             "benchmarks/results/critic_protocol[_causal]")
     parser.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     parser.add_argument("--hints", nargs="+", default=list(HINTS), choices=list(HINTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=300, help="optimizer steps of every run (equal for all recipes)")
     parser.add_argument("--mode", default="lora", choices=["frozen", "lora"])
+    parser.add_argument("--clips-kind", default="forward", choices=list(CLIPS),
+                        help="forward: the paper's evaluation clips; causal: the clips of MAPPO's critic=vlcm (its "
+                             "runs go to <root>/runs-causal and --out gets a _causal suffix)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per job (0: torch's default)")
     parser.add_argument("--parallel", type=int, default=1,
                         help="collections and runs at a time (each logs to its log file instead of the terminal)")
@@ -388,6 +397,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args = parser.parse_args(argv)
         args.pretrain_extra = TINY_PRETRAIN + args.pretrain_extra
     args.threads = args.threads or None
+    causal = args.clips_kind == "causal"
+    if args.out is None:
+        args.out = ROOT / "benchmarks" / "results" / ("critic_protocol_causal" if causal else "critic_protocol")
+    runs_dir = "runs-causal" if causal else "runs"
     root = args.root.resolve()
     started = time.perf_counter()
     data = collect_data(args, root)
@@ -397,7 +410,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     def one(key: tuple[str, str, int]) -> dict[str, Any]:
         recipe, hint, seed = key
         name = f"{recipe}-hint-{hint}-seed{seed}"
-        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / "runs" / name, args.threads, echo,
+        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / runs_dir / name, args.threads, echo,
                        report_only=args.report)
 
     runs = {}
@@ -415,7 +428,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = comparisons(results)
     meta = {"machine": machine(), "command": "python benchmarks/critic_protocol.py " + " ".join(argv or sys.argv[1:]),
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-            "common_overrides": COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
+            "common_overrides": CLIPS[args.clips_kind] + COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
             "finished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in runs],
             "unfinished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in plan if (r, h, s) not in runs],
             "wall_s": time.perf_counter() - started}

@@ -4,6 +4,7 @@ with its report and JSON, and run-by-run reuse (same arguments, code and checkpo
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -113,6 +114,21 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert (run / "offroad-2ag.png").is_file() and (run / "profiles_offroad.png").is_file()
 
 
+def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None:
+    root, checkpoint, _ = smoke
+    run = root / "report-only"
+    shutil.copytree(root / "run", run)
+    one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(compare, "run_job", lambda *a: pytest.fail("report_only ran a job"))
+        results = compare.run(tiny(run, checkpoint, seeds=[0, 1, 7], report_only=True, **one))
+        assert results["pending_runs"] == ["offroad-2ag/mlp/seed7"]
+        assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0, 1]
+        assert "**Partial grid**: 1 runs not finished yet (offroad-2ag/mlp/seed7)" in (run / "report.md").read_text()
+        with pytest.raises(SystemExit, match="no run of this grid is finished"):
+            compare.run(tiny(run, checkpoint, seeds=[7], report_only=True, **one))
+
+
 def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
     root, checkpoint, _ = smoke
     run = root / "run"
@@ -133,6 +149,19 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
         mlp_checkpoint(checkpoint, 1)
         compare.run(tiny(run, checkpoint, critics=["mlp-pretrained"], **one))
         assert "checkpoint fingerprints changed" in (run / "compare.log").read_text()
+
+
+def test_threads_are_passed_but_not_recorded() -> None:
+    cfg = CompareConfig(mlp_checkpoint=None, critics=["mlp"], threads=1)
+    task = cfg.tasks[0]
+    args = compare.train_args(cfg, task, "mlp", 0, Path("x"))
+    assert "threads=1" in args
+    assert compare.run_record(cfg, args, "mlp", {"version": "v", "source_sha256": "h"}) == \
+        compare.run_record(CompareConfig(critics=["mlp"]), compare.train_args(CompareConfig(critics=["mlp"]), task, "mlp",
+                                                                               0, Path("x")), "mlp",
+                           {"version": "v", "source_sha256": "h"})
+    with pytest.raises(ValueError, match="parallel=0 is invalid"):
+        compare.validate(CompareConfig(critics=["mlp"], parallel=0))
 
 
 def test_record_differences_name_the_code_change() -> None:

@@ -27,6 +27,7 @@ import hashlib
 import json
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -101,6 +102,11 @@ class CompareConfig:
         bootstrap_reps: bootstrap resamples of every CI.
         train_overrides: more ``marl-vlcm train`` overrides for every run.
         logger: the logger settings of every run (wandb off unless ``logger.wandb=true``).
+        parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
+        threads: torch threads of every run (``None``: torch's default); not part of a run's record, so a
+            grid can be continued with another ``parallel`` / ``threads``.
+        report_only: run nothing; report the finished runs that match their record and list the others (a
+            partial grid, e.g. between sittings).
     """
 
     checkpoint: str | None = None
@@ -122,6 +128,9 @@ class CompareConfig:
     bootstrap_reps: int = 2000
     train_overrides: list[str] = field(default_factory=list)
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    parallel: int = 1
+    threads: int | None = None
+    report_only: bool = False
     run_dir: str = "runs/compare"
     defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
 
@@ -134,6 +143,8 @@ def validate(cfg: CompareConfig) -> None:
         raise ValueError(f"critics {bad} are invalid; valid: {', '.join(CRITICS)}")
     if "mlp-pretrained" in cfg.critics and not cfg.mlp_checkpoint:
         raise ValueError("critic mlp-pretrained needs mlp_checkpoint=<marl-vlcm pretrain-mlp run_dir>/checkpoint")
+    if cfg.parallel < 1:
+        raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of runs at a time")
     if cfg.metric not in ("eval/team_return", "train/team_return"):
         raise ValueError(f"metric={cfg.metric!r} is invalid; valid: eval/team_return, train/team_return")
     if cfg.metric.startswith("eval/") and cfg.eval_episodes <= 0:
@@ -221,6 +232,7 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
     args = [f"env={task.env}", f"seed={seed}", f"run_dir={run_dir}", *own,
             *[f"{k}={_value(v)}" for k, v in settings.items() if k != "logger.wandb"], *logger_args(cfg.logger)]
     args += [f"+env.overrides.{k}={_value(v)}" for k, v in task.overrides.items()]
+    args += [f"threads={cfg.threads}"] if cfg.threads else []
     return args + list(cfg.train_overrides)
 
 
@@ -270,11 +282,11 @@ def checkpoint_fingerprint(path: str | None) -> str | None:
 
 
 def run_record(cfg: CompareConfig, args: list[str], critic: str, code: dict[str, str]) -> dict[str, Any]:
-    """What must match for a finished run to be reused: its train arguments (but ``run_dir``), the code
-    hash and the fingerprints of the checkpoints the critic loads."""
+    """What must match for a finished run to be reused: its train arguments (but ``run_dir`` and
+    ``threads``), the code hash and the fingerprints of the checkpoints the critic loads."""
     loads = {"vlcm": cfg.checkpoint} if critic.startswith("vlcm") else \
         {"mlp": cfg.mlp_checkpoint} if critic == "mlp-pretrained" else {}
-    return {"args": sorted(a for a in args if not a.startswith("run_dir=")),
+    return {"args": sorted(a for a in args if not a.startswith(("run_dir=", "threads="))),
             "code": {"version": code["version"], "source_sha256": code["source_sha256"]},
             "checkpoints": {k: checkpoint_fingerprint(v) for k, v in loads.items()}}
 
@@ -292,6 +304,14 @@ def record_differences(old: dict[str, Any] | None, new: dict[str, Any]) -> list[
     if old.get("checkpoints") != new["checkpoints"]:
         reasons.append(f"checkpoint fingerprints changed ({old.get('checkpoints')} -> {new['checkpoints']})")
     return reasons
+
+
+def finished_run(run_dir: Path, record: dict[str, Any]) -> dict[str, Any] | None:
+    """The summary of a run finished with a matching record (``None``: not finished, or another run)."""
+    summary, saved = run_dir / "summary.json", run_dir / "compare_run.json"
+    if not (summary.is_file() and saved.is_file()) or record_differences(json.loads(saved.read_text()), record):
+        return None
+    return json.loads(summary.read_text())
 
 
 def run_one(args: list[str], run_dir: Path, record: dict[str, Any], log) -> dict[str, Any]:
@@ -421,13 +441,17 @@ def aggregate(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, A
         if not usable:
             out[family] = {"note": "no task with an expert better than the random policy: nothing to normalise"}
             continue
-        runs = min(len(results[t.name]["critics"][c]["final"]) for t in usable for c in cfg.critics)
-        entry: dict[str, Any] = {"tasks": [t.name for t in usable], "runs": runs}
+        critics = [c for c in cfg.critics if all(c in results[t.name]["critics"] for t in usable)]
+        if not critics:
+            out[family] = {"note": "no critic has finished runs on every task of this family yet"}
+            continue
+        runs = min(len(results[t.name]["critics"][c]["final"]) for t in usable for c in critics)
+        entry: dict[str, Any] = {"tasks": [t.name for t in usable], "critics": critics, "runs": runs}
         for measure in ("final", "auc"):
             scores = {c: np.stack([stats.normalise(np.asarray(results[t.name]["critics"][c][measure][:runs]),
                                                    results[t.name]["references"]["random"],
                                                    results[t.name]["references"]["expert"]) for t in usable], 1)
-                      for c in cfg.critics}
+                      for c in critics}
             entry[measure] = {"scores": {c: v.tolist() for c, v in scores.items()}}
             if runs < 2:
                 entry[measure]["note"] = "fewer than 2 runs per task: no bootstrap"
@@ -452,8 +476,10 @@ def _improvement_text(p: dict[str, float]) -> str:
     return "no difference shown (CI includes 0.5)"
 
 
-def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any]) -> str:
-    """``report.md``: protocol, references, per-task table and who won, aggregates, plots."""
+def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any],
+           pending: list[str] = ()) -> str:
+    """``report.md``: protocol, references, per-task table and who won, aggregates, plots; a partial grid
+    (``pending`` runs) says so first."""
     from marl_vlcm.stats import Interval
 
     lines = ["# Critic comparison", "",
@@ -467,6 +493,10 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
              "the critic's explained variance and Spearman against the discounted returns MAPPO's own rollouts realised "
              "(episodes ending within a batch; unfinished tails excluded), averaged over training.", "",
              "| task | split | world | seeds | frames | random policy | zero-noise expert |", "|---|---|---|---|---|---|---|"]
+    if pending:
+        lines[2:2] = [f"**Partial grid**: {len(pending)} runs not finished yet ({', '.join(pending)}); every figure "
+                      "below is of the finished runs only. The same command (without `report_only=true`) continues "
+                      "the grid.", ""]
     for task in tasks:
         refs = results[task.name]["references"]
         fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
@@ -502,7 +532,7 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
             lines += [entry["final"].get("note", ""), ""]
             continue
         lines += ["| critic | IQM final | IQM AUC | P(X > mlp) final | P(X > mlp) AUC |", "|---|---|---|---|---|"]
-        for critic in cfg.critics:
+        for critic in entry["critics"]:
             cells = [Interval(**entry[m]["iqm"][critic]).text() for m in ("final", "auc")]
             for m in ("final", "auc"):
                 p = entry[m].get("probability_of_improvement", {}).get(critic)
@@ -535,23 +565,45 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     code = code_version()
     log(f"compare: code {code}")
     jobs = [(t, c, s) for t in cfg.tasks for c in cfg.critics for s in task_seeds(cfg, t)]
-    runs: dict[str, dict[str, list[dict]]] = {t.name: {c: [] for c in cfg.critics} for t in cfg.tasks}
-    for task, critic, seed in tqdm(jobs, desc="compare", unit="run", dynamic_ncols=True):
+    summaries: dict[tuple[str, str, int], dict | None] = {}
+
+    def one(job: tuple[CompareTask, str, int]) -> dict | None:
+        task, critic, seed = job
         run_dir = root / task.name / critic / f"seed{seed}"
         args = train_args(cfg, task, critic, seed, run_dir)
-        runs[task.name][critic].append(run_one(args, run_dir, run_record(cfg, args, critic, code), log))
+        record = run_record(cfg, args, critic, code)
+        return finished_run(run_dir, record) if cfg.report_only else run_one(args, run_dir, record, log)
+
+    with ThreadPoolExecutor(max_workers=cfg.parallel) as pool, \
+            tqdm(total=len(jobs), desc="compare", unit="run", dynamic_ncols=True) as bar:
+        futures = {pool.submit(one, job): job for job in jobs}  # each run is a subprocess: threads suffice
+        for future in as_completed(futures):
+            task, critic, seed = futures[future]
+            summaries[(task.name, critic, seed)] = future.result()
+            bar.set_postfix_str(f"{task.name}/{critic}/seed{seed}")
+            bar.update()
+    pending = [f"{t.name}/{c}/seed{s}" for t, c, s in jobs if summaries[(t.name, c, s)] is None]
+    runs: dict[str, dict[str, list[dict]]] = {
+        t.name: {c: [summaries[(t.name, c, s)] for s in task_seeds(cfg, t) if summaries[(t.name, c, s)] is not None]
+                 for c in cfg.critics} for t in cfg.tasks}
+    runs = {t: {c: r for c, r in critics.items() if r} for t, critics in runs.items()}
+    tasks = [t for t in cfg.tasks if runs[t.name]]
+    if not tasks:
+        raise SystemExit(f"report_only: no run of this grid is finished yet in {root}")
+    if pending:
+        log(f"report of a partial grid: {len(jobs) - len(pending)} of {len(jobs)} runs finished")
     results: dict[str, Any] = {"config": {k: v for k, v in asdict(cfg).items() if k != "defaults"}, "code": code,
-                               "tasks": {}}
-    for task in cfg.tasks:
+                               "pending_runs": pending, "tasks": {}}
+    for task in tasks:
         refs = reference_returns(task, cfg.max_steps, cfg.reference_episodes, root / "references.json")
         entry = task_statistics(cfg, task, runs[task.name], refs)
         results["tasks"][task.name] = entry
         panels = [(label, {c: tuple(np.asarray(entry["curves"][c][key][f]) for f in ("frames", "mean", "low", "high"))
-                           + (entry["curves"][c][key]["n"],) for c in cfg.critics})
+                           + (entry["curves"][c][key]["n"],) for c in entry["curves"]})
                   for key, label in ((cfg.metric, cfg.metric.replace("/", " ")), *VALUE_KEYS.items())]
         plot_bands(panels, root / f"{task.name}.png", f"{task.name} ({task.split.upper()})", refs)
-    results["aggregate"] = aggregate(cfg, cfg.tasks, results["tasks"], root)
-    text = report(cfg, cfg.tasks, results["tasks"], results["aggregate"])
+    results["aggregate"] = aggregate(cfg, tasks, results["tasks"], root)
+    text = report(cfg, tasks, results["tasks"], results["aggregate"], pending)
     write_reports(root, text, "marl-vlcm critic comparison")
     with atomic_path(root / "results.json") as tmp:
         tmp.write_text(json.dumps(results, indent=1, default=str))
