@@ -151,6 +151,20 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
         assert "checkpoint fingerprints changed" in (run / "compare.log").read_text()
 
 
+def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
+    started = []
+
+    def failing(job, args, done, log):
+        started.append(args)
+        raise RuntimeError("marl-vlcm train failed")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(compare, "run_job", failing)
+        with pytest.raises(RuntimeError, match="train failed"):
+            compare.run(tiny(tmp_path / "run", mlp_checkpoint(tmp_path / "mlp", 0)))
+    assert 1 <= len(started) <= 2  # of 8 runs: the failed one, and at most the one its worker took next
+
+
 def test_threads_are_passed_but_not_recorded() -> None:
     cfg = CompareConfig(mlp_checkpoint=None, critics=["mlp"], threads=1)
     task = cfg.tasks[0]

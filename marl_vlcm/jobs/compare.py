@@ -577,11 +577,16 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     with ThreadPoolExecutor(max_workers=cfg.parallel) as pool, \
             tqdm(total=len(jobs), desc="compare", unit="run", dynamic_ncols=True) as bar:
         futures = {pool.submit(one, job): job for job in jobs}  # each run is a subprocess: threads suffice
-        for future in as_completed(futures):
-            task, critic, seed = futures[future]
-            summaries[(task.name, critic, seed)] = future.result()
-            bar.set_postfix_str(f"{task.name}/{critic}/seed{seed}")
-            bar.update()
+        try:
+            for future in as_completed(futures):
+                task, critic, seed = futures[future]
+                summaries[(task.name, critic, seed)] = future.result()
+                bar.set_postfix_str(f"{task.name}/{critic}/seed{seed}")
+                bar.update()
+        except BaseException:  # a failed or interrupted run: start no other (the running ones finish)
+            for future in futures:
+                future.cancel()
+            raise
     pending = [f"{t.name}/{c}/seed{s}" for t, c, s in jobs if summaries[(t.name, c, s)] is None]
     runs: dict[str, dict[str, list[dict]]] = {
         t.name: {c: [summaries[(t.name, c, s)] for s in task_seeds(cfg, t) if summaries[(t.name, c, s)] is not None]
