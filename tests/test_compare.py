@@ -1,4 +1,4 @@
-"""``marl-vlcm compare``: the protocol's defaults, a tiny end-to-end comparison (2 tasks x 2 critics x 2 seeds)
+"""``marl-vlcm compare``: the protocol's defaults, a tiny end-to-end comparison (2 tasks x 2 critics x 3 seeds)
 with its report and JSON, and run-by-run reuse (same arguments, code and checkpoints) or rerun (changed)."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def tiny(root: Path, checkpoint: Path, **kw) -> CompareConfig:
     tasks = [CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24}),
              CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "ood")]
     settings = dict(run_dir=str(root), mlp_checkpoint=str(checkpoint), tasks=tasks, critics=["mlp", "mlp-pretrained"],
-                    seeds=[0, 1], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
+                    seeds=[0, 1, 2], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
                     eval_points=2, reference_episodes=1, bootstrap_reps=100,
                     train_overrides=["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"])
     return CompareConfig(**{**settings, **kw})
@@ -98,13 +98,13 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     offroad = results["tasks"]["offroad-2ag"]
     assert set(offroad["critics"]) == {"mlp", "mlp-pretrained"} and offroad["references"]["expert"] is not None
     entry = offroad["critics"]["mlp"]
-    assert len(entry["final"]) == 2 and {"value", "low", "high"} <= set(entry["final_ci"])
+    assert len(entry["final"]) == 3 and {"value", "low", "high"} <= set(entry["final_ci"])
     assert set(entry["value_quality"]) == {"train/value_ev_mc", "train/value_spearman_mc"}
     assert offroad["verdict"]["kind"] in ("winner", "tie", "nobody")
     saved = json.loads((run / "results.json").read_text())
     assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
     report = (run / "report.md").read_text()
-    for text in ("## Who won", "## Across tasks (rliable)", "| task | critic | final return | AUC |", "Spearman (MC)",
+    for text in ("## Who won", "## Across tasks (rliable)", "| task | critic | seeds | final return | AUC |", "Spearman (MC)",
                  "**offroad-2ag** (ID)", "**rware-tiny-2ag** (OOD)"):
         assert text in report, text
     # RWARE in 80 frames: nothing learns, and the report says so rather than naming a winner
@@ -121,10 +121,11 @@ def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None
     one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(compare, "run_job", lambda *a: pytest.fail("report_only ran a job"))
-        results = compare.run(tiny(run, checkpoint, seeds=[0, 1, 7], report_only=True, **one))
+        results = compare.run(tiny(run, checkpoint, seeds=[0, 1, 2, 7], report_only=True, **one))
         assert results["pending_runs"] == ["offroad-2ag/mlp/seed7"]
-        assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0, 1]
-        assert "**Partial grid**: 1 runs not finished yet (offroad-2ag/mlp/seed7)" in (run / "report.md").read_text()
+        assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0, 1, 2]
+        report = (run / "report.md").read_text()
+        assert "**Partial grid**: 1 runs not finished yet" in report and "| offroad-2ag | 3 / 4 |" in report
         with pytest.raises(SystemExit, match="no run of this grid is finished"):
             compare.run(tiny(run, checkpoint, seeds=[7], report_only=True, **one))
 
@@ -162,7 +163,7 @@ def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
         patch.setattr(compare, "run_job", failing)
         with pytest.raises(RuntimeError, match="train failed"):
             compare.run(tiny(tmp_path / "run", mlp_checkpoint(tmp_path / "mlp", 0)))
-    assert 1 <= len(started) <= 2  # of 8 runs: the failed one, and at most the one its worker took next
+    assert 1 <= len(started) <= 2  # of 12 runs: the failed one, and at most the one its worker took next
 
 
 def test_threads_are_passed_but_not_recorded() -> None:

@@ -50,6 +50,9 @@ CRITICS: dict[str, list[str]] = {
     "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
 }
 BASELINE = "mlp"
+# runs per task (on every task of a family) below which the rliable aggregates are not computed: a
+# bootstrap over fewer seeds gives intervals that mean nothing
+MIN_AGGREGATE_RUNS = 3
 VALUE_KEYS = {"train/value_ev_mc": "explained variance (MC)", "train/value_spearman_mc": "Spearman (MC)"}
 # modules that only report: editing them does not invalidate finished runs
 REPORTING = ("jobs/compare.py", "jobs/pipeline.py", "jobs/demo.py", "jobs/plot_sweep.py", "report.py", "stats.py")
@@ -453,8 +456,9 @@ def aggregate(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, A
                                                    results[t.name]["references"]["expert"]) for t in usable], 1)
                       for c in critics}
             entry[measure] = {"scores": {c: v.tolist() for c, v in scores.items()}}
-            if runs < 2:
-                entry[measure]["note"] = "fewer than 2 runs per task: no bootstrap"
+            if runs < MIN_AGGREGATE_RUNS:
+                entry[measure]["note"] = (f"{runs} run(s) per task on every task of the family: the aggregates "
+                                          f"need {MIN_AGGREGATE_RUNS}")
                 continue
             entry[measure]["iqm"] = {c: asdict(v) for c, v in stats.aggregate_iqm(scores, cfg.bootstrap_reps).items()}
             if BASELINE in scores:
@@ -494,24 +498,30 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
              "(episodes ending within a batch; unfinished tails excluded), averaged over training.", "",
              "| task | split | world | seeds | frames | random policy | zero-noise expert |", "|---|---|---|---|---|---|---|"]
     if pending:
-        lines[2:2] = [f"**Partial grid**: {len(pending)} runs not finished yet ({', '.join(pending)}); every figure "
-                      "below is of the finished runs only. The same command (without `report_only=true`) continues "
-                      "the grid.", ""]
+        planned = {t.name: len(task_seeds(cfg, t)) for t in cfg.tasks}
+        done = {(t, c): len(r["seeds"]) for t, entry in results.items() for c, r in entry["critics"].items()}
+        lines[2:2] = [f"**Partial grid**: {len(pending)} runs not finished yet; every figure below is of the finished "
+                      "runs only (finished / planned seeds per task and critic below). The same command without "
+                      "`report_only=true` continues the grid.", "",
+                      "| task | " + " | ".join(cfg.critics) + " |", "|---|" + "---|" * len(cfg.critics),
+                      *[f"| {t.name} | " + " | ".join(f"{done.get((t.name, c), 0)} / {planned[t.name]}"
+                                                      for c in cfg.critics) + " |" for t in cfg.tasks], ""]
     for task in tasks:
         refs = results[task.name]["references"]
         fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
         lines.append(f"| {task.name} | {task.split.upper()} | {task.env} {task.overrides or ''} | "
                      f"{len(task_seeds(cfg, task))} | {frames(cfg, task):,} | {fmt(refs['random'])} | {fmt(refs['expert'])} |")
     lines += ["", "## Results per task", "",
-              "| task | critic | final return | AUC | frames to 90% of expert | EV (MC) | Spearman (MC) | wall-clock (s) |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| task | critic | seeds | final return | AUC | frames to 90% of expert | EV (MC) | Spearman (MC) | "
+              "wall-clock (s) |", "|---|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         for critic, c in results[task.name]["critics"].items():
             reached = [r for r in c["frames_to_90"] if r is not None]
             reach = f"{np.mean(reached):,.0f} ({len(reached)}/{len(c['frames_to_90'])})" if reached else \
                 f"never (0/{len(c['frames_to_90'])})"
             ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")}) for key in VALUE_KEYS)
-            lines.append(f"| {task.name} | {critic} | {_ci_text(Interval(**c['final_ci']))} | {_ci_text(Interval(**c['auc_ci']))} "
+            lines.append(f"| {task.name} | {critic} | {len(c['seeds'])} | {_ci_text(Interval(**c['final_ci']))} "
+                         f"| {_ci_text(Interval(**c['auc_ci']))} "
                          f"| {reach} | {_ci_text(ev)} | {_ci_text(rho)} | {np.mean(c['wall_s']):.0f} |")
     lines += ["", "## Who won", "",
               "Per task, on the final return: a winner only where the 95% CI of its lead over the runner-up excludes "
