@@ -163,7 +163,7 @@ def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
         patch.setattr(compare, "run_job", failing)
         with pytest.raises(RuntimeError, match="train failed"):
             compare.run(tiny(tmp_path / "run", mlp_checkpoint(tmp_path / "mlp", 0)))
-    assert 1 <= len(started) <= 2  # of 12 runs: the failed one, and at most the one its worker took next
+    assert len(started) == 1  # of 12 runs, one at a time: the failed one only
 
 
 def test_threads_are_passed_but_not_recorded() -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -576,13 +577,20 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     log(f"compare: code {code}")
     jobs = [(t, c, s) for t in cfg.tasks for c in cfg.critics for s in task_seeds(cfg, t)]
     summaries: dict[tuple[str, str, int], dict | None] = {}
+    failed = threading.Event()  # set by a failed run: the runs not started yet are skipped
 
     def one(job: tuple[CompareTask, str, int]) -> dict | None:
+        if failed.is_set():
+            return None
         task, critic, seed = job
         run_dir = root / task.name / critic / f"seed{seed}"
         args = train_args(cfg, task, critic, seed, run_dir)
         record = run_record(cfg, args, critic, code)
-        return finished_run(run_dir, record) if cfg.report_only else run_one(args, run_dir, record, log)
+        try:
+            return finished_run(run_dir, record) if cfg.report_only else run_one(args, run_dir, record, log)
+        except BaseException:
+            failed.set()
+            raise
 
     with ThreadPoolExecutor(max_workers=cfg.parallel) as pool, \
             tqdm(total=len(jobs), desc="compare", unit="run", dynamic_ncols=True) as bar:
@@ -594,8 +602,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                 bar.set_postfix_str(f"{task.name}/{critic}/seed{seed}")
                 bar.update()
         except BaseException:  # a failed or interrupted run: start no other (the running ones finish)
-            for future in futures:
-                future.cancel()
+            failed.set()
             raise
     pending = [f"{t.name}/{c}/seed{s}" for t, c, s in jobs if summaries[(t.name, c, s)] is None]
     runs: dict[str, dict[str, list[dict]]] = {
