@@ -126,6 +126,12 @@ def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None
         assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0, 1, 2]
         report = (run / "report.md").read_text()
         assert "**Partial grid**: 1 runs not finished yet" in report and "| offroad-2ag | 3 / 4 |" in report
+        # a critic with fewer than 3 runs on a task waits outside the aggregates; the others are aggregated
+        shutil.rmtree(run / "offroad-2ag" / "mlp-pretrained" / "seed2")
+        both = compare.run(tiny(run, checkpoint, seeds=[0, 1, 2], report_only=True,
+                                tasks=one["tasks"], critics=["mlp", "mlp-pretrained"]))
+        assert both["aggregate"]["offroad"]["critics"] == ["mlp"]
+        assert "Not yet here (3 runs on every task needed): mlp-pretrained." in (run / "report.md").read_text()
         with pytest.raises(SystemExit, match="no run of this grid is finished"):
             compare.run(tiny(run, checkpoint, seeds=[7], report_only=True, **one))
 

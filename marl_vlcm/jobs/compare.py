@@ -445,9 +445,11 @@ def aggregate(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, A
         if not usable:
             out[family] = {"note": "no task with an expert better than the random policy: nothing to normalise"}
             continue
-        critics = [c for c in cfg.critics if all(c in results[t.name]["critics"] for t in usable)]
+        # the critics with enough runs on every task (in a partial grid, the others wait)
+        critics = [c for c in cfg.critics if all(len(results[t.name]["critics"].get(c, {}).get("final", []))
+                                                  >= MIN_AGGREGATE_RUNS for t in usable)]
         if not critics:
-            out[family] = {"note": "no critic has finished runs on every task of this family yet"}
+            out[family] = {"note": f"no critic has {MIN_AGGREGATE_RUNS} runs on every task of this family yet"}
             continue
         runs = min(len(results[t.name]["critics"][c]["final"]) for t in usable for c in critics)
         entry: dict[str, Any] = {"tasks": [t.name for t in usable], "critics": critics, "runs": runs}
@@ -457,10 +459,6 @@ def aggregate(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, A
                                                    results[t.name]["references"]["expert"]) for t in usable], 1)
                       for c in critics}
             entry[measure] = {"scores": {c: v.tolist() for c, v in scores.items()}}
-            if runs < MIN_AGGREGATE_RUNS:
-                entry[measure]["note"] = (f"{runs} run(s) per task on every task of the family: the aggregates "
-                                          f"need {MIN_AGGREGATE_RUNS}")
-                continue
             entry[measure]["iqm"] = {c: asdict(v) for c, v in stats.aggregate_iqm(scores, cfg.bootstrap_reps).items()}
             if BASELINE in scores:
                 improvement = stats.probability_of_improvement(scores, BASELINE, cfg.bootstrap_reps)
@@ -538,10 +536,10 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         if "note" in entry:
             lines += [entry["note"], ""]
             continue
-        lines += [f"Tasks: {', '.join(entry['tasks'])}; {entry['runs']} runs per task.", ""]
-        if "iqm" not in entry["final"]:
-            lines += [entry["final"].get("note", ""), ""]
-            continue
+        waiting = [c for c in cfg.critics if c not in entry["critics"]]
+        lines += [f"Tasks: {', '.join(entry['tasks'])}; the first {entry['runs']} runs per task of each critic."
+                  + (f" Not yet here ({MIN_AGGREGATE_RUNS} runs on every task needed): {', '.join(waiting)}."
+                     if waiting else ""), ""]
         lines += ["| critic | IQM final | IQM AUC | P(X > mlp) final | P(X > mlp) AUC |", "|---|---|---|---|---|"]
         for critic in entry["critics"]:
             cells = [Interval(**entry[m]["iqm"][critic]).text() for m in ("final", "auc")]
