@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -34,6 +35,8 @@ import numpy as np
 from common import RESULTS, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
+# committed run folders (config, CSV logs, last checkpoint): a fresh clone continues the runs where they stopped
+RUNS = ROOT / "benchmarks" / "runs"
 WORLDS = ("rware-tiny-2ag", "rware-tiny-4ag")
 # actor -> (train overrides on top of preset=rware, runs folder, results name)
 ACTORS = {"mlp": (["actor.rnn=false"], "rware-curves", "rware_curves"),
@@ -81,12 +84,15 @@ def expert_return(root: Path, world: str) -> float:
     return reference_returns(CompareTask(world, world), None, 16, root / "references.json")["expert"]
 
 
-def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int) -> dict:
+def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int, recorded: dict | None = None) -> dict:
     """Curves of every run so far, per seed and aggregated over the seeds that reached each point; the
-    last evaluation of each finished run against the expert."""
+    last evaluation of each finished run against the expert. A run with no folder under ``root`` keeps its
+    entry in ``recorded`` (the curves of the results JSON written before), so a report never drops a run
+    whose folder is not on this machine."""
     from marl_vlcm.envs import make_config
 
     rng = np.random.default_rng(0)
+    root.mkdir(parents=True, exist_ok=True)
     out: dict = {}
     for world in worlds:
         n_agents, expert = make_config(world).n_agents, expert_return(root, world)
@@ -95,6 +101,9 @@ def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int) -
             directory = run_dir(root, world, seed)
             train = read_scalar(directory, "train/team_return")
             if not train:
+                kept = (recorded or {}).get(world, {}).get("runs", {}).get(str(seed))
+                if kept is not None:
+                    runs[seed] = kept
                 continue
             runs[seed] = {"frames": train[-1][0], "finished": (directory / "summary.json").exists(),
                           "eval": read_scalar(directory, "eval/team_return"),
@@ -198,8 +207,6 @@ def plot(curves: dict, path: Path, title: str = "MAPPO") -> None:
 
 def plot_actors(path: Path) -> None:
     """The mean evaluation curve (95% band over seeds) of every actor with results, per world, on one axis."""
-    import json
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -228,13 +235,13 @@ def main() -> None:
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--actor", choices=list(ACTORS), default="mlp", help="feed-forward or GRU policy")
-    parser.add_argument("--root", type=Path, help="runs folder (default: runs/rware-curves[-gru])")
+    parser.add_argument("--root", type=Path, help="runs folder (default: benchmarks/runs/rware-curves[-gru])")
     parser.add_argument("--total-frames", type=int, default=20_000_000)
     parser.add_argument("--parallel", type=int, default=1, help="runs at a time (one core each)")
     parser.add_argument("--report", action="store_true", help="only write the JSON and plot of the runs so far")
     args = parser.parse_args()
     overrides, folder, name = ACTORS[args.actor]
-    args.root = args.root or ROOT / "runs" / folder
+    args.root = args.root or RUNS / folder
     total = None if args.total_frames == 20_000_000 else args.total_frames  # the preset's budget
     if not args.report:
         pending = [(w, s) for s in args.seeds for w in args.worlds
@@ -252,7 +259,9 @@ def main() -> None:
                 running.remove(process)
                 if process.returncode:
                     raise SystemExit(f"{' '.join(process.args)} failed with exit code {process.returncode}")
-    curves = report(args.root, args.worlds, args.seeds, args.total_frames)
+    previous = RESULTS / f"{name}.json"
+    recorded = json.loads(previous.read_text())["curves"] if previous.exists() else None
+    curves = report(args.root, args.worlds, args.seeds, args.total_frames, recorded)
     command_line = "OMP_NUM_THREADS=1 python benchmarks/rware_curves.py " + " ".join(
         ["--actor", args.actor, "--worlds", *args.worlds, "--seeds", *map(str, args.seeds),
          "--total-frames", str(args.total_frames)])
