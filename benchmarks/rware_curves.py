@@ -156,8 +156,10 @@ def binned(rows: list[tuple[int, float]], width: int) -> list[tuple[int, float]]
 
 
 def seed_count(seeds: list[int]) -> str:
-    """``"2"`` or ``"1-3"``: how many seeds the points of a mean curve average."""
-    return str(max(seeds)) if min(seeds) == max(seeds) else f"{min(seeds)}-{max(seeds)}"
+    """``"1 seed"``, ``"2 seeds"`` or ``"1-3 seeds"``: how many seeds the points of a mean curve average."""
+    if min(seeds) == max(seeds):
+        return f"{seeds[0]} seed" + ("s" if seeds[0] > 1 else "")
+    return f"{min(seeds)}-{max(seeds)} seeds"
 
 
 def expert_lines(ax, entry: dict) -> None:
@@ -194,7 +196,7 @@ def plot(curves: dict, path: Path, title: str = "MAPPO") -> None:
             ax.plot(*zip(*run["train_binned"]), lw=1, alpha=0.5, ls="--", label=f"seed {seed} (train)")
         if "eval_mean" in entry:
             mean = entry["eval_mean"]
-            ax.plot(mean["frames"], mean["mean"], "k-", lw=2, label=f"eval mean ({seed_count(mean['seeds'])} seeds per point)")
+            ax.plot(mean["frames"], mean["mean"], "k-", lw=2, label=f"eval mean ({seed_count(mean['seeds'])} per point)")
             ax.fill_between(mean["frames"], mean["ci95_low"], mean["ci95_high"], color="k", alpha=0.15)
         expert_lines(ax, entry)
         ax.set(xlabel="frames (env steps)", ylabel="team return (mean over agents)",
@@ -222,7 +224,7 @@ def plot_actors(path: Path) -> None:
             mean = curves.get(world, {}).get("eval_mean")
             if mean:
                 line, = ax.plot(mean["frames"], mean["mean"], "-", lw=2,
-                                label=f"{ACTOR_NAMES[actor]} actor ({seed_count(mean['seeds'])} seeds per point)")
+                                label=f"{ACTOR_NAMES[actor]} actor ({seed_count(mean['seeds'])} per point)")
                 ax.fill_between(mean["frames"], mean["ci95_low"], mean["ci95_high"], color=line.get_color(), alpha=0.2)
         expert_lines(ax, entry)
         ax.set(xlabel="frames (env steps)", ylabel="deterministic team return (mean over agents)",
