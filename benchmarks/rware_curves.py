@@ -11,9 +11,10 @@ zero-noise scripted expert's return (16 seeded episodes) and 60% of it. Team ret
 over steps of the mean per-agent reward); the JSON also gives it summed over agents, EPyMARL's convention
 (``x n_agents``), and the last evaluation of every run as a share of the expert's.
 
-``--actor`` picks the policy: ``mlp`` (feed-forward, ``actor.rnn=false``; runs in ``runs/rware-curves``,
-results ``rware_curves.*``) or ``gru`` (``actor.rnn=true``; ``runs/rware-curves-gru``, ``rware_curves_gru.*``);
-``rware_curves_actors.png`` puts the two actors' mean curves side by side.
+``--actor`` picks the policy: ``mlp`` (feed-forward, ``actor.rnn=false``; runs in
+``benchmarks/runs/rware-curves``, results ``rware_curves.*``) or ``gru`` (``actor.rnn=true``;
+``benchmarks/runs/rware-curves-gru``, ``rware_curves_gru.*``); ``rware_curves_actors.png`` puts the two
+actors' mean curves side by side. The run folders are tracked by git, so a fresh clone resumes them.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/rware_curves.py`` (about 1.5 h per run on one free
 core); ``... --report`` to refresh the JSON and the plot from partial runs.
