@@ -263,10 +263,14 @@ def main() -> None:
                 if process.returncode:
                     raise SystemExit(f"{' '.join(process.args)} failed with exit code {process.returncode}")
     previous = RESULTS / f"{name}.json"
-    recorded = json.loads(previous.read_text())["curves"] if previous.exists() else None
-    curves = report(args.root, args.worlds, args.seeds, args.total_frames, recorded)
+    recorded = json.loads(previous.read_text())["curves"] if previous.exists() else {}
+    # a run over some worlds or seeds reports them beside the ones already recorded, never instead of them
+    worlds = [w for w in WORLDS if w in args.worlds or w in recorded] + [
+        w for w in dict.fromkeys([*args.worlds, *recorded]) if w not in WORLDS]
+    seeds = sorted({*args.seeds, *(int(s) for entry in recorded.values() for s in entry["runs"])})
+    curves = report(args.root, worlds, seeds, args.total_frames, recorded)
     command_line = "OMP_NUM_THREADS=1 python benchmarks/rware_curves.py " + " ".join(
-        ["--actor", args.actor, "--worlds", *args.worlds, "--seeds", *map(str, args.seeds),
+        ["--actor", args.actor, "--worlds", *worlds, "--seeds", *map(str, seeds),
          "--total-frames", str(args.total_frames)])
     path = write_results(name, {"command": command_line, "preset": "rware", "overrides": overrides,
                                 "curves": curves})
