@@ -3,3 +3,4 @@
 - actor.rnn=true
 - seed=1
 - run_dir=/work/main/benchmarks/runs/rware-curves-gru/rware-tiny-4ag/seed1
+- resume=true
