@@ -1,0 +1,5 @@
+- env=rware-tiny-4ag
+- preset=rware
+- actor.rnn=true
+- seed=2
+- run_dir=/work/main/benchmarks/runs/rware-curves-gru/rware-tiny-4ag/seed2
