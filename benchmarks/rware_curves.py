@@ -265,8 +265,7 @@ def main() -> None:
     previous = RESULTS / f"{name}.json"
     recorded = json.loads(previous.read_text())["curves"] if previous.exists() else {}
     # a run over some worlds or seeds reports them beside the ones already recorded, never instead of them
-    worlds = [w for w in WORLDS if w in args.worlds or w in recorded] + [
-        w for w in dict.fromkeys([*args.worlds, *recorded]) if w not in WORLDS]
+    worlds = list(dict.fromkeys([*args.worlds, *recorded]))
     seeds = sorted({*args.seeds, *(int(s) for entry in recorded.values() for s in entry["runs"])})
     curves = report(args.root, worlds, seeds, args.total_frames, recorded)
     command_line = "OMP_NUM_THREADS=1 python benchmarks/rware_curves.py " + " ".join(
