@@ -12,9 +12,28 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or the architecture where that is not readable."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine() -> dict:
-    """What the figures were measured on."""
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+    """What the figures were measured on: CPU model, torch's CPU kernels and whether bf16 is native there
+    (bf16 figures depend on it), cores, load average."""
+    import torch
+
+    from marl_vlcm.precision import cpu_bf16_support
+
+    support = cpu_bf16_support()
+    return {"cpu": cpu_model(), "arch": platform.machine(), "cores": os.cpu_count(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": support.native,
+            "bf16_support": support.reason, "load_average_1_5_15": list(os.getloadavg()),
             "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
 
 

@@ -28,6 +28,6 @@ def load_actor(checkpoint: str) -> tuple[Any, EnvConfig]:
     env_kwargs = {"team_reward": env_cfg.team_reward, "backend": getattr(env_cfg, "backend", "batched"),
                   **env_cfg.world_overrides()}
     actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs),
-                       autocast=autocast_dtype(train_cfg.get("precision", "fp32")))
+                       autocast=autocast_dtype(state.get("precision", train_cfg.get("precision", "fp32"))))
     actor.load_state_dict({k[len("actor."):]: v for k, v in state["learner"].items() if k.startswith("actor.")})
     return actor, env_cfg

@@ -42,7 +42,8 @@ from tqdm import tqdm
 
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs import logger_args, run_job
-from marl_vlcm.jobs.train_config import LoggerConfig
+from marl_vlcm.jobs.train_config import LoggerConfig, TrainConfig
+from marl_vlcm.precision import resolve_precision
 
 # critic -> its own train overrides; "{checkpoint}" / "{mlp_checkpoint}" are the job's checkpoints
 CRITICS: dict[str, list[str]] = {
@@ -172,6 +173,9 @@ def validate(cfg: CompareConfig) -> None:
     names = [t.name for t in cfg.tasks]
     if len(set(names)) != len(names):
         raise ValueError(f"task names must be unique: {names}")
+    child = dict(arg.split("=", 1) for arg in cfg.train_overrides if "=" in arg)
+    # the runs' precision, checked once here: a warning where bf16 would be emulated, auto resolved
+    resolve_precision(child.get("precision", TrainConfig.precision), child.get("device", TrainConfig.device))
 
 
 # -- the runs ----------------------------------------------------------------------------------------------

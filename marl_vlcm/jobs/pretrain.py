@@ -99,9 +99,11 @@ def validate(cfg: PretrainConfig) -> None:
     exist, or a ``resume=true`` without a matching trainer state."""
     from marl_vlcm.critics.vlcm.backbones import check_backbone
     from marl_vlcm.nn import check_device
+    from marl_vlcm.precision import resolve_precision
 
     check_device(cfg.device)
     check_backbone(cfg.model.backbone)
+    resolve_precision(cfg.model.dtype, cfg.device, key="model.dtype")  # warns where bf16 would be emulated
     if cfg.resume:
         from marl_vlcm.critics.vlcm.trainer import check_resume
 

@@ -39,13 +39,14 @@ from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F
 from marl_vlcm.keys import DONE, EPISODE_RETURN
 from marl_vlcm.metrics_logger import MetricsLogger
 from marl_vlcm.nn import autocast_dtype, check_device
+from marl_vlcm.precision import check_precision, resolve_precision
 from marl_vlcm.plots import plot_run
 
 CHECKPOINT = "checkpoint.pt"
 # Config fields a resumed run may change (a longer run, other logging or evaluation, another device or
-# directory); every other field must equal the checkpoint's, or the resumed run is not the one it continues.
+# directory; ``precision`` only to the one the checkpoint was trained in, see ``Trainer._load``); every other field must equal the checkpoint's, or the resumed run is not the one it continues.
 RESUME_MAY_CHANGE = ("total_frames", "run_dir", "resume", "logger", "eval", "checkpoint_every", "keep_checkpoints",
-                     "threads", "device", "collector.threads", "defaults")
+                     "threads", "device", "precision", "collector.threads", "defaults")
 
 
 def check_resume(cfg: TrainConfig) -> None:
@@ -69,7 +70,7 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(f"env={cfg.env.name!r} is invalid; valid envs: {', '.join(train_env_names())}")
     if cfg.env.backend not in BACKENDS:
         raise ValueError(f"env.backend={cfg.env.backend!r} is invalid: expected one of {list(BACKENDS)}")
-    autocast_dtype(cfg.precision)
+    check_precision(cfg.precision)
     if cfg.critic.name not in critic_names():
         raise ValueError(f"critic={cfg.critic.name!r} is invalid; valid critics: {', '.join(critic_names())}")
     for key in ("total_frames", "frames_per_batch"):
@@ -135,7 +136,9 @@ class Trainer:
         # collection envs also emit what the critic reads (BEV frames for critic=vlcm); evaluation ones do not
         self.collect_kwargs = {**self.env_kwargs, **critic_env_kwargs(cfg.critic)}
         env = self._make_env()
-        dtype = autocast_dtype(cfg.precision)
+        # what the networks run in here: auto is bf16 only where bf16 is native; bf16 warns where emulated
+        self.precision = resolve_precision(cfg.precision, cfg.device)
+        dtype = autocast_dtype(self.precision)
         self.actor = make_actor(cfg.actor, env, autocast=dtype)
         add_actor_inputs(env, self.actor)
         self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name, cfg.env.world_overrides()))
@@ -247,7 +250,7 @@ class Trainer:
     def _state(self) -> dict[str, Any]:
         return {"iteration": self.iteration, "history": self.history, "learner": self.learner.state_dict(),
                 "optimizer": self.learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
-                "generator": self.generator.get_state(), "config": asdict(self.cfg)}
+                "generator": self.generator.get_state(), "config": asdict(self.cfg), "precision": self.precision}
 
     def _save(self) -> None:
         state = self._state()
@@ -261,6 +264,11 @@ class Trainer:
         if bad:
             raise ValueError(f"{self.run_dir / CHECKPOINT} holds non-finite tensors ({', '.join(bad[:4])}); "
                              "refusing to resume from it")
+        trained_in = state.get("precision", state["config"].get("precision"))
+        if trained_in != self.precision:
+            raise ValueError(f"{self.run_dir / CHECKPOINT} was trained in {trained_in}, but precision="
+                             f"{self.cfg.precision} runs in {self.precision} on device={self.cfg.device} here; "
+                             f"resume with precision={trained_in}")
         self.learner.load_state_dict(state["learner"])
         self.learner.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])

@@ -90,8 +90,10 @@ class TrainConfig:
         run_dir: where logs, checkpoints, plots and the resolved config go.
         device: torch device of the learner.
         threads: torch intra-op threads on CPU (``None``: torch's default).
-        precision: ``fp32``, or ``bf16`` for mixed-precision actor and critic networks (weights, gradients,
-            distributions and losses stay fp32; about 3x faster MLP steps on CPUs with AVX512-BF16).
+        precision: ``auto`` (bf16 where the device runs it natively: a GPU with bf16, a CPU with AVX512-BF16
+            or AMX; fp32 elsewhere), ``fp32``, or ``bf16`` for mixed-precision actor and critic networks
+            (weights, gradients, distributions and losses stay fp32). On a CPU that emulates bf16, ``bf16``
+            runs several times slower than fp32 and logs a warning with the measured ratio.
         checkpoint_every: iterations between checkpoints (a final one is always written).
         keep_checkpoints: also keep every checkpoint as ``checkpoints/frames_<frames>.pt`` (policies at
             several stages of training, for the dataset's levels).
@@ -113,7 +115,7 @@ class TrainConfig:
     run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
     device: str = "cpu"
     threads: int | None = None
-    precision: str = "fp32"
+    precision: str = "auto"
     checkpoint_every: int = 5
     keep_checkpoints: bool = False
     resume: bool = False
