@@ -8,6 +8,7 @@ Every env built here carries the same keys, so MAPPO and the critics never ask w
 
 from __future__ import annotations
 
+import importlib.util
 from typing import Any
 
 import torch
@@ -160,12 +161,14 @@ def episode_limit(name: str, overrides: dict[str, Any]) -> int:
 
 
 def _vmas_env(name: str, num_envs: int, device: str, seed: int | None, **overrides: Any) -> EnvBase:
-    from torchrl.envs.libs.vmas import VmasEnv
-
     task = name[len(VMAS_PREFIX):]
     if task not in VMAS_TASKS:
         raise ValueError(f"unknown env {name!r}; valid VMAS tasks: "
                          f"{', '.join(VMAS_PREFIX + t for t in VMAS_TASKS)}")
+    if importlib.util.find_spec("vmas") is None:
+        raise ModuleNotFoundError(f"env={name!r} needs the VMAS simulator: pip install 'marl-vlcm[vmas]'")
+    from torchrl.envs.libs.vmas import VmasEnv
+
     kwargs = {"max_steps": VMAS_MAX_STEPS, **VMAS_TASKS[task], **overrides}
     env = VmasEnv(scenario=task, num_envs=num_envs, continuous_actions=True, device=device,
                   seed=seed, categorical_actions=True, **kwargs)
