@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -21,9 +22,13 @@ TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_st
         "eval.episodes=2"]
 
 
+NEEDS_VMAS = pytest.mark.skipif(importlib.util.find_spec("vmas") is None, reason="the vmas extra is not installed")
+
+
 @pytest.mark.parametrize(("env", "precision"), [("rware-tiny-2ag", "fp32"), ("offroad-3ag", "fp32"),
-                                               ("offroad-3ag-discrete", "bf16"), ("vmas/balance", "bf16"),
-                                               ("vmas/navigation", "fp32")])
+                                               ("offroad-3ag-discrete", "bf16"),
+                                               pytest.param("vmas/balance", "bf16", marks=NEEDS_VMAS),
+                                               pytest.param("vmas/navigation", "fp32", marks=NEEDS_VMAS)])
 def test_train_two_iterations(env: str, precision: str, tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     cli.main(["train", f"env={env}", "critic=mlp", "seed=0", f"run_dir={run_dir}", f"precision={precision}", *TINY])
