@@ -43,9 +43,10 @@ def _run_expert(env, seed: int, knobs: ExpertKnobs | None = None) -> tuple[bool,
     return bool(env.batch.reached.all()), hits, gap
 
 
-def test_batched_step_equals_single_worlds():
-    env = make("offroad-3ag")
-    n_worlds, steps = 64, 25
+@pytest.mark.parametrize("constraint", ["none", "avoid_rough", "keep_out_south", "stay_close"])
+def test_batched_step_equals_single_worlds(constraint):
+    env = make("offroad-3ag", constraint=constraint)
+    n_worlds, steps = 64 if constraint == "none" else 16, 25
     batch = OffroadBatch(env.config, n_worlds)
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, n_worlds, env.n_agents, 2))
     batch_obs = [batch.reset(seed=100)]
@@ -53,14 +54,17 @@ def test_batched_step_equals_single_worlds():
     for t in range(steps):
         obs, rewards, terminated, truncated, _ = batch.step(actions[t])
         batch_obs.append(obs)
-        batch_out.append((rewards, terminated, truncated))
+        batch_out.append((rewards, terminated, truncated, {k: v.copy() for k, v in batch.constraint_terms.items()}))
     for b in range(n_worlds):
         obs, _ = env.reset(seed=100 + b)
         np.testing.assert_array_equal(np.stack(list(obs.values())), batch_obs[0][b])
         for t in range(steps):
-            obs, rewards, terms, truncs, _ = env.step(dict(zip(env.possible_agents, actions[t, b])))
+            obs, rewards, terms, truncs, infos = env.step(dict(zip(env.possible_agents, actions[t, b])))
             np.testing.assert_allclose(np.stack(list(obs.values())), batch_obs[t + 1][b], atol=1e-6)
             np.testing.assert_allclose(list(rewards.values()), batch_out[t][0][b], atol=1e-12)
+            for name, term in batch_out[t][3].items():
+                np.testing.assert_allclose([infos[a]["constraint_terms"][name] for a in env.possible_agents],
+                                           term[b], atol=1e-12)
             assert terms["agent_0"] == batch_out[t][1][b] and truncs["agent_0"] == batch_out[t][2][b]
 
 

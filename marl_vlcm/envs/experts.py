@@ -19,18 +19,24 @@ class ExpertKnobs:
         epsilon: probability per agent and step of a uniformly random action.
         miss_goal_prob: probability per agent and episode of deliberately never completing its goal.
         collision_prob: probability per agent and step of steering toward the nearest other agent.
+        obey_constraint: plan for the world's task constraint (e.g. Offroad's ``avoid_rough``); false gives the
+            same expert blind to it, which drives as if the constraint were ``none`` (worlds without
+            constraints ignore it).
     """
 
     action_noise: float = 0.0
     epsilon: float = 0.0
     miss_goal_prob: float = 0.0
     collision_prob: float = 0.0
+    obey_constraint: bool = True
 
     def __post_init__(self) -> None:
         for name in ("epsilon", "miss_goal_prob", "collision_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value!r} is invalid: expected a probability in [0, 1]")
+        if not isinstance(self.obey_constraint, bool):
+            raise ValueError(f"obey_constraint={self.obey_constraint!r} is invalid: expected a bool (true or false)")
         if self.action_noise < 0:
             raise ValueError(f"action_noise={self.action_noise!r} is invalid: expected >= 0")
 

@@ -39,7 +39,9 @@ FINGERPRINT = "collect.json"
 @dataclass
 class LevelConfig:
     """One policy level. ``kind``: ``random``, ``expert`` (the scripted expert with the knobs below) or
-    ``policy`` (the actor of a ``marl-vlcm train`` checkpoint, sampled unless ``deterministic``)."""
+    ``policy`` (the actor of a ``marl-vlcm train`` checkpoint, sampled unless ``deterministic``).
+    ``obey_constraint=false`` gives the expert blind to the world's task constraint (it plans as if there
+    were none), so one world's data mix policies that obey and that ignore what the prompt asks."""
 
     name: str = MISSING
     kind: str = "expert"
@@ -49,6 +51,7 @@ class LevelConfig:
     collision_prob: float = 0.0
     checkpoint: str | None = None
     deterministic: bool = False
+    obey_constraint: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in LEVEL_KINDS:
@@ -121,7 +124,8 @@ class LevelPolicy:
                                  f"{env_cfg.name!r}, which does not fit this world")
         else:
             knobs = ExpertKnobs(epsilon=1.0) if level.kind == "random" else ExpertKnobs(
-                level.action_noise, level.epsilon, level.miss_goal_prob, level.collision_prob)
+                level.action_noise, level.epsilon, level.miss_goal_prob, level.collision_prob,
+                level.obey_constraint)
             self.expert = make_expert(env, knobs)
 
     def reset(self, seed: int) -> None:
@@ -205,11 +209,20 @@ def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world
             if sb["mean"] < sa["mean"] - max(2 * (sa["sem"] + sb["sem"]), 0.25 * (max(means) - min(means)))]
 
 
+def level_fingerprint(level: LevelConfig) -> dict[str, Any]:
+    """A level's fields; ``obey_constraint`` only where it is false (its default keeps the stamps of
+    collections made before the field existed valid)."""
+    fields = dataclasses.asdict(level)
+    if fields["obey_constraint"]:
+        del fields["obey_constraint"]
+    return fields
+
+
 def fingerprint(cfg: CollectConfig, env_name: str, overrides: dict[str, Any], episodes: int,
                 levels: list[LevelConfig]) -> dict[str, Any]:
     """What a collection's shards depend on (besides the pilot's level order, saved beside it)."""
     return {"schema_version": SCHEMA_VERSION, "env": env_name, "overrides": overrides, "episodes": episodes,
-            "levels": [dataclasses.asdict(lv) for lv in levels], "resolution": cfg.resolution,
+            "levels": [level_fingerprint(lv) for lv in levels], "resolution": cfg.resolution,
             "episodes_per_shard": cfg.episodes_per_shard, "seed": cfg.seed}
 
 

@@ -6,15 +6,15 @@ from dataclasses import dataclass
 
 from marl_vlcm.envs.base import check_positive, check_resolution
 from marl_vlcm.envs.info import ObservationLayout
+from marl_vlcm.envs.offroad.constraints import CONSTRAINT_NAMES, ROUGH_MULTIPLIER, check_constraint
 
 ACTION_TYPES = ("continuous", "discrete")
-# Named penalty structures, so out-of-distribution prompts can describe a changed reward.
-CONSTRAINTS = ("none", "avoid_rough")
+# Named penalty structures stated only in the prompt (marl_vlcm/envs/offroad/constraints.py).
+CONSTRAINTS = CONSTRAINT_NAMES
 MIN_MAP_SIZE = 16
 # each robot's observation: OWN_FEATURES of its own (the last HINT_FEATURES of them the planner hint, when
 # observed), PER_OTHER_FEATURES per other robot, then the terrain patch
 OWN_FEATURES, PER_OTHER_FEATURES, HINT_FEATURES = 13, 4, 3
-ROUGH_MULTIPLIER = 5.0  # traversability-cost multiplier under the "avoid_rough" constraint
 
 
 @dataclass
@@ -42,10 +42,14 @@ class OffroadConfig:
         traversability_weight: penalty per second spent on ground of zero traversability.
         collision_penalty: penalty per step in collision (robot or untraversable ground).
         goal_bonus: reward paid once on reaching the goal.
-        constraint: ``"none"`` or ``"avoid_rough"`` (traversability penalty multiplied by 5).
+        constraint: one of :data:`CONSTRAINTS`: ``"none"``, ``"avoid_rough"`` (traversability penalty
+            multiplied by 5), ``"keep_out_<north|south|east|west>"`` (a penalty per second in that half of the
+            map), ``"stay_close"`` (a penalty per second for a robot far from all the others). It changes the
+            reward and the prompt only: no observation, state or hint carries it.
         planner_hint: observe the global planner's hint (direction of steepest descent and value of the
-            weighted-Dijkstra cost-to-go to the robot's goal, the expert's own cost map). It helps MAPPO's
-            actors; off, a critic must estimate values without a field close to the return-to-go.
+            weighted-Dijkstra cost-to-go to the robot's goal on the unconstrained cost map, the blind expert's).
+            It helps MAPPO's actors; off, a critic must estimate values without a field close to the
+            return-to-go.
     """
 
     n_agents: int = 3
@@ -96,8 +100,9 @@ class OffroadConfig:
         if self.action_type not in ACTION_TYPES:
             raise ValueError(f"action_type={self.action_type!r} is invalid: valid choices: "
                              f"{', '.join(ACTION_TYPES)}")
-        if self.constraint not in CONSTRAINTS:
-            raise ValueError(f"constraint={self.constraint!r} is invalid: valid choices: {', '.join(CONSTRAINTS)}")
+        check_constraint(self.constraint)
+        if self.constraint == "stay_close" and self.n_agents < 2:
+            raise ValueError(f"constraint='stay_close' is invalid with n_agents={self.n_agents}: it needs >= 2 robots")
         if not isinstance(self.planner_hint, bool):
             raise ValueError(f"planner_hint={self.planner_hint!r} is invalid: expected a bool (true or false)")
         if 4 * self.robot_radius >= self.extent / 4:
@@ -111,7 +116,8 @@ class OffroadConfig:
 
     @property
     def rough_weight(self) -> float:
-        """Effective traversability weight, after the constraint."""
+        """Traversability weight of the reward after the constraint (base plus the ``avoid_rough`` term): the
+        cost map of the expert that obeys the constraint."""
         return self.traversability_weight * (ROUGH_MULTIPLIER if self.constraint == "avoid_rough" else 1.0)
 
     def observation_layout(self) -> ObservationLayout:

@@ -8,7 +8,8 @@ import gymnasium
 import numpy as np
 
 from marl_vlcm.envs.base import MultiAgentWorld, distance_adjacency, number_word
-from marl_vlcm.envs.offroad.config import ROUGH_MULTIPLIER, OffroadConfig
+from marl_vlcm.envs.offroad.config import OffroadConfig
+from marl_vlcm.envs.offroad.constraints import TERM_NAMES, clause
 from marl_vlcm.envs.offroad.render import COLOUR_NAMES, BevRenderer
 from marl_vlcm.envs.offroad.world import COMPONENTS, OBS_BOUND, OffroadBatch
 
@@ -21,8 +22,9 @@ _COMPASS = (("south-west", "south", "south-east"), ("west", "centre", "east"),
 class OffroadWorld(MultiAgentWorld):
     """Go-to-goal for ``n`` robots on a traversability map, over a single-world :class:`OffroadBatch`.
 
-    Each robot gets a dense reward (progress, traversability cost, collision penalty, goal bonus; the
-    terms are in ``infos[agent]["reward_components"]``, the team reward, their mean over robots, in
+    Each robot gets a dense reward (progress, traversability cost, collision penalty, goal bonus, and the
+    term of the world's constraint; the terms are in ``infos[agent]["reward_components"]``, the term every
+    constraint would give in ``infos[agent]["constraint_terms"]``, the team reward, their mean over robots, in
     ``infos[agent]["team_reward"]``; ``reached_goal`` says whether the robot has arrived, and
     ``robot_collision`` / ``terrain_collision`` whether it collided in this step). ``reset(options=...)`` accepts ``starts``, ``goals`` (``(n, 2)``
     metres) and ``headings`` (``(n,)`` radians) to script a scenario.
@@ -79,7 +81,9 @@ class OffroadWorld(MultiAgentWorld):
         obs, rewards, terminated, truncated, components = self.batch.step(commands)
         team = float(rewards[0].mean())
         agents = self.possible_agents
+        terms = self.batch.constraint_terms
         infos = {agent: {"reward_components": {name: float(components[name][0, i]) for name in COMPONENTS},
+                         "constraint_terms": {name: float(terms[name][0, i]) for name in TERM_NAMES},
                          "team_reward": team,
                          "reached_goal": bool(self.batch.reached[0, i]),
                          "robot_collision": bool(self.batch.robot_hits[0, i]),
@@ -114,6 +118,11 @@ class OffroadWorld(MultiAgentWorld):
 
     @property
     def prompt(self) -> str:
+        return self.prompt_with(self.config.constraint)
+
+    def prompt_with(self, constraint: str) -> str:
+        """The prompt this world would have under ``constraint`` (same team, same goals): the prompts of
+        one world's constraint family differ only in the constraint clause."""
         n = self.n_agents
         if n == 1:
             text = "One Jackal robot must drive to its goal across offroad terrain"
@@ -121,9 +130,5 @@ class OffroadWorld(MultiAgentWorld):
             text = (f"{number_word(n, capital=True)} Jackal robots must each drive to their own goal across "
                     "offroad terrain while avoiding collisions with each other")
         joiner = " and" if n > 1 else " while"
-        if self.config.constraint == "avoid_rough":
-            text += (f"{joiner} keeping off rough, low-traversability ground, which is penalised "
-                     f"{number_word(int(ROUGH_MULTIPLIER))} times more heavily than usual.")
-        else:
-            text += f"{joiner} staying on highly traversable ground."
+        text += f"{joiner} {clause(constraint)}"
         return text + (self._goal_sentence() if self._started else "")

@@ -5,6 +5,12 @@ field per goal) gives each robot a route and ORCA (RVO2 through ``pyrvo``) resol
 conflicts online. Because the expert knows every robot's next command it also brakes any command
 that would make two robots touch or enter untraversable ground, so with zero knobs it is
 collision-free by construction; the knobs then corrupt its output.
+
+The expert obeys the world's constraint (``ExpertKnobs.obey_constraint``, the default) by planning on the
+constrained cost (rough ground weighted as the reward weighs it; a surcharge on the cells of a keep-out half)
+and, under ``stay_close``, by holding back a robot that would leave the range of every other robot. Blind
+to it, it drives exactly as in the same world without a constraint, so the same states then carry
+different returns under the different prompts of one world.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import pyrvo
 from scipy.sparse import csgraph
 
 from marl_vlcm.envs.experts import ExpertKnobs
+from marl_vlcm.envs.offroad.constraints import STAY_CLOSE_M, check_constraint, keep_out_mask
 from marl_vlcm.envs.offroad.env import DISCRETE_ACTIONS, OffroadWorld
 from marl_vlcm.envs.offroad.terrain import descent, edge_cells, grid_graph, plan_cost
 from marl_vlcm.envs.offroad.world import wrap_angle
@@ -30,6 +37,9 @@ RAM_STEPS = 15  # a collision attempt lasts up to this many steps (3 s, long eno
 PARKED_COST = 50.0  # extra cost of cells next to a robot parked on its goal
 DECOY_MIN_M = 4.0  # a robot that misses its goal heads to a point at least this far from it
 DECOY_KEEPOUT_M = 1.2  # ... along a route that keeps this far from the goal (beyond the tolerance)
+KEEP_OUT_PLAN_COST = 10.0  # planner surcharge per cell of a keep-out half, for the obeying expert
+HOLD_MARGIN = 0.9  # under stay_close an obeying robot keeps within this share of STAY_CLOSE_M of another one ...
+HOLD_STEPS = 25  # ... waiting at most this many steps in a row (5 s) for the others before it drives on
 
 
 class OffroadExpert:
@@ -44,7 +54,10 @@ class OffroadExpert:
         self.size = terrain.size
         self.passable = np.asarray(terrain.passable)
         self.clear = self.passable & ~edge_cells(self.passable)
-        self.cost = plan_cost(terrain, cfg.rough_weight)  # the same cost map as the observations' planner hint
+        self.constraint = cfg.constraint if knobs.obey_constraint else "none"
+        kind = check_constraint(self.constraint).kind
+        # blind (or without a constraint): the unconstrained cost map, the observations' planner hint's
+        self.cost = plan_cost(terrain, cfg.rough_weight if kind == "avoid_rough" else cfg.traversability_weight)
         self.v_pref = SPEED_FRACTION * cfg.v_max
         grid_v, grid_w = np.unique(DISCRETE_ACTIONS[:, 0]), np.unique(DISCRETE_ACTIONS[:, 1])
         iv = np.searchsorted(grid_v, DISCRETE_ACTIONS[:, 0])
@@ -52,6 +65,9 @@ class OffroadExpert:
         grid_dist = np.abs(iv[:, None] - iv[None]) + np.abs(iw[:, None] - iw[None])
         self._neighbours = [np.flatnonzero(row == 1) for row in grid_dist]
         self.centres = (np.indices((self.size, self.size))[::-1].transpose(1, 2, 0) + 0.5) * cfg.cell_size
+        if kind == "keep_out":
+            side = self.constraint.removeprefix("keep_out_")
+            self.cost = self.cost + KEEP_OUT_PLAN_COST * keep_out_mask(self.centres, side, cfg.extent)
 
     def reset(self, seed: int | None = None) -> None:
         """Plan for the episode the env has just started; ``seed`` re-seeds the knob randomness."""
@@ -61,6 +77,7 @@ class OffroadExpert:
         self.targets = self.env.batch.goal[0].copy()
         self.missing = self.rng.random(cfg.n_agents) < self.knobs.miss_goal_prob
         self.ram_left = np.zeros(cfg.n_agents, np.int64)
+        self.held = np.zeros(cfg.n_agents, np.int64)
         for i in np.flatnonzero(self.missing):
             self.targets[i] = self._decoy(self.env.batch.goal[0, i])
         self._plan(np.zeros(cfg.n_agents, bool))
@@ -182,12 +199,31 @@ class OffroadExpert:
         commands = self._brake(self._unicycle(safe_velocity, heading))
         if cfg.action_type == "discrete":
             commands = self._brake(DISCRETE_ACTIONS[self._discretise(commands)])
+        if self.constraint == "stay_close":
+            commands = self._hold_together(commands, pos, heading, reached)
         commands = self._ram(commands, pos, heading)
         if cfg.action_type == "discrete":
             actions = self._perturb_discrete(self._discretise(commands))
             return {agent: int(actions[i]) for i, agent in enumerate(self.env.agents)}
         actions = self._perturb_continuous(commands).astype(np.float32)
         return {agent: actions[i] for i, agent in enumerate(self.env.agents)}
+
+    def _hold_together(self, commands: np.ndarray, pos: np.ndarray, heading: np.ndarray,
+                       reached: np.ndarray) -> np.ndarray:
+        """Obeying ``stay_close``: a driving robot within ``HOLD_MARGIN * STAY_CLOSE_M`` of another one whose
+        command would take it beyond that range stops, for at most ``HOLD_STEPS`` steps in a row."""
+        cfg, n = self.env.config, len(commands)
+        mid = heading + 0.5 * commands[:, 1] * cfg.w_max * cfg.dt
+        nxt = pos + (commands[:, 0] * cfg.v_max * cfg.dt)[:, None] * np.stack([np.cos(mid), np.sin(mid)], -1)
+        reach = HOLD_MARGIN * STAY_CLOSE_M
+        now = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(n) * 1e9
+        after = np.linalg.norm(nxt[:, None] - pos[None], axis=-1) + np.eye(n) * 1e9
+        wants = (now.min(1) <= reach) & (after.min(1) > reach) & (commands[:, 0] != 0) & ~reached
+        hold = wants & (self.held < HOLD_STEPS)
+        self.held = np.where(wants, self.held + 1, 0)
+        commands = commands.copy()
+        commands[hold, 0] = 0.0
+        return commands
 
     def _ram(self, commands: np.ndarray, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
         """Collision knob: with probability ``collision_prob`` per step a robot starts steering at full

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from marl_vlcm.envs.offroad.config import OffroadConfig
+from marl_vlcm.envs.offroad.constraints import TERM_NAMES, constraint_terms
 from marl_vlcm.envs.offroad.terrain import STEPS, Terrain, cost_to_go, make_terrain
 
 PATCH = 5  # side in cells of the robot-frame traversability patch in each observation
@@ -20,7 +21,9 @@ HINT_SCALE = 5.0  # the observed cost-to-go is divided by this many map sides (t
 OBS_BOUND = 1.5  # every observation entry lies in [-OBS_BOUND, OBS_BOUND]
 SEPARATION_M = 2.0  # least distance between any two starts / goals of different robots
 MIN_TRAVEL_FRACTION = 0.4  # start-goal distance of at least this share of the map side
-COMPONENTS = ("progress", "traversability", "collision", "goal")
+# reward terms: the base ones, then "constraint", the term of the world's own constraint (zero for "none")
+BASE_COMPONENTS = ("progress", "traversability", "collision", "goal")
+COMPONENTS = BASE_COMPONENTS + ("constraint",)
 _SAMPLE_TRIES = 64
 
 
@@ -47,6 +50,8 @@ class OffroadBatch:
         t: ``(B,)`` steps taken; ``done``: ``(B,)`` episode over.
         trails: ``(max_steps + 1, B, n, 2)`` positions since the start; world ``b`` holds ``t[b] + 1``.
         robot_hits, terrain_hits: ``(B, n)`` collisions of the last step.
+        constraint_terms: the ``(B, n)`` reward term of every constraint of ``TERM_NAMES`` in the last step
+            (whichever constraint the world has), so a trajectory's return under any prompt is exact.
     """
 
     def __init__(self, config: OffroadConfig, n_worlds: int = 1) -> None:
@@ -64,8 +69,9 @@ class OffroadBatch:
         fwd, left = dc.ravel()[None], dr.ravel()[None]
         self._patch_rows = np.rint(np.sin(angle) * fwd + np.cos(angle) * left).astype(np.int64)
         self._patch_cols = np.rint(np.cos(angle) * fwd - np.sin(angle) * left).astype(np.int64)
-        # global-planner hint: weighted-Dijkstra cost-to-go of each robot's goal (shared LRU cache of fields)
-        self.planner = cost_to_go(self.terrain, config.rough_weight)
+        # global-planner hint: weighted-Dijkstra cost-to-go of each robot's goal (shared LRU cache of fields),
+        # on the unconstrained cost map so that the hint never carries the constraint
+        self.planner = cost_to_go(self.terrain, config.traversability_weight)
         cells = self.terrain.size ** 2
         self._ctg = np.full((n_worlds, n, cells), np.inf, np.float32)
         self._descent = np.full((n_worlds, n, cells), len(STEPS), np.int8)
@@ -85,6 +91,7 @@ class OffroadBatch:
         self.t = np.zeros(n_worlds, np.int64)
         self.done = np.zeros(n_worlds, bool)
         self.trails = np.zeros((config.max_steps + 1,) + shape + (2,), np.float32)
+        self.constraint_terms = {name: np.zeros(shape) for name in TERM_NAMES}
 
     def reset(self, seed: int | Sequence[int] | None = None, starts: np.ndarray | None = None,
               goals: np.ndarray | None = None, headings: np.ndarray | None = None,
@@ -168,7 +175,8 @@ class OffroadBatch:
 
         Returns:
             ``(obs, rewards (B, n), terminated (B,), truncated (B,), components)`` where ``components``
-            maps each name of ``COMPONENTS`` to its ``(B, n)`` reward term. Finished worlds do not move.
+            maps each name of ``COMPONENTS`` to its ``(B, n)`` reward term (``rewards`` is their sum; the
+            terms of every constraint are in ``constraint_terms``). Finished worlds do not move.
         """
         cfg = self.config
         active = ~self.reached & ~self.done[:, None]
@@ -197,11 +205,14 @@ class OffroadBatch:
         arrived = active & (dist_new < cfg.goal_tolerance)
         components = {
             "progress": cfg.progress_weight * (dist_old - dist_new) * active,
-            "traversability": -cfg.rough_weight * (1.0 - trav) * cfg.dt * active,
+            "traversability": -cfg.traversability_weight * (1.0 - trav) * cfg.dt * active,
             "collision": np.where(robot_hits | terrain_hits, -cfg.collision_penalty, 0.0),
             "goal": cfg.goal_bonus * arrived,
         }
         rewards = sum(components.values())
+        self.constraint_terms = constraint_terms(new, trav, active, cfg.traversability_weight, cfg.dt, cfg.extent)
+        components["constraint"] = self.constraint_terms.get(cfg.constraint, np.zeros_like(rewards))
+        rewards = rewards + components["constraint"] if cfg.constraint != "none" else rewards
 
         self.pos = new
         self.heading = wrap_angle(self.heading + w * cfg.dt)
@@ -288,7 +299,7 @@ class OffroadBatch:
 
     def planner_hint(self) -> np.ndarray:
         """``(B, n, 3)``: the global planner's guidance at each robot's cell, from the weighted-Dijkstra
-        cost-to-go field of its goal (the expert's cost map): the unit direction toward the cell's lowest
+        cost-to-go field of its goal on the unconstrained cost map (the blind expert's): the unit direction toward the cell's lowest
         8-neighbour as ``(cos, sin)`` of its angle to the heading (toward the goal itself in the goal
         cell), then the cost-to-go over ``HINT_SCALE`` map sides, clipped to ``OBS_BOUND``."""
         row, col, _ = self.terrain.cells(self.pos)
