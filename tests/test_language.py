@@ -36,8 +36,9 @@ def test_language_splits(split: str) -> None:
     for entry in cfg.worlds:
         make_config(entry.env, **entry.overrides)
     experts = [lv for lv in cfg.levels if lv.kind == "expert"]
-    obeying = {(lv.action_noise, lv.epsilon, lv.miss_goal_prob, lv.collision_prob) for lv in experts if lv.obey_constraint}
-    blind = {(lv.action_noise, lv.epsilon, lv.miss_goal_prob, lv.collision_prob) for lv in experts if not lv.obey_constraint}
+    knobs = lambda lv: (lv.action_noise, lv.epsilon, lv.miss_goal_prob, lv.collision_prob)  # noqa: E731
+    obeying = {knobs(lv) for lv in experts if lv.obey_constraint}
+    blind = {knobs(lv) for lv in experts if not lv.obey_constraint}
     assert obeying == blind and len(obeying) == 4
     assert cfg.episodes == collect.CollectConfig.episodes and test.episodes == 100
     assert [(w.name, w.overrides) for w in test.worlds] == [(w.name, w.overrides) for w in cfg.worlds]

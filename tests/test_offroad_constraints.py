@@ -9,8 +9,16 @@ import torch
 
 from marl_vlcm.envs import ExpertKnobs, make, make_expert
 from marl_vlcm.envs.offroad.config import OffroadConfig
-from marl_vlcm.envs.offroad.constraints import (CONSTRAINT_NAMES, CONSTRAINTS, KEEP_OUT_PENALTY, STAY_CLOSE_M,
-                                                STAY_CLOSE_PENALTY, TERM_NAMES, constraint_terms, keep_out_mask)
+from marl_vlcm.envs.offroad.constraints import (
+    CONSTRAINT_NAMES,
+    CONSTRAINTS,
+    KEEP_OUT_PENALTY,
+    STAY_CLOSE_M,
+    STAY_CLOSE_PENALTY,
+    TERM_NAMES,
+    constraint_terms,
+    keep_out_mask,
+)
 from marl_vlcm.envs.offroad.env import OffroadWorld
 from marl_vlcm.envs.offroad.torchrl_env import OffroadTorchEnv
 from marl_vlcm.envs.offroad.world import BASE_COMPONENTS, OffroadBatch
@@ -107,8 +115,8 @@ def test_prompts_of_a_family_differ_only_in_the_constraint_clause() -> None:
         assert CONSTRAINTS[name].clause in env.prompt
     assert len(set(prompts.values())) == len(CONSTRAINT_NAMES)
     free = prompts["none"]
-    for name, prompt in prompts.items():
-        head = free.split(" staying on")[0]
+    head = free.split(" staying on")[0]
+    for prompt in prompts.values():
         assert prompt.startswith(head) and prompt.endswith(free[free.index(" Goals:"):])
     words = {name: set(prompts[name].split()) for name in CONSTRAINT_NAMES if name.startswith("keep_out")}
     for a in words:

@@ -24,10 +24,11 @@ class OffroadWorld(MultiAgentWorld):
 
     Each robot gets a dense reward (progress, traversability cost, collision penalty, goal bonus, and the
     term of the world's constraint; the terms are in ``infos[agent]["reward_components"]``, the term every
-    constraint would give in ``infos[agent]["constraint_terms"]``, the team reward, their mean over robots, in
-    ``infos[agent]["team_reward"]``; ``reached_goal`` says whether the robot has arrived, and
-    ``robot_collision`` / ``terrain_collision`` whether it collided in this step). ``reset(options=...)`` accepts ``starts``, ``goals`` (``(n, 2)``
-    metres) and ``headings`` (``(n,)`` radians) to script a scenario.
+    constraint would give in ``infos[agent]["constraint_terms"]``, the team reward, their mean over robots,
+    in ``infos[agent]["team_reward"]``; ``reached_goal`` says whether the robot has arrived, and
+    ``robot_collision`` / ``terrain_collision`` whether it collided in this step). ``reset(options=...)``
+    accepts ``starts``, ``goals`` (``(n, 2)`` metres) and ``headings`` (``(n,)`` radians) to script a
+    scenario.
     """
 
     metadata = {"render_modes": ["rgb_array"], "name": "offroad_v0", "is_parallelizable": True}

@@ -299,9 +299,10 @@ class OffroadBatch:
 
     def planner_hint(self) -> np.ndarray:
         """``(B, n, 3)``: the global planner's guidance at each robot's cell, from the weighted-Dijkstra
-        cost-to-go field of its goal on the unconstrained cost map (the blind expert's): the unit direction toward the cell's lowest
-        8-neighbour as ``(cos, sin)`` of its angle to the heading (toward the goal itself in the goal
-        cell), then the cost-to-go over ``HINT_SCALE`` map sides, clipped to ``OBS_BOUND``."""
+        cost-to-go field of its goal on the unconstrained cost map (the blind expert's, so it never carries
+        the constraint): the unit direction toward the cell's lowest 8-neighbour as ``(cos, sin)`` of its
+        angle to the heading (toward the goal itself in the goal cell), then the cost-to-go over
+        ``HINT_SCALE`` map sides, clipped to ``OBS_BOUND``."""
         row, col, _ = self.terrain.cells(self.pos)
         cell = (row * self.terrain.size + col)[..., None]
         value = np.take_along_axis(self._ctg, cell, -1)[..., 0]
