@@ -24,7 +24,7 @@ import torch
 
 from common import write_results
 from marl_vlcm import cli
-from marl_vlcm.critics.vlcm.dataset import ClipConfig, clip_loader
+from marl_vlcm.data import ClipConfig, clip_loader
 from marl_vlcm.plots import plot_return_spectrum
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,8 +20,7 @@ import torch
 from scipy.stats import spearmanr
 
 from common import write_results
-from marl_vlcm.critics.vlcm.dataset import discounted_returns
-from marl_vlcm.critics.vlcm.episodes import decode_episode, read_samples
+from marl_vlcm.data import decode_episode, discounted_returns, read_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 H = 32

@@ -25,7 +25,7 @@ def plot_run(history: list[dict], path: str | Path, title: str) -> Path:
     ax.set(xlabel="frames", ylabel="team return", title=title)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "train/team_return") -> Path:
@@ -45,7 +45,7 @@ def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "t
     ax.set(xlabel="frames", ylabel=key.split("/")[-1].replace("_", " "), title=title)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_return_spectrum(worlds: dict[str, tuple[list[str], list[dict]]], path: str | Path) -> Path:
@@ -64,7 +64,7 @@ def plot_return_spectrum(worlds: dict[str, tuple[list[str], list[dict]]], path: 
         ax.set(xlabel="episode team return", ylabel="episodes", title=world)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_losses(history: list[dict], path: str | Path) -> Path:
@@ -76,7 +76,7 @@ def plot_losses(history: list[dict], path: str | Path) -> Path:
     ax.set(xlabel="step", ylabel="loss", yscale="log", title="MA-VLCM pretraining")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_value_scatter(panels: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path) -> Path:
@@ -88,7 +88,7 @@ def plot_value_scatter(panels: dict[str, tuple[np.ndarray, np.ndarray]], path: s
         ax.plot([low, high], [low, high], "k--", lw=1)
         ax.set(xlabel="true return", ylabel="predicted value", title=title)
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_curves(groups: dict[str, list[list[dict]]], path: str | Path, title: str,
@@ -105,7 +105,7 @@ def plot_curves(groups: dict[str, list[list[dict]]], path: str | Path, title: st
     ax.set(xlabel="frames", ylabel=key, title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_variant_boxes(evaluations: dict[str, dict], path: str | Path) -> Path:
@@ -121,10 +121,11 @@ def plot_variant_boxes(evaluations: dict[str, dict], path: str | Path) -> Path:
         if key == "mse":
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _save(fig, path: str | Path) -> Path:
+def save_figure(fig, path: str | Path) -> Path:
+    """Write ``fig`` to ``path`` atomically (parents created, layout tightened, 120 dpi) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
@@ -154,4 +155,4 @@ def plot_bands(panels: list[tuple[str, dict[str, tuple]]], path: str | Path, tit
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -153,7 +153,7 @@ def plot_performance_profiles(scores: dict[str, np.ndarray], path, reps: int = 1
     import matplotlib.pyplot as plt
     from rliable import library, plot_utils
 
-    from marl_vlcm.plots import _save
+    from marl_vlcm.plots import save_figure
 
     finite = np.concatenate([v[np.isfinite(v)] for v in scores.values()])
     top = max(1.2, float(finite.max()) if finite.size else 1.2)
@@ -165,7 +165,7 @@ def plot_performance_profiles(scores: dict[str, np.ndarray], path, reps: int = 1
                                          xlabel=r"normalised score $\tau$ (0 random, 1 expert)",
                                          labelsize="medium", ticklabelsize="small")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- who won ----------------------------------------------------------------------------------------------

@@ -13,9 +13,8 @@ import torch
 from omegaconf import OmegaConf
 
 from marl_vlcm import cli
-from marl_vlcm.critics.vlcm.dataset import (ClipConfig, ClipDataset, clip_loader, collate_clips, discounted_returns,
-                                            episode_clips, split_shards)
-from marl_vlcm.critics.vlcm.episodes import DataError, Episode, encode_png
+from marl_vlcm.data import (ClipConfig, ClipDataset, DataError, Episode, clip_loader, collate_clips,
+                            discounted_returns, encode_png, episode_clips, split_shards)
 from marl_vlcm.jobs import collect
 from marl_vlcm.jobs.check_data import check_dataset
 
@@ -310,7 +309,7 @@ def test_family_weights_scale_clips_per_episode() -> None:
 
 
 def test_episodes_without_a_time_limit_are_refused() -> None:
-    from marl_vlcm.critics.vlcm.episodes import check_episode
+    from marl_vlcm.data import check_episode
 
     episode = synthetic_episode(5)
     check_episode(episode)

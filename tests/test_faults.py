@@ -31,8 +31,7 @@ import torch
 from omegaconf import OmegaConf
 
 from marl_vlcm import cli
-from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset
-from marl_vlcm.critics.vlcm.episodes import DataError
+from marl_vlcm.data import ClipConfig, ClipDataset, DataError
 from marl_vlcm.jobs import collect
 from marl_vlcm.jobs.check_data import check_dataset
 
@@ -549,7 +548,7 @@ def test_non_finite_data_is_refused_when_collected_and_when_loaded(dataset: Path
     """A NaN observation is never written as good, and one in a shard (with matching checksums) is named."""
     import numpy as np
 
-    from marl_vlcm.critics.vlcm.episodes import decode_episode, encode_episode, read_samples, sample_digest, sha256
+    from marl_vlcm.data import decode_episode, encode_episode, read_samples, sample_digest, sha256
 
     bad = copy_dataset(dataset, tmp_path / "bad")
     shard = bad / "shard-00001.tar"
@@ -559,7 +558,7 @@ def test_non_finite_data_is_refused_when_collected_and_when_loaded(dataset: Path
     episode.obs[3, 0, 0] = np.nan
     samples[1] = encode_episode(samples[1]["__key__"], episode)
     samples = [{k: v for k, v in sample.items() if k == "__key__" or not k.startswith("__")} for sample in samples]
-    from marl_vlcm.critics.vlcm.episodes import write_shard
+    from marl_vlcm.data import write_shard
 
     write_shard(str(shard), samples)
     manifest = json.loads((bad / "manifest.json").read_text())

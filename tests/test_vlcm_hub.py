@@ -16,8 +16,8 @@ from tensordict import TensorDict
 
 from marl_vlcm import cli
 from marl_vlcm.critics.vlcm import checkpoint as ckpt
-from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
 SMALL = {"gat_hidden": 32, "gat_heads": 2}
 CARD = {"convention": "causal", "horizon": 6, "gamma": 0.99, "actions": "previous", "step": 7, "target": "mc",

@@ -199,7 +199,7 @@ def test_pretrain_without_the_planner_hint_records_its_layout_and_refuses_old_ch
 
     from marl_vlcm import cli
     from marl_vlcm.critics.vlcm import checkpoint as ckpt
-    from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips
+    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
     unhinted = collect(tmp_path / "unhinted", "+overrides.planner_hint=false")
     hinted = collect(tmp_path / "hinted")

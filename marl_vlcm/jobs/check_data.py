@@ -12,7 +12,7 @@ import numpy as np
 from omegaconf import MISSING
 from tqdm import tqdm
 
-from marl_vlcm.critics.vlcm.episodes import DataError, decode_episode, decode_png, read_samples, verify_shard
+from marl_vlcm.data import DataError, decode_episode, decode_png, read_samples, verify_shard
 
 MANIFEST = "manifest.json"
 

@@ -26,8 +26,8 @@ from omegaconf import MISSING
 from tqdm import tqdm
 
 from marl_vlcm.checkpoint import config_differences
-from marl_vlcm.critics.vlcm.episodes import (SCHEMA_VERSION, DataError, Episode, check_episode, encode_episode,
-                                             encode_png, sample_digest, sha256, write_shard)
+from marl_vlcm.data import (SCHEMA_VERSION, DataError, Episode, check_episode, encode_episode, encode_png,
+                            sample_digest, sha256, write_shard)
 from marl_vlcm.envs import ExpertKnobs, make, make_expert, names
 from marl_vlcm.io import atomic_path, remove_stale_temps
 

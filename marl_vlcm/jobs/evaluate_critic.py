@@ -123,8 +123,8 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
     with arrays ``pred, truth, lower, upper`` (float) and ``episode`` (collection index) per clip."""
     from tqdm import tqdm
 
-    from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, collate_clips, episode_clips
     from marl_vlcm.critics.vlcm.model import clip_values
+    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips, episode_clips
 
     per_world: dict[str, dict[str, Any]] = {}
     seconds, batches = 0.0, 0
@@ -222,7 +222,7 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
 def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     from marl_vlcm.critics.vlcm.checkpoint import load_critic, write_model_card
     from marl_vlcm.critics.vlcm.model import world_family
-    from marl_vlcm.critics.vlcm.trainer import dataset_dirs
+    from marl_vlcm.data import dataset_dirs
     from marl_vlcm.plots import plot_value_scatter
 
     sources = {split: dataset_dirs(list(dirs)) for split, dirs in cfg.splits.items()}

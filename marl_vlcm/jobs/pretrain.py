@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm.critics.vlcm.dataset import ClipConfig
 from marl_vlcm.critics.vlcm.config import VlcmModelConfig
+from marl_vlcm.data import ClipConfig
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs.train_config import LoggerConfig
 

@@ -76,7 +76,7 @@ class MlpPretrainConfig:
 
 def resolve(cfg: MlpPretrainConfig) -> dict[str, Any]:
     """Data directories, gamma, horizon and target of the run: the ``like`` card's, or the config's."""
-    from marl_vlcm.critics.vlcm.trainer import dataset_dirs
+    from marl_vlcm.data import dataset_dirs
 
     if cfg.like is not None:
         from marl_vlcm.critics.vlcm.checkpoint import read_card
@@ -102,7 +102,7 @@ class StepTable:
 
 def step_tables(net: ObservationValueNet, dirs: list[str], gamma: float, horizon: int) -> list[StepTable]:
     """The dataset's steps, grouped by (family, team size)."""
-    from marl_vlcm.critics.vlcm.dataset import ClipConfig, ClipDataset, discounted_returns
+    from marl_vlcm.data import ClipConfig, ClipDataset, discounted_returns
     from marl_vlcm.envs.info import world_family
 
     groups: dict[tuple[int, int], dict[str, list]] = {}

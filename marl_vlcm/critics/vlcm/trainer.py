@@ -35,10 +35,10 @@ from marl_vlcm.checkpoint import (config_differences, default_values, load_check
                                   save_checkpoint)
 from marl_vlcm.critics.vlcm.backbones import tiny_corpus_sha256
 from marl_vlcm.critics.vlcm.checkpoint import load_weights, read_card, save_critic
-from marl_vlcm.critics.vlcm.dataset import ClipDataset, collate_clips, shard_urls
 from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_loss, pinball_loss, ranking_loss,
                                            value_loss)
 from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values
+from marl_vlcm.data import ClipDataset, collate_clips, dataset_dirs, shard_urls
 
 CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
 # Config fields a resumed pretraining may change; every other one must equal the saved run's.
@@ -47,22 +47,6 @@ CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
 RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "time_limit_s", "logger", "device", "threads", "resume", "run_dir",
                      "data.workers", "data.calibration", "coverage", "calibration_clips_per_episode", "micro_batch",
                      "data.streams")
-
-
-def dataset_dirs(sources: list[str]) -> list[str]:
-    """Dataset directories: each source is one (it has a ``manifest.json``) or a split directory whose
-    sub-directories are (``marl-vlcm collect split=...``)."""
-    dirs = []
-    for source in sources:
-        path = Path(source)
-        if (path / "manifest.json").is_file():
-            dirs.append(str(path))
-            continue
-        found = sorted(str(p.parent) for p in path.glob("*/manifest.json"))
-        if not found:
-            raise FileNotFoundError(f"{source}: no manifest.json in it or its sub-directories (collect data first)")
-        dirs += found
-    return dirs
 
 
 def best_levels(dirs: list[str]) -> dict[str, int]:

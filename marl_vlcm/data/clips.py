@@ -49,10 +49,9 @@ import torch
 import torch.nn.functional as F
 from tensordict import NonTensorStack, TensorDict
 
-from marl_vlcm.critics.vlcm.config import world_family
-from marl_vlcm.critics.vlcm.episodes import (DataError, Episode, ShardCheck, decode_episode, decode_png, read_samples,
-                                             verify_shard)
-from marl_vlcm.envs.info import ObservationLayout
+from marl_vlcm.data.episodes import (DataError, Episode, ShardCheck, decode_episode, decode_png, read_samples,
+                                     verify_shard)
+from marl_vlcm.envs.info import ObservationLayout, world_family
 
 CONVENTIONS = ("forward", "causal")
 ON_ERROR = ("raise", "skip")
@@ -139,6 +138,22 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
     for t in range(len(rewards) - 1, -1, -1):
         out[t] = rewards[t] + gamma * out[t + 1]
     return out
+
+
+def dataset_dirs(sources: list[str]) -> list[str]:
+    """Dataset directories: each source is one (it has a ``manifest.json``) or a split directory whose
+    sub-directories are (``marl-vlcm collect split=...``)."""
+    dirs = []
+    for source in sources:
+        path = Path(source)
+        if (path / "manifest.json").is_file():
+            dirs.append(str(path))
+            continue
+        found = sorted(str(p.parent) for p in path.glob("*/manifest.json"))
+        if not found:
+            raise FileNotFoundError(f"{source}: no manifest.json in it or its sub-directories (collect data first)")
+        dirs += found
+    return dirs
 
 
 def shard_urls(sources: Sequence[str], entries: dict[str, dict[str, Any]] | None = None) -> list[tuple[str, int | None]]:
