@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -23,26 +22,6 @@ def plot_run(history: list[dict], path: str | Path, title: str) -> Path:
     if evals:
         ax.plot(*zip(*evals), "o-", label="eval (deterministic)")
     ax.set(xlabel="frames", ylabel="team return", title=title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return save_figure(fig, path)
-
-
-def plot_sweep(run_dirs: list[Path], path: str | Path, title: str, key: str = "train/team_return") -> Path:
-    """Mean ± std of ``key`` over runs (seeds), grouped by the runs' ``label`` in ``summary.json``."""
-    groups: dict[str, list[list[dict]]] = {}
-    for run in run_dirs:
-        summary = json.loads((Path(run) / "summary.json").read_text())
-        groups.setdefault(summary["label"], []).append(summary["curve"])
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, curves in sorted(groups.items()):
-        length = min(len(c) for c in curves)
-        frames = np.array([point["frames"] for point in curves[0][:length]])
-        values = np.array([[c[i].get(key, np.nan) for i in range(length)] for c in curves])
-        mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-        ax.plot(frames, mean, label=f"{label} ({len(curves)} seeds)")
-        ax.fill_between(frames, mean - std, mean + std, alpha=0.25)
-    ax.set(xlabel="frames", ylabel=key.split("/")[-1].replace("_", " "), title=title)
     ax.grid(alpha=0.3)
     ax.legend()
     return save_figure(fig, path)

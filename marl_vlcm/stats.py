@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -222,6 +223,107 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
                                        f"{diff.high:+.2f}] excludes a tie")
     return Verdict("tie", None, f"tie: {best} ahead of {second} by {diff.value:+.2f}, 95% CI [{diff.low:+.2f}, "
                                 f"{diff.high:+.2f}] includes 0")
+
+
+# -- the critic comparison: per task and across tasks --------------------------------------------------
+
+def threshold_90(expert: float | None, random: float | None) -> float | None:
+    """90% of the expert's return (of its margin over the random policy's when it is not positive); ``None``
+    without an expert better than the random policy."""
+    if expert is None or random is None or not expert > random:
+        return None
+    return 0.9 * expert if expert > 0 else random + 0.9 * (expert - random)
+
+
+def band(curves: list[list[dict]], key: str, reps: int) -> dict[str, Any]:
+    """The mean curve of ``key`` over seeds with its 95% bootstrap band, on the points every curve has."""
+    fx, fv = curve_matrix(curves, key)
+    interval = bootstrap_mean(fv, reps) if fv.shape[1] else None
+    return {"frames": fx.tolist(), "mean": np.atleast_1d(interval.value).tolist() if interval else [],
+            "low": np.atleast_1d(interval.low).tolist() if interval else [],
+            "high": np.atleast_1d(interval.high).tolist() if interval else [], "n": len(curves)}
+
+
+def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | None], metric: str,
+                    value_keys: Sequence[str], final_points: int, reps: int, learn_margin: float) -> dict[str, Any]:
+    """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
+    the last ``final_points`` points of ``metric``), AUC, frames to 90% of the expert and the value quality
+    (``value_keys`` averaged over training), each with a 95% CI over seeds; the curves with bands; the
+    :func:`verdict` (a critic learned above the random return + ``learn_margin`` x the expert's margin)."""
+    expert, random = references["expert"], references["random"]
+    threshold = threshold_90(expert, random)
+    entry: dict[str, Any] = {"references": references, "threshold_90": threshold, "critics": {}, "curves": {}}
+    finals: dict[str, list[float]] = {}
+    for critic, summaries in runs.items():
+        curves = [s["curve"] for s in summaries]
+        x, values = curve_matrix(curves, metric)
+        final = np.nanmean(values[:, -final_points:], 1) if values.shape[1] else np.full(len(curves), np.nan)
+        auc = area_under_curve(x, values) if values.shape[1] else np.full(len(curves), np.nan)
+        reach = frames_to(x, values, threshold) if threshold is not None else [None] * len(curves)
+        quality = {}
+        for key in value_keys:
+            per_seed = [np.nanmean([p[key] for p in c if key in p and np.isfinite(p[key])] or [np.nan]) for c in curves]
+            quality[key] = {"per_seed": [float(v) for v in per_seed],
+                            **asdict(bootstrap_mean(np.asarray(per_seed), reps))}
+        finals[critic] = [float(v) for v in final]
+        entry["critics"][critic] = {
+            "seeds": [s["seed"] for s in summaries], "final": finals[critic],
+            "final_ci": asdict(bootstrap_mean(final, reps)),
+            "auc": [float(v) for v in auc], "auc_ci": asdict(bootstrap_mean(auc, reps)),
+            "frames_to_90": reach, "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries]}
+        entry["curves"][critic] = {key: band(curves, key, reps) for key in (metric, *value_keys)}
+    margin = learn_margin * (expert - random) if expert is not None and random is not None and expert > random else 0.0
+    entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
+    return entry
+
+
+def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], critics: Sequence[str],
+                      baseline: str, reps: int, min_runs: int, plot_dir) -> dict[str, Any]:
+    """Per world family (``families``: family -> task names; ``results``: task -> :func:`task_statistics`):
+    rliable IQM of the normalised final return and AUC, probability of improvement over ``baseline`` and a
+    performance-profile plot ``profiles_<family>.png`` in ``plot_dir``. Tasks without an expert better than
+    the random policy are left out; so are the critics with fewer than ``min_runs`` runs on some task (a
+    bootstrap over fewer seeds gives intervals that mean nothing)."""
+    from pathlib import Path
+
+    out: dict[str, Any] = {}
+    for family, members in families.items():
+        usable = [t for t in members if results[t]["references"]["expert"] is not None
+                  and np.isfinite(normalise(np.zeros(1), results[t]["references"]["random"],
+                                            results[t]["references"]["expert"])).all()]
+        if not usable:
+            out[family] = {"note": "no task with an expert better than the random policy: nothing to normalise"}
+            continue
+        ready = [c for c in critics if all(len(results[t]["critics"].get(c, {}).get("final", [])) >= min_runs
+                                           for t in usable)]
+        if not ready:
+            out[family] = {"note": f"no critic has {min_runs} runs on every task of this family yet"}
+            continue
+        runs = min(len(results[t]["critics"][c]["final"]) for t in usable for c in ready)
+        entry: dict[str, Any] = {"tasks": list(usable), "critics": ready, "runs": runs}
+        for measure in ("final", "auc"):
+            scores = {c: np.stack([normalise(np.asarray(results[t]["critics"][c][measure][:runs]),
+                                             results[t]["references"]["random"], results[t]["references"]["expert"])
+                                   for t in usable], 1) for c in ready}
+            entry[measure] = {"scores": {c: v.tolist() for c, v in scores.items()}}
+            entry[measure]["iqm"] = {c: asdict(v) for c, v in aggregate_iqm(scores, reps).items()}
+            if baseline in scores:
+                improvement = probability_of_improvement(scores, baseline, reps)
+                entry[measure]["probability_of_improvement"] = {c: asdict(v) for c, v in improvement.items()}
+            if measure == "final":
+                path = plot_performance_profiles(scores, Path(plot_dir) / f"profiles_{family}.png", reps=min(reps, 1000))
+                entry["profiles_plot"] = path.name
+        out[family] = entry
+    return out
+
+
+def improvement_text(p: dict[str, float]) -> str:
+    """What a probability-of-improvement interval over the baseline says."""
+    if p["low"] > 0.5:
+        return "better than mlp (CI above 0.5)"
+    if p["high"] < 0.5:
+        return "worse than mlp (CI below 0.5)"
+    return "no difference shown (CI includes 0.5)"
 
 
 def cluster_indices(clusters: Sequence) -> list[np.ndarray]:

@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from marl_vlcm import cli
+from marl_vlcm import cli, grid
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
 from marl_vlcm.jobs import compare
-from marl_vlcm.jobs.compare import CompareConfig, CompareTask
+from marl_vlcm.jobs.compare import CompareConfig, CompareTask, runs
 
 
 def test_defaults_are_the_protocol() -> None:
@@ -60,10 +60,9 @@ def test_bad_settings_are_refused_before_any_run() -> None:
         compare.validate(CompareConfig(critics=["mlp"], eval_episodes=0))
 
 
-def in_process(job: str, args: list[str], done: Path, log: Path) -> None:
-    """``run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
-    if not done.exists():
-        cli.main([job, *args])
+def in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+    """``grid.run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
+    cli.main([job, *args])
 
 
 def mlp_checkpoint(path: Path, seed: int) -> Path:
@@ -87,7 +86,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory):
     root = tmp_path_factory.mktemp("compare")
     checkpoint = mlp_checkpoint(root / "mlp-checkpoint", 0)
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(compare, "run_job", in_process)
+        patch.setattr(grid, "run_job", in_process)
         results = compare.run(tiny(root / "run", checkpoint))
     return root, checkpoint, results
 
@@ -121,7 +120,7 @@ def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None
     shutil.copytree(root / "run", run)
     one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(compare, "run_job", lambda *a: pytest.fail("report_only ran a job"))
+        patch.setattr(grid, "run_job", lambda *a: pytest.fail("report_only ran a job"))
         results = compare.run(tiny(run, checkpoint, seeds=[0, 1, 2, 7], report_only=True, **one))
         assert results["pending_runs"] == ["offroad-2ag/mlp/seed7"]
         assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0, 1, 2]
@@ -144,19 +143,19 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
     summary = run / "offroad-2ag" / "mlp" / "seed0" / "summary.json"
     before = summary.stat().st_mtime_ns
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(compare, "run_job", in_process)
+        patch.setattr(grid, "run_job", in_process)
         compare.run(tiny(run, checkpoint, critics=["mlp"], **one))
         assert summary.stat().st_mtime_ns == before  # same arguments, code, checkpoints: reused
         log = (run / "compare.log").read_text()
         assert f"reuse {summary.parent}" in log
         tiny_overrides = tiny(run, checkpoint).train_overrides
         compare.run(tiny(run, checkpoint, critics=["mlp"], train_overrides=[*tiny_overrides, "algorithm.epochs=2"], **one))
-        assert summary.stat().st_mtime_ns != before and (summary.parent.parent / "seed0.stale" / "summary.json").is_file()
-        assert "train arguments changed" in (run / "compare.log").read_text()
+        assert summary.stat().st_mtime_ns != before and (summary.parent.parent / "seed0.stale1" / "summary.json").is_file()
+        assert "arguments changed" in (run / "compare.log").read_text()
         # the pretrained critic's checkpoint changes: its run is rerun, and the log says why
         mlp_checkpoint(checkpoint, 1)
         compare.run(tiny(run, checkpoint, critics=["mlp-pretrained"], **one))
-        assert "checkpoint fingerprints changed" in (run / "compare.log").read_text()
+        assert "checkpoints changed in mlp" in (run / "compare.log").read_text()
 
 
 def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(smoke) -> None:
@@ -174,16 +173,16 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
     made_by_other_code()
     before = summary.stat().st_mtime_ns
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(compare, "run_job", in_process)
+        patch.setattr(grid, "run_job", in_process)
         with pytest.raises(SystemExit, match="no run of this grid is finished"):  # a report leaves it out, saying why
             compare.run(tiny(run, checkpoint, report_only=True, **one))
-        assert f"left out {run_dir}: made by other training code" in (run / "compare.log").read_text()
+        assert f"left out {run_dir}: made by other code" in (run / "compare.log").read_text()
         compare.run(tiny(run, checkpoint, **one))
         assert summary.stat().st_mtime_ns == before  # reused, not rerun
         record = json.loads(saved.read_text())
         assert record["code"] != {"version": "0.0.9", "scoped_sha256": "other"}
         assert record["replayed"][0]["code"] == {"version": "0.0.9", "scoped_sha256": "other"}
-        assert "replays exactly" in (run / "compare.log").read_text()
+        assert "which this code's replay reproduces" in (run / "compare.log").read_text()
         assert not list(run_dir.parent.glob("replay-*"))  # the replay's directory is gone
         # a run whose first iteration this code does not reproduce is rerun
         made_by_other_code()
@@ -191,19 +190,19 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
         finished["curve"][0]["train/loss_critic"] += 1.0
         summary.write_text(json.dumps(finished))
         compare.run(tiny(run, checkpoint, **one))
-        assert (run_dir.parent / "seed1.stale" / "summary.json").is_file()
-        assert "first iteration differs in train/loss_critic" in (run / "compare.log").read_text()
+        assert (run_dir.parent / "seed1.stale1" / "summary.json").is_file()
+        assert "its replay differs in train/loss_critic" in (run / "compare.log").read_text()
 
 
 def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
     started = []
 
-    def failing(job, args, done, log):
+    def failing(job, args, log, threads=None, echo=False):
         started.append(args)
         raise RuntimeError("marl-vlcm train failed")
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(compare, "run_job", failing)
+        patch.setattr(grid, "run_job", failing)
         with pytest.raises(RuntimeError, match="train failed"):
             compare.run(tiny(tmp_path / "run", mlp_checkpoint(tmp_path / "mlp", 0)))
     assert len(started) == 1  # of 12 runs, one at a time: the failed one only
@@ -214,25 +213,25 @@ def test_threads_are_passed_but_not_recorded() -> None:
     task = cfg.tasks[0]
     args = compare.train_args(cfg, task, "mlp", 0, Path("x"))
     assert "threads=1" in args
-    assert compare.run_record(cfg, args, "mlp", {"version": "v", "source_sha256": "h"}) == \
-        compare.run_record(CompareConfig(critics=["mlp"]), compare.train_args(CompareConfig(critics=["mlp"]), task, "mlp",
-                                                                               0, Path("x")), "mlp",
-                           {"version": "v", "source_sha256": "h"})
+    assert runs.record(cfg, args, "mlp") == \
+        runs.record(CompareConfig(critics=["mlp"]), compare.train_args(CompareConfig(critics=["mlp"]), task, "mlp",
+                                                                        0, Path("x")), "mlp")
     with pytest.raises(ValueError, match="parallel=0 is invalid"):
         compare.validate(CompareConfig(critics=["mlp"], parallel=0))
 
 
 def test_record_differences_name_the_code_change() -> None:
-    record = {"args": ["seed=0"], "code": {"version": "0.1.0", "source_sha256": "a"}, "checkpoints": {}}
-    assert compare.record_differences(record, record) == []
-    changed = {**record, "code": {"version": "0.1.0", "source_sha256": "b"}}
-    assert any("code changed" in r for r in compare.record_differences(record, changed))
-    assert "no compare_run.json" in compare.record_differences(None, record)[0]
+    record = {"args": ["seed=0"], "code": {"version": "0.1.0", "scoped_sha256": "a"}, "checkpoints": {}}
+    assert grid.record_differences(record, record) == []
+    changed = {**record, "code": {"version": "0.1.0", "scoped_sha256": "b"}}
+    assert grid.record_differences(record, changed) == ["code changed in scoped_sha256 (a -> b)"]
+    assert grid.code_alone_differs(record, changed) and not grid.code_alone_differs(record, {**changed, "args": []})
+    assert "no compare_run.json" in grid.record_differences(None, record, "compare_run.json")[0]
 
 
 SCOPE_PROBE = """
 import json, sys
-from marl_vlcm import cli
+from marl_vlcm import cli, grid
 try:
     cli.main(["train", *sys.argv[1:]])
 finally:
@@ -245,7 +244,7 @@ finally:
     ["env=offroad-3ag", "critic=mlp", "critic.hidden=[16]"],
     ["env=rware-tiny-2ag", "critic=vlcm", "preset=vlcm"]], ids=["offroad-mlp", "rware-vlcm"])
 def test_a_train_run_imports_only_code_in_its_scope(args: list[str], tmp_path: Path) -> None:
-    """A run's code hash leaves out the files :func:`compare.out_of_scope` names: a train run in a fresh
+    """A run's code hash leaves out the files :func:`grid.out_of_scope` names: a train run in a fresh
     interpreter must import none of them (else editing one would not rerun it)."""
     import subprocess
     import sys
@@ -260,36 +259,20 @@ def test_a_train_run_imports_only_code_in_its_scope(args: list[str], tmp_path: P
     line = next(s for s in out.stdout.splitlines() if s.startswith("MODULES "))
     imported = [Path(f).resolve().relative_to(package).as_posix() for f in json.loads(line[len("MODULES "):])]
     assert "jobs/train.py" in imported
-    assert [f for f in imported if compare.out_of_scope(f, train)] == []
-    scope = {r for r, _ in compare._training_files(package) if not compare.out_of_scope(r, train)}
+    assert [f for f in imported if grid.out_of_scope(f, train)] == []
+    scope = {r for r, _ in grid.code_files(package) if not grid.out_of_scope(r, train)}
     assert ("envs/rware/batch.py" in scope) == args[0].startswith("env=rware")  # the other family is left out
     assert ("conf/preset/vlcm.yaml" in scope) == ("preset=vlcm" in args)
 
 
-def test_a_run_record_with_the_whole_package_hash_is_rewritten_when_the_code_is_the_same(tmp_path: Path) -> None:
-    cfg = CompareConfig(mlp_checkpoint=None, critics=["mlp"])
-    args = compare.train_args(cfg, cfg.tasks[0], "mlp", 0, tmp_path)
-    code = compare.code_version()
-    record = compare.run_record(cfg, args, "mlp", code)
-    saved = tmp_path / "compare_run.json"
-    whole = {**record, "code": {"version": code["version"], "source_sha256": code["source_sha256"]}}
-    saved.write_text(json.dumps(whole))
-    assert compare.record_differences(compare.read_record(saved, record, code), record) == []
-    assert json.loads(saved.read_text()) == record
-    other = {**whole, "code": {"version": code["version"], "source_sha256": "another tree"}}
-    saved.write_text(json.dumps(other))
-    assert any("code changed" in r for r in compare.record_differences(compare.read_record(saved, record, code), record))
-    assert json.loads(saved.read_text()) == other  # left as it was
-
-
 def test_editing_another_critic_or_world_leaves_a_run_in_scope_unchanged() -> None:
     mlp_offroad = ["env=offroad-3ag", "critic=mlp"]
-    assert compare.out_of_scope("critics/vlcm/critic.py", mlp_offroad)
-    assert not compare.out_of_scope("critics/vlcm/config.py", mlp_offroad)  # train registers every config
-    assert compare.out_of_scope("envs/rware/batch.py", mlp_offroad)
-    assert compare.out_of_scope("conf/preset/rware.yaml", mlp_offroad)
-    assert compare.out_of_scope("jobs/collect.py", mlp_offroad)
-    assert not compare.out_of_scope("envs/offroad/world.py", ["env=rware-tiny-2ag", "critic=mlp"])
-    assert not compare.out_of_scope("critics/mlp/model.py", ["env=offroad-3ag", "critic=my-plugin"])
+    assert grid.out_of_scope("critics/vlcm/critic.py", mlp_offroad)
+    assert not grid.out_of_scope("critics/vlcm/config.py", mlp_offroad)  # train registers every config
+    assert grid.out_of_scope("envs/rware/batch.py", mlp_offroad)
+    assert grid.out_of_scope("conf/preset/rware.yaml", mlp_offroad)
+    assert grid.out_of_scope("jobs/collect.py", mlp_offroad)
+    assert not grid.out_of_scope("envs/offroad/world.py", ["env=rware-tiny-2ag", "critic=mlp"])
+    assert not grid.out_of_scope("critics/mlp/model.py", ["env=offroad-3ag", "critic=my-plugin"])
     for kept in ("jobs/train.py", "algorithms/mappo.py", "critics/base.py", "envs/torchrl_env.py"):
-        assert not compare.out_of_scope(kept, mlp_offroad)
+        assert not grid.out_of_scope(kept, mlp_offroad)

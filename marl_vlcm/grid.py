@@ -1,0 +1,501 @@
+"""One runner for every grid of ``marl-vlcm`` jobs: ``compare``, ``critic-grid``, ``pipeline`` and the long
+benchmark runners (``benchmarks/rware_curves.py``, ``benchmarks/critic_protocol.py``).
+
+A grid is a list of :class:`GridRun` handed to :func:`run_grid` (as BenchMARL's ``Benchmark`` drives its
+``Experiment`` s). Each run is one folder and one or more :class:`Step` s, each a ``marl-vlcm <job>``
+subprocess (its output in a log file, its thread count set by ``OMP_NUM_THREADS``). The runner decides per
+run whether to reuse, resume, rerun or start it, runs ``parallel`` runs at a time, starts no new run after a
+failure, and in report-only mode runs nothing.
+
+**The reuse rule** (stated here only; ``docs/reliability.md`` "Run reuse" and the tests follow it).
+A run with a record (:attr:`GridRun.record`: what its results depend on, e.g. the code-scope hash, the
+resolved config, data and checkpoint fingerprints) keeps it beside its outputs (``<run_dir>/<record_name>``):
+
+1. *reused*: every step is finished (its done file holds valid JSON) and the saved record equals this one;
+2. *reused after a replay*: finished, the records differ in ``code`` alone, and the run's replay check
+   (:attr:`GridRun.replay`: this code runs the start of the run again and compares every metric the
+   statistics read) finds no difference; the record gets this code, the old code kept under ``replayed``;
+3. *resumed*: not finished, the saved record equals this one; every unfinished step runs again, with
+   ``resume=true`` where its resume marker (a checkpoint) exists;
+4. *rerun*: anything else (another record, no record, a garbled done file with nothing to resume from).
+   The old folder is moved to ``<run_dir>.stale<k>``, ``k`` the first free number from 1: a stale run is
+   never deleted nor replaced. After a code edit, a run is therefore reused only where the edit leaves
+   its code scope unchanged or its replay reproduces it; otherwise it is rerun and the old one kept.
+
+A run without a record (``record=None``: e.g. the benchmark runs tracked by git, whose job checks its
+own saved config on resume) is reused when finished, resumed when its marker exists, else started.
+Report-only mode reuses by rules 1 and 3 only (rule 2 needs a replay): every other run is pending.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from marl_vlcm.io import atomic_path
+
+# the model card of a checkpoint folder: rewritten by ``evaluate-critic``, read by no model
+MODEL_CARDS = ("README.md",)
+# modules that only report: editing them does not change a run
+REPORTING = ("grid.py", "jobs/compare/report.py", "jobs/compare/report.md.jinja", "jobs/compare/__init__.py",
+             "jobs/compare/runs.py", "jobs/compare/references.py", "jobs/pipeline.py", "jobs/demo.py",
+             "jobs/plot_sweep.py", "jobs/critic_grid.py", "report.py", "stats.py")
+# job -> the package modules of that job (the other jobs' modules are out of its runs' code scope)
+JOB_MODULES = {"train": ("jobs/__init__.py", "jobs/train.py", "jobs/train_config.py"),
+               "pretrain": ("jobs/__init__.py", "jobs/pretrain.py", "jobs/train_config.py"),
+               "pretrain-mlp": ("jobs/__init__.py", "jobs/pretrain_mlp.py", "jobs/train_config.py"),
+               "evaluate-critic": ("jobs/__init__.py", "jobs/evaluate_critic.py", "jobs/train_config.py")}
+# the packages of the built-in critics: a train run of one never imports the other
+CRITIC_PACKAGES = ("mlp", "vlcm")
+# world family -> the packages its train runs never import (rware's wrapper reads the offroad package's specs)
+OTHER_WORLDS = {"offroad": ("envs/rware/",), "rware": ()}
+
+
+# -- overrides --------------------------------------------------------------------------------------------
+
+def hydra_value(value: Any) -> str:
+    """A Python value as a Hydra override value: ``true``/``false``/``null``, lists and dicts in Hydra's
+    unquoted syntax (the names and values of this project have no spaces or quotes)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "null"
+    if isinstance(value, (list, tuple, dict)):
+        return json.dumps(value).replace('"', "")
+    return str(value)
+
+
+def override(key: str, value: Any) -> str:
+    """``key=value`` with :func:`hydra_value`."""
+    return f"{key}={hydra_value(value)}"
+
+
+# -- files ------------------------------------------------------------------------------------------------
+
+class GarbledFileError(ValueError):
+    """A JSON file a run wrote that does not parse (the message names it)."""
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """The JSON content of ``path``; a file that does not parse raises :class:`GarbledFileError` naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise GarbledFileError(f"{path} is not valid JSON ({error})") from error
+
+
+def write_json(path: str | os.PathLike, value: Any) -> None:
+    """Write ``value`` as JSON to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(value, indent=1, default=str))
+
+
+def stale_path(run_dir: Path) -> Path:
+    """``<run_dir>.stale<k>`` for the first ``k`` from 1 that does not exist."""
+    k = 1
+    while run_dir.with_name(f"{run_dir.name}.stale{k}").exists():
+        k += 1
+    return run_dir.with_name(f"{run_dir.name}.stale{k}")
+
+
+def is_stale(path: Path) -> bool:
+    """Whether ``path`` lies in a folder :func:`stale_path` named (``seed0.stale``, ``seed0.stale3``)."""
+    return any(".stale" in part for part in Path(path).parts)
+
+
+def move_to_stale(run_dir: Path) -> Path:
+    """Move a run folder aside to its :func:`stale_path` (never deleted); the new path."""
+    target = stale_path(run_dir)
+    run_dir.rename(target)
+    return target
+
+
+# -- fingerprints -----------------------------------------------------------------------------------------
+
+_FINGERPRINTS: dict[str, str] = {}
+
+
+def _hash_files(root: Path, files: Sequence[Path]) -> str:
+    key = json.dumps([(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files])
+    if key not in _FINGERPRINTS:
+        digest = hashlib.sha256()
+        for p in files:
+            digest.update((p.relative_to(root).as_posix().encode() + b"\0") if p != root else b"")
+            with open(p, "rb") as handle:
+                for chunk in iter(lambda: handle.read(1 << 20), b""):
+                    digest.update(chunk)
+            digest.update(b"\0")
+        _FINGERPRINTS[key] = digest.hexdigest()
+    return _FINGERPRINTS[key]
+
+
+def checkpoint_fingerprint(path: str | os.PathLike | None) -> str | None:
+    """sha256 of what a checkpoint gives a model: its weights and config (every file of the folder, names
+    included, but its model card :data:`MODEL_CARDS` and hidden temp files), or one checkpoint file."""
+    if path is None:
+        return None
+    root = Path(path)
+    if not root.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    files = [root] if root.is_file() else sorted(
+        p for p in root.rglob("*") if p.is_file() and p.name not in MODEL_CARDS
+        and not any(part.startswith(".") for part in p.relative_to(root).parts))
+    return _hash_files(root, files)
+
+
+def data_fingerprint(dirs: Iterable[str | os.PathLike]) -> dict[str, str]:
+    """Per dataset or split folder, sha256 over its ``manifest.json`` files (each lists its shards' sha256s,
+    so equal fingerprints mean equal data)."""
+    out = {}
+    for directory in dirs:
+        root = Path(directory)
+        manifests = sorted(root.rglob("manifest.json")) if root.is_dir() else []
+        if not manifests:
+            raise FileNotFoundError(f"data folder {directory} holds no manifest.json (collect it first)")
+        out[str(directory)] = _hash_files(root, manifests)
+    return out
+
+
+def _package() -> Path:
+    import marl_vlcm
+
+    return Path(marl_vlcm.__file__).resolve().parent
+
+
+def code_files(package: Path | None = None) -> list[tuple[str, Path]]:
+    """``(relative path, file)`` of the package's run code: every ``.py``, ``.yaml`` and ``.jinja`` file but
+    the reporting modules (:data:`REPORTING`)."""
+    package = package or _package()
+    paths = [p for pattern in ("*.py", "*.yaml", "*.jinja") for p in package.rglob(pattern)]
+    return [(p.relative_to(package).as_posix(), p) for p in sorted(paths)
+            if p.relative_to(package).as_posix() not in REPORTING]
+
+
+def out_of_scope(relative: str, args: Sequence[str], job: str = "train") -> bool:
+    """Whether a package file cannot affect the ``marl-vlcm <job>`` run of ``args`` (so its code hash leaves
+    it out): another job's module, a preset the arguments do not name (grids pass a preset's values as
+    arguments), and for ``train`` another critic's package or another world family's
+    (:data:`OTHER_WORLDS`). ``tests/test_compare.py`` checks that a train run imports none of them."""
+    from marl_vlcm.envs.info import world_family
+
+    named = dict(a.split("=", 1) for a in args if "=" in a and not a.startswith("+"))
+    if relative.startswith("jobs/") and relative not in JOB_MODULES.get(job, ()):
+        return True
+    if relative.startswith("conf/preset/") and relative != f"conf/preset/{named.get('preset')}.yaml":
+        return True
+    if job != "train":
+        return False
+    parts, critic = relative.split("/"), named.get("critic", "mlp")  # train's default (a plugin critic keeps all)
+    if parts[0] == "critics" and len(parts) > 2 and critic in CRITIC_PACKAGES and parts[1] != critic:
+        return parts[2] not in ("__init__.py", "config.py")  # train registers every critic's config
+    return any(relative.startswith(p) for p in OTHER_WORLDS.get(world_family(named.get("env", "")), ()))
+
+
+def code_scope(args: Sequence[str], job: str = "train") -> dict[str, str]:
+    """A run's code version: the package version and a sha256 of the run code in its scope
+    (:func:`out_of_scope`), so that editing another critic, world family or job leaves finished runs valid."""
+    import marl_vlcm
+
+    digest = hashlib.sha256()
+    for relative, path in code_files():
+        if not out_of_scope(relative, args, job):
+            digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
+    return {"version": marl_vlcm.__version__, "scoped_sha256": digest.hexdigest()}
+
+
+def code_version() -> dict[str, str]:
+    """The package version, a sha256 of all its run code (:func:`code_files`) and the git commit: what made
+    a grid's report (a run's own record holds its scoped hash)."""
+    import marl_vlcm
+
+    digest = hashlib.sha256()
+    for relative, path in code_files():
+        digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
+    return {"version": marl_vlcm.__version__, "source_sha256": digest.hexdigest(), "git": git_commit()}
+
+
+def git_commit() -> str:
+    """The git commit of the package's checkout (``unknown`` outside one)."""
+    try:
+        return subprocess.run(["git", "-C", str(_package()), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+# -- child jobs -------------------------------------------------------------------------------------------
+
+def child_env(threads: int | None) -> dict[str, str]:
+    """The environment of a child job: this one's, with ``threads`` OpenMP/MKL threads when given."""
+    env = dict(os.environ)
+    if threads:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    return env
+
+
+def run_job(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+    """``marl-vlcm <job> <args>`` in a subprocess (its memory is freed after it), its output appended to
+    ``log`` and, with ``echo``, shown too; a failure raises ``RuntimeError`` naming the log."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "marl_vlcm.cli", job, *args]
+    with open(log, "ab") as handle:
+        handle.write(f"\n$ marl-vlcm {job} {' '.join(args)}\n".encode())
+        handle.flush()
+        if not echo:
+            code = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=child_env(threads)).returncode
+        else:
+            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=child_env(threads))
+            while chunk := process.stdout.read1(4096) if process.stdout else b"":
+                handle.write(chunk)
+                sys.stderr.buffer.write(chunk)
+                sys.stderr.flush()
+            code = process.wait()
+    if code:
+        raise RuntimeError(f"marl-vlcm {job} {' '.join(args)} failed ({code}); see {log}")
+
+
+def validate_children(job: str, arg_lists: Sequence[Sequence[str]], names: Sequence[str] | None = None) -> list[Any]:
+    """Compose every ``marl-vlcm <job>`` argument list with Hydra and run the job's own ``validate`` on it,
+    in this process and before any child starts; the resolved configs (dataclasses). A bad list raises
+    ``ValueError`` naming the run (``names``) and the job's message (the bad value and the valid choices)."""
+    import contextlib
+    import importlib
+
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from marl_vlcm.cli import JOBS, PRESETS, _register
+    from marl_vlcm.plugins import load_plugins
+
+    load_plugins()
+    module = importlib.import_module(JOBS[job])
+    _register(module)
+    context = contextlib.nullcontext() if GlobalHydra.instance().is_initialized() else \
+        initialize_config_module(config_module=PRESETS.removeprefix("pkg://"), version_base="1.3")
+    configs = []
+    with context:
+        for i, args in enumerate(arg_lists):
+            name = names[i] if names else " ".join(args)
+            try:
+                cfg = OmegaConf.to_object(compose(job, overrides=list(args)))
+                if hasattr(module, "validate"):
+                    module.validate(cfg)
+            except Exception as error:  # Hydra's and the job's errors both name the bad value
+                raise ValueError(f"run {name}: marl-vlcm {job} refuses its arguments: {error}") from error
+            configs.append(cfg)
+    return configs
+
+
+# -- the grid ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Step:
+    """One ``marl-vlcm <job>`` of a run: finished when ``done`` holds valid JSON; resumed with
+    ``resume=true`` when ``resume_marker`` exists (a checkpoint of a killed run)."""
+
+    job: str
+    args: list[str]
+    done: Path
+    log: Path
+    resume_marker: Path | None = None
+
+
+@dataclass
+class GridRun:
+    """A run of a grid: ``name`` (shown in logs), its folder, its steps, its record (``None``: none) and
+    the replay check of rule 2 (differences found; empty: this code reproduces the run)."""
+
+    name: str
+    run_dir: Path
+    steps: list[Step]
+    record: dict[str, Any] | None = None
+    replay: Callable[[GridRun], list[str]] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _finished(run: GridRun, log: Callable[[str], None]) -> tuple[bool, bool]:
+    """``(finished, garbled)``: every done file holds valid JSON; whether some done file does not parse."""
+    finished, garbled = True, False
+    for step in run.steps:
+        if not step.done.is_file():
+            finished = False
+            continue
+        try:
+            read_json(step.done)
+        except GarbledFileError as error:
+            log(f"{run.name}: {error}: the run counts as not finished")
+            finished, garbled = False, True
+    return finished, garbled
+
+
+def _saved_record(run: GridRun, record_name: str, log: Callable[[str], None]) -> dict[str, Any] | None:
+    path = run.run_dir / record_name
+    if not path.is_file():
+        return None
+    try:
+        return read_json(path)
+    except GarbledFileError as error:
+        log(f"{run.name}: {error}: treated as no record")
+        return None
+
+
+def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_name: str = "record") -> list[str]:
+    """Why a recorded run is not the one asked for (empty: it is), one reason per differing key."""
+    if old is None:
+        return [f"no {record_name} beside it (made by another tool or an older version)"]
+    reasons = []
+    for key in sorted(set(old) | set(new)):
+        if key == "replayed" or old.get(key) == new.get(key):
+            continue
+        if key == "args":
+            was, now = old.get(key) or [], new.get(key) or []
+            reasons.append(f"arguments changed (was {sorted(set(was) - set(now))}, now {sorted(set(now) - set(was))})")
+        elif isinstance(old.get(key), dict) and isinstance(new.get(key), dict):
+            keys = sorted(k for k in set(old[key]) | set(new[key]) if old[key].get(k) != new[key].get(k))
+            reasons.append(f"{key} changed in {', '.join(map(str, keys[:6]))}"
+                           + (f" ({old[key].get(keys[0])} -> {new[key].get(keys[0])})" if len(keys) == 1 else ""))
+        else:
+            reasons.append(f"{key} changed ({old.get(key)} -> {new.get(key)})")
+    return reasons
+
+
+def code_alone_differs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
+    """Whether a saved record differs from ``new`` in its ``code`` alone."""
+    if old is None:
+        return False
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("code", "replayed")}  # noqa: E731
+    return strip(old) == strip(new) and old.get("code") != new.get("code")
+
+
+def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str], None]) -> str:
+    """Apply the reuse rule (module docstring) to one run: ``reuse``, ``resume``, ``start`` or (report-only)
+    ``pending``; moves a run that is rerun to its stale folder and writes the record of a run that runs."""
+    finished, garbled = _finished(run, log)
+    if run.record is None:
+        if finished:
+            log(f"reuse {run.run_dir}: finished")
+            return "reuse"
+        if report_only:
+            return "pending"
+        resumable = any(s.resume_marker and s.resume_marker.exists() for s in run.steps)
+        if run.run_dir.exists() and garbled and not resumable:
+            log(f"rerun {run.run_dir}: nothing to resume from (the old run moved to {move_to_stale(run.run_dir)})")
+        return "resume" if resumable else "start"
+    old = _saved_record(run, record_name, log)
+    reasons = record_differences(old, run.record, record_name) if run.run_dir.exists() else []
+    if finished and not reasons:
+        log(f"reuse {run.run_dir}: finished, with the same record")
+        return "reuse"
+    if finished and code_alone_differs(old, run.record):
+        if report_only:
+            log(f"left out {run.run_dir}: made by other code; the grid without report-only mode replays it and "
+                "reuses it if this code reproduces it")
+            return "pending"
+        differences = run.replay(run) if run.replay is not None else ["no replay check for this run"]
+        if not differences:
+            log(f"reuse {run.run_dir}: made by other code ({old['code']}), which this code's replay reproduces")
+            history = old.get("replayed", []) + [{"code": old["code"], "on": time.strftime("%Y-%m-%d")}]
+            write_json(run.run_dir / record_name, {**run.record, "replayed": history})
+            return "reuse"
+        reasons = [f"code changed and its replay differs in {', '.join(differences[:6])}"]
+    if report_only:
+        return "pending"
+    resumable = any(s.resume_marker and s.resume_marker.exists() and not _step_done(s) for s in run.steps)
+    if run.run_dir.exists() and (reasons or (garbled and not resumable)):
+        why = "; ".join(reasons) or "a garbled done file and nothing to resume from"
+        log(f"rerun {run.run_dir}: {why} (the old run moved to {move_to_stale(run.run_dir)})")
+        resumable = False
+    elif resumable:
+        log(f"resume {run.run_dir}: not finished, with the same record")
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run.run_dir / record_name, run.record)
+    return "resume" if resumable else "start"
+
+
+def _step_done(step: Step) -> bool:
+    try:
+        read_json(step.done)
+        return True
+    except (OSError, GarbledFileError):
+        return False
+
+
+def execute(run: GridRun, threads: int | None = None, echo: bool = False) -> None:
+    """Run the unfinished steps of ``run`` in order, each with ``resume=true`` when its marker exists."""
+    for step in run.steps:
+        if _step_done(step):
+            continue
+        resume = step.resume_marker is not None and step.resume_marker.exists()
+        args = [a for a in step.args if not a.startswith("resume=")] + (["resume=true"] if resume else [])
+        run_job(step.job, args, step.log, threads, echo)
+
+
+def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None = None, report_only: bool = False,
+             record_name: str = "grid_run.json", log: Callable[[str], None] = print, desc: str = "grid",
+             echo: bool = False) -> dict[str, bool]:
+    """Reuse, resume or run every run of a grid (the reuse rule: module docstring), ``parallel`` at a time,
+    each child with ``threads`` OpenMP threads; a failed run starts no other (the running ones finish) and
+    its error is raised. ``report_only``: run nothing. Returns ``{name: finished}``."""
+    from tqdm import tqdm
+
+    if parallel < 1:
+        raise ValueError(f"parallel={parallel} is invalid; valid: a positive number of runs at a time")
+    folders = [r.run_dir.resolve() for r in runs]
+    if len(set(folders)) != len(folders) or len({r.name for r in runs}) != len(runs):
+        raise ValueError("the runs of a grid need distinct names and folders")
+    failed = threading.Event()
+
+    def one(run: GridRun) -> bool:
+        if failed.is_set():
+            return False
+        try:
+            kind = decide(run, record_name, report_only, log)
+            if kind in ("start", "resume"):
+                execute(run, threads, echo and parallel == 1)
+            return kind != "pending"
+        except BaseException:
+            failed.set()
+            raise
+
+    done: dict[str, bool] = {}
+    with ThreadPoolExecutor(max_workers=parallel) as pool, \
+            tqdm(total=len(runs), desc=desc, unit="run", dynamic_ncols=True, disable=len(runs) < 2) as bar:
+        futures = {pool.submit(one, run): run for run in runs}  # each run is a subprocess: threads suffice
+        try:
+            for future in as_completed(futures):
+                done[futures[future].name] = future.result()
+                bar.set_postfix_str(futures[future].name)
+                bar.update()
+        except BaseException:
+            failed.set()
+            raise
+    return {run.name: done[run.name] for run in runs}
+
+
+def file_logger(path: Path) -> Callable[[str], None]:
+    """A ``log`` for :func:`run_grid`: each line timestamped, shown and appended to ``path``."""
+    from tqdm import tqdm
+
+    lock = threading.Lock()
+
+    def log(message: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}"
+        with lock:
+            tqdm.write(line)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "a") as handle:
+                handle.write(line + "\n")
+
+    return log

@@ -1,0 +1,115 @@
+"""``marl-vlcm compare checkpoint=VLCM mlp_checkpoint=MLP``: does a pretrained critic make MAPPO learn better
+or faster than a learned one, in and out of distribution?
+
+The defaults are the protocol: Offroad ID (``offroad-3ag``, terrain 0) and OOD (terrain 7; the 5-robot team
+on terrain 7; ``avoid_rough`` on terrain 7, a new prompt), ``preset=offroad``, 614,400 frames (32 batches;
+1,228,800 on ``avoid_rough``), 5 seeds; RWARE ``rware-tiny-2ag`` (ID) and ``rware-tiny-4ag`` (OOD),
+``preset=rware``, ``budgets.rware`` frames, 3 seeds. Critics: ``mlp`` (from scratch), ``mlp-pretrained``
+(``marl-vlcm pretrain-mlp`` on the VLCM's dataset and targets: the control for "pretrained"), ``vlcm-frozen``
+and ``vlcm-lora``. Every run gets the task's preset (its ``critic.*`` keys only for the MLP critics) and the
+same frames; the VLCM critics also need ``algorithm.value_norm=false``.
+
+Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, run by the grid
+runner (:mod:`marl_vlcm.grid`, whose docstring states when a finished run is reused, resumed or rerun; a
+rerun one is kept in ``seed<k>.stale<n>``). A run's record (``compare_run.json``) holds its train
+arguments, resolved train config, code scope and checkpoint fingerprints; its replay check reruns it up to
+its first evaluation (:func:`runs.replay_differences`). ``compare.log`` says what happened to each run.
+
+The job's modules: :mod:`.config` (tasks, critics, train arguments, validation), :mod:`.runs` (the grid),
+:mod:`.references` (expert and random returns), :mod:`marl_vlcm.stats` (every statistic) and
+:mod:`.report` (``report.md``). Outputs (``run_dir``): ``results.json``; per task a plot of the return (95%
+bootstrap bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
+Spearman; per world family rliable aggregates (IQM with stratified-bootstrap CIs, probability of
+improvement over ``mlp``, performance profiles); ``report.md`` and a self-contained ``report.html``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_vlcm import grid
+from marl_vlcm.jobs.compare import config as _config
+from marl_vlcm.jobs.compare.config import (BASELINE, CRITICS, VALUE_KEYS, CompareConfig, CompareTask, default_tasks,
+                                           frames, task_seeds, train_args)
+from marl_vlcm.jobs.compare.references import reference_returns
+from marl_vlcm.jobs.compare.runs import RECORD, grid_runs, jobs, run_key
+
+__all__ = ["BASELINE", "CRITICS", "CompareConfig", "CompareTask", "default_tasks", "frames", "register_configs",
+           "run", "task_seeds", "train_args", "validate"]
+
+# runs per task (on every task of a family) below which the rliable aggregates are not computed: a
+# bootstrap over fewer seeds gives intervals that mean nothing
+MIN_AGGREGATE_RUNS = 3
+
+
+def validate(cfg: CompareConfig) -> list[Any]:
+    """Check every setting (:func:`config.validate`), then the train arguments of every run with the train
+    job's own validation, all before the first run; the resolved train configs, in the grid's order."""
+    _config.validate(cfg)
+    root = Path(cfg.run_dir)
+    runs = jobs(cfg)
+    return grid.validate_children("train", [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs],
+                                  [run_key(t, c, s) for t, c, s in runs])
+
+
+def run(cfg: CompareConfig) -> dict[str, Any]:
+    from marl_vlcm import stats
+    from marl_vlcm.envs.info import world_family
+    from marl_vlcm.jobs.compare.report import report
+    from marl_vlcm.plots import plot_bands
+    from marl_vlcm.report import write_reports
+
+    configs = validate(cfg)
+    root = Path(cfg.run_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    log = grid.file_logger(root / "compare.log")
+    code = grid.code_version()
+    log(f"compare: code {code}")
+    runs = grid_runs(cfg, root, configs)
+    finished = grid.run_grid(runs, parallel=cfg.parallel, threads=cfg.threads, report_only=cfg.report_only,
+                             record_name=RECORD, log=log, desc="compare")
+    summaries = {run.name: grid.read_json(run.steps[0].done) for run in runs if finished[run.name]}
+    pending = [run.name for run in runs if not finished[run.name]]
+    by_task: dict[str, dict[str, list[dict]]] = {
+        t.name: {c: [summaries[k] for s in task_seeds(cfg, t) if (k := run_key(t, c, s)) in summaries]
+                 for c in cfg.critics} for t in cfg.tasks}
+    by_task = {t: {c: r for c, r in critics.items() if r} for t, critics in by_task.items()}
+    tasks = [t for t in cfg.tasks if by_task[t.name]]
+    if not tasks:
+        raise SystemExit(f"report_only: no run of this grid is finished yet in {root}")
+    if pending:
+        log(f"report of a partial grid: {len(runs) - len(pending)} of {len(runs)} runs finished")
+    results: dict[str, Any] = {"config": {k: v for k, v in asdict(cfg).items() if k != "defaults"}, "code": code,
+                               "pending_runs": pending, "tasks": {}}
+    for task in tasks:
+        refs = reference_returns(task.env, task.overrides, cfg.max_steps, cfg.reference_episodes,
+                                 root / "references.json")
+        entry = {"split": task.split, "env": task.env, "overrides": task.overrides,
+                 **stats.task_statistics(by_task[task.name], refs, cfg.metric, list(VALUE_KEYS), cfg.final_points,
+                                         cfg.bootstrap_reps, cfg.learn_margin)}
+        results["tasks"][task.name] = entry
+        panels = [(label, {c: tuple(np.asarray(entry["curves"][c][key][f]) for f in ("frames", "mean", "low", "high"))
+                           + (entry["curves"][c][key]["n"],) for c in entry["curves"]})
+                  for key, label in ((cfg.metric, cfg.metric.replace("/", " ")), *VALUE_KEYS.items())]
+        plot_bands(panels, root / f"{task.name}.png", f"{task.name} ({task.split.upper()})", refs)
+    families: dict[str, list[str]] = {}
+    for task in tasks:
+        families.setdefault(world_family(task.env), []).append(task.name)
+    results["aggregate"] = stats.family_aggregates(families, results["tasks"], cfg.critics, BASELINE,
+                                                   cfg.bootstrap_reps, MIN_AGGREGATE_RUNS, root)
+    text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS)
+    write_reports(root, text, "marl-vlcm critic comparison")
+    grid.write_json(root / "results.json", results)
+    print(text)
+    return results
+
+
+def register_configs() -> None:
+    """Store :class:`CompareConfig` as Hydra's ``compare`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="compare", node=CompareConfig)

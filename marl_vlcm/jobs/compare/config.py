@@ -1,0 +1,242 @@
+"""The configuration of ``marl-vlcm compare``: its tasks, critics and budgets, the ``marl-vlcm train``
+arguments of each run, and the checks of every setting before any run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from marl_vlcm.grid import override
+from marl_vlcm.jobs import logger_args
+from marl_vlcm.jobs.train_config import LoggerConfig, TrainConfig
+from marl_vlcm.precision import resolve_precision
+
+# critic -> its own train overrides; "{checkpoint}" / "{mlp_checkpoint}" are the job's checkpoints
+CRITICS: dict[str, list[str]] = {
+    "mlp": ["critic=mlp"],  # the learned critic as MAPPO runs it (value normalisation on)
+    "mlp-pretrained": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}"],
+    # not in the default grid: mlp-pretrained's architecture from scratch, which separates its inputs
+    # (observations and steps left) from its pretraining
+    "mlp-obs": ["critic=mlp", "critic.inputs=observations"],
+    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
+    "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
+}
+# critic -> the job setting naming the checkpoint it loads
+CHECKPOINT_OF = {"mlp-pretrained": "mlp_checkpoint", "vlcm-frozen": "checkpoint", "vlcm-lora": "checkpoint"}
+BASELINE = "mlp"
+# the split labels of a task: in the training distribution of the pretrained critics, or out of it
+SPLITS = ("id", "ood")
+METRICS = ("eval/team_return", "train/team_return")
+VALUE_KEYS = {"train/value_ev_mc": "explained variance (MC)", "train/value_spearman_mc": "Spearman (MC)"}
+
+
+@dataclass
+class CompareTask:
+    """One task. ``split``: ``id`` or ``ood``; ``preset``: the ``marl_vlcm/conf/preset`` file whose settings
+    every run gets; ``total_frames`` / ``seeds``: its budget (``None``: the job's ``budgets[<family>]`` /
+    ``seeds``)."""
+
+    name: str = "rware-tiny-2ag"
+    env: str = "rware-tiny-2ag"
+    split: str = "id"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    preset: str | None = None
+    total_frames: int | None = None
+    seeds: list[int] | None = None
+
+
+def default_tasks() -> list[CompareTask]:
+    """The protocol's tasks (the splits under ``marl_vlcm/conf/split``)."""
+    offroad, rware = [0, 1, 2, 3, 4], [0, 1, 2]
+    return [CompareTask("offroad-3ag-t0", "offroad-3ag", "id", {"terrain_seed": 0}, "offroad", seeds=offroad),
+            CompareTask("offroad-3ag-t7", "offroad-3ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
+            CompareTask("offroad-5ag-t7", "offroad-5ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
+            # twice the frames: MAPPO's critic from scratch is still climbing at 614k frames on this task
+            CompareTask("offroad-3ag-t7-avoid-rough", "offroad-3ag", "ood", {"terrain_seed": 7, "constraint": "avoid_rough"},
+                        "offroad", total_frames=1_228_800, seeds=offroad),
+            CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "id", {}, "rware", seeds=rware),
+            CompareTask("rware-tiny-4ag", "rware-tiny-4ag", "ood", {}, "rware", seeds=rware)]
+
+
+@dataclass
+class CompareConfig:
+    """Attributes:
+        checkpoint: the pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``) of the ``vlcm-*`` critics.
+        mlp_checkpoint: the ``marl-vlcm pretrain-mlp`` checkpoint of ``mlp-pretrained``.
+        tasks: tasks to train on; critics: keys of ``CRITICS`` (``mlp-obs``, not a default: the
+            ``mlp-pretrained`` architecture trained from scratch).
+        seeds: training seeds of every task (``None``: each task's own).
+        budgets: frames per run by world family, for tasks without their own ``total_frames``.
+        total_frames / frames_per_batch / num_envs / max_steps: set for every run when not ``None`` (smoke
+            tests and the pipeline); ``None`` keeps the task preset's.
+        metric: the curve every statistic reads: ``eval/team_return`` (the deterministic policy on
+            ``eval_episodes`` full episodes, ``eval_points`` times per run) or ``train/team_return``.
+        final_points: the final return is the mean of a run's last ``final_points`` curve points.
+        reference_episodes: episodes of the zero-noise expert and of the random policy per task (the
+            normalisation: 0 random, 1 expert; the threshold of "frames to 90% of the expert").
+        learn_margin: a critic learned on a task when the 95% CI of its final return lies above the random
+            policy's return + ``learn_margin`` x (expert - random).
+        bootstrap_reps: bootstrap resamples of every CI.
+        train_overrides: more ``marl-vlcm train`` overrides for every run.
+        logger: the logger settings of every run (wandb off unless ``logger.wandb=true``).
+        parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
+        threads: torch and OpenMP threads of every run (``None``: torch's default); not part of a run's
+            record, so a grid can be continued with another ``parallel`` / ``threads``.
+        replay: whether a finished run made by other code is replayed (its first iteration and first
+            evaluation) and reused when this code reproduces it; ``false``: rerun it.
+        report_only: run nothing; report the finished runs that match their record and list the others (a
+            partial grid, e.g. between sittings).
+    """
+
+    checkpoint: str | None = None
+    mlp_checkpoint: str | None = None
+    tasks: list[CompareTask] = field(default_factory=default_tasks)
+    critics: list[str] = field(default_factory=lambda: ["mlp", "mlp-pretrained", "vlcm-frozen", "vlcm-lora"])
+    seeds: list[int] | None = None
+    # RWARE: 20M frames, where the MLP critic's curve has levelled off (``benchmarks/rware_curves.py``)
+    budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 614_400, "rware": 20_000_000})
+    total_frames: int | None = None
+    frames_per_batch: int | None = None
+    num_envs: int | None = None
+    max_steps: int | None = None
+    metric: str = "eval/team_return"
+    eval_points: int = 16
+    eval_episodes: int = 16
+    final_points: int = 1
+    reference_episodes: int = 16
+    learn_margin: float = 0.05
+    bootstrap_reps: int = 2000
+    train_overrides: list[str] = field(default_factory=list)
+    logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    parallel: int = 1
+    threads: int | None = None
+    replay: bool = True
+    report_only: bool = False
+    run_dir: str = "runs/compare"
+    defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
+
+
+def preset_path(name: str) -> Path:
+    return Path(__file__).resolve().parents[2] / "conf" / "preset" / f"{name}.yaml"
+
+
+def preset_settings(name: str | None) -> dict[str, Any]:
+    """A preset yaml as flat ``{dotted key: value}`` train overrides."""
+    if name is None:
+        return {}
+    from omegaconf import OmegaConf
+
+    flat: dict[str, Any] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(value, f"{prefix}{key}.")
+        else:
+            flat[prefix[:-1]] = node
+
+    walk(OmegaConf.to_container(OmegaConf.load(preset_path(name))), "")
+    return flat
+
+
+def frames(cfg: CompareConfig, task: CompareTask) -> int:
+    """The frame budget of every run of ``task``."""
+    from marl_vlcm.envs.info import world_family
+
+    budget = cfg.total_frames or task.total_frames or cfg.budgets.get(world_family(task.env))
+    if not budget:
+        raise ValueError(f"task {task.name}: no frame budget (set the task's total_frames, total_frames= or "
+                         f"budgets.{world_family(task.env)}=)")
+    return int(budget)
+
+
+def task_seeds(cfg: CompareConfig, task: CompareTask) -> list[int]:
+    return list(cfg.seeds if cfg.seeds is not None else task.seeds if task.seeds is not None else [0, 1, 2])
+
+
+def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, run_dir: Path) -> list[str]:
+    """The ``marl-vlcm train`` overrides of one run: the task's preset (``critic.*`` keys for the MLP critics
+    only), the job's budget, the critic's own overrides, then ``train_overrides``."""
+    if critic not in CRITICS:
+        raise ValueError(f"critic {critic!r} is invalid; valid: {', '.join(CRITICS)}")
+    settings = {k: v for k, v in preset_settings(task.preset).items()
+                if not (k.startswith("critic.") and not critic.startswith("mlp"))}
+    settings.update({"logger.wandb": cfg.logger.wandb})
+    total = frames(cfg, task)
+    settings["total_frames"] = total
+    for key, value in (("frames_per_batch", cfg.frames_per_batch), ("env.num_envs", cfg.num_envs),
+                       ("env.max_steps", cfg.max_steps)):
+        if value is not None:
+            settings[key] = value
+    if cfg.eval_episodes > 0:
+        batch = int(settings.get("frames_per_batch", 6_400))
+        settings["eval.every_frames"] = max(1, round(total / max(cfg.eval_points, 1) / batch)) * batch
+        settings["eval.episodes"] = cfg.eval_episodes
+        settings["eval.video"] = False
+    else:
+        settings["eval.episodes"] = 0
+    own = [a.format(checkpoint=cfg.checkpoint, mlp_checkpoint=cfg.mlp_checkpoint) for a in CRITICS[critic]]
+    args = [f"env={task.env}", f"seed={seed}", f"run_dir={run_dir}", *own,
+            *[override(k, v) for k, v in settings.items() if k != "logger.wandb"], *logger_args(cfg.logger)]
+    args += [override(f"+env.overrides.{k}", v) for k, v in task.overrides.items()]
+    args += [f"threads={cfg.threads}"] if cfg.threads else []
+    return args + list(cfg.train_overrides)
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):
+        raise ValueError(f"{name}={value!r} is invalid; valid: a positive integer (or null for the task's own)")
+
+
+def validate(cfg: CompareConfig) -> None:
+    """Fail before any run on a bad critic, a missing checkpoint, a bad metric, split, seed or count, or a
+    task whose budget is unknown. The train arguments of every run are checked by the train job's own
+    validation too (:func:`marl_vlcm.grid.validate_children`, at the start of ``run``)."""
+    bad = [c for c in cfg.critics if c not in CRITICS]
+    if bad:
+        raise ValueError(f"critics {bad} are invalid; valid: {', '.join(CRITICS)}")
+    if not cfg.critics:
+        raise ValueError(f"critics=[] is invalid; valid: one or more of {', '.join(CRITICS)}")
+    for critic in cfg.critics:
+        setting = CHECKPOINT_OF.get(critic)
+        if setting and not getattr(cfg, setting):
+            made_by = "marl-vlcm pretrain-mlp" if setting == "mlp_checkpoint" else "marl-vlcm pretrain"
+            raise ValueError(f"critic {critic} needs {setting}=<{made_by} run_dir>/checkpoint (without it the critic "
+                             "would be untrained)")
+    if cfg.parallel < 1:
+        raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of runs at a time")
+    if cfg.metric not in METRICS:
+        raise ValueError(f"metric={cfg.metric!r} is invalid; valid: {', '.join(METRICS)}")
+    if cfg.metric.startswith("eval/") and cfg.eval_episodes <= 0:
+        raise ValueError("metric=eval/team_return needs eval_episodes > 0 (or metric=train/team_return)")
+    for name in ("total_frames", "frames_per_batch", "num_envs", "max_steps", "threads"):
+        _positive(name, getattr(cfg, name))
+    for name in ("eval_points", "final_points", "bootstrap_reps"):
+        _positive(name, getattr(cfg, name))
+    for name in ("eval_episodes", "reference_episodes"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name}={getattr(cfg, name)} is invalid; valid: 0 or more episodes")
+    if not 0 <= cfg.learn_margin < 1:
+        raise ValueError(f"learn_margin={cfg.learn_margin} is invalid; valid: a share of the expert's margin in [0, 1)")
+    if not cfg.tasks:
+        raise ValueError("tasks=[] is invalid; valid: one or more tasks")
+    for task in cfg.tasks:
+        if task.split not in SPLITS:
+            raise ValueError(f"task {task.name}: split={task.split!r} is invalid; valid: {', '.join(SPLITS)}")
+        seeds = task_seeds(cfg, task)
+        wrong = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+        if wrong or not seeds:
+            raise ValueError(f"task {task.name}: seeds={seeds} is invalid; valid: one or more integers >= 0")
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"task {task.name}: seeds={seeds} repeat a seed; valid: distinct seeds")
+        _positive(f"task {task.name}: total_frames", task.total_frames)
+        frames(cfg, task)
+        if task.preset is not None and not preset_path(task.preset).is_file():
+            raise ValueError(f"task {task.name}: preset={task.preset!r} is not a file of marl_vlcm/conf/preset")
+    names = [t.name for t in cfg.tasks]
+    if len(set(names)) != len(names):
+        raise ValueError(f"task names must be unique: {names}")
+    child = dict(arg.split("=", 1) for arg in cfg.train_overrides if "=" in arg)
+    # the runs' precision, checked once here: a warning where bf16 would be emulated, auto resolved
+    resolve_precision(child.get("precision", TrainConfig.precision), child.get("device", TrainConfig.device))

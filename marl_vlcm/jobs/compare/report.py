@@ -1,0 +1,143 @@
+"""``report.md`` of ``marl-vlcm compare``: the prose lives in the templates below (``string.Template``), the
+tables come from :func:`markdown_table`, and every figure from ``results.json``'s entries."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from string import Template
+from typing import Any
+
+import numpy as np
+
+from marl_vlcm.jobs.compare.config import VALUE_KEYS, CompareConfig, CompareTask, frames, task_seeds
+from marl_vlcm.stats import Interval, improvement_text
+
+REPORT = Template("""# Critic comparison
+
+${partial}MAPPO with each critic on each task, the same frames and hyperparameters for every critic but the critic's \
+own (the VLCM critics run without value normalisation, which they refuse). Scores read `${metric}`${metric_note}; \
+final return: the mean of each run's last ${final_points} point(s). Brackets: 95% bootstrap CIs over seeds. AUC: the \
+mean return over training (area under the curve / frames). Frames to 90%: the first point at or above 90% of the \
+zero-noise expert's return (mean over the seeds that reach it). Value quality: the critic's explained variance and \
+Spearman against the discounted returns MAPPO's own rollouts realised (episodes ending within a batch; unfinished \
+tails excluded), averaged over training.
+
+${tasks}
+
+## Results per task
+
+${results}
+
+## Who won
+
+Per task, on the final return: a winner only where the 95% CI of its lead over the runner-up excludes 0; nobody \
+where no critic's CI lies above the random policy's return + ${margin} of the expert's margin over it.
+
+${verdicts}
+
+## Across tasks (rliable)
+
+Normalised score: (return - random) / (expert - random). IQM: interquartile mean over runs x tasks, with \
+stratified-bootstrap 95% CIs; P(X > mlp): probability of improvement (Agarwal et al., 2021).
+
+${families}
+## Learning curves and value quality
+
+${plots}
+""")
+EVAL_NOTE = Template(" (the deterministic policy on ${episodes} episodes, ${points} times per run)")
+TRAIN_NOTE = " (episodes that ended in each training batch)"
+PARTIAL = Template("""**Partial grid**: ${pending} runs not finished yet; every figure below is of the finished runs only \
+(finished / planned seeds per task and critic below). The same command without `report_only=true` continues the grid.
+
+${table}
+
+""")
+FAMILY = Template("""### ${family}
+
+${body}
+
+""")
+FAMILY_RUNS = Template("Tasks: ${tasks}; the first ${runs} runs per task of each critic.${waiting}")
+WAITING = Template(" Not yet here (${min_runs} runs on every task needed): ${critics}.")
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A Markdown table: ``header`` cells, then one line per row."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
+def ci_text(interval: Interval, digits: int = 2) -> str:
+    """``value [low, high]``, or ``n/a`` for a value that is not finite."""
+    return "n/a" if not np.isfinite(interval.value) else interval.text(digits)
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def _reach(frames_to_90: list[float | None]) -> str:
+    reached = [r for r in frames_to_90 if r is not None]
+    if not reached:
+        return f"never (0/{len(frames_to_90)})"
+    return f"{np.mean(reached):,.0f} ({len(reached)}/{len(frames_to_90)})"
+
+
+def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: int) -> str:
+    if "note" in entry:
+        return FAMILY.substitute(family=family, body=entry["note"])
+    waiting = [c for c in cfg.critics if c not in entry["critics"]]
+    parts = [FAMILY_RUNS.substitute(tasks=", ".join(entry["tasks"]), runs=entry["runs"],
+                                    waiting=WAITING.substitute(min_runs=min_runs, critics=", ".join(waiting))
+                                    if waiting else "")]
+    rows = []
+    for critic in entry["critics"]:
+        cells = [Interval(**entry[m]["iqm"][critic]).text() for m in ("final", "auc")]
+        for m in ("final", "auc"):
+            p = entry[m].get("probability_of_improvement", {}).get(critic)
+            cells.append(Interval(**p).text() if p else "-")
+        rows.append([critic, *cells])
+    parts.append(markdown_table(["critic", "IQM final", "IQM AUC", "P(X > mlp) final", "P(X > mlp) AUC"], rows))
+    lines = [f"- {critic}: P(X > mlp) = {Interval(**p).text()}: {improvement_text(p)}"
+             for critic, p in entry["final"].get("probability_of_improvement", {}).items()]
+    if lines:
+        parts.append("\n".join(lines))
+    if "profiles_plot" in entry:
+        parts.append(f"![performance profiles {family}]({entry['profiles_plot']})")
+    return FAMILY.substitute(family=family, body="\n\n".join(parts))
+
+
+def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any],
+           pending: Sequence[str] = (), min_runs: int = 3) -> str:
+    """``report.md``: protocol, references, per-task table and who won, aggregates, plots; a partial grid
+    (``pending`` runs) says so first."""
+    partial = ""
+    if pending:
+        planned = {t.name: len(task_seeds(cfg, t)) for t in cfg.tasks}
+        done = {(t, c): len(r["seeds"]) for t, entry in results.items() for c, r in entry["critics"].items()}
+        table = markdown_table(["task", *cfg.critics], [[t.name, *(f"{done.get((t.name, c), 0)} / {planned[t.name]}"
+                                                                  for c in cfg.critics)] for t in cfg.tasks])
+        partial = PARTIAL.substitute(pending=len(pending), table=table)
+    task_rows = [[t.name, t.split.upper(), f"{t.env} {t.overrides or ''}", len(task_seeds(cfg, t)), f"{frames(cfg, t):,}",
+                  _number(results[t.name]["references"]["random"]), _number(results[t.name]["references"]["expert"])]
+                 for t in tasks]
+    result_rows = []
+    for task in tasks:
+        for critic, c in results[task.name]["critics"].items():
+            ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")}) for key in VALUE_KEYS)
+            result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])),
+                                ci_text(Interval(**c["auc_ci"])), _reach(c["frames_to_90"]), ci_text(ev), ci_text(rho),
+                                f"{np.mean(c['wall_s']):.0f}"])
+    note = EVAL_NOTE.substitute(episodes=cfg.eval_episodes, points=cfg.eval_points) \
+        if cfg.metric.startswith("eval/") else TRAIN_NOTE
+    return REPORT.substitute(
+        partial=partial, metric=cfg.metric, metric_note=note, final_points=cfg.final_points,
+        tasks=markdown_table(["task", "split", "world", "seeds", "frames", "random policy", "zero-noise expert"],
+                             task_rows),
+        results=markdown_table(["task", "critic", "seeds", "final return", "AUC", "frames to 90% of expert", "EV (MC)",
+                                "Spearman (MC)", "wall-clock (s)"], result_rows),
+        margin=f"{cfg.learn_margin:.0%}",
+        verdicts="\n".join(f"- **{t.name}** ({t.split.upper()}): {results[t.name]['verdict']['text']}" for t in tasks),
+        families="".join(_family(cfg, family, entry, min_runs) for family, entry in aggregates.items()),
+        plots="\n".join(f"![{t.name}]({t.name}.png)\n" for t in tasks))
