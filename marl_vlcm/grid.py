@@ -363,12 +363,24 @@ def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_n
             was, now = old.get(key) or [], new.get(key) or []
             reasons.append(f"arguments changed (was {sorted(set(was) - set(now))}, now {sorted(set(now) - set(was))})")
         elif isinstance(old.get(key), dict) and isinstance(new.get(key), dict):
-            keys = sorted(k for k in set(old[key]) | set(new[key]) if old[key].get(k) != new[key].get(k))
-            reasons.append(f"{key} changed in {', '.join(map(str, keys[:6]))}"
-                           + (f" ({old[key].get(keys[0])} -> {new[key].get(keys[0])})" if len(keys) == 1 else ""))
+            was, now = _flat(old[key]), _flat(new[key])
+            keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+            reasons.append(f"{key} changed in " + ", ".join(f"{k} ({was.get(k)} -> {now.get(k)})" for k in keys[:4])
+                           + (f" and {len(keys) - 4} more" if len(keys) > 4 else ""))
         else:
             reasons.append(f"{key} changed ({old.get(key)} -> {new.get(key)})")
     return reasons
+
+
+def _flat(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict as ``{dotted key: leaf}``."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def code_alone_differs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:

@@ -155,7 +155,7 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
         # the pretrained critic's checkpoint changes: its run is rerun, and the log says why
         mlp_checkpoint(checkpoint, 1)
         compare.run(tiny(run, checkpoint, critics=["mlp-pretrained"], **one))
-        assert "checkpoints changed in mlp" in (run / "compare.log").read_text()
+        assert "checkpoints changed in mlp (" in (run / "compare.log").read_text()
 
 
 def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(smoke) -> None:
@@ -225,6 +225,9 @@ def test_record_differences_name_the_code_change() -> None:
     assert grid.record_differences(record, record) == []
     changed = {**record, "code": {"version": "0.1.0", "scoped_sha256": "b"}}
     assert grid.record_differences(record, changed) == ["code changed in scoped_sha256 (a -> b)"]
+    nested = {**record, "config": {"algorithm": {"gamma": 0.99}}}
+    assert grid.record_differences(nested, {**record, "config": {"algorithm": {"gamma": 0.9}}}) == [
+        "config changed in algorithm.gamma (0.99 -> 0.9)"]
     assert grid.code_alone_differs(record, changed) and not grid.code_alone_differs(record, {**changed, "args": []})
     assert "no compare_run.json" in grid.record_differences(None, record, "compare_run.json")[0]
 

@@ -631,3 +631,221 @@ def test_pretrain_nan_at_any_step_keeps_the_last_good_checkpoint(dataset: Path, 
         state = torch.load(run_dir / "trainer_state.pt", weights_only=True)
         assert state["step"] == at - 1 and not non_finite_tensors(state["model"])
         assert not non_finite_tensors(critic_tensors(run_dir))
+
+
+# -- compare and the grid runner: reuse, stale runs, fingerprints, plot-sweep, validation -----------------
+# (issue 33 items 1, 2, 4, 6, 9 and compare's part of 10; the reuse rule is :mod:`marl_vlcm.grid`'s docstring)
+
+GRID_TRAIN = ["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"]
+
+
+def grid_in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+    """``grid.run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
+    cli.main([job, *args])
+
+
+def tiny_compare(root: Path, mlp_checkpoint: Path | None = None, **kw):
+    from marl_vlcm.jobs.compare import CompareConfig, CompareTask
+
+    settings = dict(run_dir=str(root), mlp_checkpoint=None if mlp_checkpoint is None else str(mlp_checkpoint),
+                    tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"],
+                    seeds=[0], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
+                    eval_points=2, reference_episodes=1, bootstrap_reps=20, train_overrides=list(GRID_TRAIN))
+    return CompareConfig(**{**settings, **kw})
+
+
+def model_card_checkpoint(path: Path) -> Path:
+    """An MLP critic checkpoint with a model card (``README.md``) beside its weights and config."""
+    from marl_vlcm.critics.mlp.config import MlpCriticConfig
+    from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+
+    torch.manual_seed(0)
+    cfg = MlpCriticConfig(inputs="observations", hidden=[16])
+    save_pretrained(path, ObservationValueNet(cfg), cfg, {"note": "untrained"})
+    (path / "README.md").write_text("# model card\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A finished tiny comparison (mlp and mlp-pretrained, seed 0, with evaluation): ``(root, checkpoint)``."""
+    from marl_vlcm import grid
+    from marl_vlcm.jobs import compare
+
+    root = tmp_path_factory.mktemp("grid-faults")
+    checkpoint = model_card_checkpoint(root / "mlp-checkpoint")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid, "run_job", grid_in_process)
+        compare.run(tiny_compare(root / "run", checkpoint, critics=["mlp", "mlp-pretrained"]))
+    return root, checkpoint
+
+
+def copied(compared: tuple[Path, Path], tmp_path: Path) -> Path:
+    shutil.copytree(compared[0] / "run", tmp_path / "run")
+    return tmp_path / "run"
+
+
+def other_code(run_dir: Path) -> None:
+    """Make a finished run's record say that other code made it (as an edit of its code scope would)."""
+    saved = run_dir / "compare_run.json"
+    record = json.loads(saved.read_text())
+    saved.write_text(json.dumps({**record, "code": {"version": "0.0.9", "scoped_sha256": "other"}}))
+
+
+def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """33.1: the evaluation flipped to sampled actions (``deterministic=False``) with the train metrics of
+    iteration 1 unchanged: the replay covers the evaluation, so the run is rerun, not reused."""
+    import functools
+
+    from marl_vlcm import grid
+    from marl_vlcm.algorithms import evaluation
+    from marl_vlcm.jobs import compare
+    from marl_vlcm.jobs import train as train_job
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    before = json.loads((run_dir / "summary.json").read_text())
+    other_code(run_dir)
+    monkeypatch.setattr(grid, "run_job", grid_in_process)
+    monkeypatch.setattr(train_job, "evaluate", functools.partial(evaluation.evaluate, deterministic=False))
+    results = compare.run(tiny_compare(run, checkpoint))
+    log = (run / "compare.log").read_text()
+    assert "its replay differs in eval/" in log and "train/loss_critic" not in log.split("its replay differs in")[1]
+    assert json.loads((run_dir.with_name("seed0.stale1") / "summary.json").read_text()) == before  # kept
+    after = json.loads((run_dir / "summary.json").read_text())
+    assert [p.get("eval/team_return") for p in after["curve"]] != [p.get("eval/team_return") for p in before["curve"]]
+    assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["final"] == [after["curve"][-1]["eval/team_return"]]
+
+
+def test_compare_refuses_a_vlcm_critic_without_its_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """33.2: ``critics=[mlp,vlcm-frozen]`` without ``checkpoint=`` is refused before any work, as
+    ``mlp-pretrained`` without ``mlp_checkpoint=`` is (it would train an untrained VLCM)."""
+    for critic, setting in (("vlcm-frozen", "checkpoint"), ("vlcm-lora", "checkpoint"),
+                            ("mlp-pretrained", "mlp_checkpoint")):
+        fails(["compare", f"critics=[mlp,{critic}]", f"run_dir={tmp_path / critic}", "report_only=true"], capsys,
+              f"critic {critic} needs {setting}=")
+        assert not any((tmp_path / critic).rglob("*"))  # nothing written (Hydra made the folder)
+
+
+def test_stale_runs_get_numbered_folders_and_are_never_replaced(compared, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """33.4: code edited (the run moves aside), then reverted (the new run moves aside): both old runs are
+    kept, in ``seed0.stale1`` and ``seed0.stale2``."""
+    from marl_vlcm import grid
+    from marl_vlcm.jobs import compare
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    original = json.loads((run_dir / "compare_run.json").read_text())["code"]
+    scope = grid.code_scope
+    monkeypatch.setattr(grid, "run_job", grid_in_process)
+    monkeypatch.setattr(grid, "code_scope", lambda args, job="train": {**scope(args, job), "scoped_sha256": "edited"})
+    compare.run(tiny_compare(run, checkpoint, replay=False))  # the edit: rerun, the original kept
+    monkeypatch.setattr(grid, "code_scope", scope)
+    compare.run(tiny_compare(run, checkpoint, replay=False))  # the revert: rerun, the edited run kept
+    code = lambda folder: json.loads((run_dir.with_name(folder) / "compare_run.json").read_text())["code"]  # noqa: E731
+    assert code("seed0.stale1") == original and code("seed0.stale2")["scoped_sha256"] == "edited"
+    assert code("seed0") == original and not run_dir.with_name("seed0.stale3").exists()
+
+
+def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """33.6: ``evaluate-critic`` rewriting a checkpoint's model card does not make compare rerun its runs;
+    a change to its weights or config does."""
+    from marl_vlcm import grid
+    from marl_vlcm.jobs import compare
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    fingerprint = grid.checkpoint_fingerprint(checkpoint)
+    (checkpoint / "README.md").write_text("# model card\n\n| Table II | ... |\n")  # what evaluate-critic writes
+    assert grid.checkpoint_fingerprint(checkpoint) == fingerprint
+    monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
+    compare.run(tiny_compare(run, checkpoint, critics=["mlp", "mlp-pretrained"]))
+    assert not list(run.rglob("*.stale*"))
+    edited = Path(shutil.copytree(checkpoint, tmp_path / "edited"))
+    assert grid.checkpoint_fingerprint(edited) == fingerprint
+    config = json.loads((edited / "config.json").read_text())
+    (edited / "config.json").write_text(json.dumps({**config, "hidden": [32]}))
+    assert grid.checkpoint_fingerprint(edited) != fingerprint
+    (edited / "config.json").write_text(json.dumps(config))
+    (edited / "model.safetensors").write_bytes((edited / "model.safetensors").read_bytes()[:-4] + b"\0\0\0\0")
+    assert grid.checkpoint_fingerprint(edited) != fingerprint
+
+
+def test_plot_sweep_leaves_out_stale_runs_splits_settings_and_refuses_a_missing_key(tmp_path: Path,
+                                                                                    capsys: pytest.CaptureFixture) -> None:
+    """33.9: over a compare folder, ``.stale*`` runs are not averaged in, runs on the same env with other
+    settings (a terrain) are not merged, and a metric key no run logged is refused, naming the logged ones."""
+    from marl_vlcm.jobs import plot_sweep
+
+    def fake_run(folder: Path, terrain: int, gamma: float, value: float) -> None:
+        folder.mkdir(parents=True)
+        curve = [{"frames": 40, "iteration": 1, "train/team_return": value}]
+        (folder / "summary.json").write_text(json.dumps({"label": "offroad-3ag critic=mlp", "curve": curve}))
+        (folder / "config.yaml").write_text(OmegaConf.to_yaml({
+            "seed": int(folder.name[4]), "run_dir": str(folder),
+            "env": {"name": "offroad-3ag", "overrides": {"terrain_seed": terrain}}, "algorithm": {"gamma": gamma}}))
+
+    root = tmp_path / "compare"
+    for seed in (0, 1):
+        fake_run(root / "t0" / "mlp" / f"seed{seed}", 0, 0.9, 1.0)
+        fake_run(root / "t7" / "mlp" / f"seed{seed}", 7, 0.9, 5.0)
+    fake_run(root / "t0" / "mlp" / "seed0.stale1", 0, 0.99, 100.0)
+    groups = plot_sweep.sweep_groups(root)
+    assert {label: sorted(p.relative_to(root).as_posix() for p in runs) for label, runs in groups.items()} == {
+        "offroad-3ag critic=mlp env.overrides.terrain_seed=0": ["t0/mlp/seed0", "t0/mlp/seed1"],
+        "offroad-3ag critic=mlp env.overrides.terrain_seed=7": ["t7/mlp/seed0", "t7/mlp/seed1"]}
+    fails(["plot-sweep", f"root={root}", "key=eval/nope"], capsys, r"key='eval/nope' is invalid: .*valid: train/team_return")
+    assert not (root / "sweep.png").exists()
+    cli.main(["plot-sweep", f"root={root}"])
+    assert (root / "sweep.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["frames_per_batch=-40"], r"frames_per_batch=-40 is invalid; valid: a positive integer"),
+    (["num_envs=3"], r"frames_per_batch=40 is invalid: it must be divisible by env.num_envs \* collector.workers = 3"),
+    (["tasks=[{name: x, env: offroad-3agg, split: id}]"], r"offroad-3agg.*(valid|[Aa]vailable)"),
+    (["seeds=[-1]"], r"seeds=\[-1\] is invalid; valid: one or more integers >= 0"),
+    (["total_frames=10"], r"total_frames=10 is invalid: less than one batch"),
+    (["tasks=[{name: x, env: offroad-2ag, split: idd}]"], r"split='idd' is invalid; valid: id, ood"),
+], ids=["negative-batch", "indivisible-envs", "unknown-env", "negative-seed", "under-one-batch", "misspelt-split"])
+def test_compare_validates_every_argument_and_its_runs_before_the_first_run(tmp_path: Path, bad: list[str],
+                                                                            message: str, capsys: pytest.CaptureFixture,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """33.10 (compare): each bad argument is refused up front with the bad value and what is valid, not
+    inside a child with "see train.log"."""
+    from marl_vlcm import grid
+
+    monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
+    tiny = ["critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40", "num_envs=2", "max_steps=10",
+            "eval_episodes=2", "tasks=[{name: t, env: offroad-2ag, split: id}]"]
+    args = [a for a in tiny if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
+    fails(["compare", f"run_dir={tmp_path / 'run'}", *args], capsys, message)
+    assert not any((tmp_path / "run").rglob("*"))  # refused before anything was written (Hydra made the folder)
+
+
+def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """33.10 (compare): a garbled ``summary.json`` is named and counts as not finished: the run resumes from
+    its checkpoint (never "reuse ... finished", never a crash)."""
+    from marl_vlcm import grid
+    from marl_vlcm.jobs import compare
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    finished = json.loads((run_dir / "summary.json").read_text())
+    (run_dir / "summary.json").write_text('{"curve": [{"frames": 40, "train/team_ret')
+    started = []
+    monkeypatch.setattr(grid, "run_job", lambda job, args, *a, **k: (started.append(args), grid_in_process(job, args, *a)))
+    with pytest.raises(SystemExit, match="no run of this grid is finished"):
+        compare.run(tiny_compare(run, checkpoint, report_only=True))
+    results = compare.run(tiny_compare(run, checkpoint))
+    log = (run / "compare.log").read_text()
+    assert f"{run_dir / 'summary.json'} is not valid JSON" in log and "counts as not finished" in log
+    assert f"reuse {run_dir}" not in log and f"resume {run_dir}" in log
+    assert len(started) == 1 and "resume=true" in started[0]
+    assert json.loads((run_dir / "summary.json").read_text())["curve"] == finished["curve"]
+    assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0]
