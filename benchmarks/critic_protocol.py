@@ -31,19 +31,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from common import machine  # noqa: E402
+
+from marl_vlcm.grid import hydra_value  # noqa: E402
 
 RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
            "mc": ["target=mc", "data.clip.bootstrap=false"]}
@@ -63,11 +63,6 @@ TINY = {"split_id": "tiny-id", "split_ood": "tiny-ood", "train_episodes": 5, "ca
 TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8",
                  "data.workers=0", "batch_size=4", "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2",
                  "warmup_steps=1", "stats_clips=16", "calibration_clips_per_episode=2"]
-
-
-def hydra_value(value: Any) -> str:
-    """A JSON-like value as a Hydra override value (unquoted: the world names and values have no spaces)."""
-    return json.dumps(value).replace('"', "")
 
 
 def split_worlds(split: str) -> list[dict[str, Any]]:
@@ -90,24 +85,11 @@ def is_offroad(world: dict[str, Any]) -> bool:
 
 
 def run_logged(args: list[str], log: Path, threads: int | None, echo: bool = True) -> None:
-    """``marl-vlcm <args>`` in a subprocess, its output kept in ``log`` and, with ``echo``, shown (its progress
-    bars; off when runs go in parallel, whose bars would interleave)."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ)
-    if threads:
-        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    command = [sys.executable, "-m", "marl_vlcm.cli", *args]
-    with open(log, "ab") as handle:
-        handle.write(f"\n$ marl-vlcm {' '.join(args)}\n".encode())
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
-        while chunk := process.stdout.read1(4096) if process.stdout else b"":
-            handle.write(chunk)
-            if echo:
-                sys.stderr.buffer.write(chunk)
-                sys.stderr.flush()
-        code = process.wait()
-    if code:
-        raise RuntimeError(f"marl-vlcm {' '.join(args)} failed ({code}); see {log}")
+    """``marl-vlcm <args>`` in a subprocess (:func:`marl_vlcm.grid.run_job`), its output kept in ``log`` and,
+    with ``echo``, shown (its progress bars; off when runs go in parallel, whose bars would interleave)."""
+    from marl_vlcm.grid import run_job
+
+    run_job(args[0], args[1:], log, threads, echo)
 
 
 def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, list[str]]]:
@@ -166,29 +148,25 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data
     return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "pretrain": pretrain, "evaluate": evaluate}
 
 
-def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bool = True,
-            report_only: bool = False) -> dict[str, Any] | None:
-    """Pretrain and evaluate one run, or reuse it when finished with the same configuration; with
-    ``report_only``, only read a finished run (``None`` when it is not finished)."""
-    stamp = run_dir / "protocol.json"
-    if stamp.exists():
-        saved = json.loads(stamp.read_text())
-        if saved != config:
-            raise ValueError(f"{run_dir} holds a run with another configuration ({stamp}); use another --root, or "
-                             "delete that run directory to redo it")
-    if report_only and not (stamp.exists() and (run_dir / "evaluation" / "evaluation.json").exists()):
-        return None
-    run_dir.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(json.dumps(config, indent=1))
+def grid_run(config: dict[str, Any], run_dir: Path):
+    """One run of the plan for the grid runner: its pretraining (resumed from ``trainer_state.pt``) and its
+    evaluation, with ``config`` as its record (``protocol.json``)."""
+    from marl_vlcm.grid import GridRun, Step
+
     log = run_dir / "run.log"
-    if not (run_dir / "summary.json").exists():
-        resume = (run_dir / "trainer_state.pt").is_file()
-        run_logged([*config["pretrain"], f"run_dir={run_dir}", f"resume={str(resume).lower()}"], log, threads, echo)
+    pretrain, evaluation = config["pretrain"], run_dir / "evaluation"
+    return GridRun(run_dir.name, run_dir, [
+        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log, run_dir / "trainer_state.pt"),
+        Step("evaluate-critic", [f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"], f"run_dir={evaluation}"],
+             evaluation / "evaluation.json", log)], record=config)
+
+
+def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """What the aggregation reads of a finished run: its steps, train time per step and evaluation."""
+    from marl_vlcm.grid import read_json
+
+    summary = read_json(run_dir / "summary.json")
     evaluation = run_dir / "evaluation"
-    if not (evaluation / "evaluation.json").exists():
-        run_logged(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"],
-                    f"run_dir={evaluation}"], log, threads, echo)
-    summary = json.loads((run_dir / "summary.json").read_text())
     step_seconds = run_dir / "csv" / "scalars" / "time" / "s_per_step.csv"  # every step, across resumes
     if step_seconds.exists():
         seconds = {int(step): float(value) for step, value in
@@ -198,8 +176,7 @@ def run_one(config: dict[str, Any], run_dir: Path, threads: int | None, echo: bo
     else:
         train_wall_s, s_per_step = summary.get("train_wall_s"), summary["final"].get("time/s_per_step")
     return {"seed": config["seed"], "steps": summary["steps"], "train_wall_s": train_wall_s, "s_per_step": s_per_step,
-            "evaluation": json.loads((evaluation / "evaluation.json").read_text()),
-            "predictions": str(evaluation / "predictions.csv")}
+            "evaluation": read_json(evaluation / "evaluation.json"), "predictions": str(evaluation / "predictions.csv")}
 
 
 def read_predictions(path: str) -> dict[tuple[str, str], dict[str, np.ndarray]]:
@@ -310,7 +287,9 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def cell(value: float, ci: list[float]) -> str:
-    return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+    from marl_vlcm.stats import format_with_ci
+
+    return format_with_ci(value, ci, ".3f")
 
 
 def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
@@ -405,23 +384,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = time.perf_counter()
     data = collect_data(args, root)
     plan = [(recipe, hint, seed) for hint in args.hints for recipe in args.recipes for seed in args.seeds]
-    echo = args.parallel == 1
+    from marl_vlcm.grid import file_logger, run_grid
 
-    def one(key: tuple[str, str, int]) -> dict[str, Any]:
-        recipe, hint, seed = key
-        name = f"{recipe}-hint-{hint}-seed{seed}"
-        return run_one(run_config(args, recipe, hint, seed, data[hint]), root / runs_dir / name, args.threads, echo,
-                       report_only=args.report)
-
-    runs = {}
-    with ThreadPoolExecutor(max_workers=args.parallel) as pool, \
-            tqdm(total=len(plan), desc="critic protocol", unit="run", dynamic_ncols=True) as bar:
-        futures = {pool.submit(one, key): key for key in plan}
-        for future in as_completed(futures):
-            runs[futures[future]] = future.result()
-            bar.set_postfix(done="-".join(map(str, futures[future])))
-            bar.update()
-    runs = {key: runs[key] for key in plan if runs[key] is not None}  # the plan's order, which aggregate keeps
+    names = {key: f"{key[0]}-hint-{key[1]}-seed{key[2]}" for key in plan}
+    configs = {key: run_config(args, *key, data[key[1]]) for key in plan}
+    finished = run_grid([grid_run(configs[key], root / runs_dir / names[key]) for key in plan], parallel=args.parallel,
+                        threads=args.threads, report_only=args.report, record_name="protocol.json",
+                        log=file_logger(root / "logs" / "critic_protocol.log"), desc="critic protocol", echo=True)
+    # the plan's order, which aggregate keeps
+    runs = {key: run_result(configs[key], root / runs_dir / names[key]) for key in plan if finished[names[key]]}
     if not runs:
         raise SystemExit("--report: no run of this plan is finished yet")
     results = aggregate(runs, args.resamples)

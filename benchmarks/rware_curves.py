@@ -1,9 +1,11 @@
 """MAPPO learning curves on RWARE at the published scale: ``preset=rware``, 20M frames, several seeds.
 
-Each run is ``marl-vlcm train env=<world> preset=rware seed=<k> run_dir=<root>/<world>/seed<k>``; this script
-starts the runs that have not started, resumes (``resume=true``) those with a checkpoint and skips finished
-ones, one after the other (or ``--parallel`` at a time), so the same command continues the grid after an
-interruption, run by run and iteration by iteration (a run checkpoints every 10 iterations). ``--report``
+Each run is ``marl-vlcm train env=<world> preset=rware seed=<k> run_dir=<root>/<world>/seed<k>``, run by the
+grid runner (:mod:`marl_vlcm.grid`; these runs carry no record: the train job checks a resumed run's saved
+config itself): it starts the runs that have not started, resumes (``resume=true``) those with a checkpoint
+and skips finished ones, one after the other (or ``--parallel`` at a time, one OpenMP thread each), so the
+same command continues the grid after an interruption, run by run and iteration by iteration (a run
+checkpoints every 10 iterations). ``--report``
 only reads what the runs have logged so far and writes ``benchmarks/results/rware_curves.json`` and
 ``rware_curves.png``: per world the deterministic evaluation return (16 episodes every 1M frames) and the
 training return, per seed and as the mean over seeds with a 95% bootstrap band (over seeds), beside the
@@ -26,13 +28,9 @@ import argparse
 import csv
 import json
 import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
-
 from common import RESULTS, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,15 +47,26 @@ def run_dir(root: Path, world: str, seed: int) -> Path:
     return root / world / f"seed{seed}"
 
 
-def command(world: str, seed: int, directory: Path, total_frames: int | None, actor: str = "mlp") -> list[str]:
-    """The train command of one run; ``resume=true`` when it has a checkpoint."""
-    args = [sys.executable, "-m", "marl_vlcm.cli", "train", f"env={world}", "preset=rware", *ACTORS[actor][0],
-            f"seed={seed}", f"run_dir={directory}"]
+def train_args(world: str, seed: int, directory: Path, total_frames: int | None, actor: str = "mlp") -> list[str]:
+    """The train arguments of one run (the grid runner adds ``resume=true`` when it has a checkpoint)."""
+    args = [f"env={world}", "preset=rware", *ACTORS[actor][0], f"seed={seed}", f"run_dir={directory}"]
     if total_frames is not None:
         args.append(f"total_frames={total_frames}")
-    if (directory / "checkpoint.pt").exists():
-        args.append("resume=true")
     return args
+
+
+def grid_runs(root: Path, worlds: list[str], seeds: list[int], total_frames: int | None, actor: str) -> list:
+    """The runs of the grid, seed by seed: each a train step resumed from its ``checkpoint.pt``."""
+    from marl_vlcm.grid import GridRun, Step
+
+    runs = []
+    for seed in seeds:
+        for world in worlds:
+            directory = run_dir(root, world, seed)
+            step = Step("train", train_args(world, seed, directory, total_frames, actor), directory / "summary.json",
+                        directory / "train.log", directory / "checkpoint.pt")
+            runs.append(GridRun(f"{world}/seed{seed}", directory, [step]))
+    return runs
 
 
 def read_scalar(directory: Path, key: str) -> list[tuple[int, float]]:
@@ -69,20 +78,19 @@ def read_scalar(directory: Path, key: str) -> list[tuple[int, float]]:
         return [(int(float(row[0])), float(row[1])) for row in csv.reader(f) if len(row) == 2]
 
 
-def bootstrap_band(values: np.ndarray, rng: np.random.Generator, resamples: int = 2000) -> tuple[np.ndarray, np.ndarray]:
-    """95% percentile bootstrap band of the mean over the rows (seeds) of ``values [seeds, points]``."""
-    if len(values) < 2:
-        return values[0], values[0]
-    index = rng.integers(len(values), size=(resamples, len(values)))
-    means = values[index].mean(1)
-    return np.percentile(means, 2.5, 0), np.percentile(means, 97.5, 0)
+def bootstrap_band(values: np.ndarray, resamples: int = 2000) -> tuple[float, float]:
+    """95% percentile bootstrap band of the mean over ``values`` (one per seed): ``stats.bootstrap_mean``."""
+    from marl_vlcm.stats import bootstrap_mean
+
+    interval = bootstrap_mean(np.asarray(values, np.float64), resamples)
+    return float(interval.low), float(interval.high)
 
 
 def expert_return(root: Path, world: str) -> float:
     """The zero-noise scripted expert's mean team return on ``world`` (16 seeded episodes, cached in ``root``)."""
-    from marl_vlcm.jobs.compare import CompareTask, reference_returns
+    from marl_vlcm.jobs.compare.references import reference_returns
 
-    return reference_returns(CompareTask(world, world), None, 16, root / "references.json")["expert"]
+    return reference_returns(world, {}, None, 16, root / "references.json")["expert"]
 
 
 def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int, recorded: dict | None = None) -> dict:
@@ -92,7 +100,6 @@ def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int, r
     whose folder is not on this machine."""
     from marl_vlcm.envs import make_config
 
-    rng = np.random.default_rng(0)
     root.mkdir(parents=True, exist_ok=True)
     out: dict = {}
     for world in worlds:
@@ -117,21 +124,21 @@ def report(root: Path, worlds: list[str], seeds: list[int], total_frames: int, r
         last = {seed: r["eval"][-1] for seed, r in runs.items() if r["finished"] and r["eval"]}
         if last:
             values = np.array([v for _, v in last.values()])
-            low, high = bootstrap_band(values[:, None], rng)
+            low, high = bootstrap_band(values)
             entry["last_eval"] = {
                 "per_seed": {seed: {"frames": f, "team_return": v, "summed": round(v * n_agents, 3),
                                     "share_of_expert": round(v / expert, 3)} for seed, (f, v) in last.items()},
-                "mean": round(float(values.mean()), 3), "ci95": [round(float(low[0]), 3), round(float(high[0]), 3)],
+                "mean": round(float(values.mean()), 3), "ci95": [round(low, 3), round(high, 3)],
                 "mean_summed": round(float(values.mean()) * n_agents, 3),
                 "share_of_expert": round(float(values.mean()) / expert, 3), "seeds": len(values)}
         entry["in_progress"] = {seed: r["frames"] for seed, r in runs.items() if not r["finished"]}
         if any(r["eval"] for r in runs.values()):
-            entry["eval_mean"] = mean_curve([r["eval"] for r in runs.values()], rng)
+            entry["eval_mean"] = mean_curve([r["eval"] for r in runs.values()])
         out[world] = entry
     return out
 
 
-def mean_curve(curves: list[list[tuple[int, float]]], rng: np.random.Generator) -> dict:
+def mean_curve(curves: list[list[tuple[int, float]]]) -> dict:
     """Mean and 95% bootstrap band at every evaluation point, over the seeds that reached that point."""
     by_frames: dict[int, list[float]] = {}
     for curve in curves:
@@ -139,11 +146,11 @@ def mean_curve(curves: list[list[tuple[int, float]]], rng: np.random.Generator) 
             by_frames.setdefault(frames, []).append(value)
     out: dict = {"frames": [], "mean": [], "ci95_low": [], "ci95_high": [], "seeds": []}
     for frames, values in sorted(by_frames.items()):
-        low, high = bootstrap_band(np.array(values)[:, None], rng)
+        low, high = bootstrap_band(np.array(values))
         out["frames"].append(frames)
         out["mean"].append(round(float(np.mean(values)), 3))
-        out["ci95_low"].append(round(float(low[0]), 3))
-        out["ci95_high"].append(round(float(high[0]), 3))
+        out["ci95_low"].append(round(low, 3))
+        out["ci95_high"].append(round(high, 3))
         out["seeds"].append(len(values))
     return out
 
@@ -246,22 +253,10 @@ def main() -> None:
     overrides, folder, name = ACTORS[args.actor]
     args.root = args.root or RUNS / folder
     total = None if args.total_frames == 20_000_000 else args.total_frames  # the preset's budget
-    if not args.report:
-        pending = [(w, s) for s in args.seeds for w in args.worlds
-                   if not (run_dir(args.root, w, s) / "summary.json").exists()]
-        running: list[subprocess.Popen] = []
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        while pending or running:
-            while pending and len(running) < args.parallel:
-                world, seed = pending.pop(0)
-                directory = run_dir(args.root, world, seed)
-                print(" ".join(command(world, seed, directory, total, args.actor)), flush=True)
-                running.append(subprocess.Popen(command(world, seed, directory, total, args.actor), env=env, cwd=ROOT))
-            time.sleep(5)
-            for process in [p for p in running if p.poll() is not None]:
-                running.remove(process)
-                if process.returncode:
-                    raise SystemExit(f"{' '.join(process.args)} failed with exit code {process.returncode}")
+    from marl_vlcm.grid import run_grid
+
+    run_grid(grid_runs(args.root, args.worlds, args.seeds, total, args.actor), parallel=args.parallel, threads=1,
+             report_only=args.report, desc="rware curves")
     previous = RESULTS / f"{name}.json"
     recorded = json.loads(previous.read_text())["curves"] if previous.exists() else {}
     # a run over some worlds or seeds reports them beside the ones already recorded, never instead of them

@@ -255,7 +255,8 @@ def run_job(job: str, args: list[str], log: Path, threads: int | None = None, ec
         if not echo:
             code = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=child_env(threads)).returncode
         else:
-            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=child_env(threads))
+            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                       env=child_env(threads))
             while chunk := process.stdout.read1(4096) if process.stdout else b"":
                 handle.write(chunk)
                 sys.stderr.buffer.write(chunk)

@@ -311,7 +311,8 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
                 improvement = probability_of_improvement(scores, baseline, reps)
                 entry[measure]["probability_of_improvement"] = {c: asdict(v) for c, v in improvement.items()}
             if measure == "final":
-                path = plot_performance_profiles(scores, Path(plot_dir) / f"profiles_{family}.png", reps=min(reps, 1000))
+                path = plot_performance_profiles(scores, Path(plot_dir) / f"profiles_{family}.png",
+                                                 reps=min(reps, 1000))
                 entry["profiles_plot"] = path.name
         out[family] = entry
     return out

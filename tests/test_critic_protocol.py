@@ -84,8 +84,8 @@ def test_comparisons_say_whether_the_intervals_separate(protocol) -> None:
 @pytest.mark.slow
 def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: Path) -> None:
     """Both recipes, one seed, collected data and evaluation; the hint-off sets where the Offroad world has
-    the option, two runs at a time. A rerun reuses every finished run; another budget in the same root is
-    refused."""
+    the option, two runs at a time. A rerun reuses every finished run; another budget in the same root
+    reuses none."""
     from marl_vlcm.envs.offroad.config import OffroadConfig
 
     hints = ["on", "off"] if "planner_hint" in {f.name for f in dataclasses.fields(OffroadConfig)} else ["on"]
@@ -113,5 +113,8 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     if "off" in hints:  # one hint of a grid collected for both: its data are there, nothing is collected again
         off = protocol.main([*args[:3], "--hints", "off", *args[4 + len(hints):], "--report"])
         assert off["results"] == {"hint-off": payload["results"]["hint-off"]}
-    with pytest.raises(ValueError, match="holds a run with another configuration"):
-        protocol.main([*args, "--pretrain-extra", "lr=1e-4"])
+    # another budget in the same root: no run of it is finished (the grid would move the old ones aside, never
+    # reuse them)
+    with pytest.raises(SystemExit, match="no run of this plan is finished yet"):
+        protocol.main([*args, "--pretrain-extra", "lr=1e-4", "--report"])
+    assert summary.stat().st_mtime_ns == stamp and not list((tmp_path / "root/runs").glob("*.stale*"))

@@ -610,8 +610,8 @@ def test_mappo_divergence_of_one_network_is_stopped(tmp_path: Path, capsys: pyte
 def test_pretrain_nan_at_any_step_keeps_the_last_good_checkpoint(dataset: Path, tmp_path: Path,
                                                                  monkeypatch: pytest.MonkeyPatch, at: int) -> None:
     """Parameters poisoned after step ``at``: the run stops, and the checkpoint on disk is the last good one."""
-    from marl_vlcm.critics.vlcm import trainer as trainer_module
     from marl_vlcm.checkpoint import non_finite_tensors
+    from marl_vlcm.critics.vlcm import trainer as trainer_module
 
     run_dir = tmp_path / "nan"
     original = trainer_module.VlcmTrainer.save
@@ -692,7 +692,8 @@ def other_code(run_dir: Path) -> None:
     saved.write_text(json.dumps({**record, "code": {"version": "0.0.9", "scoped_sha256": "other"}}))
 
 
-def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """33.1: the evaluation flipped to sampled actions (``deterministic=False``) with the train metrics of
     iteration 1 unchanged: the replay covers the evaluation, so the run is rerun, not reused."""
     import functools
@@ -750,7 +751,8 @@ def test_stale_runs_get_numbered_folders_and_are_never_replaced(compared, tmp_pa
     assert code("seed0") == original and not run_dir.with_name("seed0.stale3").exists()
 
 
-def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """33.6: ``evaluate-critic`` rewriting a checkpoint's model card does not make compare rerun its runs;
     a change to its weights or config does."""
     from marl_vlcm import grid
@@ -774,8 +776,7 @@ def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Pat
     assert grid.checkpoint_fingerprint(edited) != fingerprint
 
 
-def test_plot_sweep_leaves_out_stale_runs_splits_settings_and_refuses_a_missing_key(tmp_path: Path,
-                                                                                    capsys: pytest.CaptureFixture) -> None:
+def test_plot_sweep_leaves_out_stale_runs_and_splits_settings(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """33.9: over a compare folder, ``.stale*`` runs are not averaged in, runs on the same env with other
     settings (a terrain) are not merged, and a metric key no run logged is refused, naming the logged ones."""
     from marl_vlcm.jobs import plot_sweep
@@ -797,7 +798,8 @@ def test_plot_sweep_leaves_out_stale_runs_splits_settings_and_refuses_a_missing_
     assert {label: sorted(p.relative_to(root).as_posix() for p in runs) for label, runs in groups.items()} == {
         "offroad-3ag critic=mlp env.overrides.terrain_seed=0": ["t0/mlp/seed0", "t0/mlp/seed1"],
         "offroad-3ag critic=mlp env.overrides.terrain_seed=7": ["t7/mlp/seed0", "t7/mlp/seed1"]}
-    fails(["plot-sweep", f"root={root}", "key=eval/nope"], capsys, r"key='eval/nope' is invalid: .*valid: train/team_return")
+    fails(["plot-sweep", f"root={root}", "key=eval/nope"], capsys,
+          r"key='eval/nope' is invalid: .*valid: train/team_return")
     assert not (root / "sweep.png").exists()
     cli.main(["plot-sweep", f"root={root}"])
     assert (root / "sweep.png").stat().st_size > 0
@@ -839,7 +841,8 @@ def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path
     finished = json.loads((run_dir / "summary.json").read_text())
     (run_dir / "summary.json").write_text('{"curve": [{"frames": 40, "train/team_ret')
     started = []
-    monkeypatch.setattr(grid, "run_job", lambda job, args, *a, **k: (started.append(args), grid_in_process(job, args, *a)))
+    monkeypatch.setattr(grid, "run_job",
+                        lambda job, args, *a, **k: (started.append(args), grid_in_process(job, args, *a)))
     with pytest.raises(SystemExit, match="no run of this grid is finished"):
         compare.run(tiny_compare(run, checkpoint, report_only=True))
     results = compare.run(tiny_compare(run, checkpoint))

@@ -2,9 +2,11 @@
 
 Every variant is one ``marl-vlcm pretrain`` run with its own overrides (mode, backbone, the no-GAT ablation)
 on the same data and budget, then ``marl-vlcm evaluate-critic`` on the same ID and OOD test data, in
-``<run_dir>/<variant>/`` (finished runs are reused, so a killed grid resumes). Outputs: ``table.md`` laid out
-like the paper's Table II (a block of metric rows per variant; columns: split x world family),
-``results.json`` and ``boxplots.png`` (Spearman and MSE of each variant over the worlds of all splits).
+``<run_dir>/<variant>/``, run by the grid runner (:mod:`marl_vlcm.grid`: a finished variant whose record,
+i.e. arguments, code scope and data fingerprints, matches is reused; a killed one resumes from its trainer
+state; any other is moved to ``<variant>.stale<k>`` and rerun; ``critic-grid.log`` says which). Outputs:
+``table.md`` laid out like the paper's Table II (a block of metric rows per variant; columns: split x world
+family), ``results.json`` and ``boxplots.png`` (Spearman and MSE of each variant over the worlds of all splits).
 The default grid runs on a CPU; ``preset=grid-paper`` is the paper's (two backbone sizes, on a GPU).
 """
 
@@ -15,10 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
+from marl_vlcm import grid
 from marl_vlcm.io import atomic_path
-from marl_vlcm.jobs import logger_args, run_job
+from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
 from marl_vlcm.stats import format_with_ci
 
@@ -49,6 +50,8 @@ class CriticGridConfig:
         pretrain_overrides: overrides shared by every variant (budget, target, device, ...).
         clips: test clips per world.
         logger: the logger settings of every pretraining run (wandb off unless ``logger.wandb=true``).
+        threads: OpenMP and torch threads of every job (``None``: their default).
+        report_only: run nothing; tabulate the finished variants whose record matches.
     """
 
     variants: list[GridVariant] = field(default_factory=tiny_grid)
@@ -59,6 +62,8 @@ class CriticGridConfig:
     pretrain_overrides: list[str] = field(default_factory=list)
     clips: int = 100
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    threads: int | None = None
+    report_only: bool = False
     run_dir: str = "runs/critic-grid"
     defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
 
@@ -67,27 +72,60 @@ def _listing(paths: list[str]) -> str:
     return "[" + ",".join(paths) + "]"
 
 
-def run(cfg: CriticGridConfig) -> dict[str, Any]:
-    from marl_vlcm.plots import plot_variant_boxes
-
+def validate(cfg: CriticGridConfig) -> None:
+    """Fail before any run on variants without distinct names or data folders without a manifest."""
     names = [v.name for v in cfg.variants]
     if len(set(names)) != len(names) or not names:
         raise ValueError(f"variants={names} is invalid: expected at least one variant, with distinct names")
-    root = Path(cfg.run_dir)
+    if cfg.threads is not None and cfg.threads <= 0:
+        raise ValueError(f"threads={cfg.threads} is invalid; valid: a positive number (or null)")
+    grid.data_fingerprint([*cfg.train, *cfg.calibration, *(d for dirs in cfg.splits.values() for d in dirs)])
+
+
+def grid_runs(cfg: CriticGridConfig, root: Path) -> list[grid.GridRun]:
+    """One run per variant: its pretraining (resumed from ``trainer_state.pt``) then its evaluation; its record
+    holds both jobs' arguments, their code scopes and the fingerprints of every data folder they read."""
     splits = "{" + ", ".join(f"{k}: {_listing(v)}" for k, v in cfg.splits.items()) + "}"
-    results: dict[str, Any] = {}
-    for variant in tqdm(cfg.variants, desc="critic-grid", unit="variant", dynamic_ncols=True):
+    data = grid.data_fingerprint([*cfg.train, *cfg.calibration, *(d for dirs in cfg.splits.values() for d in dirs)])
+    runs = []
+    for variant in cfg.variants:
         out = root / variant.name
-        run_job("pretrain", [f"data.train={_listing(cfg.train)}", f"data.calibration={_listing(cfg.calibration)}",
-                             f"run_dir={out}", *logger_args(cfg.logger), *cfg.pretrain_overrides, *variant.overrides],
-                out / "summary.json", out / "pretrain.log")
-        run_job("evaluate-critic", [f"checkpoint={out / 'checkpoint'}", f"+splits={splits}", f"clips={cfg.clips}",
-                                    f"run_dir={out / 'evaluation'}"], out / "evaluation" / "evaluation.json",
-                out / "evaluate.log")
-        summary = json.loads((out / "summary.json").read_text())
+        threads = [f"threads={cfg.threads}"] if cfg.threads else []
+        pretrain = [f"data.train={_listing(cfg.train)}", f"data.calibration={_listing(cfg.calibration)}",
+                    f"run_dir={out}", *logger_args(cfg.logger), *threads, *cfg.pretrain_overrides, *variant.overrides]
+        evaluate = [f"checkpoint={out / 'checkpoint'}", f"+splits={splits}", f"clips={cfg.clips}",
+                    f"run_dir={out / 'evaluation'}"]
+        record = {"args": {"pretrain": [a for a in pretrain if not a.startswith(("run_dir=", "threads="))],
+                           "evaluate-critic": [a for a in evaluate if not a.startswith(("run_dir=", "checkpoint="))]},
+                  "code": {"pretrain": grid.code_scope(pretrain, "pretrain"),
+                           "evaluate-critic": grid.code_scope(evaluate, "evaluate-critic")},
+                  "data": data}
+        runs.append(grid.GridRun(variant.name, out, [
+            grid.Step("pretrain", pretrain, out / "summary.json", out / "pretrain.log", out / "trainer_state.pt"),
+            grid.Step("evaluate-critic", evaluate, out / "evaluation" / "evaluation.json", out / "evaluate.log")],
+            record))
+    return runs
+
+
+def run(cfg: CriticGridConfig) -> dict[str, Any]:
+    from marl_vlcm.plots import plot_variant_boxes
+
+    validate(cfg)
+    root = Path(cfg.run_dir)
+    runs = grid_runs(cfg, root)
+    finished = grid.run_grid(runs, threads=cfg.threads, report_only=cfg.report_only, record_name="grid_run.json",
+                             log=grid.file_logger(root / "critic-grid.log"), desc="critic-grid")
+    results: dict[str, Any] = {}
+    for variant in cfg.variants:
+        if not finished[variant.name]:
+            continue
+        out = root / variant.name
+        summary = grid.read_json(out / "summary.json")
         results[variant.name] = {"overrides": list(variant.overrides), "steps": summary["steps"],
                                  "train_s_per_step": summary["final"].get("time/s_per_step"),
-                                 "evaluation": json.loads((out / "evaluation" / "evaluation.json").read_text())}
+                                 "evaluation": grid.read_json(out / "evaluation" / "evaluation.json")}
+    if not results:
+        raise SystemExit(f"report_only: no variant of this grid is finished yet in {root}")
     table = grid_table(results)
     with atomic_path(root / "table.md") as tmp:
         tmp.write_text(table + "\n")

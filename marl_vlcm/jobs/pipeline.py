@@ -9,20 +9,21 @@ Stages, each a ``marl-vlcm`` job of its own (run one alone with the command the 
 4. ``compare``: MAPPO with the learned critic and with the frozen VLCM critic;
 5. ``report.md`` and ``report.html`` (plots embedded): everything above, in ``run_dir``.
 
-Finished stages are skipped on a rerun (each stage resumes or reuses its outputs).
+Finished stages are skipped on a rerun (each stage resumes or reuses its outputs: ``compare`` by the grid
+runner's reuse rule, :mod:`marl_vlcm.grid`). Every stage is a subprocess run by :func:`marl_vlcm.grid.run_job`;
+its output shows and goes to ``<run_dir>/pipeline.log``.
 """
 
 from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_vlcm import grid
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
@@ -68,16 +69,14 @@ class PipelineConfig:
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
 
 
-def marl_vlcm(*args: str) -> None:
-    """Run one ``marl-vlcm`` job as a subprocess (its progress bar shows); fail loudly."""
-    command = [sys.executable, "-m", "marl_vlcm.cli", *args]
-    print(f"\n$ marl-vlcm {' '.join(args)}", flush=True)
-    if subprocess.run(command).returncode:
-        raise RuntimeError(f"stage failed: marl-vlcm {' '.join(args)}")
-
-
-def _hydra_value(value: Any) -> str:
-    return json.dumps(value).replace('"', "")
+def marl_vlcm(log: Path, job: str, *args: str) -> None:
+    """Run one ``marl-vlcm`` job as a subprocess (its progress bar shows, its output also goes to ``log``);
+    fail loudly."""
+    print(f"\n$ marl-vlcm {job} {' '.join(args)}", flush=True)
+    try:
+        grid.run_job(job, list(args), log, echo=True)
+    except RuntimeError as error:
+        raise RuntimeError(f"stage failed: {error}") from error
 
 
 def run(cfg: PipelineConfig) -> dict[str, Any]:
@@ -86,30 +85,31 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
         raise ValueError(f"stages {unknown} are invalid; valid: {', '.join(STAGES)}")
     root = Path(cfg.run_dir).resolve()
     data, checkpoint = root / "data", root / "pretrain" / "checkpoint"
+    log = root / "pipeline.log"
     timings: dict[str, float] = {}
     for stage in cfg.stages:
         start = time.perf_counter()
         print(f"\n=== stage {STAGES.index(stage) + 1}/{len(STAGES)}: {stage} ===", flush=True)
         if stage == "collect":
-            levels = [f"levels={_hydra_value(cfg.levels)}"] if cfg.levels else []
+            levels = [grid.override("levels", cfg.levels)] if cfg.levels else []
             for name, split, seed, episodes in (("train", cfg.id_split, 0, cfg.episodes),
                                                 ("calib", cfg.id_split, 3, cfg.test_episodes),
                                                 ("test", cfg.id_split, 1, cfg.test_episodes),
                                                 ("ood", cfg.ood_split, 2, cfg.test_episodes)):
-                marl_vlcm("collect", f"split={split}", f"seed={seed}", f"episodes={episodes}",
+                marl_vlcm(log, "collect", f"split={split}", f"seed={seed}", f"episodes={episodes}",
                           f"max_steps={cfg.max_steps}", f"out_dir={data / name}", *levels)
         elif stage == "pretrain":
-            marl_vlcm("pretrain", f"data.train=[{data / 'train'}]", f"data.calibration=[{data / 'calib'}]",
+            marl_vlcm(log, "pretrain", f"data.train=[{data / 'train'}]", f"data.calibration=[{data / 'calib'}]",
                       f"steps={cfg.pretrain_steps}", f"data.clip.horizon={cfg.horizon}", "data.clip.clips_per_episode=16",
                       *logger_args(cfg.logger), f"run_dir={root / 'pretrain'}",
-                      f"resume={str((root / 'pretrain' / 'trainer_state.pt').is_file()).lower()}")
+                      grid.override("resume", (root / "pretrain" / "trainer_state.pt").is_file()))
         elif stage == "evaluate":
-            marl_vlcm("evaluate-critic", f"checkpoint={checkpoint}",
+            marl_vlcm(log, "evaluate-critic", f"checkpoint={checkpoint}",
                       f"+splits={{id: [{data / 'test'}], ood: [{data / 'ood'}]}}", "clips=50",
                       f"run_dir={root / 'evaluation'}")
         elif stage == "compare":
-            marl_vlcm("compare", f"checkpoint={checkpoint}", f"tasks={_hydra_value(cfg.tasks)}",
-                      f"critics={_hydra_value(cfg.critics)}", f"seeds={_hydra_value(cfg.seeds)}",
+            marl_vlcm(log, "compare", f"checkpoint={checkpoint}", grid.override("tasks", cfg.tasks),
+                      grid.override("critics", cfg.critics), grid.override("seeds", cfg.seeds),
                       f"total_frames={cfg.mappo_frames}", f"frames_per_batch={cfg.frames_per_batch}",
                       f"num_envs={cfg.num_envs}", f"max_steps={cfg.mappo_max_steps}", f"run_dir={root / 'compare'}",
                       # the training curve (no evaluation episodes: a smoke-scale budget), the same verdict logic

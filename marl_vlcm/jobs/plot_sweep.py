@@ -86,7 +86,8 @@ def run(cfg: PlotSweepConfig) -> Path:
     if cfg.key not in logged:
         raise ValueError(f"key={cfg.key!r} is invalid: no run below {cfg.root} logged it; valid: {', '.join(logged)}")
     runs = sum(len(r) for r in groups.values())
-    path = plot_curves(dict(sorted(curves.items())), Path(cfg.run_dir) / "sweep.png", title=f"{runs} runs under {cfg.root}", key=cfg.key)
+    path = plot_curves(dict(sorted(curves.items())), Path(cfg.run_dir) / "sweep.png",
+                       title=f"{runs} runs under {cfg.root}", key=cfg.key)
     print(f"wrote {path}")
     return path
 

@@ -33,8 +33,17 @@ import numpy as np
 
 from marl_vlcm import grid
 from marl_vlcm.jobs.compare import config as _config
-from marl_vlcm.jobs.compare.config import (BASELINE, CRITICS, VALUE_KEYS, CompareConfig, CompareTask, default_tasks,
-                                           frames, task_seeds, train_args)
+from marl_vlcm.jobs.compare.config import (
+    BASELINE,
+    CRITICS,
+    VALUE_KEYS,
+    CompareConfig,
+    CompareTask,
+    default_tasks,
+    frames,
+    task_seeds,
+    train_args,
+)
 from marl_vlcm.jobs.compare.references import reference_returns
 from marl_vlcm.jobs.compare.runs import RECORD, grid_runs, jobs, run_key
 
@@ -52,8 +61,8 @@ def validate(cfg: CompareConfig) -> list[Any]:
     _config.validate(cfg)
     root = Path(cfg.run_dir)
     runs = jobs(cfg)
-    return grid.validate_children("train", [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs],
-                                  [run_key(t, c, s) for t, c, s in runs])
+    arg_lists = [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs]
+    return grid.validate_children("train", arg_lists, [run_key(t, c, s) for t, c, s in runs])
 
 
 def run(cfg: CompareConfig) -> dict[str, Any]:

@@ -47,8 +47,9 @@ ${plots}
 """)
 EVAL_NOTE = Template(" (the deterministic policy on ${episodes} episodes, ${points} times per run)")
 TRAIN_NOTE = " (episodes that ended in each training batch)"
-PARTIAL = Template("""**Partial grid**: ${pending} runs not finished yet; every figure below is of the finished runs only \
-(finished / planned seeds per task and critic below). The same command without `report_only=true` continues the grid.
+PARTIAL = Template("""**Partial grid**: ${pending} runs not finished yet; every figure below is of the finished runs \
+only (finished / planned seeds per task and critic below). The same command without `report_only=true` continues \
+the grid.
 
 ${table}
 
@@ -119,13 +120,15 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         table = markdown_table(["task", *cfg.critics], [[t.name, *(f"{done.get((t.name, c), 0)} / {planned[t.name]}"
                                                                   for c in cfg.critics)] for t in cfg.tasks])
         partial = PARTIAL.substitute(pending=len(pending), table=table)
-    task_rows = [[t.name, t.split.upper(), f"{t.env} {t.overrides or ''}", len(task_seeds(cfg, t)), f"{frames(cfg, t):,}",
-                  _number(results[t.name]["references"]["random"]), _number(results[t.name]["references"]["expert"])]
+    task_rows = [[t.name, t.split.upper(), f"{t.env} {t.overrides or ''}", len(task_seeds(cfg, t)),
+                  f"{frames(cfg, t):,}", _number(results[t.name]["references"]["random"]),
+                  _number(results[t.name]["references"]["expert"])]
                  for t in tasks]
     result_rows = []
     for task in tasks:
         for critic, c in results[task.name]["critics"].items():
-            ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")}) for key in VALUE_KEYS)
+            ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")})
+                       for key in VALUE_KEYS)
             result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])),
                                 ci_text(Interval(**c["auc_ci"])), _reach(c["frames_to_90"]), ci_text(ev), ci_text(rho),
                                 f"{np.mean(c['wall_s']):.0f}"])
