@@ -202,13 +202,14 @@ def out_of_scope(relative: str, args: Sequence[str], job: str = "train") -> bool
     return any(relative.startswith(p) for p in OTHER_WORLDS.get(world_family(named.get("env", "")), ()))
 
 
-def code_scope(args: Sequence[str], job: str = "train") -> dict[str, str]:
+def code_scope(args: Sequence[str], job: str = "train", package: Path | None = None) -> dict[str, str]:
     """A run's code version: the package version and a sha256 of the run code in its scope
-    (:func:`out_of_scope`), so that editing another critic, world family or job leaves finished runs valid."""
+    (:func:`out_of_scope`; ``package``: the package folder, by default this one), so that editing another
+    critic, world family or job leaves finished runs valid, and editing code in the scope reruns them."""
     import marl_vlcm
 
     digest = hashlib.sha256()
-    for relative, path in code_files():
+    for relative, path in code_files(package):
         if not out_of_scope(relative, args, job):
             digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
     return {"version": marl_vlcm.__version__, "scoped_sha256": digest.hexdigest()}
@@ -405,6 +406,7 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
         resumable = any(s.resume_marker and s.resume_marker.exists() for s in run.steps)
         if run.run_dir.exists() and garbled and not resumable:
             log(f"rerun {run.run_dir}: nothing to resume from (the old run moved to {move_to_stale(run.run_dir)})")
+        run.run_dir.mkdir(parents=True, exist_ok=True)
         return "resume" if resumable else "start"
     old = _saved_record(run, record_name, log)
     reasons = record_differences(old, run.record, record_name) if run.run_dir.exists() else []
