@@ -9,7 +9,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from marl_vlcm.algorithms.value_quality import explained_variance, realised_returns, spearman, value_quality
+from marl_vlcm.algorithms.value_quality import realised_returns, value_quality
+from marl_vlcm.metrics import explained_variance, spearman
 
 
 def test_realised_returns_stop_at_episode_ends_and_exclude_the_unfinished_tail() -> None:
