@@ -18,9 +18,9 @@ from tensordict import NonTensorStack, TensorDict
 from marl_vlcm import cli
 from marl_vlcm.critics.vlcm import losses
 from marl_vlcm.critics.vlcm.backbones import load_backbone, save_tiny
-from marl_vlcm.critics.vlcm.checkpoint import load_critic, load_trainable_state, model_config, save_critic
+from marl_vlcm.critics.vlcm.checkpoint import load_trainable_state, model_config
 from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, clip_values,
-                                          is_lora_target, trainable_parameters)
+                                          is_lora_target, load_critic, save_critic, trainable_parameters)
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 from marl_vlcm.jobs.evaluate_critic import value_metrics
 

@@ -14,9 +14,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from marl_vlcm import cli
+from marl_vlcm import cli, hub
 from marl_vlcm.critics.vlcm import checkpoint as ckpt
-from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig, load_critic
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
 SMALL = {"gat_hidden": 32, "gat_heads": 2}
@@ -120,8 +120,8 @@ def test_model_card_names_backbone_data_recipe_and_table(lora_dir, tmp_path: Pat
         assert text in card, text
     copy = tmp_path / "card"
     shutil.copytree(directory, copy)
-    ckpt.write_model_card(copy, ckpt.read_card(copy), evaluation="| split | world | Spearman |\n| ID | offroad | 0.9 |")
-    ckpt.write_model_card(copy, ckpt.read_card(copy))  # a rewrite keeps the table
+    ckpt.write_model_card(copy, hub.read_card(copy), evaluation="| split | world | Spearman |\n| ID | offroad | 0.9 |")
+    ckpt.write_model_card(copy, hub.read_card(copy))  # a rewrite keeps the table
     assert "## Evaluation\n\n| split | world | Spearman |" in (copy / "README.md").read_text()
 
 
@@ -171,10 +171,10 @@ def test_old_format_is_refused_with_the_conversion_command_then_converted(batch:
     model = trained("lora")
     old = tmp_path / "old"
     old.mkdir()
-    save_file({k: v.contiguous() for k, v in model.trainable_state_dict().items()}, str(old / ckpt.LEGACY_WEIGHTS))
+    save_file({k: v.contiguous() for k, v in model.trainable_state_dict().items()}, str(old / hub.LEGACY_WEIGHTS))
     fingerprint = {k: v for k, v in ckpt.backbone_fingerprint(model.backbone).items() if k != "tokenizer_sha256"}
-    (old / ckpt.LEGACY_CARD).write_text(json.dumps({**CARD, "model": asdict(model.cfg), "backbone": fingerprint}))
-    with pytest.raises(ckpt.LegacyCheckpointError, match=f"marl-vlcm convert-checkpoint src={old} dst="):
-        ckpt.load_critic(old)
+    (old / hub.LEGACY_CARD).write_text(json.dumps({**CARD, "model": asdict(model.cfg), "backbone": fingerprint}))
+    with pytest.raises(hub.LegacyCheckpointError, match=f"marl-vlcm convert-checkpoint src={old} dst="):
+        load_critic(old)
     cli.main(["convert-checkpoint", f"src={old}", f"dst={tmp_path / 'new'}", f"run_dir={tmp_path / 'log'}"])
     assert torch.equal(values(VisionLanguageCritic.from_pretrained(tmp_path / "new"), batch), values(model, batch))

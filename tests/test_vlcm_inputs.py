@@ -183,7 +183,7 @@ def test_the_planner_hint_option_narrows_the_offroad_layout() -> None:
 
 
 def collect(out, *extra: str):
-    from marl_vlcm import cli
+    from marl_vlcm import cli, hub
 
     cli.main(["collect", "env=offroad-2ag", f"out_dir={out}", "episodes=2", "+overrides.max_steps=8",
               "+overrides.map_size=24", "episodes_per_shard=2", "pilot_episodes=0",
@@ -197,8 +197,7 @@ def test_pretrain_without_the_planner_hint_records_its_layout_and_refuses_old_ch
     inputs) is refused with the reason."""
     import json
 
-    from marl_vlcm import cli
-    from marl_vlcm.critics.vlcm import checkpoint as ckpt
+    from marl_vlcm import cli, hub
     from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
     unhinted = collect(tmp_path / "unhinted", "+overrides.planner_hint=false")
@@ -219,8 +218,8 @@ def test_pretrain_without_the_planner_hint_records_its_layout_and_refuses_old_ch
         assert torch.isfinite(critic(clips)["value"]).all()
         with pytest.raises(ValueError, match="trained on 35.*planner_hint"):
             critic(collate_clips(list(ClipDataset(str(hinted), config))))
-    card = json.loads((run / "checkpoint" / ckpt.CONFIG).read_text())
-    assert card["format_version"] == ckpt.FORMAT_VERSION == 3
-    (run / "checkpoint" / ckpt.CONFIG).write_text(json.dumps({**card, "format_version": 2}))
-    with pytest.raises(ckpt.CheckpointVersionError, match="format_version 2.*fixed observation slots.*retrain"):
+    card = json.loads((run / "checkpoint" / hub.CONFIG).read_text())
+    assert card["format_version"] == hub.FORMAT_VERSION == 3
+    (run / "checkpoint" / hub.CONFIG).write_text(json.dumps({**card, "format_version": 2}))
+    with pytest.raises(hub.CheckpointVersionError, match="format_version 2.*fixed observation slots.*retrain"):
         VisionLanguageCritic.from_pretrained(run / "checkpoint")

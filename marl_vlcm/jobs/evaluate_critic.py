@@ -220,9 +220,10 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
 
 
 def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
-    from marl_vlcm.critics.vlcm.checkpoint import load_critic, write_model_card
-    from marl_vlcm.critics.vlcm.model import world_family
+    from marl_vlcm.critics.vlcm.checkpoint import write_model_card
+    from marl_vlcm.critics.vlcm.model import load_critic
     from marl_vlcm.data import dataset_dirs
+    from marl_vlcm.envs.info import world_family
     from marl_vlcm.plots import plot_value_scatter
 
     sources = {split: dataset_dirs(list(dirs)) for split, dirs in cfg.splits.items()}

@@ -27,7 +27,11 @@ import torch
 
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+from marl_vlcm.data import ClipConfig, ClipDataset, dataset_dirs, discounted_returns
+from marl_vlcm.envs.info import world_family
+from marl_vlcm.hub import read_card
 from marl_vlcm.io import atomic_path
+from marl_vlcm.metrics import explained_variance, spearman
 
 TARGETS = ("td", "mc")
 
@@ -76,11 +80,7 @@ class MlpPretrainConfig:
 
 def resolve(cfg: MlpPretrainConfig) -> dict[str, Any]:
     """Data directories, gamma, horizon and target of the run: the ``like`` card's, or the config's."""
-    from marl_vlcm.data import dataset_dirs
-
     if cfg.like is not None:
-        from marl_vlcm.critics.vlcm.checkpoint import read_card
-
         card = read_card(cfg.like)
         return {"data": dataset_dirs(list(card["data"]["train"])), "gamma": float(card["gamma"]),
                 "horizon": int(card["horizon"]), "target": str(card.get("target", "td"))}
@@ -102,9 +102,6 @@ class StepTable:
 
 def step_tables(net: ObservationValueNet, dirs: list[str], gamma: float, horizon: int) -> list[StepTable]:
     """The dataset's steps, grouped by (family, team size)."""
-    from marl_vlcm.data import ClipConfig, ClipDataset, discounted_returns
-    from marl_vlcm.envs.info import world_family
-
     groups: dict[tuple[int, int], dict[str, list]] = {}
     dataset = ClipDataset(dirs, ClipConfig(frames=False, bootstrap=False, shuffle_buffer=0))
     for _, episode in dataset.episodes():
@@ -144,8 +141,6 @@ def set_statistics(net: ObservationValueNet, tables: list[StepTable]) -> None:
 
 def fit_quality(net: ObservationValueNet, tables: list[StepTable]) -> dict[str, float]:
     """Explained variance and Spearman of the critic's values against the Monte-Carlo returns."""
-    from marl_vlcm.algorithms.value_quality import explained_variance, spearman
-
     with torch.no_grad():
         pred = torch.cat([net(t.features, t.family) for t in tables]).numpy()
     truth = torch.cat([t.mc for t in tables]).numpy()

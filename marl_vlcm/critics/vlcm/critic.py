@@ -30,6 +30,9 @@ import torch
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 from marl_vlcm.critics.base import Critic
+from marl_vlcm.critics.vlcm.checkpoint import checkpoint_tokenizer, model_config
+from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_weights
+from marl_vlcm.hub import read_card
 from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE
 
 WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
@@ -72,9 +75,6 @@ class VlcmCritic(Critic):
 
     def __init__(self, cfg, world) -> None:
         super().__init__()
-        from marl_vlcm.critics.vlcm.checkpoint import checkpoint_tokenizer, load_weights, model_config, read_card
-        from marl_vlcm.critics.vlcm.model import VisionLanguageCritic
-
         self.cfg, self.world = cfg, world
         model_cfg, self.horizon, self.gamma = cfg.model, cfg.horizon, None
         if cfg.checkpoint is not None:

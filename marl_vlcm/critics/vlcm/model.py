@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +22,14 @@ from huggingface_hub import ModelHubMixin
 from tensordict import TensorDict
 from torch import nn
 
+from marl_vlcm.critics.vlcm.backbones import BACKBONES, load_backbone
+from marl_vlcm.critics.vlcm.checkpoint import (FILE_ENTRIES, TOKENIZER, backbone_fingerprint, check_fingerprint,
+                                               checkpoint_tokenizer, load_trainable_state, model_config,
+                                               write_atomically, write_card, write_tensors)
 from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig, world_family  # noqa: F401  (re-exported)
 from marl_vlcm.envs.info import ObservationLayout
+from marl_vlcm.envs.registry import observation_layout
+from marl_vlcm.hub import FORMAT, FORMAT_VERSION, read_card, resolve
 
 # LoRA targets, as full-match regexes on module paths: the vision tower's and the LM's attention and MLP
 # projections only, so the VLCM's own modules (graph, projection, heads) never match.
@@ -81,8 +87,6 @@ def relative_features(own: torch.Tensor, layout: ObservationLayout) -> torch.Ten
 def world_layout(world: str) -> ObservationLayout | None:
     """The observation layout world ``world`` declares with its default config, from the env registry (no
     world is built): the fallback for clips that carry no ``layout`` of their own."""
-    from marl_vlcm.envs.registry import observation_layout
-
     return observation_layout(world)
 
 
@@ -243,8 +247,6 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
 
     def __init__(self, cfg: VlcmModelConfig, backbone=None, tokenizer=None) -> None:
         super().__init__()
-        from marl_vlcm.critics.vlcm.backbones import load_backbone
-
         self.cfg = cfg
         self.card: dict[str, Any] = {}
         dtype = torch.bfloat16 if cfg.dtype == "bf16" else torch.float32
@@ -274,16 +276,34 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
     def _save_pretrained(self, save_directory: Path) -> None:
-        from marl_vlcm.critics.vlcm.checkpoint import write_pretrained
+        self.write_checkpoint(save_directory, self.card)
 
-        write_pretrained(save_directory, self, self.card)
+    def write_checkpoint(self, directory: str | Path, card: dict[str, Any]) -> Path:
+        """Write every file of a checkpoint of this model, with the training metadata ``card`` (convention,
+        horizon, gamma, step, ...), into ``directory`` (not atomic: see :func:`save_critic`)."""
+        directory = Path(directory)
+        cfg = asdict(self.cfg)
+        cfg["backbone_revision"] = cfg.get("backbone_revision") or getattr(self.backbone.model.config, "_commit_hash", None)
+        state = self.trainable_state_dict()
+        lora_config = None
+        if any("lora_" in k for k in state):
+            from peft import LoraConfig
+
+            source = BACKBONES[cfg["backbone"]].source if cfg["backbone"] in BACKBONES else cfg["backbone"]
+            lora_config = LoraConfig(r=cfg["lora_rank"], lora_alpha=cfg["lora_alpha"], lora_dropout=cfg["lora_dropout"],
+                                     target_modules=LORA_TARGETS, bias="none", base_model_name_or_path=source,
+                                     revision=cfg["backbone_revision"])
+        write_tensors(directory, state, lora_config)
+        if self.backbone.name == "tiny":  # built, not downloaded: the tokenizer travels with the checkpoint
+            (directory / TOKENIZER).write_text(self.backbone.tokenizer.backend_tokenizer.to_str())
+        write_card(directory, {**card, "format": FORMAT, "format_version": FORMAT_VERSION, "model": cfg,
+                               "backbone_fingerprint": backbone_fingerprint(self.backbone)})
+        return directory
 
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: str | None = None, cache_dir: str | None = None,
                          force_download: bool = False, local_files_only: bool = False, token: str | bool | None = None,
                          backbone=None, **model_overrides: Any) -> "VisionLanguageCritic":
-        from marl_vlcm.critics.vlcm.checkpoint import load_critic, resolve
-
         directory = resolve(model_id, revision, cache_dir=cache_dir, force_download=force_download,
                             local_files_only=local_files_only, token=token)
         return load_critic(directory, backbone=backbone, **model_overrides)[0]
@@ -408,6 +428,42 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
                 raise ValueError(f"world {world!r} is of family {family!r}; valid: {', '.join(families)}")
             index.append(families.index(family))
         return torch.tensor(index, device=self.value_shift.device)
+
+
+def save_critic(directory: str | Path, model: VisionLanguageCritic, card: dict[str, Any]) -> Path:
+    """Write a checkpoint of ``model`` with ``card`` (convention, horizon, gamma, step, ...) into ``directory``
+    atomically (a sibling temp dir renamed into place); a full disk raises an ``OSError(ENOSPC)`` naming
+    the directory."""
+    return write_atomically(directory, lambda tmp: model.write_checkpoint(tmp, card))
+
+
+def load_critic(directory: str | Path, backbone=None, **model_overrides: Any) -> tuple[VisionLanguageCritic, dict[str, Any]]:
+    """The :class:`VisionLanguageCritic` of a checkpoint folder and its card. ``backbone``: an already loaded
+    one to reuse (not yet wrapped with adapters); it must match the checkpoint's fingerprint."""
+    card = read_card(directory)
+    model = VisionLanguageCritic(model_config(card, **model_overrides), backbone=backbone,
+                                 tokenizer=checkpoint_tokenizer(directory, card))
+    load_weights(model, directory)
+    model.card = {k: v for k, v in card.items() if k not in FILE_ENTRIES}
+    return model, card
+
+
+def load_weights(model: VisionLanguageCritic, directory: str | Path, allow_new_adapters: bool = False) -> dict[str, Any]:
+    """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint.
+    ``allow_new_adapters``: a ``frozen`` checkpoint may seed a ``lora`` model (its fresh adapters start
+    as the identity: LoRA's B matrices are zero)."""
+    card = read_card(directory)
+    check_fingerprint(directory, card, model.backbone)
+    state = load_trainable_state(directory)
+    missing = set(model.trainable_state_dict()) - set(state)
+    if allow_new_adapters:
+        missing = {k for k in missing if "lora_" not in k}
+    unexpected = set(state) - set(model.state_dict())
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {directory} does not fit the model (mode {card['model']['mode']!r}): missing "
+                         f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
+    model.load_state_dict(state, strict=False)
+    return card
 
 
 def clip_values(outputs: TensorDict, index: torch.Tensor) -> TensorDict:

@@ -34,11 +34,12 @@ from tqdm import tqdm
 from marl_vlcm.checkpoint import (config_differences, default_values, load_checkpoint, non_finite_tensors,
                                   save_checkpoint)
 from marl_vlcm.critics.vlcm.backbones import tiny_corpus_sha256
-from marl_vlcm.critics.vlcm.checkpoint import load_weights, read_card, save_critic
 from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_loss, pinball_loss, ranking_loss,
                                            value_loss)
-from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values
+from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values, load_weights, save_critic
 from marl_vlcm.data import ClipDataset, collate_clips, dataset_dirs, shard_urls
+from marl_vlcm.hub import read_card
+from marl_vlcm.io import remove_stale_temps
 
 CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
 # Config fields a resumed pretraining may change; every other one must equal the saved run's.
@@ -140,8 +141,6 @@ class VlcmTrainer:
         self.history: list[dict[str, float]] = []
         self.logger = None
         self._peeked = None  # a micro-batch taken from the stream to check a checkpoint's loss
-        from marl_vlcm.io import remove_stale_temps
-
         if self.dist.rank == 0:
             remove_stale_temps(self.run_dir)  # temp files and directories of a killed run
         if cfg.resume:
