@@ -1,6 +1,8 @@
-"""Layers point one way: ``envs`` knows nothing of ``critics`` or ``algorithms`` (nor of ``jobs``), and no
-job (a module behind ``marl-vlcm <job>``) imports another. Checked on the source with ``ast``, so an
-import inside a function counts as much as one at the top."""
+"""Layers point one way: ``envs`` knows nothing of the dataset layer, ``critics``, ``algorithms`` or ``jobs``;
+``data`` knows nothing of ``critics``, ``algorithms`` or ``jobs``; critics know nothing of ``algorithms`` or
+``jobs``, and no critic package imports another; no job (a module behind ``marl-vlcm <job>``) imports
+another. Checked on the source with ``ast``, so an import inside a function counts as much as one at the
+top."""
 
 from __future__ import annotations
 
@@ -12,7 +14,9 @@ import pytest
 from marl_vlcm.cli import JOBS
 
 PACKAGE = Path(__file__).resolve().parents[1] / "marl_vlcm"
-ENVS_MUST_NOT_IMPORT = ("marl_vlcm.critics", "marl_vlcm.algorithms", "marl_vlcm.jobs")
+ENVS_MUST_NOT_IMPORT = ("marl_vlcm.data", "marl_vlcm.critics", "marl_vlcm.algorithms", "marl_vlcm.jobs")
+DATA_MUST_NOT_IMPORT = ("marl_vlcm.critics", "marl_vlcm.algorithms", "marl_vlcm.jobs")
+CRITICS_MUST_NOT_IMPORT = ("marl_vlcm.algorithms", "marl_vlcm.jobs")
 
 
 def module_name(path: Path) -> str:
@@ -38,14 +42,30 @@ def imported_modules(source: str, module: str, is_package: bool = False) -> set[
     return found
 
 
+def within(module: str, prefix: str) -> bool:
+    return module == prefix or module.startswith(prefix + ".")
+
+
+def critic_package(module: str, packages: set[str]) -> str | None:
+    """The critic package (``marl_vlcm.critics.<name>``, one of ``packages``) that ``module`` lies in or names."""
+    return next((p for p in packages if within(module, p)), None)
+
+
 def violations(sources: dict[str, tuple[str, bool]], jobs: set[str]) -> list[str]:
     """``importer -> imported`` pairs that break the layers, for sources ``{module: (text, is_package)}``."""
     bad = []
+    critic_packages = {m for m, (_, is_package) in sources.items()
+                       if is_package and m.startswith("marl_vlcm.critics.") and m.count(".") == 2}
     for module, (text, is_package) in sorted(sources.items()):
         imports = imported_modules(text, module, is_package)
-        if module == "marl_vlcm.envs" or module.startswith("marl_vlcm.envs."):
+        for layer, forbidden in (("marl_vlcm.envs", ENVS_MUST_NOT_IMPORT), ("marl_vlcm.data", DATA_MUST_NOT_IMPORT),
+                                 ("marl_vlcm.critics", CRITICS_MUST_NOT_IMPORT)):
+            if within(module, layer):
+                bad += [f"{module} -> {m}" for m in sorted(imports) if any(within(m, p) for p in forbidden)]
+        own = critic_package(module, critic_packages)
+        if own is not None:
             bad += [f"{module} -> {m}" for m in sorted(imports)
-                    if any(m == p or m.startswith(p + ".") for p in ENVS_MUST_NOT_IMPORT)]
+                    if critic_package(m, critic_packages) not in (None, own)]
         if module in jobs:
             bad += [f"{module} -> {m}" for m in sorted(imports & (jobs - {module}))]
     return bad
@@ -55,9 +75,10 @@ def package_sources() -> dict[str, tuple[str, bool]]:
     return {module_name(p): (p.read_text(), p.name == "__init__.py") for p in PACKAGE.rglob("*.py")}
 
 
-def test_envs_import_no_critic_algorithm_or_job_and_no_job_imports_another() -> None:
+def test_layers_point_one_way() -> None:
     sources = package_sources()
     assert "marl_vlcm.envs.torchrl_env" in sources and set(JOBS.values()) <= set(sources)
+    assert {"marl_vlcm.data.clips", "marl_vlcm.critics.mlp.pretrain", "marl_vlcm.critics.vlcm.trainer"} <= set(sources)
     assert violations(sources, set(JOBS.values())) == []
 
 
@@ -68,10 +89,27 @@ def test_layer_check_catches_each_kind_of_violation() -> None:
         "marl_vlcm.envs.x": ("def f():\n    from marl_vlcm.critics.registry import WorldInfo\n", False),
         "marl_vlcm.envs.y": ("from ..algorithms import mappo\n", False),
         "marl_vlcm.envs.z": ("import marl_vlcm.keys\nfrom marl_vlcm.envs import info\n", False),
+        "marl_vlcm.envs.w": ("from marl_vlcm.data import Episode\n", False),
+        "marl_vlcm.data.clips": ("from marl_vlcm.envs.info import world_family\nfrom .episodes import Episode\n"
+                                 "def f():\n    from marl_vlcm.critics.vlcm import config\n", False),
+        "marl_vlcm.critics.a": ("", True),
+        "marl_vlcm.critics.a.model": ("from marl_vlcm.critics.base import Critic\nfrom . import config\n"
+                                      "from marl_vlcm.data import ClipConfig\n", False),
+        "marl_vlcm.critics.b": ("", True),
+        "marl_vlcm.critics.b.fit": ("def f():\n    from marl_vlcm.critics.a.model import read\n"
+                                    "    from marl_vlcm.algorithms.value_quality import spearman\n", False),
         "marl_vlcm.jobs.a": ("from marl_vlcm.jobs import b\n", False),
         "marl_vlcm.jobs.b": ("from marl_vlcm.jobs.train_config import EnvConfig\n", False),
     }
-    assert violations(sources, jobs) == ["marl_vlcm.envs.x -> marl_vlcm.critics.registry",
+    assert violations(sources, jobs) == ["marl_vlcm.critics.b.fit -> marl_vlcm.algorithms.value_quality",
+                                         "marl_vlcm.critics.b.fit -> marl_vlcm.algorithms.value_quality.spearman",
+                                         "marl_vlcm.critics.b.fit -> marl_vlcm.critics.a.model",
+                                         "marl_vlcm.critics.b.fit -> marl_vlcm.critics.a.model.read",
+                                         "marl_vlcm.data.clips -> marl_vlcm.critics.vlcm",
+                                         "marl_vlcm.data.clips -> marl_vlcm.critics.vlcm.config",
+                                         "marl_vlcm.envs.w -> marl_vlcm.data",
+                                         "marl_vlcm.envs.w -> marl_vlcm.data.Episode",
+                                         "marl_vlcm.envs.x -> marl_vlcm.critics.registry",
                                          "marl_vlcm.envs.x -> marl_vlcm.critics.registry.WorldInfo",
                                          "marl_vlcm.envs.y -> marl_vlcm.algorithms",
                                          "marl_vlcm.envs.y -> marl_vlcm.algorithms.mappo",

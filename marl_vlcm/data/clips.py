@@ -52,6 +52,7 @@ from tensordict import NonTensorStack, TensorDict
 from marl_vlcm.data.episodes import (DataError, Episode, ShardCheck, decode_episode, decode_png, read_samples,
                                      verify_shard)
 from marl_vlcm.envs.info import ObservationLayout, world_family
+from marl_vlcm.envs.registry import observation_layout
 
 CONVENTIONS = ("forward", "causal")
 ON_ERROR = ("raise", "skip")
@@ -359,8 +360,6 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
 
 @functools.lru_cache(maxsize=256)
 def _layout(world: str, config: str) -> ObservationLayout | None:
-    from marl_vlcm.envs.registry import observation_layout
-
     return observation_layout(world, **json.loads(config))
 
 
