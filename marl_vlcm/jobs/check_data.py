@@ -20,7 +20,8 @@ MANIFEST = "manifest.json"
 @dataclass
 class CheckDataConfig:
     """Attributes:
-        dir: a dataset directory written by ``marl-vlcm collect`` (its ``manifest.json`` and shards).
+        dir: a dataset directory written by ``marl-vlcm collect`` (its ``manifest.json`` and shards), or a
+            split directory holding one per world (``collect split=...``): each is checked.
         decode_frames: also decode every PNG frame (slower; checksums already cover the bytes).
     """
 
@@ -74,16 +75,27 @@ def check_dataset(directory: str | Path, decode_frames: bool = False) -> dict[st
             "samples": samples, "frames": frames, "levels": stats}
 
 
+def dataset_dirs(directory: str | Path) -> list[Path]:
+    """``directory`` itself when it is a dataset, else the datasets of a split directory (sorted); a dataset
+    directory without its manifest is left in, so that its check names what is missing."""
+    directory = Path(directory)
+    worlds = sorted(p.parent for p in directory.glob(f"*/{MANIFEST}"))
+    return worlds if worlds and not (directory / MANIFEST).is_file() else [directory]
+
+
 def run(cfg: CheckDataConfig) -> dict[str, Any]:
-    try:
-        report = check_dataset(cfg.dir, cfg.decode_frames)
-    except DataError as exc:
-        raise SystemExit(f"check-data: FAILED: {exc}") from exc
-    print(f"{report['dir']}: {report['world']}: {report['shards']} shards, {report['samples']} episodes, "
-          f"{report['frames']} frames: OK")
-    for name, s in report["levels"].items():
-        print(f"  {name:<16} {s['episodes']:5d} episodes  return {s['mean']:8.3f} ± {s['std']:.3f}")
-    return report
+    reports = []
+    for directory in dataset_dirs(cfg.dir):
+        try:
+            report = check_dataset(directory, cfg.decode_frames)
+        except DataError as exc:
+            raise SystemExit(f"check-data: FAILED: {exc}") from exc
+        print(f"{report['dir']}: {report['world']}: {report['shards']} shards, {report['samples']} episodes, "
+              f"{report['frames']} frames: OK")
+        for name, s in report["levels"].items():
+            print(f"  {name:<16} {s['episodes']:5d} episodes  return {s['mean']:8.3f} ± {s['std']:.3f}")
+        reports.append(report)
+    return reports[0] if len(reports) == 1 else {"dir": cfg.dir, "datasets": reports}
 
 
 def register_configs() -> None:

@@ -1,0 +1,89 @@
+"""The README's quickstart runs as written: its shell commands, in order, from an empty folder, at a tiny scale.
+
+The commands are read from the README's quickstart block, so an edit there is what this test runs. Only the
+scale changes: each job gets overrides appended (Hydra keeps the last value of a key) and the splits are
+swapped for their one-world smoke versions.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from marl_vlcm import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+# the splits of the quickstart -> their one-world smoke versions
+SPLITS = {"split=id-test": "split=tiny-id", "split=ood-test": "split=tiny-ood", "split=id": "split=tiny-id"}
+TINY_TRAIN = ["total_frames=80", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10",
+              "+env.overrides.map_size=24", "algorithm.epochs=1", "algorithm.minibatches=1", "actor.hidden=[8]",
+              "eval.episodes=1", "eval.video=false", "logger.wandb=false"]
+TINY_PRETRAIN = ["steps=2", "data.clip.horizon=4", "data.clip.clips_per_episode=2", "data.clip.shuffle_buffer=4",
+                 "data.workers=0", "batch_size=2", "micro_batch=2", "model.gat_hidden=16", "model.gat_heads=2",
+                 "warmup_steps=1", "stats_clips=8", "logger.wandb=false"]
+TINY_TASK = "tasks=[{name: offroad-2ag, env: offroad-2ag, split: id, overrides: {map_size: 24}}]"
+# job -> overrides that shrink it (appended after the README's own)
+TINY = {
+    "demo": ["episodes=1", "max_steps=5", "resolution=64"],
+    "collect": ["episodes=2", "max_steps=12", "episodes_per_shard=2", "pilot_episodes=1",
+                "levels=[{name: random, kind: random}, {name: expert}]"],
+    "check-data": [],
+    "pretrain": TINY_PRETRAIN,
+    "evaluate-critic": ["clips=4", "bootstrap_resamples=20", "adapt_episodes=[0]"],
+    "pretrain-mlp": ["steps=2", "batch_size=8"],
+    "critic-grid": ["clips=4", "variants=[{name: tiny-lora, overrides: ['model.mode=lora']}]",
+                    "pretrain_overrides=[" + ",".join(f"'{o}'" for o in TINY_PRETRAIN) + "]"],
+    "train": TINY_TRAIN,
+    "evaluate-policy": ["episodes=1"],
+    "compare": [TINY_TASK, "total_frames=80", "frames_per_batch=40", "num_envs=2", "max_steps=10", "seeds=[0]",
+                "eval_episodes=1", "eval_points=1", "reference_episodes=1", "bootstrap_reps=20",
+                "train_overrides=['actor.hidden=[8]','algorithm.epochs=1','algorithm.minibatches=1']"],
+    "plot-sweep": [],
+    "pipeline": ["id_split=tiny-id", "ood_split=tiny-ood", "episodes=2", "test_episodes=2", "max_steps=12",
+                 "pretrain_steps=2", "horizon=4", "mappo_frames=80", "frames_per_batch=40", "num_envs=2",
+                 "mappo_max_steps=10", "levels=[{name: random, kind: random}, {name: expert}]", TINY_TASK],
+}
+
+
+def quickstart_commands() -> list[list[str]]:
+    """The ``marl-vlcm`` commands of the README's quickstart block, continuation lines joined, comments cut."""
+    text = README.read_text()
+    section = text[text.index("## Quickstart"):]
+    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
+    commands = []
+    for line in block.replace("\\\n", " ").splitlines():
+        words = shlex.split(line, comments=True)
+        if words:
+            assert words[0] == "marl-vlcm", f"the quickstart runs marl-vlcm only: {line!r}"
+            commands.append(words[1:])
+    return commands
+
+
+def tiny(args: list[str]) -> list[str]:
+    """One quickstart command at the test's scale."""
+    job, rest = args[0], args[1:]
+    rest = [next((new for old, new in SPLITS.items() if arg == old), arg) for arg in rest]
+    return [job, *rest, *TINY[job]]
+
+
+def test_quickstart_covers_every_job() -> None:
+    jobs = {args[0] for args in quickstart_commands()}
+    assert jobs == set(cli.JOBS), f"jobs without a quickstart line: {sorted(set(cli.JOBS) - jobs)}"
+
+
+@pytest.mark.slow
+def test_quickstart_runs_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for args in quickstart_commands():
+        try:
+            cli.main(tiny(args))
+        except SystemExit as exc:
+            raise AssertionError(f"quickstart command failed: marl-vlcm {shlex.join(tiny(args))}") from exc
+    for path in ("data/id-train/offroad-2ag/manifest.json", "runs/vlcm/checkpoint/config.json", "runs/train/mlp/summary.json",
+                 "runs/compare/results.json", "runs/pipeline/report.md"):
+        assert (tmp_path / path).exists(), path
