@@ -27,7 +27,6 @@ JOBS: dict[str, str] = {
     "compare": "marl_vlcm.jobs.compare",
     "critic-grid": "marl_vlcm.jobs.critic_grid",
     "pipeline": "marl_vlcm.jobs.pipeline",
-    "convert-checkpoint": "marl_vlcm.jobs.convert_checkpoint",
 }
 # jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.
 POSITIONAL: dict[str, str] = {"check-data": "dir"}

@@ -14,17 +14,12 @@ from pathlib import Path
 from typing import Any
 
 CONFIG = "config.json"
-LEGACY_WEIGHTS, LEGACY_CARD = "critic.safetensors", "critic.json"
 # format 3: the graph reads team-size-invariant inputs (own node features, relative edge features); the
 # graphs of formats 1-2 read the other agents from fixed observation slots and cannot be converted
 FORMAT, FORMAT_VERSION = "marl-vlcm/ma-vlcm", 3
 SLOT_INPUTS = ("its graph module reads the other agents from fixed observation slots (inputs that depend on the "
                "team size); this version reads per-agent own features and per-edge relative features: retrain it "
                "with `marl-vlcm pretrain`")
-
-
-class LegacyCheckpointError(ValueError):
-    """A checkpoint in the format before ``config.json`` (``critic.safetensors`` + ``critic.json``)."""
 
 
 class CheckpointVersionError(ValueError):
@@ -35,7 +30,6 @@ def read_card(directory: str | Path) -> dict[str, Any]:
     """The ``config.json`` of a checkpoint folder.
 
     Raises:
-        LegacyCheckpointError: an old-format checkpoint, with the command that converts it.
         CheckpointVersionError: a checkpoint of another ``format_version``.
         FileNotFoundError: no checkpoint there.
     """
@@ -50,11 +44,6 @@ def read_card(directory: str | Path) -> dict[str, Any]:
                 raise CheckpointVersionError(f"{directory} is an MA-VLCM checkpoint of format_version {version!r}; "
                                              f"this version reads format_version {FORMAT_VERSION}: {why}")
             return card
-    if (directory / LEGACY_CARD).is_file():
-        raise LegacyCheckpointError(
-            f"{directory} is an MA-VLCM checkpoint in the old format ({LEGACY_WEIGHTS} + {LEGACY_CARD}); convert it "
-            f"with `marl-vlcm convert-checkpoint src={directory} dst=<new dir>` (or "
-            f"marl_vlcm.jobs.convert_checkpoint.convert_checkpoint)")
     raise FileNotFoundError(f"{directory}: not an MA-VLCM checkpoint (no {CONFIG} of format {FORMAT!r})")
 
 

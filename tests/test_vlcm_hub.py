@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict
 from pathlib import Path
 
 import huggingface_hub
@@ -16,7 +15,7 @@ from tensordict import TensorDict
 
 from marl_vlcm import cli, hub
 from marl_vlcm.critics.vlcm import checkpoint as ckpt
-from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig, load_critic
+from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
 SMALL = {"gat_hidden": 32, "gat_heads": 2}
@@ -164,17 +163,3 @@ def test_push_to_hub_uploads_the_saved_folder(monkeypatch: pytest.MonkeyPatch) -
     assert uploaded["repo_id"] == "someone/ma-vlcm-tiny"
     assert {"config.json", "model.safetensors", "adapter/adapter_model.safetensors", "README.md"} <= set(uploaded["files"])
 
-
-def test_old_format_is_refused_with_the_conversion_command_then_converted(batch: TensorDict, tmp_path: Path) -> None:
-    from safetensors.torch import save_file
-
-    model = trained("lora")
-    old = tmp_path / "old"
-    old.mkdir()
-    save_file({k: v.contiguous() for k, v in model.trainable_state_dict().items()}, str(old / hub.LEGACY_WEIGHTS))
-    fingerprint = {k: v for k, v in ckpt.backbone_fingerprint(model.backbone).items() if k != "tokenizer_sha256"}
-    (old / hub.LEGACY_CARD).write_text(json.dumps({**CARD, "model": asdict(model.cfg), "backbone": fingerprint}))
-    with pytest.raises(hub.LegacyCheckpointError, match=f"marl-vlcm convert-checkpoint src={old} dst="):
-        load_critic(old)
-    cli.main(["convert-checkpoint", f"src={old}", f"dst={tmp_path / 'new'}", f"run_dir={tmp_path / 'log'}"])
-    assert torch.equal(values(VisionLanguageCritic.from_pretrained(tmp_path / "new"), batch), values(model, batch))
