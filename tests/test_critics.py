@@ -13,11 +13,16 @@ from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE, STATE_VALUE, TERMIN
 WORLD = WorldInfo(name="offroad-3ag", n_agents=3, obs_dim=46, state_dim=9, action_dim=2, discrete=False,
                   time_limit=100, prompt=lambda seed: f"Three robots cross the terrain (episode {seed}).")
 SMALL = {"vlcm": {"horizon": 4, "bev_resolution": 64}}
+# the settings of each registered critic that change what its forward computes (the VLCM's modes)
+VARIANTS = {"vlcm": {"frozen": {"mode": "frozen"}, "head": {"mode": "head"}, "lora": {"mode": "lora"},
+                     "lora-top1": {"mode": "lora", "lora_layers": 1}}}
+CRITICS = [pytest.param(name, variant, id=f"{name}-{variant}" if variant else name)
+           for name in critic_names() for variant in VARIANTS.get(name, {None: {}})]
 
 
-def config(name: str):
+def config(name: str, variant: str | None = None):
     cls = critic_config_class(name)
-    cfg = cls(**SMALL.get(name, {}))
+    cfg = cls(**SMALL.get(name, {}), **VARIANTS.get(name, {}).get(variant, {}))
     if name == "vlcm":
         cfg.model.gat_hidden, cfg.model.gat_heads = 32, 2
     return cfg
@@ -43,10 +48,11 @@ def batch(*shape: int) -> TensorDict:
                        "next": {**step_keys(g, shape), DONE: done, TERMINATED: done.clone()}}, batch_size=list(shape))
 
 
-@pytest.mark.parametrize("name", critic_names())
-def test_critic_contract(name: str) -> None:
-    """MAPPO's use of a critic: ``estimate_values`` once per batch, then ``forward`` on minibatches."""
-    critic = make_critic(config(name), WORLD)
+@pytest.mark.parametrize(("name", "variant"), CRITICS)
+def test_critic_contract(name: str, variant: str | None) -> None:
+    """MAPPO's use of a critic: ``estimate_values`` once per batch, then ``forward`` on minibatches (with
+    gradient, as in the loss: values equal to the batch's before any update)."""
+    critic = make_critic(config(name, variant), WORLD)
     td = critic.estimate_values(batch(2, 6))
     assert td[STATE_VALUE].shape == td["next", *STATE_VALUE].shape == (2, 6, WORLD.n_agents, 1)
     assert not td[STATE_VALUE].requires_grad
@@ -58,12 +64,12 @@ def test_critic_contract(name: str) -> None:
     torch.testing.assert_close(out[STATE_VALUE], flat[STATE_VALUE][torch.tensor([0, 5, 7, 11])], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("name", critic_names())
-def test_critic_state_dict_round_trip(name: str) -> None:
+@pytest.mark.parametrize(("name", "variant"), CRITICS)
+def test_critic_state_dict_round_trip(name: str, variant: str | None) -> None:
     torch.manual_seed(0)
-    critic = make_critic(config(name), WORLD)
+    critic = make_critic(config(name, variant), WORLD)
     torch.manual_seed(1)
-    other = make_critic(config(name), WORLD)
+    other = make_critic(config(name, variant), WORLD)
     other.load_state_dict(critic.state_dict())
     a, b = critic.estimate_values(batch(2, 6)), other.estimate_values(batch(2, 6))
     torch.testing.assert_close(a[STATE_VALUE], b[STATE_VALUE])

@@ -17,6 +17,7 @@ from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 from marl_vlcm.keys import STATE_VALUE
 
 SMALL_MODEL = ["model.gat_hidden=32", "model.gat_heads=2"]
+SMALL_CRITIC = [f"critic.{o}" for o in SMALL_MODEL]  # the same, for a critic without a checkpoint
 TINY_TRAIN = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
               "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "eval.episodes=0", "preset=vlcm"]
 
@@ -212,3 +213,165 @@ def cli_train_error(checkpoint: Path, overrides: list[str]) -> None:
             *[a for a in TINY_TRAIN if not a.startswith("preset")], *overrides]
     with initialize_config_module(config_module="marl_vlcm.conf", version_base="1.3"):
         train.Trainer(OmegaConf.to_object(compose("train", overrides=args)))
+
+
+def modes_critic(name: str, mode: str, checkpoint: Path | None = None, **cfg_overrides):
+    """A critic of ``mode`` on two envs of ``name`` whose episodes end inside an 11-step rollout."""
+    env = make_train_env(name, 2, seed=0, bev_resolution=64, max_steps=6)
+    cfg = VlcmCriticConfig(checkpoint=str(checkpoint) if checkpoint else None, mode=mode, horizon=4, **cfg_overrides)
+    cfg.model.gat_hidden, cfg.model.gat_heads = 32, 2
+    critic = make_critic(cfg, world_info(env, name, {"max_steps": 6}))
+    rollout = env.rollout(11, break_when_any_done=False)
+    assert rollout["next", "done"].any()
+    return critic, rollout
+
+
+def test_head_mode_trains_the_value_head_on_kept_features(pretrained: Path) -> None:
+    critic, rollout = modes_critic("offroad-3ag", "head", pretrained)
+    trainable = {n for n, p in critic.named_parameters() if p.requires_grad}
+    assert trainable == {"model.value_head.weight", "model.value_head.bias"}
+    critic.estimate_values(rollout)
+    assert rollout["vlcm", "features"].shape[:2] == (2, 11)
+    flat = rollout.reshape(-1)
+    minibatch = flat[torch.arange(0, 22, 3)].select(*critic.in_keys)
+    value = critic(minibatch)[STATE_VALUE]  # with gradient: the head on the kept features
+    assert value.requires_grad
+    torch.testing.assert_close(value.detach(), flat[STATE_VALUE][torch.arange(0, 22, 3)], atol=1e-5, rtol=1e-5)
+    value.sum().backward()
+    assert critic.model.value_head.weight.grad.abs().sum() > 0
+    assert critic.model.interval_head.weight.grad is None and critic.model.obs_proj.weight.grad is None
+
+
+def test_train_with_head_mode_tunes_the_value_head_only(pretrained: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "head"
+    cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
+              f"run_dir={run_dir}", *TINY_TRAIN])
+    learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
+    saved = load_trainable_state(pretrained)
+    assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
+    for key in ("interval_head.weight", "obs_proj.weight", "obs_token"):
+        assert torch.equal(learner[f"critic.model.{key}"], saved[key]), key
+    assert not any(".backbone." in key for key in learner)
+
+
+def randomise_adapters(critic) -> None:
+    """Nonzero LoRA B matrices (they start at zero), so gradients reach every adapter matrix."""
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, param in critic.named_parameters():
+            if "lora_B" in name:
+                param.copy_(torch.randn(param.shape, generator=g) * 0.1)
+
+
+@pytest.mark.parametrize("name", ["offroad-3ag", "rware-tiny-2ag"])
+def test_top_layer_lora_from_kept_hidden_states_equals_the_full_recompute(name: str) -> None:
+    """``critic.lora_layers=1``: adapters in the top LM layer only; the loss's values, and the gradients of
+    the adapters and heads, from the hidden states the valuation pass kept equal those of every layer
+    recomputed, on a minibatch with episode ends and resets inside."""
+    critic, rollout = modes_critic(name, "lora", lora_layers=1)
+    depth = critic.model.lm_layers
+    adapters = [n for n, p in critic.named_parameters() if "lora_" in n]
+    assert adapters and all(f"language_model.layers.{depth - 1}." in n for n in adapters)
+    trainable = {n.split(".")[1] for n, p in critic.named_parameters() if p.requires_grad}
+    assert trainable == {"backbone", "value_head", "interval_head"}  # the graph and <OBS> embedding frozen
+    assert critic.layer_cache and critic.first_tuned_layer == depth - 1
+    randomise_adapters(critic)
+    critic.estimate_values(rollout)
+    assert critic._layers["hidden"].shape[0] == critic._windows.batch_size[0]
+    flat = rollout.reshape(-1)
+    index = torch.arange(11)  # env 0's states: an episode end and a reset inside
+    assert flat["next", "done"][index].any()
+    target = torch.randn(11, generator=torch.Generator().manual_seed(2))
+
+    def loss_and_grads(cached: bool) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        critic.layer_cache = cached
+        critic.zero_grad(set_to_none=True)
+        value = critic(flat[index].select(*critic.in_keys))[STATE_VALUE][:, 0, 0]
+        loss = torch.nn.functional.smooth_l1_loss(value, target)
+        loss.backward()
+        return loss.detach(), {n: p.grad.clone() for n, p in critic.named_parameters() if p.grad is not None}
+
+    loss, grads = loss_and_grads(True)
+    full_loss, full_grads = loss_and_grads(False)
+    torch.testing.assert_close(loss, full_loss, atol=1e-6, rtol=1e-5)
+    assert set(grads) == set(full_grads) and any("lora_A" in n for n in grads)
+    for key in grads:
+        torch.testing.assert_close(grads[key], full_grads[key], atol=1e-6, rtol=1e-4, msg=key)
+    critic.layer_cache = True
+    with torch.enable_grad():  # values with gradient equal the batch's values before any update
+        value = critic(flat[index].select(*critic.in_keys))[STATE_VALUE]
+    torch.testing.assert_close(value.detach(), flat[STATE_VALUE][index], atol=1e-5, rtol=1e-5)
+
+
+def test_lora_layer_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="critic.train_graph=true is invalid with critic.lora_layers=1"):
+        modes_critic("offroad-3ag", "lora", lora_layers=1, train_graph=True)
+    with pytest.raises(ValueError, match="lora_layers=3 is invalid for a language model of 2 layers; valid: 1..2"):
+        modes_critic("offroad-3ag", "lora", lora_layers=3)
+    with pytest.raises(ValueError, match="read in critic.mode=lora only"):
+        VlcmCriticConfig(mode="head", lora_layers=1)
+    with pytest.raises(ValueError, match="critic.attn_implementation='flash' is invalid"):
+        VlcmCriticConfig(attn_implementation="flash")
+
+
+def test_lora_in_every_layer_with_a_frozen_graph_keeps_the_embeddings() -> None:
+    """``critic.train_graph=false`` with adapters everywhere: the kept hidden states are the LM's input
+    embeddings, and values with gradient from them equal the batch's."""
+    critic, rollout = modes_critic("offroad-3ag", "lora", train_graph=False)
+    assert critic.first_tuned_layer == 0 and critic.layer_cache
+    critic.estimate_values(rollout)
+    flat = rollout.reshape(-1)
+    value = critic(flat[torch.arange(22)].select(*critic.in_keys))[STATE_VALUE]
+    torch.testing.assert_close(value.detach(), flat[STATE_VALUE], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("chunk", [3, 5])
+def test_windows_line_up_with_recurrent_chunks(chunk: int) -> None:
+    """With chunk-length minibatches (a recurrent actor), no window spans two blocks of chunks, every
+    chunk lies in one block, and so MAPPO's chunk minibatches recompute each window once per epoch."""
+    from marl_vlcm.algorithms.mappo import minibatch_indices
+
+    env = make_train_env("rware-tiny-2ag", 2, seed=0, bev_resolution=64, max_steps=7)
+    cfg = VlcmCriticConfig(mode="lora", horizon=4, lora_layers=1)
+    cfg.model.gat_hidden, cfg.model.gat_heads = 32, 2
+    critic = make_critic(cfg, world_info(env, "rware-tiny-2ag", {"max_steps": 7}))
+    critic.set_sequence_chunks(chunk)
+    rollout = env.rollout(15, break_when_any_done=False)
+    critic.estimate_values(rollout)
+    blocks, windows = critic.minibatch_groups(rollout), rollout["vlcm", "window"]
+    chunks = blocks.reshape(-1, chunk)
+    assert (chunks == chunks[:, :1]).all()
+    for window in windows.unique():
+        assert len(blocks[windows == window].unique()) == 1
+    computed = [windows.reshape(-1, chunk)[part].unique() for part in
+                minibatch_indices(chunks.shape[0], 3, torch.Generator().manual_seed(0), chunks[:, 0])]
+    assert sum(len(c) for c in computed) == len(torch.cat(computed).unique()) == len(windows.unique())
+
+
+def test_train_with_top_layer_lora_on_rware_with_a_gru(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """MAPPO with a GRU actor and ``critic.lora_layers=1`` on RWARE: trains the top layer's adapters, and
+    computes each window once per epoch (one epoch here)."""
+    from marl_vlcm.critics.vlcm.critic import VlcmCritic
+
+    computed: list[list[int]] = []
+    inner_estimate, inner_window = VlcmCritic.estimate_values, VlcmCritic._window_values
+
+    def estimate(self, batch):
+        computed.append([])
+        return inner_estimate(self, batch)
+
+    def window_values(self, window, position):
+        computed[-1].extend(window.unique().tolist())
+        return inner_window(self, window, position)
+
+    monkeypatch.setattr(VlcmCritic, "estimate_values", estimate)
+    monkeypatch.setattr(VlcmCritic, "_window_values", window_values)
+    run_dir = tmp_path / "lora1"
+    cli.main(["train", "env=rware-tiny-2ag", "critic=vlcm", "critic.mode=lora", "critic.lora_layers=1",
+              "critic.horizon=4", f"run_dir={run_dir}", "actor.rnn=true", "algorithm.chunk_length=5", *SMALL_CRITIC,
+              *TINY_TRAIN])
+    assert computed and all(len(c) == len(set(c)) > 0 for c in computed)
+    learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
+    adapters = [k for k in learner if "lora_B" in k]
+    assert adapters and all("language_model.layers.1." in k for k in adapters)
+    assert any(learner[k].abs().sum() > 0 for k in adapters)

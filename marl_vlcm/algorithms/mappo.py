@@ -97,6 +97,7 @@ class Mappo(torch.nn.Module):
         super().__init__()
         self.cfg, self.actor, self.critic = cfg, actor, critic
         self.sequences = recurrent_net(actor) is not None  # minibatches of rollout chunks
+        critic.set_sequence_chunks(cfg.chunk_length if self.sequences else None)
         self.value_norm = PopArtValueNorm(shape=1) if cfg.value_norm else None
         # functional=False: the loss calls the actor and critic with their own parameters, rather than
         # swapping functional copies of them into the modules on every minibatch (same tensors, same math)

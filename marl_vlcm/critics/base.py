@@ -32,6 +32,11 @@ class Critic(TensorDictModuleBase):
         (most critics): states are drawn independently."""
         return None
 
+    def set_sequence_chunks(self, length: int | None) -> None:
+        """MAPPO says once how its minibatches are cut: chunks of ``length`` consecutive steps of each env
+        (a recurrent actor), or ``None`` (single states). A critic whose :meth:`minibatch_groups` must then
+        be whole chunks adapts its groups to them; most ignore it."""
+
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         """Write ``STATE_VALUE`` at the root and under ``"next"`` of a ``[*B, T]`` rollout, once.
@@ -72,3 +77,6 @@ class AutocastCritic(Critic):
 
     def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
         return self.critic.minibatch_groups(batch)
+
+    def set_sequence_chunks(self, length: int | None) -> None:
+        self.critic.set_sequence_chunks(length)

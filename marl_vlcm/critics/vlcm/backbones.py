@@ -218,27 +218,56 @@ class Backbone(nn.Module):
         return out.last_hidden_state
 
     def hidden_states_at(self, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor | None,
-                         position_ids: torch.Tensor | None, positions: torch.Tensor) -> torch.Tensor:
+                         position_ids: torch.Tensor | None, positions: torch.Tensor,
+                         keep_layer: int | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Last hidden states ``(B, L, hidden)`` at ``positions`` ``(B, L)`` only: :meth:`hidden_states`
         gathered there, computed with less work where it can be. A batch without padding on a
         Qwen2/Llama-style LM runs all layers but the last as the model does, and the last one with
         queries at ``positions`` only (its keys and values still cover every token): the MA-VLCM reads
         one token in 17 of the tiny backbone, so that layer's attention rows, output projection and MLP
-        cost a seventeenth. Equal to the full forward up to float error."""
+        cost a seventeenth. Equal to the full forward up to float error.
+
+        ``keep_layer``: also return the hidden states ``(B, S, hidden)`` entering layer ``keep_layer``
+        (``0``: the input embeddings), from which :meth:`hidden_states_from` recomputes the layers above."""
         if not self._last_layer_at_positions(attention_mask):
-            hidden = self.hidden_states(inputs_embeds, attention_mask, position_ids)
-            return torch.gather(hidden, 1, positions[..., None].expand(-1, -1, hidden.shape[-1]))
+            if keep_layer is None:
+                hidden = self.hidden_states(inputs_embeds, attention_mask, position_ids)
+                return torch.gather(hidden, 1, positions[..., None].expand(-1, -1, hidden.shape[-1]))
+            out = self.language_model(inputs_embeds=inputs_embeds, attention_mask=attention_mask,
+                                      position_ids=position_ids, use_cache=False, output_hidden_states=True)
+            hidden = out.last_hidden_state
+            return (torch.gather(hidden, 1, positions[..., None].expand(-1, -1, hidden.shape[-1])),
+                    out.hidden_states[keep_layer])
+        return self._layers_at_positions(inputs_embeds, position_ids, positions, 0, keep_layer)
+
+    def hidden_states_from(self, hidden: torch.Tensor, position_ids: torch.Tensor | None, positions: torch.Tensor,
+                           start: int) -> torch.Tensor:
+        """:meth:`hidden_states_at` from the hidden states ``(B, S, hidden)`` entering layer ``start`` (kept by
+        ``keep_layer``): layers ``start..`` only, on an unpadded batch of a Qwen2/Llama-style LM with SDPA
+        attention (a ``ValueError`` otherwise)."""
+        if not self._last_layer_at_positions(None):
+            raise ValueError(f"recomputing the top layers of backbone {self.name!r} needs a Qwen2/Llama-style LM with "
+                             f"attn_implementation='sdpa' (this one: {self.language_model.config._attn_implementation!r}"
+                             f", {type(self.language_model.layers[-1].self_attn).__name__})")
+        return self._layers_at_positions(hidden, position_ids, positions, start, None)
+
+    def _layers_at_positions(self, x: torch.Tensor, position_ids: torch.Tensor | None, positions: torch.Tensor,
+                             start: int, keep_layer: int | None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Layers ``start..`` of the LM on the hidden states ``x`` entering layer ``start``, the last one at
+        ``positions`` only, then the final norm (:meth:`hidden_states_at`'s short path)."""
         lm = self.language_model
         if position_ids is None:
-            position_ids = torch.arange(inputs_embeds.shape[1], device=inputs_embeds.device)[None]
-        cos, sin = lm.rotary_emb(inputs_embeds, position_ids)
-        x = inputs_embeds
-        for layer in lm.layers[:-1]:  # attention_mask None: SDPA's causal kernel, as the model takes it
-            x = layer(x, attention_mask=None, position_ids=position_ids, position_embeddings=(cos, sin))
+            position_ids = torch.arange(x.shape[1], device=x.device).expand(x.shape[0], -1)
+        cos, sin = lm.rotary_emb(x, position_ids)
+        kept = x if keep_layer == start else None
+        for index in range(start, len(lm.layers) - 1):  # attention_mask None: SDPA's causal kernel, as the model
+            x = lm.layers[index](x, attention_mask=None, position_ids=position_ids, position_embeddings=(cos, sin))
+            if keep_layer == index + 1:
+                kept = x
         last = lm.layers[-1]
         attn = last.self_attn
         rotate = sys.modules[type(attn).__module__].apply_rotary_pos_emb
-        b, length = inputs_embeds.shape[:2]
+        b, length = x.shape[:2]
         normed = last.input_layernorm(x)
         heads = lambda t: t.view(*t.shape[:2], -1, attn.head_dim).transpose(1, 2)  # noqa: E731
         pick = lambda t: torch.gather(t, 1, positions[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
@@ -251,7 +280,8 @@ class Backbone(nn.Module):
                                              enable_gqa=query.shape[1] != key.shape[1])
         hidden = pick(x) + attn.o_proj(out.transpose(1, 2).reshape(b, positions.shape[1], -1))
         hidden = hidden + last.mlp(last.post_attention_layernorm(hidden))
-        return lm.norm(hidden)
+        hidden = lm.norm(hidden)
+        return hidden if keep_layer is None else (hidden, kept)
 
     def _last_layer_at_positions(self, attention_mask: torch.Tensor | None) -> bool:
         """Whether :meth:`hidden_states_at` may take its short path: no padding, and an LM whose layers
@@ -309,7 +339,8 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
         with torch.random.fork_rng(devices=[]):  # the same weights every time, the caller's RNG untouched
             torch.manual_seed(0)
             model = Tiny(tiny_config(len(tokenizer))).to(dtype)
-        model.config._attn_implementation = attn_implementation
+        for config in (model.config, model.config.text_config, model.config.vision_config):
+            config._attn_implementation = attn_implementation
         preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": TINY_IMAGE}}
         return Backbone(model, tokenizer, preprocessor, "tiny")
     source = check_backbone(name_or_path)

@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 
 from marl_vlcm.envs.info import world_family  # noqa: F401  (re-exported)
 
-MODES = ("frozen", "lora")
+MODES = ("frozen", "lora")  # the model's: whether it carries LoRA adapters
+CRITIC_MODES = ("frozen", "head", "lora")  # what MAPPO trains of a VLCM critic
+ATTENTION = ("sdpa", "eager")
 
 
 @dataclass
@@ -19,6 +21,8 @@ class VlcmModelConfig:
             commit they were trained on, so a reloaded model gets the same weights.
         mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
         lora_rank / lora_alpha / lora_dropout: LoRA settings (the paper's r=16, alpha=32).
+        lora_layers: put adapters in the top ``lora_layers`` layers of the language model only (and none in
+            the vision tower); ``None``: in every layer of both, as in the paper.
         gat_hidden: width of the graph module (the paper's 256); gat_layers / gat_heads: its depth and heads.
         max_steps: longest clip (time embeddings); clips up to 64 + 32 steps.
         obs_width / action_width: per-agent observation / action features the node encoders take
@@ -45,6 +49,7 @@ class VlcmModelConfig:
     lora_rank: int = 16
     lora_alpha: int = 32
     lora_dropout: float = 0.0
+    lora_layers: int | None = None
     gat_hidden: int = 256
     gat_layers: int = 2
     gat_heads: int = 4
@@ -62,6 +67,8 @@ class VlcmModelConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+        if self.lora_layers is not None and self.lora_layers < 1:
+            raise ValueError(f"lora_layers={self.lora_layers} is invalid; valid: a number of layers >= 1, or None (all)")
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
 
@@ -74,14 +81,39 @@ class VlcmCriticConfig:
         name: registry name.
         checkpoint: a ``marl-vlcm pretrain`` checkpoint directory (``None``: an untrained model from
             ``model``, for smoke tests only). Must be trained on ``causal`` clips with ``previous`` actions.
-        mode: ``frozen`` (fixed: MAPPO trains only the actors) or ``lora`` (adapters and heads keep
-            training on MAPPO's value targets, at ``lr``; the visual tokens stay cached without gradient).
-        lr: learning rate of the trainable critic parameters in ``lora`` mode.
+        mode: what MAPPO trains (the backbone's own weights never train; the visual tokens are computed once
+            per batch, without gradient, in every mode):
+
+            - ``frozen``: nothing; the loss reads back the values of the batch's valuation pass.
+            - ``head``: the value head only, on the features ``[Phi, h]`` the valuation pass computed and kept
+              per state, so an epoch costs a head forward and backward. The interval (quantile) head is not
+              read by MAPPO's loss, so it gets no gradient and keeps its pretrained weights.
+            - ``lora``: LoRA adapters in the language model (``lora_layers``), the heads, and the graph
+              module with the ``<OBS>`` embedding when ``train_graph``; the loss recomputes the windows of
+              its minibatch with gradient.
+        lora_layers: ``lora`` mode: adapters in the top ``lora_layers`` LM layers only (``None``: every layer,
+            and the vision tower, as the pretrained LoRA model has them). The adapters of a LoRA checkpoint
+            below them are merged into their base weights and stay fixed.
+        train_graph: ``lora`` mode: whether the graph module and the ``<OBS>`` embedding (``W_proj``,
+            ``<OBS>`` and time embeddings) train. They feed the LM's first layer, so training them needs the
+            full recompute of every layer: ``True`` with ``lora_layers`` below the LM's depth is refused.
+            ``None``: trained with adapters in every layer (``lora_layers=None``), frozen otherwise.
+        layer_cache: ``lora`` mode with a frozen graph: the valuation pass keeps, per window, the hidden
+            states entering the first layer with adapters (and the graph's ``h``), and the loss recomputes
+            only the layers from there and the heads (equal to the full recompute to float error).
+            ``False``: the loss recomputes every layer from the embeddings (the reference it is tested on).
+        lr: learning rate of the trainable critic parameters (``head`` and ``lora`` modes).
         backbone: load the backbone from here instead of the checkpoint's (a local copy).
         model: the architecture when there is no checkpoint.
         horizon: clip length when there is no checkpoint (else the checkpoint's).
-        bev_resolution: side of the BEV frames the env renders for the critic.
+        bev_resolution: side of the BEV frames the env renders for the critic (at the vision tower's input
+            size, 64 px for ``tiny``, frames are not resized).
         window_batch: windows per forward.
+        frame_batch: frames per vision-tower call in the valuation pass.
+        graph_all_windows: the valuation pass runs the graph module once over all of a batch's windows
+            rather than once per ``window_batch`` windows (same values, fewer small calls).
+        attn_implementation: the backbone's attention kernels (``sdpa``: PyTorch's fused attention;
+            ``eager``: the plain matmul-softmax, for comparison).
     """
 
     name: str = "vlcm"
@@ -93,10 +125,36 @@ class VlcmCriticConfig:
     horizon: int = 32
     bev_resolution: int = 64
     window_batch: int = 16
+    lora_layers: int | None = None
+    train_graph: bool | None = None
+    layer_cache: bool = True
+    frame_batch: int = 256
+    graph_all_windows: bool = True
+    attn_implementation: str = "sdpa"
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"critic.mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+        if self.mode not in CRITIC_MODES:
+            raise ValueError(f"critic.mode={self.mode!r} is invalid; valid: {', '.join(CRITIC_MODES)}")
+        if self.mode != "lora" and (self.lora_layers is not None or self.train_graph):
+            raise ValueError(f"critic.lora_layers={self.lora_layers} / critic.train_graph={self.train_graph} are "
+                             f"read in critic.mode=lora only; critic.mode={self.mode!r} trains "
+                             f"{'nothing' if self.mode == 'frozen' else 'the value head'} (leave them unset)")
+        if self.lora_layers is not None and self.lora_layers < 1:
+            raise ValueError(f"critic.lora_layers={self.lora_layers} is invalid; valid: a number of LM layers >= 1, "
+                             "or null (all)")
+        for name in ("window_batch", "frame_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"critic.{name}={getattr(self, name)} is invalid; valid: >= 1")
+        if self.attn_implementation not in ATTENTION:
+            raise ValueError(f"critic.attn_implementation={self.attn_implementation!r} is invalid; valid: "
+                             f"{', '.join(ATTENTION)}")
+
+    @property
+    def trains_graph(self) -> bool:
+        """Whether MAPPO trains the graph module and the ``<OBS>`` embedding (``train_graph``, resolved)."""
+        if self.mode != "lora":
+            return False
+        return self.lora_layers is None if self.train_graph is None else self.train_graph
 
     def env_kwargs(self) -> dict:
         """What the env must emit for this critic: BEV frames, the graph and the episode seed."""

@@ -13,9 +13,19 @@ Per collected batch (:meth:`VlcmCritic.estimate_values`, once, no gradient):
 Windows never cross an episode boundary, and no state sees a later one. Node features carry the
 previous action (zero at an episode start), as in the ``previous``-action clips the critic is trained on,
 and the steps left before the env's time limit (from TorchRL's ``step_count``).
-In ``frozen`` mode the loss reads these values back; in ``lora`` mode the loss recomputes the windows of
-its minibatch with gradient (visual tokens stay cached, without gradient), and MAPPO's minibatches are
-made of whole windows (:meth:`VlcmCritic.minibatch_groups`), so an epoch computes each window once.
+What the loss computes per mode (``critic.mode``, see :class:`VlcmCriticConfig`):
+
+- ``frozen``: it reads these values back.
+- ``head``: the valuation pass also keeps each state's head features ``[Phi, h]``; the loss runs the value
+  head on them, with gradient.
+- ``lora``: the loss recomputes the windows of its minibatch with gradient (visual tokens stay cached,
+  without gradient), and MAPPO's minibatches are made of whole windows (:meth:`VlcmCritic.minibatch_groups`),
+  so an epoch computes each window once. With a frozen graph (``critic.train_graph=false``) the valuation
+  pass keeps each window's hidden states entering the first LM layer with adapters (layer ``L - K`` for
+  ``critic.lora_layers=K``), and the loss recomputes only the layers from there and the heads. With a
+  recurrent actor, whose minibatches are chunks of ``algorithm.chunk_length`` steps
+  (:meth:`VlcmCritic.set_sequence_chunks`), windows are also cut at the edges of blocks of whole chunks,
+  and minibatches take whole blocks, so no window is computed twice in an epoch.
 
 Scale: the VLCM predicts discounted returns of the team reward on the dataset's scale, which is the
 scale of MAPPO's value targets when MAPPO trains on the same team reward and discount, without value
@@ -36,9 +46,9 @@ from marl_vlcm.hub import read_card
 from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE
 
 WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
+FEATURES, BLOCK = ("vlcm", "features"), ("vlcm", "block")  # ``head`` mode's per-state features; chunk blocks
 # the per-step entries of a window batch (``[W, H, ...]``), cut together after a batch's longest window
 STEP_KEYS = ("obs", "actions", "adjacency", "valid", "time_left", "frame_tokens")
-FRAME_BATCH = 256  # frames per vision-tower call
 
 
 @dataclass
@@ -88,18 +98,49 @@ class VlcmCritic(Critic):
                                  "a baseline V(s_t) must not see a_t; pretrain with data.clip.actions=previous")
             model_cfg = model_config(card)
             self.horizon, self.gamma = card["horizon"], card["gamma"]
-        if cfg.checkpoint is None or cfg.mode == "lora":
-            model_cfg.mode = cfg.mode  # a frozen checkpoint tuned by MAPPO gets fresh adapters
-        # else the checkpoint's own architecture: a LoRA-pretrained VLCM keeps its adapters, frozen below
+        lora = cfg.mode == "lora"
+        if cfg.checkpoint is None or (lora and model_cfg.mode != "lora"):
+            # no checkpoint, or a frozen one tuned by MAPPO: fresh adapters where ``lora_layers`` puts them
+            model_cfg.mode = "lora" if lora else "frozen"
+            model_cfg.lora_layers = cfg.lora_layers if lora else None
+        # else the checkpoint's own architecture: a LoRA-pretrained VLCM keeps its adapters (frozen below, or
+        # merged below the top ``lora_layers``)
         if cfg.backbone:
             model_cfg.backbone = cfg.backbone
         tokenizer = checkpoint_tokenizer(cfg.checkpoint) if cfg.checkpoint is not None else None
-        self.model = VisionLanguageCritic(model_cfg, tokenizer=tokenizer)
+        self.model = VisionLanguageCritic(model_cfg, tokenizer=tokenizer, attn_implementation=cfg.attn_implementation)
         if cfg.checkpoint is not None:
             load_weights(self.model, cfg.checkpoint, allow_new_adapters=True)
-        if cfg.mode == "frozen":
+        depth = self.model.lm_layers
+        tuned = cfg.lora_layers or depth
+        if lora and not 1 <= tuned <= depth:
+            raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid: backbone {model_cfg.backbone!r} has "
+                             f"{depth} LM layers; valid: 1..{depth}, or null (all)")
+        if lora and cfg.train_graph and tuned < depth:
+            raise ValueError(f"critic.train_graph=true is invalid with critic.lora_layers={cfg.lora_layers} (of {depth}):"
+                             " the graph's <OBS> embeddings enter the LM's first layer, so a trained graph needs every "
+                             "layer recomputed with gradient; set critic.train_graph=false, or critic.lora_layers=null")
+        if lora and model_cfg.lora_layers is not None and model_cfg.lora_layers < tuned:
+            raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid with critic.checkpoint={cfg.checkpoint}: "
+                             f"its adapters are in the top {model_cfg.lora_layers} LM layers only")
+        self.first_tuned_layer = depth - tuned  # the LM layers from here carry trained adapters (``lora``)
+        self.trains_graph = cfg.trains_graph
+        if cfg.mode in ("frozen", "head"):
             self.model.requires_grad_(False)
             self._merge_adapters()
+            if cfg.mode == "head":
+                self.model.value_head.requires_grad_(True)
+        else:
+            if cfg.lora_layers is not None:
+                self._merge_adapters(below=self.first_tuned_layer)
+            if not self.trains_graph:
+                for part in (self.model.graph, self.model.obs_proj):
+                    if part is not None:
+                        part.requires_grad_(False)
+                self.model.obs_token.requires_grad_(False)
+                self.model.time_embedding.requires_grad_(False)
+        # the loss recomputes layers ``first_tuned_layer..`` from hidden states kept by the valuation pass
+        self.layer_cache = lora and cfg.layer_cache and not self.trains_graph
         self.model.eval()
         if world.time_limit is None or world.prompt is None:
             raise ValueError(f"critic=vlcm needs the world's time limit and prompts; env={world.name!r} declares "
@@ -108,23 +149,33 @@ class VlcmCritic(Critic):
         self.time_limit = world.time_limit
         # what ``forward`` reads (the loss's minibatches carry only these: no frames gathered every epoch);
         # ``estimate_values`` reads OBSERVATION, ACTION, "frame", "adjacency", "world_seed", "step_count", done
-        self.in_keys = [WINDOW, POSITION, CACHED]
+        self.in_keys = [CACHED, FEATURES] if cfg.mode == "head" else [WINDOW, POSITION, CACHED]
         # MAPPO checkpoints hold the critic's trainable tensors only: the frozen backbone weights come from the
         # backbone's source again (a real one has 0.9-7B of them)
         self._frozen = {f"model.backbone.{n}" for n, p in self.model.backbone.named_parameters(remove_duplicate=False)
                         if not p.requires_grad}
         self._register_state_dict_hook(VlcmCritic._drop_frozen)
         self.register_load_state_dict_post_hook(VlcmCritic._allow_missing_frozen)
+        self._block: int | None = None  # steps per block of whole chunks (``set_sequence_chunks``), lora mode
+        self._layers: dict[str, torch.Tensor] = {}  # per window: hidden states entering ``first_tuned_layer``, h
         self._windows: TensorDict | None = None
 
-    def _merge_adapters(self) -> None:
-        """Fold a frozen critic's LoRA adapters into their base weights: equal values (to float error),
-        without the adapters' extra matmuls (15% of the valuation time of the tiny backbone)."""
+    def _merge_adapters(self, below: int | None = None) -> None:
+        """Fold LoRA adapters that stay fixed into their base weights: equal values (to float error),
+        without the adapters' extra matmuls (15% of the valuation time of the tiny backbone). ``below``: only
+        those outside LM layers ``below..`` (the vision tower's and the lower LM layers'), which are frozen."""
+        import re
+
         from peft.tuners.lora import LoraLayer
 
-        for module in self.model.backbone.modules():
-            if isinstance(module, LoraLayer):
-                module.merge()
+        for name, module in self.model.backbone.named_modules():
+            if not isinstance(module, LoraLayer):
+                continue
+            layer = re.search(r"language_model\.layers\.(\d+)\.", name)
+            if below is not None and layer is not None and int(layer.group(1)) >= below:
+                continue
+            module.merge()
+            module.requires_grad_(False)
 
     @staticmethod
     def _drop_frozen(module, state_dict, prefix, local_metadata) -> None:
@@ -147,9 +198,13 @@ class VlcmCritic(Critic):
                              f" it predicts returns discounted with gamma={self.gamma}")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Values of a minibatch of states valued by :meth:`estimate_values`: recomputed from their
-        windows with gradient when the critic trains (``lora``), read back otherwise."""
-        if torch.is_grad_enabled() and self.cfg.mode == "lora":
+        """Values of a minibatch of states valued by :meth:`estimate_values`. With gradient: the value head
+        on the kept features (``head``), or the states' windows recomputed (``lora``); otherwise, and in
+        ``frozen`` mode, the values read back."""
+        if torch.is_grad_enabled() and self.cfg.mode == "head":
+            family = self.model.family_index([self.world.name])[0]
+            value = self.model.value_from_features(tensordict.get(FEATURES), family)
+        elif torch.is_grad_enabled() and self.cfg.mode == "lora":
             value = self._window_values(tensordict.get(WINDOW), tensordict.get(POSITION))
         else:
             value = tensordict.get(CACHED)
@@ -157,24 +212,45 @@ class VlcmCritic(Critic):
         return tensordict
 
     def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
-        """In ``lora`` mode, the window of each state: a minibatch recomputes the windows of its states
-        with gradient, so whole windows per minibatch compute each window once per epoch."""
-        return batch.get(WINDOW) if self.cfg.mode == "lora" else None
+        """In ``lora`` mode, the window of each state (a minibatch recomputes the windows of its states with
+        gradient, so whole windows per minibatch compute each window once per epoch), or with
+        :meth:`set_sequence_chunks` its block of whole chunks (windows never cross one)."""
+        if self.cfg.mode != "lora":
+            return None
+        return batch.get(BLOCK) if self._block is not None else batch.get(WINDOW)
+
+    def set_sequence_chunks(self, length: int | None) -> None:
+        """MAPPO's minibatches are chunks of ``length`` consecutive steps of each env (``None``: single
+        states). In ``lora`` mode, windows are then cut at the edges of blocks of whole chunks (the most
+        chunks within ``H`` steps, at least one; from the batch's first step), and :meth:`minibatch_groups`
+        gives blocks: a chunk lies in one block and so does every window, so each window is recomputed by
+        one minibatch of an epoch. Values change only where a block edge cuts an episode's window."""
+        if length is not None and length < 1:
+            raise ValueError(f"chunk length {length} is invalid; valid: >= 1, or None")
+        self._block = None if length is None or self.cfg.mode != "lora" else length * max(1, self.horizon // length)
 
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         """Values of every root and ``next`` state of a ``[E, T]`` rollout (module docstring)."""
         layout = self._layout(batch)
         windows = self._tile(batch, layout)
-        values = self._values(windows)
+        self._layers = {}
+        values, features = self._values(windows, keep_features=self.cfg.mode == "head", keep_layers=self.layer_cache)
         per_state = values[layout.window_of, layout.position_of]
         n = self.world.n_agents
         root_value, next_value = per_state[layout.root_index], per_state[layout.next_index]
         batch.set(STATE_VALUE, root_value[..., None, None].expand(*root_value.shape, n, 1).clone())
         batch.set(("next", *STATE_VALUE), next_value[..., None, None].expand(*next_value.shape, n, 1).clone())
         batch.set(CACHED, root_value)
-        batch.set(WINDOW, layout.window_of[layout.root_index])
-        batch.set(POSITION, layout.position_of[layout.root_index])
+        root_window, root_position = layout.window_of[layout.root_index], layout.position_of[layout.root_index]
+        batch.set(WINDOW, root_window)
+        batch.set(POSITION, root_position)
+        if features is not None:
+            batch.set(FEATURES, features[root_window, root_position])
+        if self._block is not None:
+            envs, steps = batch.batch_size
+            blocks = -(-steps // self._block)
+            batch.set(BLOCK, torch.arange(envs)[:, None] * blocks + torch.arange(steps)[None] // self._block)
         self._windows = windows
         return batch
 
@@ -185,7 +261,8 @@ class VlcmCritic(Critic):
         States are numbered env by env, step by step: the root state of ``(e, t)``, then its ``next``
         state where an episode ends there (done, or the batch's last step). So the next state of every
         entry is the state numbered after its root: the inserted terminal/bootstrap state at an end, the
-        next root state otherwise."""
+        next root state otherwise. Windows tile each episode from its start, and with chunk blocks
+        (:meth:`set_sequence_chunks`) each piece of an episode within a block from the piece's start."""
         envs, steps = batch.batch_size
         end = batch.get(("next", DONE)).reshape(envs, steps).clone()
         end[:, -1] = True  # an episode cut by the batch ends there too
@@ -193,20 +270,31 @@ class VlcmCritic(Critic):
         first = per_step.cumsum(0) - per_step  # state number of each root
         count = int(per_step.sum())
         step_of = torch.repeat_interleave(torch.arange(envs * steps), per_step)  # [S] its (e, t), flattened
+
+        def pieces(starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """Each state's piece (numbered) and its index within it; ``starts [E, T]``: a piece starts there."""
+            piece_of = torch.repeat_interleave(starts.reshape(-1).long().cumsum(0) - 1, per_step)
+            length = torch.bincount(piece_of)
+            return piece_of, torch.arange(count) - (length.cumsum(0) - length)[piece_of]
+
+        starts = torch.zeros(envs, steps, dtype=torch.bool)
+        starts[:, 0] = True
+        starts[:, 1:] = end[:, :-1]
+        position = pieces(starts)[1]  # index within the episode
+        if self._block is not None:
+            starts[:, self._block::self._block] = True
+        segment_of, in_segment = pieces(starts)
+        length = torch.bincount(segment_of)
+        per_segment = (length + self.horizon - 1) // self.horizon
+        window_of = (per_segment.cumsum(0) - per_segment)[segment_of] + in_segment // self.horizon
         source = torch.arange(count) - first[step_of]  # 0: root, 1: next
-        ends = end.reshape(-1).long()
-        episode_of = torch.repeat_interleave(ends.cumsum(0) - ends, per_step)  # ends strictly before the step
-        length = torch.bincount(episode_of)
-        position = torch.arange(count) - (length.cumsum(0) - length)[episode_of]  # index within the episode
-        per_episode = (length + self.horizon - 1) // self.horizon
-        window_of = (per_episode.cumsum(0) - per_episode)[episode_of] + position // self.horizon
         return Layout(source=source, step=step_of, position_in_episode=position, window_of=window_of,
-                      position_of=position % self.horizon, root_index=first.reshape(envs, steps),
-                      next_index=(first + 1).reshape(envs, steps), end=end, windows=int(per_episode.sum()))
+                      position_of=in_segment % self.horizon, root_index=first.reshape(envs, steps),
+                      next_index=(first + 1).reshape(envs, steps), end=end, windows=int(per_segment.sum()))
 
     def _tile(self, batch: TensorDictBase, layout: "Layout") -> TensorDict:
         """Windows ``[W, H]`` of consecutive states of one episode, with their visual tokens (each frame
-        through the vision tower once, in batches of ``FRAME_BATCH``); steps past a window's end are zero.
+        through the vision tower once, in batches of ``critic.frame_batch``); steps past a window's end are zero.
 
         Only what the critic reads is gathered: the root states' frames, and the ``next`` frames at
         episode ends (the other ``next`` frames are the following root frames)."""
@@ -237,9 +325,9 @@ class VlcmCritic(Critic):
             "valid": valid, "time_left": (self.time_limit - step_count).clamp(min=0)[take] * valid,
             "agent_mask": torch.ones(w, n, dtype=torch.bool), "obs_mask": torch.ones(w, n, p, dtype=torch.bool),
             "action_mask": torch.ones(w, actions.shape[-1], dtype=torch.bool)}, batch_size=[w])
-        frames = per_state("frame")[:count]
-        tokens = torch.cat([self.model.backbone.frame_tokens(frames[i:i + FRAME_BATCH].movedim(-1, -3))
-                            for i in range(0, count, FRAME_BATCH)])
+        frames, batch_size = per_state("frame")[:count], self.cfg.frame_batch
+        tokens = torch.cat([self.model.backbone.frame_tokens(frames[i:i + batch_size].movedim(-1, -3))
+                            for i in range(0, count, batch_size)])
         windows["frame_tokens"] = torch.cat([tokens, tokens.new_zeros(1, *tokens.shape[1:])])[take]
         seeds = per_state("world_seed")[take[:, 0], 0].tolist()  # each window's episode
         windows["prompt"] = NonTensorStack.from_list([self.prompt(int(s)) for s in seeds])
@@ -253,33 +341,76 @@ class VlcmCritic(Critic):
         return actions.float()
 
     def _window_values(self, window: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """Values (with gradient) of states given by (window, position): each needed window once."""
+        """Values (with gradient) of states given by (window, position): each needed window once, from the
+        kept hidden states when :attr:`layer_cache` (layers ``first_tuned_layer..`` only), else in full."""
         if self._windows is None:
             raise RuntimeError("critic=vlcm: forward before estimate_values on the batch")
         unique, inverse = torch.unique(window, return_inverse=True)
-        return self._values(self._windows[unique])[inverse, position]
+        rows = unique if self.layer_cache else None
+        return self._values(self._windows[unique], cache_rows=rows)[0][inverse, position]
 
-    def _values(self, windows: TensorDict) -> torch.Tensor:
+    def _values(self, windows: TensorDict, keep_features: bool = False, keep_layers: bool = False,
+                cache_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``[W, H]`` values of windows (zero past a window's last state), in batches of at most
         ``window_batch`` windows whose prompts have one length (a batch without padding runs attention on
         SDPA's causal kernel, without a mask), longest windows first, each batch cut after its longest
         window's last state: in a causal model no state attends to the steps after it, so a short
-        window (an episode's last) costs its own length, not ``H``."""
+        window (an episode's last) costs its own length, not ``H``.
+
+        ``keep_features``: also return the heads' features ``[W, H, width + gat_hidden]`` (``[Phi, h]``).
+        ``keep_layers``: keep in :attr:`_layers` each window's hidden states entering LM layer
+        ``first_tuned_layer`` and its ``h``. ``cache_rows``: the rows there of ``windows``, whose values are
+        then computed from those hidden states (layers ``first_tuned_layer..`` and the heads only)."""
         lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
         steps = windows["valid"].sum(1)
         order = torch.argsort(lengths * (self.horizon + 1) + (self.horizon - steps), stable=True)
-        values = torch.zeros(windows.batch_size[0], self.horizon, device=self.model.value_shift.device)
+        device = self.model.value_shift.device
+        count = windows.batch_size[0]
+        values = torch.zeros(count, self.horizon, device=device)
+        features = None
+        obs = None  # the graph module over all windows at once (no gradient: the valuation pass)
+        if cache_rows is None and self.cfg.graph_all_windows and not torch.is_grad_enabled():
+            obs = self.model.obs_embeddings(windows)
+        worlds = windows.get_non_tensor("world")
         for length in torch.unique(lengths):
             group = order[lengths[order] == length]
             for i in range(0, len(group), self.cfg.window_batch):
                 index = group[i:i + self.cfg.window_batch]
-                chosen = windows[index]
                 cut = int(steps[index].max())
-                if cut < self.horizon:
-                    for key in STEP_KEYS:
-                        chosen[key] = chosen[key][:, :cut]
-                values[index, :cut] = self.model(chosen, frame_tokens=chosen["frame_tokens"])["value"]
-        return values
+                if cache_rows is not None:
+                    rows = cache_rows[index]
+                    tokens = int(length) + cut * (windows["frame_tokens"].shape[2] + 1)
+                    out = self.model.forward_from_layer(self._layers["hidden"][rows, :tokens],
+                                                        self._layers["h"][rows, :cut], [worlds[j] for j in index.tolist()],
+                                                        int(length), self.first_tuned_layer)
+                else:
+                    chosen = windows[index]
+                    if cut < self.horizon:
+                        for key in STEP_KEYS:
+                            chosen[key] = chosen[key][:, :cut]
+                    part = None if obs is None else (obs[0][index, :cut], obs[1][index, :cut])
+                    out, kept = self.model.forward_keeping(chosen, frame_tokens=chosen["frame_tokens"],
+                                                           keep_layer=self.first_tuned_layer if keep_layers else None,
+                                                           obs=part)
+                    if keep_layers:
+                        self._keep(index, kept, out["h"], count, int(lengths.max()), windows["frame_tokens"].shape[2])
+                values[index, :cut] = out["value"]
+                if keep_features:
+                    if features is None:
+                        width = out["embedding"].shape[-1] + out["h"].shape[-1]
+                        features = torch.zeros(count, self.horizon, width, device=device)
+                    features[index, :cut] = torch.cat([out["embedding"], out["h"].float()], -1)
+        return values, features
+
+    def _keep(self, index: torch.Tensor, hidden: torch.Tensor, h: torch.Tensor, count: int, longest_prompt: int,
+              tokens_per_frame: int) -> None:
+        """Keep windows ``index``'s hidden states ``[B, S, width]`` (from their first token) and ``h``."""
+        if not self._layers:
+            total = longest_prompt + self.horizon * (tokens_per_frame + 1)
+            self._layers = {"hidden": hidden.new_zeros(count, total, hidden.shape[-1]),
+                            "h": h.new_zeros(count, self.horizon, h.shape[-1])}
+        self._layers["hidden"][index, :hidden.shape[1]] = hidden
+        self._layers["h"][index, :h.shape[1]] = h
 
     def prompt(self, seed: int) -> str:
         """The world's prompt for the episode seeded ``seed``, as the env layer declares it."""

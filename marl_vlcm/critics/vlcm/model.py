@@ -245,13 +245,14 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
     ``card`` holds the training metadata saved with it (clip convention, horizon, gamma, data, recipe).
     """
 
-    def __init__(self, cfg: VlcmModelConfig, backbone=None, tokenizer=None) -> None:
+    def __init__(self, cfg: VlcmModelConfig, backbone=None, tokenizer=None, attn_implementation: str = "sdpa") -> None:
         super().__init__()
         self.cfg = cfg
         self.card: dict[str, Any] = {}
         dtype = torch.bfloat16 if cfg.dtype == "bf16" else torch.float32
         self.backbone = backbone if backbone is not None else load_backbone(
-            cfg.backbone, dtype=dtype, revision=cfg.backbone_revision, tokenizer=tokenizer)
+            cfg.backbone, dtype=dtype, revision=cfg.backbone_revision, tokenizer=tokenizer,
+            attn_implementation=attn_implementation)
         self.backbone.requires_grad_(False)
         if cfg.gradient_checkpointing:
             self.backbone.model.gradient_checkpointing_enable()
@@ -312,11 +313,17 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         from peft import LoraConfig, inject_adapter_in_model
 
         cfg = self.cfg
+        targets = LORA_TARGETS if cfg.lora_layers is None else top_layer_targets(self.lm_layers, cfg.lora_layers)
         config = LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                            target_modules=LORA_TARGETS, bias="none")
+                            target_modules=targets, bias="none")
         inject_adapter_in_model(config, self.backbone.model)
         for name, param in self.backbone.model.named_parameters():
             param.requires_grad_("lora_" in name)
+
+    @property
+    def lm_layers(self) -> int:
+        """Depth of the backbone's language model."""
+        return len(self.backbone.language_model.layers)
 
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:
         """What a checkpoint holds: every trainable tensor (heads, graph, adapters) and the buffers."""
@@ -360,13 +367,16 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
                                  clip.get("time_left", None), clip["agent_mask"].sum(-1).tolist(),
                                  clip["obs_mask"].any(-2).sum(-1).tolist())
 
-    def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor,
+                 obs: tuple[torch.Tensor, torch.Tensor] | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Input embeddings ``[B, S, width]``, attention mask ``[B, S]``, positions of ``<OBS>_t``
-        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``."""
+        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``; ``obs``: the clips'
+        :meth:`obs_embeddings` when already computed."""
         b, steps, k, width = frame_tokens.shape
         if steps > self.cfg.max_steps:
             raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
-        h, e_obs = self.obs_embeddings(clip)
+        h, e_obs = self.obs_embeddings(clip) if obs is None else obs
         dtype = self.backbone.dtype  # the LM's (bf16 on GPU); graph and heads stay fp32
         body = torch.cat([frame_tokens.to(dtype), e_obs.to(dtype)[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
         # steps outside the episode are masked out, except those after a clip's last valid step: in a
@@ -402,21 +412,57 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
     def forward(self, clip: TensorDict, frame_tokens: torch.Tensor | None = None) -> TensorDict:
         """Per-step outputs of a clip batch: ``value [B, L]``, ``quantiles [B, L, 2]`` (calibrated
         interval ``lower``/``upper``), ``embedding [B, L, width]`` (``Phi``) and ``h``."""
+        return self.forward_keeping(clip, frame_tokens)[0]
+
+    def forward_keeping(self, clip: TensorDict, frame_tokens: torch.Tensor | None = None,
+                        keep_layer: int | None = None, obs: tuple[torch.Tensor, torch.Tensor] | None = None
+                        ) -> tuple[TensorDict, torch.Tensor | None]:
+        """:meth:`forward`, and with ``keep_layer`` the LM's hidden states ``[B, S, width]`` entering layer
+        ``keep_layer`` (``0``: the input embeddings), from which :meth:`forward_from_layer` recomputes the
+        layers above (the ``<OBS>_t`` tokens are at ``position_of_obs``). ``obs``: the clips'
+        :meth:`obs_embeddings` when already computed."""
         if frame_tokens is None:
             frame_tokens = self.frame_tokens(clip["frames"])
-        embeds, mask, positions, h = self.sequence(clip, frame_tokens)
+        embeds, mask, positions, h = self.sequence(clip, frame_tokens, obs)
         position_ids = (mask.cumsum(-1) - 1).clamp(min=0)
-        phi = self.backbone.hidden_states_at(embeds, mask, position_ids, positions).float()
+        phi = self.backbone.hidden_states_at(embeds, mask, position_ids, positions, keep_layer=keep_layer)
+        phi, kept = phi if keep_layer is not None else (phi, None)
+        return self.outputs(phi.float(), h, clip.get_non_tensor("world")), kept
+
+    def forward_from_layer(self, hidden: torch.Tensor, h: torch.Tensor, worlds: list[str], prompt_length: int,
+                           start: int) -> TensorDict:
+        """:meth:`forward`'s outputs from the hidden states ``[B, S, width]`` entering LM layer ``start`` of an
+        unpadded batch whose prompts have ``prompt_length`` tokens (:meth:`forward_keeping`), and the graph's
+        ``h [B, L, gat_hidden]``: layers ``start..`` and the heads only."""
+        steps = h.shape[1]
+        positions = self.position_of_obs(prompt_length, steps, hidden.shape[1], hidden.device).expand(hidden.shape[0], -1)
+        phi = self.backbone.hidden_states_from(hidden, None, positions, start)
+        return self.outputs(phi.float(), h, worlds)
+
+    def position_of_obs(self, prompt_length: int, steps: int, length: int, device=None) -> torch.Tensor:
+        """``[1, steps]`` positions of the ``<OBS>_t`` tokens in a sequence of ``length`` tokens whose prompt
+        has ``prompt_length`` tokens (``[prompt] ([frame_t tokens][<OBS>_t]) x L``)."""
+        per_step = (length - prompt_length) // steps
+        return (prompt_length + torch.arange(steps, device=device) * per_step + per_step - 1)[None]
+
+    def outputs(self, phi: torch.Tensor, h: torch.Tensor, worlds) -> TensorDict:
+        """The heads' outputs (:meth:`forward`) from ``Phi [B, L, width]`` and ``h [B, L, gat_hidden]``."""
         features = torch.cat([phi, h.float()], -1)
         raw = self.value_head(features).squeeze(-1)
         quantiles = self.interval_head(features)
-        family = self.family_index(clip.get_non_tensor("world"))[:, None]
+        family = self.family_index(worlds)[:, None]
         shift, scale, margin = self.value_shift[family], self.value_scale[family], self.conformal_margin[family]
         value = shift + scale * raw
         q = shift[..., None] + scale[..., None] * torch.sort(quantiles, -1).values
         return TensorDict({"value": value, "raw_value": raw, "quantiles": q, "lower": q[..., 0] - margin,
                            "upper": q[..., 1] + margin, "embedding": phi, "h": h, "family": family.expand_as(raw)},
                           batch_size=value.shape)
+
+    def value_from_features(self, features: torch.Tensor, family: torch.Tensor) -> torch.Tensor:
+        """``value [...]`` from the heads' features ``[..., width + gat_hidden]`` (``[Phi, h]``) of states of
+        world family ``family`` (an index, broadcast against them): :meth:`outputs`'s value alone."""
+        raw = self.value_head(features).squeeze(-1)
+        return self.value_shift[family] + self.value_scale[family] * raw
 
     def family_index(self, worlds) -> torch.Tensor:
         """``[B]`` index into ``cfg.families`` of each clip's world."""
@@ -479,6 +525,16 @@ def trainable_parameters(model: nn.Module) -> dict[str, int]:
             part = "lora" if "lora_" in name else name.split(".")[0]
             counts[part] = counts.get(part, 0) + param.numel()
     return counts
+
+
+def top_layer_targets(depth: int, layers: int) -> str:
+    """LoRA targets (a full-match regex) of the attention and MLP projections of the top ``layers`` of a
+    ``depth``-layer language model, none in the vision tower."""
+    if not 1 <= layers <= depth:
+        raise ValueError(f"lora_layers={layers} is invalid for a language model of {depth} layers; valid: 1..{depth}")
+    indices = "|".join(str(i) for i in range(depth - layers, depth))
+    return (rf".*language_model\.layers\.({indices})\.(self_attn\.(q_proj|k_proj|v_proj|o_proj)"
+            r"|mlp\.(gate_proj|up_proj|down_proj))")
 
 
 def is_lora_target(path: str) -> bool:
