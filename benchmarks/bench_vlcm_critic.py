@@ -13,8 +13,22 @@
    5 x 8 minibatches) that the critic grid uses, instead of 16 envs and 3,200 frames.
    Every figure records the load average (``os.getloadavg``) before and after it.
 
+3. ``--modes``: the MAPPO iteration of each VLCM critic mode (``frozen``, ``head``, LoRA in the top LM
+   layer, LoRA in every layer) over the MLP critic's, at ``preset=offroad`` (``offroad-3ag``) and at
+   ``preset=rware`` (``rware-tiny-2ag``, GRU actor, chunks of 10 steps): the trainers are built side by side
+   in this process on one thread and their iterations alternate, MLP first, one of each per pair (the first
+   round a warm-up, left out), ``--pairs`` pairs; each iteration is split into parts (collection; the
+   valuation's vision tower, graph module, language model and rest; the update's critic forward and rest),
+   and the wall-clock of a 614,400-frame Offroad run per mode is extrapolated from its iterations. Then the
+   frozen valuation's switches (``critic.frame_batch``, ``critic.graph_all_windows``,
+   ``critic.attn_implementation``), each on its own against the defaults, on one collected batch of the
+   preset (``estimate_values`` alternating, with the largest value difference to the defaults).
+   ``--quick``: tiny batches and one pair, to check that it runs end to end.
+
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_vlcm_critic.py --threads 1 [--checkpoint DIR]
-[--before SRC] [--preset offroad]`` (writes ``benchmarks/results/vlcm_critic[_<preset>].json``).
+[--before SRC] [--preset offroad]`` (writes ``benchmarks/results/vlcm_critic[_<preset>].json``);
+``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_vlcm_critic.py --modes [--pairs 3] [--checkpoint DIR]
+[--quick]`` (writes ``benchmarks/results/vlcm_critic_modes[_quick].json``).
 """
 
 from __future__ import annotations
@@ -137,6 +151,185 @@ def alternate_iterations(critics: dict[str, list[str]], iterations: int, envs: i
     return out
 
 
+# --modes: the critics compared at each preset (overrides after the preset's own)
+MODES = {"mlp": ["critic=mlp", "critic.hidden=[128,128]"],
+         "vlcm_frozen": ["critic=vlcm", "critic.mode=frozen"],
+         "vlcm_head": ["critic=vlcm", "critic.mode=head"],
+         "vlcm_lora_top1": ["critic=vlcm", "critic.mode=lora", "critic.lora_layers=1"],
+         "vlcm_lora_all": ["critic=vlcm", "critic.mode=lora"]}
+# the presets' MAPPO settings spelled out (``preset=...`` also sets the MLP critic's widths, which critic=vlcm
+# has not); ``quick``: a few hundred frames, to check the script end to end
+MODE_PRESETS = {
+    "offroad": {"world": "offroad-3ag", "envs": 128, "frames": 19200, "mlp_lr": "1e-3", "overrides": OFFROAD},
+    "rware": {"world": "rware-tiny-2ag", "envs": 32, "frames": 16000, "mlp_lr": "5e-4", "overrides": [
+        "algorithm.gamma=0.99", "algorithm.lmbda=0.95", "algorithm.clip_epsilon=0.2", "algorithm.entropy_coef=0.01",
+        "algorithm.epochs=4", "algorithm.minibatches=4", "algorithm.chunk_length=10", "actor.hidden=[128,128]",
+        "actor.activation=tanh", "actor.rnn=true", "actor.share_params=true", "actor.agent_id=true", "actor.lr=5e-4"]},
+}
+QUICK = {"offroad": {"envs": 4, "frames": 160, "overrides": ["env.max_steps=30", "algorithm.epochs=2",
+                                                             "algorithm.minibatches=2"]},
+         "rware": {"envs": 4, "frames": 80, "overrides": ["env.max_steps=30", "algorithm.epochs=2",
+                                                          "algorithm.minibatches=2"]}}
+RUN_FRAMES = 614_400  # one Offroad run of the comparison
+# the frozen valuation's switches, each on its own against the defaults
+VALUATION_VARIANTS = {"default": {}, "frame_batch=64": {"frame_batch": 64}, "frame_batch=1024": {"frame_batch": 1024},
+                      "graph_all_windows=true": {"graph_all_windows": True},
+                      "attn_implementation=eager": {"attn_implementation": "eager"}}
+
+
+class PartTimer:
+    """Seconds spent in named methods of objects (instance attributes wrapping them), by part; a method
+    called with gradient (the update) is counted apart from the same one without (the valuation)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def wrap(self, obj, name: str, part: str) -> None:
+        import functools
+
+        inner = getattr(obj, name)
+
+        @functools.wraps(inner)
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                key = f"{'update' if torch.is_grad_enabled() else 'valuation'}: {part}"
+                self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - start
+
+        setattr(obj, name, timed)
+
+    def take(self) -> dict[str, float]:
+        out, self.seconds = self.seconds, {}
+        return out
+
+
+def time_parts(trainer, timer: PartTimer) -> None:
+    """Wrap the parts of ``trainer``'s critic that an iteration's profile splits out."""
+    critic = getattr(trainer.critic, "critic", trainer.critic)  # under AutocastCritic
+    timer.wrap(critic, "forward", "critic forward")
+    model = getattr(critic, "model", None)
+    if model is None:  # the MLP critic: its forward is the whole of it
+        return
+    timer.wrap(model.backbone, "frame_tokens", "vision tower (preprocessing, tower, projector, pooling)")
+    if model.graph is not None:
+        timer.wrap(model.graph, "forward", "graph module")
+    timer.wrap(model.backbone, "hidden_states_at", "language model")
+    timer.wrap(model.backbone, "hidden_states_from", "language model")
+
+
+def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool, run_dir: Path) -> tuple[dict, dict]:
+    """The trainers of every mode at ``preset`` (built in this process) and the setup they share."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from marl_vlcm.cli import _register
+    from marl_vlcm.jobs import train
+
+    _register(train)
+    setup = {**MODE_PRESETS[preset], **(QUICK[preset] if quick else {})}
+    overrides = MODE_PRESETS[preset]["overrides"] + (QUICK[preset]["overrides"] if quick else [])
+    trainers = {}
+    for name, critic in MODES.items():
+        extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else (
+            [f"critic.checkpoint={checkpoint}"] if checkpoint else [])
+        shutil.rmtree(run_dir / name, ignore_errors=True)
+        with initialize_config_module("marl_vlcm.conf", version_base="1.3"):
+            cfg = compose("train", [f"env={setup['world']}", f"run_dir={run_dir / name}",
+                                    f"frames_per_batch={setup['frames']}", f"env.num_envs={setup['envs']}",
+                                    "logger.wandb=false", "eval.episodes=0", f"threads={threads}", *overrides,
+                                    "algorithm.value_norm=false", *critic, *extra])
+        trainers[name] = train.Trainer(OmegaConf.to_object(cfg))
+    return trainers, {"world": setup["world"], "num_envs": setup["envs"], "frames_per_iteration": setup["frames"],
+                      "overrides": overrides}
+
+
+def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int, quick: bool) -> dict:
+    """Per-iteration seconds of each mode's trainer and their pair ratios over the MLP's (module docstring)."""
+    trainers, setup = mode_trainers(preset, checkpoint, threads, quick, ROOT / "runs" / "bench_vlcm_critic" / preset)
+    timer = PartTimer()
+    for trainer in trainers.values():
+        time_parts(trainer, timer)
+    runs: dict[str, list[dict]] = {name: [] for name in trainers}
+    for i in range(pairs + 1):  # round 0 warms up
+        for name, trainer in trainers.items():
+            before = load()
+            timer.take()
+            metrics = trainer._iteration()
+            parts = timer.take()
+            if i:
+                row = {k.split("/")[1]: metrics[k] for k in ("time/collection_s", "time/critic_s",
+                                                              "time/training_s", "time/iteration_s")}
+                row["parts"] = parts | {
+                    "valuation: rest": metrics["time/critic_s"] - sum(v for k, v in parts.items()
+                                                                      if k.startswith("valuation")),
+                    "update: rest (actor, backward, optimiser)": metrics["time/training_s"] - sum(
+                        v for k, v in parts.items() if k.startswith("update"))}
+                runs[name].append(row | {"load_before": before, "load_after": load()})
+            print(preset, i, name, f"{metrics['time/iteration_s']:.2f} s", flush=True)
+    keys = ("collection_s", "critic_s", "training_s", "iteration_s")
+    mean = {name: {k: float(np.mean([r[k] for r in rows])) for k in keys} for name, rows in runs.items()}
+    for name, rows in runs.items():
+        parts = sorted({p for r in rows for p in r["parts"]})
+        mean[name]["parts"] = {p: float(np.mean([r["parts"].get(p, 0.0) for r in rows])) for p in parts}
+        mean[name]["run_614k_frames_h"] = mean[name]["iteration_s"] * RUN_FRAMES / setup["frames_per_iteration"] / 3600
+    ratios = {name: [r["iteration_s"] / m["iteration_s"] for r, m in zip(rows, runs["mlp"])]
+              for name, rows in runs.items() if name != "mlp"}
+    return {**setup, "pairs": pairs, "runs": runs, "mean": mean, "pair_ratios": ratios,
+            "ratio_over_mlp": {name: mean[name]["iteration_s"] / mean["mlp"]["iteration_s"] for name in ratios}}
+
+
+def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: bool) -> dict:
+    """``estimate_values`` seconds of the frozen critic with each of :data:`VALUATION_VARIANTS`, on one batch
+    of the preset's size (random actions), alternating, and each one's largest value difference to the
+    defaults'."""
+    setup = {**MODE_PRESETS[preset], **(QUICK[preset] if quick else {})}
+    world, envs, steps = setup["world"], setup["envs"], setup["frames"] // setup["envs"]
+    env = make_train_env(world, envs, seed=0, bev_resolution=64)
+    critics = {}
+    for name, fields in VALUATION_VARIANTS.items():
+        torch.manual_seed(0)
+        critics[name] = make_critic(VlcmCriticConfig(checkpoint=checkpoint, **fields), world_info(env, world))
+    torch.manual_seed(0)
+    batch = env.rollout(steps, break_when_any_done=False)
+    seconds: dict[str, list[float]] = {name: [] for name in critics}
+    values = {}
+    for i in range(pairs + 1):
+        for name, critic in critics.items():
+            start = time.perf_counter()
+            valued = critic.estimate_values(batch.clone())
+            if i:
+                seconds[name].append(time.perf_counter() - start)
+            values[name] = valued["agents", "state_value"]
+    return {"world": world, "states": envs * steps, "seconds": seconds,
+            "mean_s": {name: float(np.mean(v)) for name, v in seconds.items()},
+            "max_abs_difference": {name: float((v - values["default"]).abs().max()) for name, v in values.items()}}
+
+
+def main_modes(args: argparse.Namespace) -> None:
+    """``--modes``: every mode over the MLP critic at both presets, then the valuation's switches."""
+    torch.set_num_threads(args.threads or 1)
+    checkpoint = args.checkpoint if Path(args.checkpoint, "config.json").exists() else None
+    pairs = 1 if args.quick else args.pairs
+    results: dict = {"checkpoint": checkpoint, "threads": args.threads or 1, "quick": args.quick,
+                     "command": " ".join(sys.argv), "modes": {}, "valuation": {}}
+    started = time.perf_counter()
+    for preset in MODE_PRESETS:
+        results["modes"][preset] = out = compare_modes(preset, pairs, checkpoint, args.threads or 1, args.quick)
+        for name, m in out["mean"].items():
+            ratio = "" if name == "mlp" else (f" = {out['ratio_over_mlp'][name]:.2f}x MLP (pairs "
+                                              f"{[round(x, 2) for x in out['pair_ratios'][name]]})")
+            print(f"{preset} {name}: iteration {m['iteration_s']:.2f} s (collection {m['collection_s']:.2f}, "
+                  f"critic {m['critic_s']:.2f}, update {m['training_s']:.2f}){ratio}")
+    for preset in MODE_PRESETS:
+        results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick)
+        for name, s in v["mean_s"].items():
+            print(f"{preset} valuation {name}: {s:.2f} s (max |difference| {v['max_abs_difference'][name]:.1e})")
+    results["wall_s"] = time.perf_counter() - started
+    print(f"wrote {write_results('vlcm_critic_modes' + ('_quick' if args.quick else ''), results)}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=str(ROOT / "runs" / "vlcm" / "tiny-frozen" / "checkpoint"))
@@ -148,7 +341,14 @@ def main() -> None:
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--in-process", action="store_true",
                         help="alternate single iterations of both critics' trainers in this process (not --before)")
+    parser.add_argument("--modes", action="store_true",
+                        help="every VLCM mode over the MLP critic at preset=offroad and preset=rware (section 3)")
+    parser.add_argument("--pairs", type=int, default=3, help="--modes: alternating pairs after the warm-up")
+    parser.add_argument("--quick", action="store_true", help="--modes: tiny batches and one pair (a smoke run)")
     args = parser.parse_args()
+    if args.modes:
+        main_modes(args)
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint if Path(args.checkpoint, "config.json").exists() else None

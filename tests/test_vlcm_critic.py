@@ -249,9 +249,14 @@ def test_train_with_head_mode_tunes_the_value_head_only(pretrained: Path, tmp_pa
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     saved = load_trainable_state(pretrained)
     assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
-    for key in ("interval_head.weight", "obs_proj.weight", "obs_token"):
+    for key in ("interval_head.weight", "obs_proj.weight", "obs_token"):  # frozen: as pretrained
         assert torch.equal(learner[f"critic.model.{key}"], saved[key]), key
-    assert not any(".backbone." in key for key in learner)
+    assert not any(".backbone." in key for key in learner)  # frozen backbone weights are not saved
+    cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
+              f"run_dir={run_dir}", *TINY_TRAIN, "total_frames=240", "resume=true"])
+    resumed = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] == 240
+    assert not torch.equal(resumed["critic.model.value_head.weight"], learner["critic.model.value_head.weight"])
 
 
 def randomise_adapters(critic) -> None:

@@ -129,7 +129,7 @@ class VlcmCriticConfig:
     train_graph: bool | None = None
     layer_cache: bool = True
     frame_batch: int = 256
-    graph_all_windows: bool = True
+    graph_all_windows: bool = False
     attn_implementation: str = "sdpa"
 
     def __post_init__(self) -> None:
