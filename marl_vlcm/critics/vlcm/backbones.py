@@ -247,8 +247,9 @@ class Backbone(nn.Module):
         attention (a ``ValueError`` otherwise)."""
         if not self._last_layer_at_positions(None):
             raise ValueError(f"recomputing the top layers of backbone {self.name!r} needs a Qwen2/Llama-style LM with "
-                             f"attn_implementation='sdpa' (this one: {self.language_model.config._attn_implementation!r}"
-                             f", {type(self.language_model.layers[-1].self_attn).__name__})")
+                             f"attn_implementation='sdpa' (this one: "
+                             f"{self.language_model.config._attn_implementation!r}, "
+                             f"{type(self.language_model.layers[-1].self_attn).__name__})")
         return self._layers_at_positions(hidden, position_ids, positions, start, None)
 
     def _layers_at_positions(self, x: torch.Tensor, position_ids: torch.Tensor | None, positions: torch.Tensor,

@@ -68,7 +68,8 @@ class VlcmModelConfig:
         if self.mode not in MODES:
             raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
         if self.lora_layers is not None and self.lora_layers < 1:
-            raise ValueError(f"lora_layers={self.lora_layers} is invalid; valid: a number of layers >= 1, or None (all)")
+            raise ValueError(f"lora_layers={self.lora_layers} is invalid; valid: a number of layers >= 1, "
+                             "or None (all)")
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
 

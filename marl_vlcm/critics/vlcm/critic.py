@@ -117,12 +117,12 @@ class VlcmCritic(Critic):
             raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid: backbone {model_cfg.backbone!r} has "
                              f"{depth} LM layers; valid: 1..{depth}, or null (all)")
         if lora and cfg.train_graph and tuned < depth:
-            raise ValueError(f"critic.train_graph=true is invalid with critic.lora_layers={cfg.lora_layers} (of {depth}):"
-                             " the graph's <OBS> embeddings enter the LM's first layer, so a trained graph needs every "
+            raise ValueError(f"critic.train_graph=true is invalid with critic.lora_layers={cfg.lora_layers} "
+                             f"(of {depth}): the graph's <OBS> embeddings enter the LM's first layer, so a trained graph needs every "
                              "layer recomputed with gradient; set critic.train_graph=false, or critic.lora_layers=null")
         if lora and model_cfg.lora_layers is not None and model_cfg.lora_layers < tuned:
-            raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid with critic.checkpoint={cfg.checkpoint}: "
-                             f"its adapters are in the top {model_cfg.lora_layers} LM layers only")
+            raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid with "
+                             f"critic.checkpoint={cfg.checkpoint}: its adapters are in the top {model_cfg.lora_layers} LM layers only")
         self.first_tuned_layer = depth - tuned  # the LM layers from here carry trained adapters (``lora``)
         self.trains_graph = cfg.trains_graph
         if cfg.mode in ("frozen", "head"):
@@ -380,9 +380,9 @@ class VlcmCritic(Critic):
                 if cache_rows is not None:
                     rows = cache_rows[index]
                     tokens = int(length) + cut * (windows["frame_tokens"].shape[2] + 1)
-                    out = self.model.forward_from_layer(self._layers["hidden"][rows, :tokens],
-                                                        self._layers["h"][rows, :cut], [worlds[j] for j in index.tolist()],
-                                                        int(length), self.first_tuned_layer)
+                    out = self.model.forward_from_layer(
+                        self._layers["hidden"][rows, :tokens], self._layers["h"][rows, :cut],
+                        [worlds[j] for j in index.tolist()], int(length), self.first_tuned_layer)
                 else:
                     chosen = windows[index]
                     if cut < self.horizon:

@@ -435,7 +435,8 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         unpadded batch whose prompts have ``prompt_length`` tokens (:meth:`forward_keeping`), and the graph's
         ``h [B, L, gat_hidden]``: layers ``start..`` and the heads only."""
         steps = h.shape[1]
-        positions = self.position_of_obs(prompt_length, steps, hidden.shape[1], hidden.device).expand(hidden.shape[0], -1)
+        positions = self.position_of_obs(prompt_length, steps, hidden.shape[1], hidden.device)
+        positions = positions.expand(hidden.shape[0], -1)
         phi = self.backbone.hidden_states_from(hidden, None, positions, start)
         return self.outputs(phi.float(), h, worlds)
 
