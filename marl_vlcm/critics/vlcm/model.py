@@ -292,7 +292,7 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
 
             source = BACKBONES[cfg["backbone"]].source if cfg["backbone"] in BACKBONES else cfg["backbone"]
             lora_config = LoraConfig(r=cfg["lora_rank"], lora_alpha=cfg["lora_alpha"], lora_dropout=cfg["lora_dropout"],
-                                     target_modules=LORA_TARGETS, bias="none", base_model_name_or_path=source,
+                                     target_modules=self.lora_targets(), bias="none", base_model_name_or_path=source,
                                      revision=cfg["backbone_revision"])
         write_tensors(directory, state, lora_config)
         if self.backbone.name == "tiny":  # built, not downloaded: the tokenizer travels with the checkpoint
@@ -313,12 +313,18 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         from peft import LoraConfig, inject_adapter_in_model
 
         cfg = self.cfg
-        targets = LORA_TARGETS if cfg.lora_layers is None else top_layer_targets(self.lm_layers, cfg.lora_layers)
         config = LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                            target_modules=targets, bias="none")
+                            target_modules=self.lora_targets(), bias="none")
         inject_adapter_in_model(config, self.backbone.model)
         for name, param in self.backbone.model.named_parameters():
             param.requires_grad_("lora_" in name)
+
+    def lora_targets(self) -> str:
+        """The modules LoRA adapts (a full-match regex): :data:`LORA_TARGETS`, or the top ``lora_layers``
+        LM layers' projections only."""
+        if self.cfg.lora_layers is None:
+            return LORA_TARGETS
+        return top_layer_targets(self.lm_layers, self.cfg.lora_layers)
 
     @property
     def lm_layers(self) -> int:
