@@ -33,9 +33,16 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint`; no pickled code is executed."""
     path = Path(path)
+    if path.is_dir():
+        raise FileNotFoundError(f"{path} is a directory, not a checkpoint file (a marl-vlcm train run's is "
+                                "<run_dir>/checkpoint.pt)")
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # unpickling and zip errors name no file
+        raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__}: {exc}): the file is damaged, "
+                         "truncated or not written by marl-vlcm") from exc
 
 
 def _tensors(value: Any, prefix: str) -> Iterator[tuple[str, torch.Tensor]]:

@@ -3,7 +3,9 @@
 Overrides use Hydra syntax (``seed=1``, ``env=vmas/balance``, ``-m seed=0,1,2`` for sweeps). Presets
 and splits are yaml files shipped in the package (``marl_vlcm/conf/{preset,split}``, Hydra search path
 ``pkg://marl_vlcm.conf``); ``hydra.searchpath=[file://DIR]`` adds a folder of your own. Every run writes
-its resolved config to ``<run_dir>/config.yaml`` and its command-line overrides to ``<run_dir>/overrides.yaml``.
+its resolved config to ``<run_dir>/config.yaml`` and its command-line overrides to ``<run_dir>/overrides.yaml``
+(``<job>.config.yaml`` / ``<job>.overrides.yaml`` in a folder holding another job's outputs, see
+:mod:`marl_vlcm.run_dir`), after the job's checks: a rejected command writes nothing.
 """
 
 from __future__ import annotations
@@ -93,8 +95,8 @@ def main(argv: list[str] | None = None) -> None:
     from omegaconf import OmegaConf
 
     from marl_vlcm.io import atomic_path
-
     from marl_vlcm.plugins import load_plugins
+    from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir, config_name
 
     load_plugins()  # the user's own critics and worlds, before the job registers its config groups
     module = importlib.import_module(JOBS[job])
@@ -109,10 +111,15 @@ def main(argv: list[str] | None = None) -> None:
         job_cfg = OmegaConf.to_object(cfg)
         if hasattr(module, "validate"):
             module.validate(job_cfg)
+        if job in OWNING_JOBS:  # another job's outputs, or a run that neither resume nor overwrite asks for
+            check_run_dir(job, cfg.run_dir, resume=bool(getattr(job_cfg, "resume", False)),
+                          overwrite=bool(getattr(job_cfg, "overwrite", False)))
+        name = config_name(job, cfg.run_dir)  # another job's config.yaml stays as it is
         Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-        with atomic_path(Path(cfg.run_dir) / "config.yaml") as tmp:
+        with atomic_path(Path(cfg.run_dir) / name) as tmp:
             tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
-        with atomic_path(Path(cfg.run_dir) / "overrides.yaml") as tmp:  # Hydra's own, as given on the command line
+        overrides_name = name.replace("config.yaml", "overrides.yaml")
+        with atomic_path(Path(cfg.run_dir) / overrides_name) as tmp:  # Hydra's own, as given on the command line
             tmp.write_text(OmegaConf.to_yaml(list(HydraConfig.get().overrides.task)))
         module.run(job_cfg)
 

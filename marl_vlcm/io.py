@@ -1,15 +1,18 @@
 """Small I/O helpers shared by jobs: atomic writes so that a killed job never leaves half a file, stale
-temp files of killed writers removed, and a full disk reported with the path it was writing."""
+temp files of killed writers removed, a full disk reported with the path it was writing, and JSON and
+safetensors files read so that a damaged one is named."""
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import re
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 _TEMP = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old)(?P<pid>\d+)(?:\.[^.]*)?$")
 
@@ -84,3 +87,31 @@ def remove_stale_temps(directory: str | os.PathLike, name: str | None = None) ->
             entry.unlink(missing_ok=True)
         removed.append(entry)
     return removed
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """The JSON document in ``path``; a file that is not valid JSON raises a ``ValueError`` naming it (the
+    decoder's own message names only a line and column)."""
+    path = Path(path)
+    text = path.read_text()
+    try:
+        return json.loads(text)
+    except ValueError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}): the file is damaged or was edited; restore or "
+                         "rewrite it") from exc
+
+
+def read_safetensors(path: str | os.PathLike) -> dict[str, Any]:
+    """The tensors of a safetensors file; a missing or damaged file raises an error naming it (safetensors'
+    own messages, e.g. "Error while deserializing header", name no file)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no safetensors file at {path}")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ValueError(f"{path} is not a readable safetensors file ({exc}): the file is damaged or truncated; "
+                         "restore it or write the checkpoint again") from exc

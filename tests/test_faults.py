@@ -852,3 +852,310 @@ def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path
     assert len(started) == 1 and "resume=true" in started[0]
     assert json.loads((run_dir / "summary.json").read_text())["curve"] == finished["curve"]
     assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0]
+# == nothing overwritten, no code run, every argument checked before work ===================================
+# (the run directory guard, trust_remote_code=False at every transformers entry point, validation first)
+VLCM_CARD = {"convention": "causal", "horizon": 4, "gamma": 0.99, "actions": "previous", "step": 0}
+
+
+def tiny_vlcm(directory: Path, card: dict | None = VLCM_CARD, backbone: str = "tiny") -> Path:
+    """An (untrained) tiny MA-VLCM checkpoint, written as ``marl-vlcm pretrain`` writes one (``card=None``:
+    a bare ``save_pretrained`` folder)."""
+    from marl_vlcm.critics.vlcm.config import VlcmModelConfig
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, save_critic
+
+    model = VisionLanguageCritic(VlcmModelConfig(backbone=backbone, gat_hidden=16, gat_heads=1))
+    if card is None:
+        model.save_pretrained(directory)
+        return directory
+    return save_critic(directory, model, card)
+
+
+def tiny_mlp(directory: Path) -> Path:
+    """A ``pretrain-mlp`` checkpoint (untrained weights) for ``critic=mlp critic.checkpoint=``."""
+    from marl_vlcm.critics.mlp.config import MlpCriticConfig
+    from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+
+    cfg = MlpCriticConfig(inputs="observations", hidden=[16])
+    return save_pretrained(directory, ObservationValueNet(cfg), cfg, {"steps": 0})
+
+
+@pytest.fixture(scope="module")
+def vlcm_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_vlcm(tmp_path_factory.mktemp("vlcm") / "checkpoint")
+
+
+@pytest.fixture(scope="module")
+def mlp_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_mlp(tmp_path_factory.mktemp("mlp") / "checkpoint")
+
+
+def tree(directory: Path) -> dict[str, str]:
+    """sha256 of every file under ``directory`` (what a rejected command must leave as it was)."""
+    return {str(p.relative_to(directory)): digest(p) for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+# -- a finished run is continued or replaced only when asked -----------------------------------------------
+def test_a_finished_train_run_is_not_overwritten(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run_dir = Path(shutil.copytree(trained, tmp_path / "finished"))
+    before = tree(run_dir)
+    fails([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80"], capsys,
+          r"holds a finished `marl-vlcm train` run \(summary.json, checkpoint.pt\); "
+          r"rerun with resume=true.*overwrite=true")
+    fails([*TRAIN, f"run_dir={run_dir}", "total_frames=80", "resume=true", "overwrite=true"], capsys,
+          "resume=true and overwrite=true contradict each other")
+    assert tree(run_dir) == before
+    (run_dir / "summary.json").unlink()  # killed after a checkpoint: unfinished, still not replaced silently
+    fails([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80"], capsys,
+          r"holds an unfinished `marl-vlcm train` run \(checkpoint.pt, no summary.json\)")
+    (run_dir / "checkpoints").mkdir()
+    (run_dir / "checkpoints" / "frames_0000000999.pt").write_bytes(b"old run")
+    cli.main([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80", "overwrite=true"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert (summary["seed"], summary["frames"]) == (5, 80)
+    assert not (run_dir / "checkpoints").exists()  # nothing of the old run passes for the new one's
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["config"]["seed"] == 5
+
+
+def test_a_finished_pretrain_mlp_run_is_not_overwritten(dataset: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    run_dir = tmp_path / "mlp"
+    job = ["pretrain-mlp", f"data=[{dataset}]", "target=mc", "steps=2", "batch_size=4", "critic.hidden=[8]",
+           f"run_dir={run_dir}"]
+    cli.main(job)
+    before = tree(run_dir)
+    fails([*job, "seed=4"], capsys, r"holds a finished `marl-vlcm pretrain-mlp` run \(summary.json, checkpoint\); "
+                                    r"rerun with overwrite=true")
+    assert tree(run_dir) == before
+    cli.main([*job, "seed=4", "overwrite=true"])
+    assert json.loads((run_dir / "summary.json").read_text())["seed"] == 4
+
+
+# -- no job writes into another job's outputs ------------------------------------------------------------------
+def test_jobs_refuse_another_jobs_outputs(dataset: Path, trained: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture) -> None:
+    data = copy_dataset(dataset, tmp_path / "data")
+    run = Path(shutil.copytree(trained, tmp_path / "run"))
+    data_before, run_before = tree(data), tree(run)
+    fails([*TRAIN, f"run_dir={data}"], capsys,
+          rf"run_dir={data} holds the outputs of a `marl-vlcm collect` run "
+          r"\(collect.json, manifest.json, shard-\*.tar\)")
+    fails([*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={run}"], capsys,
+          r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
+    fails([*COLLECT, f"out_dir={run}", "pilot_episodes=0", *LEVELS], capsys,
+          r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
+    fails(["compare", f"run_dir={data}", "critics=[mlp]", "seeds=[0]", "total_frames=80"], capsys,
+          r"holds the outputs of a `marl-vlcm collect` run")
+    assert tree(data) == data_before and tree(run) == run_before
+    # a job that does not own its folder (evaluation, plots) leaves the owner's config.yaml alone
+    cli.main(["evaluate-policy", f"checkpoint={run / 'checkpoint.pt'}", "episodes=1", "video=false", f"run_dir={run}"])
+    assert (run / "config.yaml").read_bytes() == (trained / "config.yaml").read_bytes()
+    assert OmegaConf.load(run / "evaluate-policy.config.yaml").episodes == 1
+
+
+# -- pretrain resume=true checks the data -----------------------------------------------------------------------
+def test_pretrain_resume_refuses_other_data_and_a_rerun_keeps_the_run(dataset: Path, tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    from marl_vlcm.hub import read_card
+
+    data = copy_dataset(dataset, tmp_path / "data")
+    old = digest(data / "manifest.json")
+    run_dir = tmp_path / "pretrained"
+    job = [*PRETRAIN, f"data.train=[{data}]", f"run_dir={run_dir}", "steps=1"]
+    cli.main(job)
+    card = read_card(run_dir / "checkpoint")
+    assert card["data"]["manifest_sha256"] == {str(data): old}  # the model card names the data it was trained on
+    assert old in (run_dir / "checkpoint" / "README.md").read_text()
+    shutil.rmtree(data)
+    collect_dataset(data, "seed=1")  # other episodes at the same path
+    new = digest(data / "manifest.json")
+    assert new != old
+    before = tree(run_dir)
+    fails([*job, "steps=2", "resume=true"], capsys,
+          rf"training data differs from the data .* was trained on: {re.escape(str(data))}: manifest sha256 {old} at "
+          rf"the start, {new} now")
+    # a finished pretraining is not replaced without overwrite=true either
+    fails(job, capsys, r"holds a finished `marl-vlcm pretrain` run \(summary.json, trainer_state.pt\)")
+    assert tree(run_dir) == before
+    cli.main([*job, "overwrite=true"])
+    assert read_card(run_dir / "checkpoint")["data"]["manifest_sha256"] == {str(data): new}
+
+
+# -- every argument is checked before anything is written -------------------------------------------------------
+@pytest.mark.parametrize("args, pattern", [
+    (["seed=-1"], r"seed=-1 is invalid: expected an int >= 0"),
+    (["env.max_steps=0"], r"env.max_steps=0 is invalid: expected a positive int"),
+    (["checkpoint_every=0"], r"checkpoint_every=0 is invalid: expected a positive int"),
+    (["algorithm.gamma=2"], r"algorithm.gamma=2.0 is invalid: expected a number in \(0, 1\]"),
+    (["actor.lr=-1"], r"actor.lr=-1.0 is invalid: expected a positive learning rate"),
+    (["critic.lr=0"], r"critic.lr=0.0 is invalid: expected a positive learning rate"),
+    (["critic.checkpoint=VLCM"], r"critic.checkpoint=.* is an MA-VLCM checkpoint \(marl-vlcm pretrain\), not a "
+                                 r"pretrain-mlp one: use critic=vlcm"),
+    (["critic=vlcm", "critic.checkpoint=MLP"],
+     r"is a pretrain-mlp checkpoint, not an MA-VLCM one: use it with critic=mlp"),
+])
+def test_train_checks_every_argument_before_writing(args: list[str], pattern: str, vlcm_checkpoint: Path,
+                                                    mlp_checkpoint: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture) -> None:
+    args = [a.replace("VLCM", str(vlcm_checkpoint)).replace("MLP", str(mlp_checkpoint)) for a in args]
+    run_dir = tmp_path / "run"
+    train = [a for a in TRAIN if "critic=vlcm" not in args or not a.startswith("critic.")]  # MLP-only keys
+    fails([*train, f"run_dir={run_dir}", *args], capsys, pattern)
+    assert not run_dir.exists() or not any(run_dir.iterdir())  # nothing written (Hydra makes the folder)
+
+
+@pytest.mark.parametrize("job, args, pattern", [
+    ("collect", ["seed=-1"], r"seed=-1 is invalid: expected an int >= 0"),
+    ("pretrain", ["seed=-1"], r"seed=-1 is invalid"),
+    ("pretrain", ["lr=-1"], r"lr=-1.0 is invalid: expected a positive learning rate"),
+    ("pretrain", ["batch_size=3"], r"batch_size=3 is invalid: expected a multiple of micro_batch=2"),
+    ("pretrain", ["checkpoint_every=0"], r"checkpoint_every=0 is invalid: expected a positive int"),
+    ("evaluate-policy", ["episodes=0"], r"episodes=0 is invalid: expected a positive int"),
+    ("evaluate-policy", ["checkpoint=STATE"], r"checkpoint=.*trainer_state.pt is not a marl-vlcm train checkpoint "
+                                              r"but a marl-vlcm pretrain trainer state"),
+    ("evaluate-critic", ["checkpoint=BARE"], r"records no convention, horizon, gamma in its config.json: a bare "
+                                             r"save_pretrained folder"),
+    ("evaluate-critic", ["checkpoint=NAN"], r"holds 1 non-finite tensor\(s\) \(model.safetensors: value_head.weight\)"),
+    ("evaluate-critic", ["checkpoint=BADJSON"], r"BADJSON.config.json is not valid JSON"),
+    ("evaluate-critic", ["checkpoint=TRUNCATED"], r"TRUNCATED.model.safetensors is not a readable safetensors file"),
+])
+def test_jobs_check_every_argument_before_writing(job: str, args: list[str], pattern: str, dataset: Path,
+                                                  trained: Path, vlcm_checkpoint: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    from safetensors.torch import load_file, save_file
+
+    out = tmp_path / "out"
+    checkpoint = tmp_path / args[0].partition("=")[2]
+    if args[0] == "checkpoint=STATE":  # what marl-vlcm pretrain writes beside its critic
+        from marl_vlcm.checkpoint import save_checkpoint
+
+        checkpoint = tmp_path / "pre" / "trainer_state.pt"
+        save_checkpoint(checkpoint, {"step": 1, "ema": {}, "model": {}, "optimizer": {}, "config": {}})
+    elif args[0] == "checkpoint=BARE":
+        tiny_vlcm(checkpoint, card=None)
+    elif args[0] in ("checkpoint=NAN", "checkpoint=BADJSON", "checkpoint=TRUNCATED"):
+        shutil.copytree(vlcm_checkpoint, checkpoint)
+        weights = checkpoint / "model.safetensors"
+        if args[0] == "checkpoint=NAN":
+            state = load_file(str(weights))
+            state["value_head.weight"][0, 0] = float("nan")
+            save_file(state, str(weights), metadata={"format": "pt"})
+        elif args[0] == "checkpoint=BADJSON":
+            (checkpoint / "config.json").write_text((checkpoint / "config.json").read_text()[:-40])
+        else:
+            weights.write_bytes(weights.read_bytes()[:100])
+    before = tree(checkpoint) if checkpoint.is_dir() else {}
+    base = {"collect": [*COLLECT, f"out_dir={out}", "pilot_episodes=0", *LEVELS],
+            "pretrain": [*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={out}"],
+            "evaluate-policy": ["evaluate-policy", f"checkpoint={trained / 'checkpoint.pt'}", "video=false",
+                                f"run_dir={out}"],
+            "evaluate-critic": ["evaluate-critic", f"checkpoint={checkpoint}", "~splits",
+                                f"+splits={{id: [{dataset}]}}", "clips=4", "bootstrap_resamples=10",
+                                "adapt_episodes=[]", f"run_dir={out}"]}[job]
+    if args[0].startswith("checkpoint="):
+        args = [f"checkpoint={checkpoint}"]
+    fails([*base, *args], capsys, pattern)
+    assert not out.exists() or not any(out.iterdir())  # nothing written: no config.yaml, collect.json, evaluation
+    if before:
+        assert tree(checkpoint) == before  # the model card was not rewritten
+
+
+# -- loading a critic or a backbone never runs code shipped with it ---------------------------------------------
+CUSTOM_CODE = '''from pathlib import Path
+Path({marker!r}).write_text("custom code ran")
+from transformers import PretrainedConfig, PreTrainedTokenizerFast
+
+
+class CustomConfig(PretrainedConfig):
+    model_type = "custom-vlm"
+
+
+class CustomTokenizer(PreTrainedTokenizerFast):
+    pass
+'''
+
+
+def backbone_with_code(directory: Path, where: str) -> tuple[Path, Path]:
+    """A saved tiny backbone whose config (``where="config"``) or tokenizer config maps to a Python file of its
+    own (``auto_map``) that writes a marker file when imported; ``(folder, marker)``."""
+    marker = directory / "CUSTOM_CODE_RAN"
+    (directory / "custom.py").write_text(CUSTOM_CODE.format(marker=str(marker)))
+    name = {"config": "config.json", "tokenizer": "tokenizer_config.json"}[where]
+    config = json.loads((directory / name).read_text())
+    if where == "config":
+        config.update(model_type="custom-vlm", auto_map={"AutoConfig": "custom.CustomConfig"})
+    else:
+        config.update(tokenizer_class="CustomTokenizer", auto_map={"AutoTokenizer": [None, "custom.CustomTokenizer"]})
+    (directory / name).write_text(json.dumps(config))
+    return directory, marker
+
+
+@pytest.fixture
+def critic_on_a_backbone_with_code(tmp_path: Path, request: pytest.FixtureRequest) -> tuple[Path, Path]:
+    """``(critic checkpoint, marker)``: an MA-VLCM whose ``model.backbone`` is a local folder that then gets
+    code of its own (in its config or its tokenizer config, ``request.param``)."""
+    from marl_vlcm.critics.vlcm.backbones import save_tiny
+
+    backbone = save_tiny(tmp_path / "backbone")
+    checkpoint = tiny_vlcm(tmp_path / "checkpoint", backbone=str(backbone))
+    return checkpoint, backbone_with_code(backbone, request.param)[1]
+
+
+@pytest.mark.parametrize("critic_on_a_backbone_with_code", ["config", "tokenizer"], indirect=True)
+def test_loading_a_critic_runs_no_code_of_its_backbone(critic_on_a_backbone_with_code: tuple[Path, Path]) -> None:
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_critic
+
+    checkpoint, marker = critic_on_a_backbone_with_code
+    for load in (load_critic, VisionLanguageCritic.from_pretrained):
+        with pytest.raises(ValueError, match=r"needs its own Python code to load .*marl-vlcm never runs code from a "
+                                             r"model \(trust_remote_code=False\)"):
+            load(checkpoint)
+    assert not marker.exists()
+
+
+def run_on_a_terminal(command: list[str], timeout: float) -> tuple[int | None, str]:
+    """Run ``command`` with a pseudo-terminal as stdin, stdout and stderr (so a library that asks the user
+    would prompt and wait); ``(exit code or None when it was still waiting at timeout, its output)``."""
+    import pty
+    import select
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    controller, terminal = pty.openpty()
+    process = subprocess.Popen(command, stdin=terminal, stdout=terminal, stderr=terminal, env=env, close_fds=True)
+    os.close(terminal)
+    output, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([controller], [], [], 0.2)
+        if ready:
+            try:
+                chunk = os.read(controller, 65536)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            output += chunk
+        elif process.poll() is not None:
+            break
+    try:
+        code = process.wait(timeout=max(1.0, deadline - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+        code = None
+    os.close(controller)
+    return code, output.decode(errors="replace")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("critic_on_a_backbone_with_code", ["config", "tokenizer"], indirect=True)
+def test_evaluate_critic_on_a_terminal_runs_no_code_and_never_prompts(
+        critic_on_a_backbone_with_code: tuple[Path, Path], dataset: Path, tmp_path: Path) -> None:
+    checkpoint, marker = critic_on_a_backbone_with_code
+    code, output = run_on_a_terminal(
+        [sys.executable, "-m", "marl_vlcm.cli", "evaluate-critic", f"checkpoint={checkpoint}",
+         "~splits", f"+splits={{id: [{dataset}]}}", "clips=4", "bootstrap_resamples=10", "adapt_episodes=[]",
+         f"run_dir={tmp_path / 'evaluation'}"], timeout=120)
+    assert code is not None, f"still waiting after 120 s (a prompt?):\n{output[-2000:]}"
+    assert code != 0 and "marl-vlcm never runs code from a model" in output, output[-2000:]
+    assert "[y/N]" not in output and not marker.exists()
+    assert not (tmp_path / "evaluation" / "evaluation.json").exists()

@@ -109,7 +109,8 @@ def test_resume_ends_with_the_same_parameters(tmp_path: Path, rnn: bool) -> None
         return [int(row.split(",")[0]) for row in (tmp_path / run / "csv/scalars/time/fps.csv").read_text().split()]
 
     assert logged_steps("a") == logged_steps("b") == [80, 160, 240]  # no step lost or repeated by the resume
-    Trainer(tiny_config(tmp_path / "a", **actor)).train()  # a fresh run in a used directory starts its CSVs empty
+    # a run replacing another (overwrite=true) starts its CSVs empty
+    Trainer(tiny_config(tmp_path / "a", overwrite=True, **actor)).train()
     assert logged_steps("a") == [80, 160, 240]
 
 

@@ -29,7 +29,7 @@ from marl_vlcm.checkpoint import config_differences
 from marl_vlcm.data import (SCHEMA_VERSION, DataError, Episode, check_episode, encode_episode, encode_png,
                             sample_digest, sha256, write_shard)
 from marl_vlcm.envs import ExpertKnobs, make, make_expert, names
-from marl_vlcm.io import atomic_path, remove_stale_temps
+from marl_vlcm.io import atomic_path, read_json, remove_stale_temps
 
 LEVEL_KINDS = ("random", "expert", "policy")
 MANIFEST = "manifest.json"
@@ -231,7 +231,7 @@ def check_stamp(stamp: Path, expected: dict[str, Any]) -> dict[str, Any] | None:
     keys when it was collected with another config. Levels compare as a set: the pilot may reorder them."""
     if not stamp.exists():
         return None
-    saved = json.loads(stamp.read_text())
+    saved = read_json(stamp)
     key = lambda levels: sorted(levels, key=lambda lv: lv["name"])  # noqa: E731
     a = {**{k: v for k, v in saved.items() if k != "level_order"}, "levels": key(saved.get("levels", []))}
     differences = config_differences(a, {**expected, "levels": key(expected["levels"])}, ())
@@ -404,9 +404,30 @@ def _worlds(cfg: CollectConfig) -> list[tuple[str, str, dict[str, Any], int, Pat
 def validate(cfg: CollectConfig) -> None:
     """Fail before any work (and before the CLI writes ``config.yaml``) on an unknown world, too few
     episodes, or an ``out_dir`` that holds a collection with another config."""
+    from marl_vlcm.envs.base import check_resolution
+    from marl_vlcm.jobs.actors import read_train_checkpoint
+    from marl_vlcm.run_dir import check_run_dir
+    from marl_vlcm.validation import check_non_negative, check_positive, check_seed
+
     if cfg.episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard={cfg.episodes_per_shard} is invalid: expected >= 1")
+    check_seed("seed", cfg.seed)
+    check_non_negative("pilot_episodes", cfg.pilot_episodes)
+    if cfg.max_steps is not None:
+        check_positive("max_steps", cfg.max_steps, "int")
+    check_resolution(cfg.resolution)
+    level_names = [lv.name for lv in cfg.levels]
+    if len(level_names) < 2:
+        raise ValueError(f"levels {level_names} are invalid: a critic dataset needs at least two policy levels, "
+                         "worst to best")
+    if len(set(level_names)) != len(level_names):
+        raise ValueError(f"levels {level_names} are invalid: level names must be distinct")
+    for level in cfg.levels:
+        if level.kind == "policy":
+            read_train_checkpoint(level.checkpoint)
+    check_run_dir("collect", cfg.run_dir)
     for _, env, overrides, episodes, out in _worlds(cfg):
+        check_run_dir("collect", out)
         if env not in names():
             raise ValueError(f"unknown env {env!r}; collectable worlds: {', '.join(names())}")
         if episodes < len(cfg.levels):

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from omegaconf import MISSING
 
-from marl_vlcm.io import atomic_path
+from marl_vlcm.io import atomic_path, read_json
 
 METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 
@@ -132,7 +132,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
     bar = tqdm(total=(clips + adapt_first * adapt_clips) * len(dirs), desc="evaluate-critic", unit="clip",
                dynamic_ncols=True)
     for directory in dirs:
-        manifest = json.loads((Path(directory) / "manifest.json").read_text())
+        manifest = read_json(Path(directory) / "manifest.json")
         n_episodes = int(manifest["episodes"])
         counts = clip_allocation(n_episodes, clips, seed)
         cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
@@ -219,19 +219,43 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
     return rows
 
 
+def validate(cfg: EvaluateCriticConfig) -> None:
+    """Fail before any work (and before the CLI writes ``config.yaml``) on a count or seed out of range, a
+    dataset that does not exist, or a checkpoint that cannot be evaluated: not an MA-VLCM checkpoint, one
+    without its training card (a bare ``save_pretrained`` folder), or one with NaN or infinite weights."""
+    from marl_vlcm.data import dataset_dirs
+    from marl_vlcm.hub import check_card, check_finite_weights, read_card
+    from marl_vlcm.validation import check_positive, check_seed
+
+    check_positive("batch_size", cfg.batch_size, "int")
+    check_seed("seed", cfg.seed)
+    if Path(cfg.checkpoint).is_dir():  # a hub id is checked once downloaded, in run
+        check_card(cfg.checkpoint, read_card(cfg.checkpoint))
+        check_finite_weights(cfg.checkpoint)
+    if not cfg.splits:
+        raise ValueError("splits={} is invalid: expected at least one split, e.g. {id: [DIR]}")
+    for split, dirs in cfg.splits.items():
+        if not dirs:
+            raise ValueError(f"splits.{split}=[] is invalid: expected at least one dataset directory")
+        dataset_dirs(list(dirs))
+
+
 def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
+    from marl_vlcm.checkpoint import non_finite_tensors
     from marl_vlcm.critics.vlcm.checkpoint import write_model_card
     from marl_vlcm.critics.vlcm.model import load_critic
     from marl_vlcm.data import dataset_dirs
     from marl_vlcm.envs.info import world_family
+    from marl_vlcm.hub import check_card
     from marl_vlcm.plots import plot_value_scatter
 
+    validate(cfg)
     sources = {split: dataset_dirs(list(dirs)) for split, dirs in cfg.splits.items()}
     ks = sorted(cfg.adapt_episodes)
     warnings, too_small = [], set()
     for dirs in sources.values():  # a world too small for the adaptation gets none (said so), the rest do
         for directory in dirs:
-            episodes = json.loads((Path(directory) / "manifest.json").read_text())["episodes"]
+            episodes = read_json(Path(directory) / "manifest.json")["episodes"]
             if ks and episodes <= ks[-1]:
                 too_small.add(directory)
                 warnings.append(f"{directory}: {episodes} episodes leave none to test after the first {ks[-1]}: "
@@ -240,6 +264,11 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
         print(f"warning: {warning}")
     overrides = {"backbone": cfg.backbone} if cfg.backbone else {}
     model, card = load_critic(cfg.checkpoint, **overrides)
+    check_card(cfg.checkpoint, card)
+    bad = non_finite_tensors(model.trainable_state_dict())
+    if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
+        raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) ({', '.join(bad[:4])}); "
+                         "refusing to evaluate it")
     model.eval()
     coverage = float(card.get("coverage", 0.9))
     boot = {"resamples": cfg.bootstrap_resamples, "confidence": cfg.confidence, "seed": cfg.seed}

@@ -34,8 +34,20 @@ class EvaluatePolicyConfig:
     run_dir: str = "${oc.env:PWD}/runs/evaluate"
 
 
+def validate(cfg: EvaluatePolicyConfig) -> None:
+    """Fail before any work (and before the CLI writes ``config.yaml``) on a count or seed out of range, or a
+    checkpoint that is not a finite ``marl-vlcm train`` one."""
+    from marl_vlcm.jobs.actors import read_train_checkpoint
+    from marl_vlcm.validation import check_positive, check_seed
+
+    check_positive("episodes", cfg.episodes, "int")
+    check_seed("seed", cfg.seed)
+    read_train_checkpoint(cfg.checkpoint)
+
+
 def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
     """Rebuild the actor from the checkpoint's own config and evaluate it."""
+    validate(cfg)
     actor, env_cfg = load_actor(cfg.checkpoint)
     env_kwargs = {"team_reward": env_cfg.team_reward, "backend": getattr(env_cfg, "backend", "batched"),
                   **env_cfg.world_overrides()}

@@ -50,7 +50,10 @@ class PretrainConfig:
         interval_weight: weight of the interval head's pinball loss; coverage: target of its calibration.
         lr / weight_decay / warmup_steps / min_lr_ratio: AdamW with linear warm-up and cosine decay.
         batch_size: effective batch (clips per optimizer step) = micro_batch x accumulation x processes.
-        steps: optimizer steps; checkpoint_every: steps between checkpoints; resume: continue run_dir.
+        steps: optimizer steps; checkpoint_every: steps between checkpoints; resume: continue run_dir (on the
+            same data: the manifests' sha256 recorded at the start must match).
+        overwrite: replace the run in ``run_dir`` (its trainer state, checkpoint, summary and logs are removed
+            first); without ``resume`` or ``overwrite`` a ``run_dir`` holding a run is refused.
         stats_clips: training clips whose returns set the value head's shift and scale.
         time_limit_s: stop (with a checkpoint) after this much training wall-clock (``None``: no limit).
         seed: seeds the trainable parameters' initialisation and (``data.clip.seed``) the clip stream.
@@ -83,6 +86,7 @@ class PretrainConfig:
     device: str = "cpu"
     threads: int | None = None
     resume: bool = False
+    overwrite: bool = False
     run_dir: str = "runs/pretrain/${model.backbone}-${model.mode}-seed${seed}"
 
     def __post_init__(self) -> None:
@@ -95,15 +99,43 @@ class PretrainConfig:
 
 
 def validate(cfg: PretrainConfig) -> None:
-    """Fail before any work (and before the CLI writes ``config.yaml``) on a device or backbone that does not
-    exist, or a ``resume=true`` without a matching trainer state."""
+    """Fail before any work (and before the CLI writes ``config.yaml``) on a value out of range, a device,
+    backbone or dataset that does not exist, a ``run_dir`` holding a run or another job's outputs that
+    ``resume``/``overwrite`` does not ask for, or a ``resume=true`` without a matching trainer state and data."""
     from marl_vlcm.critics.vlcm.backbones import check_backbone
+    from marl_vlcm.data import dataset_dirs
     from marl_vlcm.nn import check_device
     from marl_vlcm.precision import resolve_precision
+    from marl_vlcm.run_dir import check_run_dir
+    from marl_vlcm.validation import check_interval, check_non_negative, check_positive, check_seed
 
+    check_seed("seed", cfg.seed)
+    for key in ("steps", "checkpoint_every", "batch_size", "micro_batch", "stats_clips",
+                "calibration_clips_per_episode"):
+        check_positive(key, getattr(cfg, key), "int")
+    if cfg.batch_size % cfg.micro_batch:
+        raise ValueError(f"batch_size={cfg.batch_size} is invalid: expected a multiple of "
+                         f"micro_batch={cfg.micro_batch}")
+    check_positive("lr", cfg.lr, "learning rate")
+    check_positive("max_grad_norm", cfg.max_grad_norm)
+    for key in ("weight_decay", "warmup_steps", "con_weight", "rank_margin", "latent_margin", "step_loss_weight",
+                "interval_weight"):
+        check_non_negative(key, getattr(cfg, key))
+    check_interval("min_lr_ratio", cfg.min_lr_ratio, 0.0, 1.0, low_open=False, high_open=False)
+    check_non_negative("data.workers", cfg.data.workers)
+    if cfg.data.streams is not None:
+        check_positive("data.streams", cfg.data.streams, "int")
+    if cfg.time_limit_s is not None:
+        check_positive("time_limit_s", cfg.time_limit_s)
+    if not cfg.data.train:
+        raise ValueError("data.train=[] is invalid: expected at least one dataset directory")
+    dataset_dirs(list(cfg.data.train))
+    if cfg.data.calibration:
+        dataset_dirs(list(cfg.data.calibration))
     check_device(cfg.device)
     check_backbone(cfg.model.backbone)
     resolve_precision(cfg.model.dtype, cfg.device, key="model.dtype")  # warns where bf16 would be emulated
+    check_run_dir("pretrain", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
     if cfg.resume:
         from marl_vlcm.critics.vlcm.trainer import check_resume
 

@@ -41,12 +41,14 @@ from marl_vlcm.metrics_logger import MetricsLogger
 from marl_vlcm.nn import autocast_dtype, check_device
 from marl_vlcm.precision import check_precision, resolve_precision
 from marl_vlcm.plots import plot_run
+from marl_vlcm.run_dir import check_run_dir, clear_for_overwrite
+from marl_vlcm.validation import check_interval, check_non_negative, check_positive, check_seed
 
 CHECKPOINT = "checkpoint.pt"
 # Config fields a resumed run may change (a longer run, other logging or evaluation, another device or
 # directory; ``precision`` only to the one the checkpoint was trained in, see ``Trainer._load``); every other field must equal the checkpoint's, or the resumed run is not the one it continues.
-RESUME_MAY_CHANGE = ("total_frames", "run_dir", "resume", "logger", "eval", "checkpoint_every", "keep_checkpoints",
-                     "threads", "device", "precision", "collector.threads", "defaults")
+RESUME_MAY_CHANGE = ("total_frames", "run_dir", "resume", "overwrite", "logger", "eval", "checkpoint_every",
+                     "keep_checkpoints", "threads", "device", "precision", "collector.threads", "defaults")
 
 
 def check_resume(cfg: TrainConfig) -> None:
@@ -81,6 +83,7 @@ def validate(cfg: TrainConfig) -> None:
                        ("algorithm.minibatches", cfg.algorithm.minibatches)):
         if value <= 0:
             raise ValueError(f"{key}={value} is invalid: expected a positive integer")
+    check_ranges(cfg)
     check_collector(cfg.collector)
     envs = collector_envs(cfg.collector, cfg.env.num_envs)
     if cfg.frames_per_batch % envs:
@@ -104,8 +107,35 @@ def validate(cfg: TrainConfig) -> None:
                          f"(frames_per_batch={cfg.frames_per_batch})")
     check_collector_installed(cfg.collector)
     check_device(cfg.device)
+    check_critic = getattr(cfg.critic, "check", None)  # the critic's own values and checkpoint kind
+    if callable(check_critic):
+        check_critic()
+    check_run_dir("train", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
     if cfg.resume:
         check_resume(cfg)
+
+
+def check_ranges(cfg: TrainConfig) -> None:
+    """Seeds, step limits, learning rates and the MAPPO coefficients in their valid ranges."""
+    check_seed("seed", cfg.seed)
+    check_positive("checkpoint_every", cfg.checkpoint_every, "int")
+    if cfg.env.max_steps is not None:
+        check_positive("env.max_steps", cfg.env.max_steps, "int")
+    if cfg.threads is not None:
+        check_positive("threads", cfg.threads, "int")
+    check_positive("actor.lr", cfg.actor.lr, "learning rate")
+    if hasattr(cfg.critic, "lr"):
+        check_positive("critic.lr", cfg.critic.lr, "learning rate")
+    algorithm = cfg.algorithm
+    check_interval("algorithm.gamma", algorithm.gamma, 0.0, 1.0, low_open=True, high_open=False)
+    check_interval("algorithm.lmbda", algorithm.lmbda, 0.0, 1.0, low_open=False, high_open=False)
+    check_positive("algorithm.clip_epsilon", algorithm.clip_epsilon)
+    check_positive("algorithm.max_grad_norm", algorithm.max_grad_norm)
+    check_positive("algorithm.adam_eps", algorithm.adam_eps)
+    check_non_negative("algorithm.entropy_coef", algorithm.entropy_coef)
+    check_non_negative("algorithm.critic_coef", algorithm.critic_coef)
+    check_non_negative("eval.episodes", cfg.eval.episodes)
+    check_non_negative("eval.every_frames", cfg.eval.every_frames)
 
 
 class _EnvFactory:
@@ -126,6 +156,8 @@ class Trainer:
         validate(cfg)
         self.cfg, self.run_dir = cfg, Path(cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.overwrite:  # nothing of the replaced run may pass for this one's
+            clear_for_overwrite("train", self.run_dir)
         for directory in (self.run_dir, self.run_dir / "checkpoints"):  # temp files of a killed run
             remove_stale_temps(directory)
         torch.manual_seed(cfg.seed)

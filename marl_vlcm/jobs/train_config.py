@@ -98,6 +98,8 @@ class TrainConfig:
         keep_checkpoints: also keep every checkpoint as ``checkpoints/frames_<frames>.pt`` (policies at
             several stages of training, for the dataset's levels).
         resume: continue from ``<run_dir>/checkpoint.pt``.
+        overwrite: replace the run in ``run_dir`` (its checkpoints, summary and logs are removed first);
+            without ``resume`` or ``overwrite`` a ``run_dir`` holding a run is refused.
     """
 
     defaults: list[Any] = field(default_factory=lambda: [
@@ -119,6 +121,7 @@ class TrainConfig:
     checkpoint_every: int = 5
     keep_checkpoints: bool = False
     resume: bool = False
+    overwrite: bool = False
 
 
 def register_configs() -> None:

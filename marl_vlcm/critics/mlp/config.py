@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 INPUTS = ("state", "observations")
+CONFIG, WEIGHTS = "config.json", "model.safetensors"
 
 
 @dataclass
@@ -44,3 +47,33 @@ class MlpCriticConfig:
     def __post_init__(self) -> None:
         if self.inputs not in INPUTS:
             raise ValueError(f"critic.inputs={self.inputs!r} is invalid; valid: {', '.join(INPUTS)}")
+
+    def check(self) -> None:
+        """Before any work: a positive ``lr`` and, when set, a ``checkpoint`` that is a pretrain-mlp one."""
+        from marl_vlcm.validation import check_positive
+
+        check_positive("critic.lr", self.lr, "learning rate")
+        if self.checkpoint is not None:
+            read_checkpoint_config(self.checkpoint)
+
+
+def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
+    """The ``config.json`` of a ``marl-vlcm pretrain-mlp`` checkpoint directory; a ``FileNotFoundError`` or
+    ``ValueError`` names the directory and says what it is instead (an MA-VLCM checkpoint: ``critic=vlcm``)."""
+    from marl_vlcm.hub import FORMAT
+    from marl_vlcm.io import read_json
+
+    directory = Path(directory)
+    missing = [name for name in (CONFIG, WEIGHTS) if not (directory / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"critic.checkpoint={directory} is not a pretrain-mlp checkpoint: missing "
+                                f"{', '.join(missing)}")
+    config = read_json(directory / CONFIG)
+    if isinstance(config, dict) and config.get("format") == FORMAT:
+        raise ValueError(f"critic.checkpoint={directory} is an MA-VLCM checkpoint (marl-vlcm pretrain), not a "
+                         "pretrain-mlp one: use critic=vlcm for it, or give critic=mlp a marl-vlcm pretrain-mlp "
+                         "checkpoint (<run_dir>/checkpoint)")
+    if not isinstance(config, dict) or not {"inputs", "hidden", "training"} <= set(config):
+        raise ValueError(f"critic.checkpoint={directory} is not a pretrain-mlp checkpoint: {directory / CONFIG} "
+                         "lacks its architecture (inputs, hidden) and training record")
+    return config

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from marl_vlcm.critics.base import Critic
-from marl_vlcm.critics.mlp.config import MlpCriticConfig
+from marl_vlcm.critics.mlp.config import CONFIG, WEIGHTS, MlpCriticConfig
 from marl_vlcm.envs.info import WorldInfo
 from marl_vlcm.io import atomic_path
 from marl_vlcm.keys import OBSERVATION, STATE, STATE_VALUE
@@ -26,7 +26,6 @@ TIME_LEFT_SCALE = 500.0  # as the MA-VLCM's node features: steps left / 500, cap
 # MlpCriticConfig fields a checkpoint fixes (the rest, e.g. ``lr``, stay the run's own)
 ARCHITECTURE = ("hidden", "activation", "per_agent_heads", "orthogonal_init", "inputs", "obs_width", "families",
                 "time_left")
-CONFIG, WEIGHTS = "config.json", "model.safetensors"
 
 
 class ObservationValueNet(nn.Module):
@@ -146,11 +145,8 @@ def save_pretrained(directory: str | Path, net: nn.Module, cfg: MlpCriticConfig,
 
 def load_pretrained(directory: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """``(config, state_dict)`` of a :func:`save_pretrained` directory (safetensors: no code runs)."""
-    from safetensors.torch import load_file
+    from marl_vlcm.critics.mlp.config import read_checkpoint_config
+    from marl_vlcm.io import read_safetensors
 
-    directory = Path(directory)
-    missing = [name for name in (CONFIG, WEIGHTS) if not (directory / name).is_file()]
-    if missing:
-        raise FileNotFoundError(f"critic.checkpoint={directory} is not a pretrain-mlp checkpoint: missing "
-                                f"{', '.join(missing)}")
-    return json.loads((directory / CONFIG).read_text()), load_file(str(directory / WEIGHTS))
+    config = read_checkpoint_config(directory)
+    return config, read_safetensors(Path(directory) / WEIGHTS)

@@ -51,6 +51,7 @@ class MlpPretrainConfig:
         steps / batch_size / lr: Adam steps on minibatches of states.
         seed: seeds the initialisation and the minibatches.
         run_dir: the checkpoint goes to ``<run_dir>/checkpoint`` (``critic.checkpoint=`` that directory).
+        overwrite: replace the run in ``run_dir`` (without it, a ``run_dir`` holding a run is refused).
     """
 
     like: str | None = None
@@ -65,6 +66,7 @@ class MlpPretrainConfig:
     lr: float = 1e-3
     seed: int = 0
     threads: int | None = None
+    overwrite: bool = False
     run_dir: str = "runs/pretrain-mlp/seed${seed}"
 
     def __post_init__(self) -> None:
@@ -152,6 +154,10 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     setting = resolve(cfg)
+    if cfg.overwrite:  # nothing of the replaced run may pass for this one's
+        from marl_vlcm.run_dir import clear_for_overwrite
+
+        clear_for_overwrite("pretrain-mlp", cfg.run_dir)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
     net = ObservationValueNet(cfg.critic)

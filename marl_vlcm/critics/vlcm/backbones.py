@@ -327,9 +327,9 @@ def check_backbone(name_or_path: str) -> str:
 def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_implementation: str = "sdpa",
                   local_only: bool = False, revision: str | None = None, tokenizer: Any = None) -> Backbone:
     """A backbone by registered name (``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``), hub id
-    or local directory, through ``from_pretrained`` (``trust_remote_code`` stays off). ``revision`` pins a
-    hub backbone's commit; ``tokenizer``: the one saved with a checkpoint, used instead of building the
-    tiny one."""
+    or local directory, through ``from_pretrained`` with ``trust_remote_code=False`` (code shipped with a
+    model is never run, and no prompt asks). ``revision`` pins a hub backbone's commit; ``tokenizer``: the
+    one saved with a checkpoint, used instead of building the tiny one."""
     from transformers import (AutoConfig, AutoTokenizer, LlavaNextVideoForConditionalGeneration,
                               LlavaOnevisionForConditionalGeneration)
 
@@ -345,13 +345,31 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
         preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": TINY_IMAGE}}
         return Backbone(model, tokenizer, preprocessor, "tiny")
     source = check_backbone(name_or_path)
-    config = AutoConfig.from_pretrained(source, local_files_only=local_only, revision=revision)
+    # trust_remote_code=False at every entry point: a folder or hub repository whose config or tokenizer
+    # config maps to its own Python code (``auto_map``) is loaded with transformers' built-in classes or
+    # refused; the code is never run, and transformers never asks (it would prompt on a terminal if unset)
+    never_run_code = {"trust_remote_code": False, "local_files_only": local_only, "revision": revision}
+    try:
+        config = AutoConfig.from_pretrained(source, **never_run_code)
+    except ValueError as exc:
+        if "custom code" not in str(exc) and "trust_remote_code" not in str(exc):
+            raise
+        raise ValueError(f"backbone {source!r} needs its own Python code to load (auto_map in its config); "
+                         f"marl-vlcm never runs code from a model (trust_remote_code=False): use a backbone of a "
+                         f"supported transformers model type ({', '.join(SUPPORTED_TYPES)})") from exc
     classes = {"llava_onevision": LlavaOnevisionForConditionalGeneration,
                "llava_next_video": LlavaNextVideoForConditionalGeneration}
     if config.model_type not in classes:
         raise ValueError(f"backbone {source!r} has model_type {config.model_type!r}; supported: "
                          f"{', '.join(SUPPORTED_TYPES)}")
     model = classes[config.model_type].from_pretrained(source, dtype=dtype, attn_implementation=attn_implementation,
-                                                       local_files_only=local_only, revision=revision)
-    tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_only, revision=revision)
+                                                       **never_run_code)
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(source, **never_run_code)
+    except ValueError as exc:
+        if "custom code" not in str(exc) and "trust_remote_code" not in str(exc):
+            raise
+        raise ValueError(f"backbone {source!r}: its tokenizer needs its own Python code to load (auto_map in "
+                         "tokenizer_config.json); marl-vlcm never runs code from a model "
+                         "(trust_remote_code=False)") from exc
     return Backbone(model, tokenizer, _preprocessor(source, local_only, revision), name_or_path)

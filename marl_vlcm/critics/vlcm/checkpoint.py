@@ -148,13 +148,21 @@ def checkpoint_tokenizer(directory: str | Path, card: dict[str, Any] | None = No
 
 def load_trainable_state(directory: str | Path) -> dict[str, torch.Tensor]:
     """Every saved tensor of a checkpoint, named as in the model's ``state_dict`` (adapters included)."""
-    from safetensors.torch import load_file
+    from marl_vlcm.io import read_safetensors
 
     directory = Path(directory)
-    state = load_file(str(directory / WEIGHTS))
+    state = read_safetensors(directory / WEIGHTS)
     if (directory / ADAPTER / ADAPTER_WEIGHTS).is_file():
-        state.update({model_key(k): v for k, v in load_file(str(directory / ADAPTER / ADAPTER_WEIGHTS)).items()})
+        state.update({model_key(k): v for k, v in read_safetensors(directory / ADAPTER / ADAPTER_WEIGHTS).items()})
     return state
+
+
+def _datasets(data: dict[str, Any]) -> str:
+    """The training datasets of a card, each with the sha256 of the manifest it was trained on (when recorded)."""
+    hashes = data.get("manifest_sha256", {})
+    named = [f"{d} (manifest sha256 {hashes[d]})" if d in hashes else d for d in data.get("train", [])]
+    named += [f"{d} (manifest sha256 {h})" for d, h in hashes.items() if d not in data.get("train", [])]
+    return ", ".join(named)
 
 
 def write_model_card(directory: str | Path, config: dict[str, Any], evaluation: str | None = None) -> Path:
@@ -181,7 +189,7 @@ def write_model_card(directory: str | Path, config: dict[str, Any], evaluation: 
               f"{config.get('gamma', '?')}, actions {config.get('actions', '?')}", "",
               "## Training data", "",
               f"- worlds: {', '.join(config.get('worlds', [])) or 'not recorded'}",
-              f"- datasets: {', '.join(config.get('data', {}).get('train', [])) or 'not recorded'}"
+              f"- datasets: {_datasets(config.get('data', {})) or 'not recorded'}"
               + (f"; calibration: {', '.join(config['data']['calibration'])}" if config.get("data", {}).get("calibration") else ""),
               "", "## Recipe", "",
               f"- steps: {config.get('step', '?')}; target: {config.get('target', '?')}; interval coverage: "

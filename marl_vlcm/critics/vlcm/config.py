@@ -157,6 +157,19 @@ class VlcmCriticConfig:
             return False
         return self.lora_layers is None if self.train_graph is None else self.train_graph
 
+    def check(self) -> None:
+        """Before any work: positive ``lr``, ``horizon`` and sizes and, when set, a ``checkpoint`` that is an
+        MA-VLCM checkpoint fit to be MAPPO's critic (causal clips, previous actions, finite weights)."""
+        from marl_vlcm.validation import check_positive
+
+        check_positive("critic.lr", self.lr, "learning rate")
+        for key in ("horizon", "bev_resolution", "window_batch"):
+            check_positive(f"critic.{key}", getattr(self, key), "int")
+        if self.checkpoint is not None:
+            from marl_vlcm.hub import check_mappo_checkpoint
+
+            check_mappo_checkpoint(self.checkpoint)
+
     def env_kwargs(self) -> dict:
         """What the env must emit for this critic: BEV frames, the graph and the episode seed."""
         return {"bev_resolution": self.bev_resolution}

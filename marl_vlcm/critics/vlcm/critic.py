@@ -42,7 +42,7 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from marl_vlcm.critics.base import Critic
 from marl_vlcm.critics.vlcm.checkpoint import checkpoint_tokenizer, model_config
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_weights
-from marl_vlcm.hub import read_card
+from marl_vlcm.hub import check_mappo_checkpoint
 from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE
 
 WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
@@ -88,14 +88,7 @@ class VlcmCritic(Critic):
         self.cfg, self.world = cfg, world
         model_cfg, self.horizon, self.gamma = cfg.model, cfg.horizon, None
         if cfg.checkpoint is not None:
-            card = read_card(cfg.checkpoint)
-            if card["convention"] != "causal":
-                raise ValueError(f"critic.checkpoint={cfg.checkpoint} was trained on {card['convention']!r} clips: "
-                                 "those read the H frames after a step, which do not exist while MAPPO collects; "
-                                 "pretrain with data.clip.convention=causal for a MAPPO critic")
-            if card.get("actions", "current") != "previous":
-                raise ValueError(f"critic.checkpoint={cfg.checkpoint} was trained with each step's own action: "
-                                 "a baseline V(s_t) must not see a_t; pretrain with data.clip.actions=previous")
+            card = check_mappo_checkpoint(cfg.checkpoint)
             model_cfg = model_config(card)
             self.horizon, self.gamma = card["horizon"], card["gamma"]
         lora = cfg.mode == "lora"

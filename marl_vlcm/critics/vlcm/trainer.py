@@ -19,7 +19,6 @@ the critic directory never leaves the two out of step: resume reads the state an
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import time
@@ -39,13 +38,14 @@ from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_
 from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values, load_weights, save_critic
 from marl_vlcm.data import ClipDataset, collate_clips, dataset_dirs, shard_urls
 from marl_vlcm.hub import read_card
-from marl_vlcm.io import remove_stale_temps
+from marl_vlcm.io import read_json, remove_stale_temps
 
 CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
 # Config fields a resumed pretraining may change; every other one must equal the saved run's.
 # micro_batch and data.streams may change with the world size (the effective batch stays batch_size, and
 # data.streams is checked against the saved streams on its own: None takes the saved value)
-RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "time_limit_s", "logger", "device", "threads", "resume", "run_dir",
+RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "time_limit_s", "logger", "device", "threads", "resume", "overwrite",
+                     "run_dir",
                      "data.workers", "data.calibration", "coverage", "calibration_clips_per_episode", "micro_batch",
                      "data.streams")
 
@@ -54,14 +54,23 @@ def best_levels(dirs: list[str]) -> dict[str, int]:
     """Per world, the index of its best policy level (the contrastive positives)."""
     best: dict[str, int] = {}
     for d in dirs:
-        manifest = json.loads((Path(d) / "manifest.json").read_text())
+        manifest = read_json(Path(d) / "manifest.json")
         best[manifest["world"]] = max(best.get(manifest["world"], 0), len(manifest["levels"]) - 1)
     return best
 
 
+def data_fingerprint(dirs: list[str]) -> dict[str, str]:
+    """``{dataset directory: sha256 of its manifest.json}``: the manifest lists every shard's sha256, so equal
+    fingerprints mean the same training data."""
+    import hashlib
+
+    return {d: hashlib.sha256((Path(d) / "manifest.json").read_bytes()).hexdigest() for d in dirs}
+
+
 def check_resume(cfg) -> dict[str, Any]:
-    """The trainer state ``resume=true`` continues from; a ``ValueError`` when there is none or when its
-    saved config differs from ``cfg`` in a field outside :data:`RESUME_MAY_CHANGE` (listing them)."""
+    """The trainer state ``resume=true`` continues from; a ``ValueError`` when there is none, when its
+    saved config differs from ``cfg`` in a field outside :data:`RESUME_MAY_CHANGE` (listing them), or when
+    the training data at its paths is not the data it was trained on (naming both manifests' sha256)."""
     path = Path(cfg.run_dir) / TRAINER_STATE
     if not path.is_file():
         raise ValueError(f"resume=true but {path} does not exist: nothing to resume (drop resume=true to "
@@ -74,6 +83,15 @@ def check_resume(cfg) -> dict[str, Any]:
             raise ValueError(f"resume=true: the config differs from the one {path} was trained with in "
                              f"{len(differences)} field(s) that must match: " + "; ".join(differences)
                              + f" (fields that may change on resume: {', '.join(RESUME_MAY_CHANGE)})")
+    if "data_sha256" in state:
+        now = data_fingerprint(dataset_dirs(list(cfg.data.train)))
+        saved = state["data_sha256"]
+        changed = [f"{d}: manifest sha256 {saved.get(d, '<absent>')} at the start, {now.get(d, '<absent>')} now"
+                   for d in sorted(set(saved) | set(now)) if saved.get(d) != now.get(d)]
+        if changed:
+            raise ValueError(f"resume=true: the training data differs from the data {path} was trained on: "
+                             + "; ".join(changed) + ". Resume on the data the run began with, or start a new run "
+                             "(another run_dir, or overwrite=true)")
     return state
 
 
@@ -126,6 +144,7 @@ class VlcmTrainer:
                              f"= {cfg.micro_batch} x {self.dist.world_size}")
         self.accumulation = cfg.batch_size // (cfg.micro_batch * self.dist.world_size)
         self.dirs = dataset_dirs(list(cfg.data.train))
+        self.data_sha256 = data_fingerprint(self.dirs)  # what the weights are trained on (saved, checked on resume)
         self.streams = self._streams()
         self.best = best_levels(self.dirs)
         torch.manual_seed(cfg.seed)
@@ -142,9 +161,13 @@ class VlcmTrainer:
         self.logger = None
         self._peeked = None  # a micro-batch taken from the stream to check a checkpoint's loss
         if self.dist.rank == 0:
+            if cfg.overwrite and not cfg.resume:  # nothing of the replaced run may pass for this one's
+                from marl_vlcm.run_dir import clear_for_overwrite
+
+                clear_for_overwrite("pretrain", self.run_dir)
             remove_stale_temps(self.run_dir)  # temp files and directories of a killed run
         if cfg.resume:
-            self._load()
+            self._load()  # checks that the data is the data the run began on
         elif self.dist.rank == 0:  # the other ranks get the statistics (buffers) from rank 0 below
             self._set_statistics()
         self.datasets: list[ClipDataset] = []
@@ -386,7 +409,8 @@ class VlcmTrainer:
         return {"convention": clip.convention, "horizon": clip.horizon, "gamma": clip.gamma, "actions": clip.actions,
                 "target": self.cfg.target,
                 "step": self.step, "coverage": self.cfg.coverage, "worlds": sorted(self.best),
-                "data": {"train": list(self.cfg.data.train), "calibration": list(self.cfg.data.calibration)},
+                "data": {"train": list(self.cfg.data.train), "calibration": list(self.cfg.data.calibration),
+                         "manifest_sha256": dict(self.data_sha256)},
                 "recipe": {key: getattr(self.cfg, key) for key in ("lr", "batch_size", "steps", "ema", "con_weight",
                                                                    "weight_decay", "warmup_steps", "seed")},
                 **({"tokenizer_corpus_sha256": tiny_corpus_sha256()} if self.cfg.model.backbone == "tiny" else {})}
@@ -435,7 +459,7 @@ class VlcmTrainer:
             "step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
             "ema": self.ema, "torch_rng": torch.get_rng_state(), "history": self.history, "streams": self.streams,
             "model": {k: v.detach().cpu() for k, v in self.model.trainable_state_dict().items()},
-            "config": asdict(self.cfg)})
+            "config": asdict(self.cfg), "data_sha256": dict(self.data_sha256)})
         save_critic(self.run_dir / CHECKPOINT, self.model, self._card())
 
     def _load(self) -> None:

@@ -73,6 +73,9 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     from marl_vlcm.report import write_reports
 
     configs = validate(cfg)
+    from marl_vlcm.run_dir import check_run_dir
+
+    check_run_dir("compare", cfg.run_dir)  # no compare over another job's outputs (train, pretrain, collect)
     root = Path(cfg.run_dir)
     root.mkdir(parents=True, exist_ok=True)
     log = grid.file_logger(root / "compare.log")

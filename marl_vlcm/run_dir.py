@@ -1,0 +1,132 @@
+"""What a run directory holds, and the guard a job runs before it writes there.
+
+Two rules, checked before anything is written (the CLI's ``config.yaml`` included):
+
+- no job writes into another job's outputs: ``train``, ``pretrain``, ``collect`` and ``compare`` refuse a
+  ``run_dir`` that holds what another job wrote (``train`` pointed at a dataset folder), naming the job and
+  the files; any other job writes its ``config.yaml`` there as ``<job>.config.yaml``, leaving the owner's alone;
+- a finished or checkpointed ``train`` or ``pretrain`` run is continued only with ``resume=true`` and
+  replaced only with ``overwrite=true`` (which removes that run's outputs first); a ``pretrain-mlp`` run
+  is replaced only with ``overwrite=true``.
+
+``collect`` and ``compare`` have no ``resume`` flag: a rerun with the same config continues them (their own
+checks refuse another config), so a run of theirs is never replaced by a rerun.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+# job -> what identifies its outputs at the top of its run_dir (files the job alone writes), and of those
+# present, the ones named in an error
+_MARKERS: dict[str, tuple[str, ...]] = {
+    "train": ("checkpoint.pt",),
+    "pretrain": ("trainer_state.pt",),
+    "collect": ("collect.json", "manifest.json"),
+    "compare": ("compare.log", "references.json"),
+}
+# jobs that own their run_dir: they refuse another job's outputs there
+OWNING_JOBS = (*_MARKERS, "pretrain-mlp")
+# job -> (the file its state lives in, the file written when it finished); a run holding the state is
+# continued only with resume=true (where the job has it) and replaced only with overwrite=true
+_STATE: dict[str, tuple[str, str]] = {"train": ("checkpoint.pt", "summary.json"),
+                                      "pretrain": ("trainer_state.pt", "summary.json"),
+                                      "pretrain-mlp": ("checkpoint", "summary.json")}
+RESUMABLE = ("train", "pretrain")
+# job -> what ``overwrite=true`` removes before the job starts again (its logs are restarted by the logger)
+_OUTPUTS: dict[str, tuple[str, ...]] = {
+    "train": ("checkpoint.pt", "checkpoints", "summary.json", "curve.png", "eval.gif"),
+    "pretrain": ("trainer_state.pt", "checkpoint", "summary.json", "losses.png"),
+    "pretrain-mlp": ("checkpoint", "summary.json"),
+}
+
+
+def _pretrain_mlp(directory: Path) -> list[str]:
+    """``checkpoint/`` of a ``pretrain-mlp`` run (an MA-VLCM ``checkpoint/`` comes with ``trainer_state.pt``)."""
+    config = directory / "checkpoint" / "config.json"
+    if (directory / "trainer_state.pt").exists() or not config.is_file():
+        return []
+    try:
+        text = json.loads(config.read_text())
+    except (OSError, ValueError):
+        return []
+    return ["checkpoint/"] if isinstance(text, dict) and "training" in text and "format" not in text else []
+
+
+_DETECTORS: dict[str, Callable[[Path], list[str]]] = {
+    **{job: (lambda d, names=names: [n for n in names if (d / n).exists()]) for job, names in _MARKERS.items()},
+    "pretrain-mlp": _pretrain_mlp,
+}
+
+
+def outputs_in(run_dir: str | Path) -> dict[str, list[str]]:
+    """``{job: [files]}`` of the jobs whose outputs ``run_dir`` holds (``{}`` for a new or empty folder)."""
+    directory = Path(run_dir)
+    if not directory.is_dir():
+        return {}
+    found = {job: detect(directory) for job, detect in _DETECTORS.items()}
+    if any(directory.glob("shard-*.tar")):
+        found["collect"] = [*found["collect"], "shard-*.tar"]
+    return {job: files for job, files in found.items() if files}
+
+
+def foreign_outputs(job: str, run_dir: str | Path) -> dict[str, list[str]]:
+    """The outputs of jobs other than ``job`` in ``run_dir``."""
+    return {other: files for other, files in outputs_in(run_dir).items() if other != job}
+
+
+def _describe(found: dict[str, list[str]]) -> str:
+    return "; ".join(f"a `marl-vlcm {job}` run ({', '.join(files)})" for job, files in found.items())
+
+
+def check_run_dir(job: str, run_dir: str | Path, *, resume: bool = False, overwrite: bool = False) -> None:
+    """Raise a ``ValueError`` when ``job`` must not start in ``run_dir``: it holds another job's outputs, or
+    (``train``, ``pretrain``, ``pretrain-mlp``) a run of this job that neither ``resume=true`` nor
+    ``overwrite=true`` asks for.
+    Nothing is written or removed here (see :func:`clear_for_overwrite`)."""
+    directory = Path(run_dir)
+    foreign = foreign_outputs(job, directory)
+    if foreign:
+        raise ValueError(f"run_dir={directory} holds the outputs of {_describe(foreign)}; `marl-vlcm {job}` "
+                         "would write its config and outputs over them: choose another run_dir")
+    if resume and overwrite:
+        raise ValueError("resume=true and overwrite=true contradict each other: resume continues the run in "
+                         f"{directory}, overwrite replaces it; set one")
+    if job not in _STATE or resume or overwrite:
+        return
+    state, finished = (directory / name for name in _STATE[job])
+    if state.exists():
+        what = f"a finished `marl-vlcm {job}` run ({finished.name}, {state.name})" if finished.exists() else \
+            f"an unfinished `marl-vlcm {job}` run ({state.name}, no {finished.name})"
+        resume_hint = "resume=true to continue it (a finished run: with a larger budget), " if job in RESUMABLE else ""
+        raise ValueError(f"run_dir={directory} holds {what}; rerun with {resume_hint}overwrite=true to replace it, "
+                         "or choose another run_dir")
+
+
+def clear_for_overwrite(job: str, run_dir: str | Path) -> list[Path]:
+    """Remove the outputs of ``job``'s previous run in ``run_dir`` (``overwrite=true``), so that no file of
+    the old run can pass for one of the new run; returns what was removed."""
+    import shutil
+
+    removed = []
+    for name in _OUTPUTS.get(job, ()):
+        path = Path(run_dir) / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+        else:
+            continue
+        removed.append(path)
+    return removed
+
+
+def config_name(job: str, run_dir: str | Path) -> str:
+    """The name the CLI gives the resolved config in ``run_dir``: ``config.yaml``, or ``<job>.config.yaml``
+    when ``run_dir`` holds another job's outputs (a ``plot-sweep`` over a ``compare`` folder), whose own
+    ``config.yaml`` then stays as it is."""
+    if job in OWNING_JOBS or not foreign_outputs(job, run_dir):
+        return "config.yaml"
+    return f"{job}.config.yaml"
