@@ -943,7 +943,8 @@ def test_jobs_refuse_another_jobs_outputs(dataset: Path, trained: Path, tmp_path
           r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
     fails([*COLLECT, f"out_dir={run}", "pilot_episodes=0", *LEVELS], capsys,
           r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
-    fails(["compare", f"run_dir={data}", "critics=[mlp]", "seeds=[0]", "total_frames=80"], capsys,
+    fails(["compare", f"run_dir={data}", "critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40",
+           "num_envs=2", "max_steps=10"], capsys,
           r"holds the outputs of a `marl-vlcm collect` run")
     assert tree(data) == data_before and tree(run) == run_before
     # a job that does not own its folder (evaluation, plots) leaves the owner's config.yaml alone

@@ -406,7 +406,6 @@ def validate(cfg: CollectConfig) -> None:
     episodes, or an ``out_dir`` that holds a collection with another config."""
     from marl_vlcm.envs.base import check_resolution
     from marl_vlcm.jobs.actors import read_train_checkpoint
-    from marl_vlcm.run_dir import check_run_dir
     from marl_vlcm.validation import check_non_negative, check_positive, check_seed
 
     if cfg.episodes_per_shard < 1:
@@ -425,9 +424,7 @@ def validate(cfg: CollectConfig) -> None:
     for level in cfg.levels:
         if level.kind == "policy":
             read_train_checkpoint(level.checkpoint)
-    check_run_dir("collect", cfg.run_dir)
     for _, env, overrides, episodes, out in _worlds(cfg):
-        check_run_dir("collect", out)
         if env not in names():
             raise ValueError(f"unknown env {env!r}; collectable worlds: {', '.join(names())}")
         if episodes < len(cfg.levels):
@@ -439,7 +436,11 @@ def validate(cfg: CollectConfig) -> None:
 
 def run(cfg: CollectConfig) -> dict[str, dict[str, Any]]:
     """Collect every world of the config; returns each world's manifest."""
+    from marl_vlcm.run_dir import check_run_dir
+
     validate(cfg)
+    for directory in {cfg.run_dir, *(out for *_, out in _worlds(cfg))}:  # no other job's outputs there
+        check_run_dir("collect", directory)
     return {name: WorldCollector(cfg, env, overrides, episodes, out).run()
             for name, env, overrides, episodes, out in _worlds(cfg)}
 

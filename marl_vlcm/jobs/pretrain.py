@@ -100,13 +100,12 @@ class PretrainConfig:
 
 def validate(cfg: PretrainConfig) -> None:
     """Fail before any work (and before the CLI writes ``config.yaml``) on a value out of range, a device,
-    backbone or dataset that does not exist, a ``run_dir`` holding a run or another job's outputs that
-    ``resume``/``overwrite`` does not ask for, or a ``resume=true`` without a matching trainer state and data."""
+    backbone or dataset that does not exist, or a ``resume=true`` without a matching trainer state and data.
+    The run directory is checked by the CLI and by :func:`run` (:mod:`marl_vlcm.run_dir`)."""
     from marl_vlcm.critics.vlcm.backbones import check_backbone
     from marl_vlcm.data import dataset_dirs
     from marl_vlcm.nn import check_device
     from marl_vlcm.precision import resolve_precision
-    from marl_vlcm.run_dir import check_run_dir
     from marl_vlcm.validation import check_interval, check_non_negative, check_positive, check_seed
 
     check_seed("seed", cfg.seed)
@@ -135,7 +134,6 @@ def validate(cfg: PretrainConfig) -> None:
     check_device(cfg.device)
     check_backbone(cfg.model.backbone)
     resolve_precision(cfg.model.dtype, cfg.device, key="model.dtype")  # warns where bf16 would be emulated
-    check_run_dir("pretrain", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
     if cfg.resume:
         from marl_vlcm.critics.vlcm.trainer import check_resume
 
@@ -150,6 +148,9 @@ def run(cfg: PretrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     validate(cfg)
+    from marl_vlcm.run_dir import check_run_dir
+
+    check_run_dir("pretrain", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
     trainer = VlcmTrainer(cfg)
     result = trainer.train()
     if trainer.dist.rank == 0:

@@ -10,10 +10,9 @@ from marl_vlcm.critics.mlp.pretrain import MlpPretrainConfig
 
 
 def validate(cfg: MlpPretrainConfig) -> None:
-    """Fail before any work on a value out of range, missing data, a ``like`` that is not a checkpoint, or a
-    ``run_dir`` holding a run (without ``overwrite=true``) or another job's outputs."""
+    """Fail before any work on a value out of range, missing data or a ``like`` that is not a checkpoint (the
+    run directory is checked by the CLI and by :func:`run`)."""
     from marl_vlcm.critics.mlp.pretrain import resolve
-    from marl_vlcm.run_dir import check_run_dir
     from marl_vlcm.validation import check_interval, check_positive, check_seed
 
     check_seed("seed", cfg.seed)
@@ -21,13 +20,15 @@ def validate(cfg: MlpPretrainConfig) -> None:
     check_interval("gamma", cfg.gamma, 0.0, 1.0, low_open=True, high_open=False)
     check_interval("ema", cfg.ema, 0.0, 1.0, low_open=False, high_open=True)
     resolve(cfg)
-    check_run_dir("pretrain-mlp", cfg.run_dir, overwrite=cfg.overwrite)
 
 
 def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
     from marl_vlcm.critics.mlp.pretrain import run as pretrain
 
+    from marl_vlcm.run_dir import check_run_dir
+
     validate(cfg)
+    check_run_dir("pretrain-mlp", cfg.run_dir, overwrite=cfg.overwrite)
     return pretrain(cfg)
 
 

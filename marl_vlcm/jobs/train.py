@@ -110,7 +110,6 @@ def validate(cfg: TrainConfig) -> None:
     check_critic = getattr(cfg.critic, "check", None)  # the critic's own values and checkpoint kind
     if callable(check_critic):
         check_critic()
-    check_run_dir("train", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
     if cfg.resume:
         check_resume(cfg)
 
@@ -154,6 +153,9 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig) -> None:
         validate(cfg)
+        # the run directory (checked by the CLI before it writes config.yaml, and here for direct use; not in
+        # validate, which also checks the arguments of runs a grid will resume or reuse)
+        check_run_dir("train", cfg.run_dir, resume=cfg.resume, overwrite=cfg.overwrite)
         self.cfg, self.run_dir = cfg, Path(cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.overwrite:  # nothing of the replaced run may pass for this one's
