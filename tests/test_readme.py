@@ -87,3 +87,11 @@ def test_quickstart_runs_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     for path in ("data/id-train/offroad-2ag/manifest.json", "runs/vlcm/checkpoint/config.json", "runs/train/mlp/summary.json",
                  "runs/compare/results.json", "runs/pipeline/report.md"):
         assert (tmp_path / path).exists(), path
+
+
+def test_readme_is_a_guide_within_its_limit() -> None:
+    """At most 12,000 characters, and no dates or commit hashes: results and their history live elsewhere."""
+    text = README.read_text()
+    assert len(text) <= 12_000, f"README.md is {len(text)} characters"
+    assert not re.findall(r"\b20\d\d-\d\d-\d\d\b", text), "dates in README.md"
+    assert not re.findall(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b", text), "commit hashes in README.md"
