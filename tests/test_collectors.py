@@ -14,10 +14,11 @@ from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.jobs.train import validate
 from marl_vlcm.jobs.train_config import CollectorConfig, EnvConfig, TrainConfig
 
+from conftest import TINY_TRAIN
+
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["env=offroad-3ag", "critic=mlp", "total_frames=160", "frames_per_batch=80", "env.max_steps=10",
-        "logger.wandb=false", "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]",
-        "critic.hidden=[16]", "eval.episodes=0"]
+TINY = ["env=offroad-3ag", "critic=mlp", *(a for a in TINY_TRAIN if not a.startswith("env.num_envs")),
+        "eval.episodes=0"]
 
 
 @pytest.mark.parametrize(("collector", "match"), [

@@ -18,11 +18,9 @@ from marl_vlcm.keys import STATE_VALUE
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def pretrained(tmp_path_factory: pytest.TempPathFactory, tiny_dataset) -> Path:
     root = tmp_path_factory.mktemp("mlp-pretrained")
-    data = root / "data"
-    cli.main(["collect", "env=offroad-2ag", f"out_dir={data}", "episodes=4", "+overrides.max_steps=10",
-              "+overrides.map_size=24", "pilot_episodes=0", "levels=[{name: random, kind: random}, {name: expert}]"])
+    data = tiny_dataset("offroad-2ag")
     cli.main(["pretrain-mlp", f"data=[{data}]", "target=mc", "steps=300", "batch_size=32", "critic.hidden=[32,32]",
               f"run_dir={root / 'run'}"])
     return root / "run"

@@ -25,6 +25,8 @@ from marl_vlcm.envs.torchrl_env import make_train_env
 from marl_vlcm.jobs.train import Trainer, validate
 from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
 
+from conftest import TINY_TRAIN
+
 RWARE = [name for name in names() if name.startswith("rware")]
 CROWDED = {"layout": "g..x/..../x..x/xxxx", "n_agents": 8, "difficulty": "hard", "max_steps": 50}
 OPEN = "..../..../..../..../xgxx"  # 4x5, nearly all corridor: room for hand-placed collisions
@@ -260,9 +262,7 @@ def test_torchrl_env_matches_the_reference_path() -> None:
         make_train_env("rware-tiny-4ag", 2, backend="jax")
 
 
-TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
-        "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
-        "eval.episodes=2", "eval.video=false"]
+TINY = [*TINY_TRAIN, "eval.video=false"]
 
 
 @pytest.mark.parametrize("backend", ["batched", "reference"])

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import TINY_TRAIN
+
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["env=offroad-3ag", "total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10",
-        "logger.wandb=false", "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]",
-        "critic.hidden=[16]", "eval.episodes=0"]
+TINY = ["env=offroad-3ag", *TINY_TRAIN, "eval.episodes=0"]
 
 
 @pytest.mark.slow

@@ -17,9 +17,9 @@ from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.jobs.train import Trainer, validate
 from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
 
-TINY = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
-        "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
-        "eval.episodes=2"]
+from conftest import TINY_TRAIN
+
+TINY = TINY_TRAIN
 
 
 NEEDS_VMAS = pytest.mark.skipif(importlib.util.find_spec("vmas") is None, reason="the vmas extra is not installed")

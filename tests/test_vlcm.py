@@ -34,12 +34,8 @@ def backbone_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("vlcm-data") / "offroad"
-    cli.main(["collect", "env=offroad-2ag", f"out_dir={out}", "episodes=4", "+overrides.max_steps=10",
-              "+overrides.map_size=24", "episodes_per_shard=2", "pilot_episodes=0",
-              "levels=[{name: random, kind: random}, {name: expert}]"])
-    return out
+def data(tiny_dataset) -> Path:
+    return tiny_dataset("offroad-2ag")
 
 
 @pytest.fixture(scope="module")
