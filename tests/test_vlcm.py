@@ -493,10 +493,10 @@ def test_evaluate_critic_writes_table_ii(data: Path, tmp_path: Path) -> None:
     assert "| ID | offroad |" in table and f"{metrics['mse']:.3f} [{metrics['ci']['mse'][0]:.3f}, " in table
     assert (out / "values.png").exists()
     # adaptive coverage: k = 0, 1, 2 recalibrations, all scored on episodes 2 and 3 only
-    adaptive = results["splits"]["ood"]["adaptive"]["offroad"]
+    adaptive = results["splits"]["ood"]["adaptive"][data.name]
     assert [r["k"] for r in adaptive] == [0, 1, 2] and adaptive[0]["margin_shift"] == 0.0
     assert [r["calibration_clips"] for r in adaptive] == [0, 3, 6] and {r["episodes"] for r in adaptive} == {2}
-    assert "| OOD | offroad | 2 | 6 |" in table
+    assert f"| OOD | {data.name} | 2 | 6 |" in table
     rows = (out / "predictions.csv").read_text().splitlines()
     assert rows[0] == "split,world,truth,pred,lower,upper,episode" and len(rows) == 1 + 2 * 6
     id_rows = np.array([[float(x) for x in r.split(",")[2:]] for r in rows[1:] if r.startswith("id,")])
