@@ -267,13 +267,18 @@ def run_job(job: str, args: list[str], log: Path, threads: int | None = None, ec
         raise RuntimeError(f"marl-vlcm {job} {' '.join(args)} failed ({code}); see {log}")
 
 
-def validate_children(job: str, arg_lists: Sequence[Sequence[str]], names: Sequence[str] | None = None) -> list[Any]:
+def validate_children(job: str, arg_lists: Sequence[Sequence[str]], names: Sequence[str] | None = None,
+                      vary: Sequence[str] = ()) -> list[Any]:
     """Compose every ``marl-vlcm <job>`` argument list with Hydra and run the job's own ``validate`` on it,
-    in this process and before any child starts; the resolved configs (dataclasses). A bad list raises
+    in this process and before any child starts; the resolved configs (dataclasses). Lists that differ only
+    in the top-level settings ``vary`` (which no other setting may interpolate) are composed once and those
+    settings set on a copy. A bad list raises
     ``ValueError`` naming the run (``names``) and the job's message (the bad value and the valid choices)."""
     import contextlib
+    import dataclasses
     import importlib
 
+    import yaml
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
@@ -286,12 +291,18 @@ def validate_children(job: str, arg_lists: Sequence[Sequence[str]], names: Seque
     _register(module)
     context = contextlib.nullcontext() if GlobalHydra.instance().is_initialized() else \
         initialize_config_module(config_module=PRESETS.removeprefix("pkg://"), version_base="1.3")
+    composed: dict[tuple[str, ...], Any] = {}
     configs = []
     with context:
         for i, args in enumerate(arg_lists):
             name = names[i] if names else " ".join(args)
+            varied = {a.split("=", 1)[0]: a.split("=", 1)[1] for a in args if a.split("=", 1)[0] in vary}
+            shared = tuple(a for a in args if a.split("=", 1)[0] not in vary)
             try:
-                cfg = OmegaConf.to_object(compose(job, overrides=list(args)))
+                if shared not in composed:
+                    composed[shared] = OmegaConf.to_object(compose(job, overrides=list(args)))
+                cfg = dataclasses.replace(composed[shared], **{k: yaml.safe_load(v) if k != "run_dir" else v
+                                                               for k, v in varied.items()})
                 if hasattr(module, "validate"):
                     module.validate(cfg)
             except Exception as error:  # Hydra's and the job's errors both name the bad value

@@ -55,14 +55,26 @@ __all__ = ["BASELINE", "CRITICS", "CompareConfig", "CompareTask", "default_tasks
 MIN_AGGREGATE_RUNS = 3
 
 
+_VALIDATED: dict[str, list[Any]] = {}  # config -> its runs' resolved train configs (the CLI validates, then runs)
+
+
 def validate(cfg: CompareConfig) -> list[Any]:
     """Check every setting (:func:`config.validate`), then the train arguments of every run with the train
     job's own validation, all before the first run; the resolved train configs, in the grid's order."""
+    import json
+
     _config.validate(cfg)
-    root = Path(cfg.run_dir)
-    runs = jobs(cfg)
-    arg_lists = [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs]
-    return grid.validate_children("train", arg_lists, [run_key(t, c, s) for t, c, s in runs])
+    key = json.dumps(asdict(cfg), sort_keys=True, default=str)
+    if key not in _VALIDATED:
+        root = Path(cfg.run_dir)
+        runs = jobs(cfg)
+        arg_lists = [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs]
+        _VALIDATED.clear()
+        # the seeds of a task and critic are composed once: train interpolates ``seed`` into ``run_dir`` only,
+        # which every run sets
+        _VALIDATED[key] = grid.validate_children("train", arg_lists, [run_key(t, c, s) for t, c, s in runs],
+                                                 vary=("seed", "run_dir"))
+    return _VALIDATED[key]
 
 
 def run(cfg: CompareConfig) -> dict[str, Any]:
