@@ -273,6 +273,31 @@ def trainable_state(run_dir: Path) -> dict[str, torch.Tensor]:
     return load_trainable_state(run_dir / "checkpoint")
 
 
+def test_pretrain_and_evaluate_with_a_backbone_directory_offline(data: Path, backbone_dir: Path, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """``model.backbone=<dir>``, the path a pretrained LM takes, with the hub offline: a tiny pretrained-style
+    backbone saved to a directory pretrains to the same weights as the built-in tiny one (both seed 0), the
+    checkpoint names the directory and reloads from it, and ``evaluate-critic`` runs on it."""
+    import huggingface_hub
+
+    from marl_vlcm.critics.vlcm.checkpoint import read_card
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    from_dir, built = tmp_path / "from-dir", tmp_path / "built"
+    cli.main(pretrain_args(data, from_dir, "steps=2", f"model.backbone={backbone_dir}"))
+    cli.main(pretrain_args(data, built, "steps=2"))
+    a, b = trainable_state(from_dir), trainable_state(built)
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=key)
+    assert read_card(from_dir / "checkpoint")["model"]["backbone"] == str(backbone_dir)
+    cli.main(["evaluate-critic", f"checkpoint={from_dir / 'checkpoint'}", f"splits={{id: [{data}], ood: [{data}]}}", "clips=4",
+              "adapt_episodes=[]", "bootstrap_resamples=20", f"run_dir={tmp_path / 'eval'}"])
+    evaluation = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    assert evaluation["backbone"] == str(backbone_dir) and evaluation["splits"]["id"]["worlds"]
+
+
 def test_pretrain_resumes_exactly_and_ema_moves(data: Path, tmp_path: Path) -> None:
     full, resumed = tmp_path / "full", tmp_path / "resumed"
     cli.main(pretrain_args(data, full, "steps=4", "checkpoint_every=2"))
