@@ -292,8 +292,8 @@ def test_pretrain_and_evaluate_with_a_backbone_directory_offline(data: Path, bac
     for key in a:
         torch.testing.assert_close(a[key], b[key], msg=key)
     assert read_card(from_dir / "checkpoint")["model"]["backbone"] == str(backbone_dir)
-    cli.main(["evaluate-critic", f"checkpoint={from_dir / 'checkpoint'}", f"splits={{id: [{data}], ood: [{data}]}}", "clips=4",
-              "adapt_episodes=[]", "bootstrap_resamples=20", f"run_dir={tmp_path / 'eval'}"])
+    cli.main(["evaluate-critic", f"checkpoint={from_dir / 'checkpoint'}", f"splits={{id: [{data}], ood: [{data}]}}",
+              "clips=4", "adapt_episodes=[]", "bootstrap_resamples=20", f"run_dir={tmp_path / 'eval'}"])
     evaluation = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
     assert evaluation["backbone"] == str(backbone_dir) and evaluation["splits"]["id"]["worlds"]
 
