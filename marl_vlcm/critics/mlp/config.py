@@ -27,6 +27,9 @@ class MlpCriticConfig:
             then a linear value head; the inputs a ``marl-vlcm pretrain-mlp`` critic is trained on, since
             the dataset records the agents' observations and not the env's state).
         obs_width / families / time_left: the ``observations`` encoder's input layout (as the MA-VLCM's).
+        constraints: names of task constraints (Offroad's); non-empty, each agent's features also carry the
+            one-hot code of the world's constraint among them (zeros where none is given): the structured
+            alternative to stating the constraint in a prompt (``pretrain-mlp constraint_code=true``).
         checkpoint: a ``marl-vlcm pretrain-mlp`` checkpoint directory (``config.json`` +
             ``model.safetensors``): the critic starts from its weights and takes its architecture
             (``inputs``, ``hidden``, ``activation``, the layout); MAPPO then keeps training it at ``lr``.
@@ -42,6 +45,7 @@ class MlpCriticConfig:
     obs_width: int = 96
     families: list[str] = field(default_factory=lambda: ["rware", "offroad"])
     time_left: bool = True
+    constraints: list[str] = field(default_factory=list)
     checkpoint: str | None = None
 
     def __post_init__(self) -> None:

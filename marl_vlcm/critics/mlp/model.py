@@ -25,13 +25,14 @@ STEP_COUNT = "step_count"
 TIME_LEFT_SCALE = 500.0  # as the MA-VLCM's node features: steps left / 500, capped at 1
 # MlpCriticConfig fields a checkpoint fixes (the rest, e.g. ``lr``, stay the run's own)
 ARCHITECTURE = ("hidden", "activation", "per_agent_heads", "orthogonal_init", "inputs", "obs_width", "families",
-                "time_left")
+                "time_left", "constraints")
 
 
 class ObservationValueNet(nn.Module):
     """Team-size-invariant value of a team from its agents' observations (a Deep Sets MLP).
 
-    Per agent: ``[o^i zero-padded to obs_width, one-hot world family, min(time_left / 500, 1)]``,
+    Per agent: ``[o^i zero-padded to obs_width, one-hot world family, min(time_left / 500, 1)]`` (and the
+    one-hot code of the task constraint among ``constraints``, when the config lists some),
     standardised with per-family statistics (buffers set by pretraining), through ``mlp(hidden)``; the
     agent embeddings are averaged and a linear head gives the value in normalised units, returned as
     ``head * value_scale + value_shift`` (the return's own scale).
@@ -42,7 +43,8 @@ class ObservationValueNet(nn.Module):
         if not cfg.hidden:
             raise ValueError("critic.hidden=[] is invalid with critic.inputs=observations: expected >= 1 layer")
         self.obs_width, self.families, self.time_left = cfg.obs_width, list(cfg.families), cfg.time_left
-        self.in_dim = cfg.obs_width + len(cfg.families) + int(cfg.time_left)
+        self.constraints = list(cfg.constraints)
+        self.in_dim = cfg.obs_width + len(cfg.families) + int(cfg.time_left) + len(self.constraints)
         gain = 1.0 if cfg.orthogonal_init else None
         self.encoder = nn.Sequential(mlp(self.in_dim, cfg.hidden[:-1], cfg.hidden[-1], cfg.activation, gain),
                                      activation_class(cfg.activation)())
@@ -57,8 +59,10 @@ class ObservationValueNet(nn.Module):
             raise ValueError(f"world family {family!r} is not one of this critic's families {self.families}")
         return self.families.index(family)
 
-    def features(self, obs: torch.Tensor, family: int, time_left: torch.Tensor | None) -> torch.Tensor:
-        """``[*B, n, in_dim]`` raw node features of ``obs [*B, n, p]`` (``time_left [*B]`` in steps)."""
+    def features(self, obs: torch.Tensor, family: int, time_left: torch.Tensor | None,
+                 constraint: str | None = None) -> torch.Tensor:
+        """``[*B, n, in_dim]`` raw node features of ``obs [*B, n, p]`` (``time_left [*B]`` in steps;
+        ``constraint``: the task constraint whose code the features carry, ``None``: an all-zero code)."""
         if obs.shape[-1] > self.obs_width:
             raise ValueError(f"observations of width {obs.shape[-1]} exceed critic.obs_width={self.obs_width}")
         parts = [nn.functional.pad(obs.float(), (0, self.obs_width - obs.shape[-1]))]
@@ -70,6 +74,13 @@ class ObservationValueNet(nn.Module):
                 raise ValueError("this critic reads the steps left before the time limit (critic.time_left=true)")
             left = (time_left.float() / TIME_LEFT_SCALE).clamp(0.0, 1.0)
             parts.append(left[..., None, None].expand(*obs.shape[:-1], 1))
+        if self.constraints:
+            code = torch.zeros(len(self.constraints), device=obs.device)
+            if constraint is not None:
+                if constraint not in self.constraints:
+                    raise ValueError(f"constraint {constraint!r} is not one of this critic's {self.constraints}")
+                code[self.constraints.index(constraint)] = 1.0
+            parts.append(code.expand(*obs.shape[:-1], -1))
         return torch.cat(parts, -1)
 
     def forward(self, features: torch.Tensor, family: int, agent_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -109,6 +120,7 @@ class MlpCritic(Critic):
                 raise ValueError(f"critic.time_left=true needs the world's time limit; env={world.name!r} "
                                  "declares none (use a marl-vlcm world or critic.time_left=false)")
             self.time_limit = world.time_limit
+            self.constraint = dict(world.overrides).get("constraint", "none") if cfg.constraints else None
         if weights is not None:
             try:
                 self.net.load_state_dict(weights)
@@ -124,7 +136,7 @@ class MlpCritic(Critic):
             if self.cfg.time_left:
                 left = self.time_limit - tensordict.get(STEP_COUNT).squeeze(-1)
             obs = tensordict.get(OBSERVATION)
-            value = self.net(self.net.features(obs, self.family, left), self.family)[..., None, None]
+            value = self.net(self.net.features(obs, self.family, left, self.constraint), self.family)[..., None, None]
         tensordict.set(STATE_VALUE, value.expand(*value.shape[:-2], self.n_agents, 1))
         return tensordict
 

@@ -2,7 +2,9 @@
 
 The control that separates "pretrained" from "vision-language": the same episodes, team reward, discount
 and target as a VLCM (``like=<VLCM checkpoint>`` copies its card's data, ``gamma``, ``horizon`` and
-``target``), but a Deep Sets MLP on the agents' observations and the steps left (no frames, no prompt).
+``target``), but a Deep Sets MLP on the agents' observations and the steps left (no frames, no prompt;
+``constraint_code=true`` adds the one-hot code of the world's task constraint, the structured alternative
+to stating it in the prompt).
 Every step of every episode is one sample (states only, held in memory):
 
 * ``mc``: the Monte-Carlo discounted return ``G_t`` of the recorded episode;
@@ -16,6 +18,7 @@ scale, saved with the weights).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -48,6 +51,8 @@ class MlpPretrainConfig:
         target: ``td`` (EMA-bootstrapped ``horizon``-step return) or ``mc`` (Monte-Carlo return).
         ema: smoothing of the TD target network.
         critic: the architecture (``inputs=observations``; ``hidden`` as the MAPPO presets' critic).
+        constraint_code: give the critic the one-hot code of each episode's task constraint (over every
+            Offroad constraint name, ``none`` included): the control that knows the constraint without words.
         steps / batch_size / lr: Adam steps on minibatches of states.
         seed: seeds the initialisation and the minibatches.
         run_dir: the checkpoint goes to ``<run_dir>/checkpoint`` (``critic.checkpoint=`` that directory).
@@ -61,6 +66,7 @@ class MlpPretrainConfig:
     horizon: int = 32
     ema: float = 0.99
     critic: MlpCriticConfig = field(default_factory=lambda: MlpCriticConfig(inputs="observations", hidden=[128, 128]))
+    constraint_code: bool = False
     steps: int = 3000
     batch_size: int = 256
     lr: float = 1e-3
@@ -116,7 +122,9 @@ def step_tables(net: ObservationValueNet, dirs: list[str], gamma: float, horizon
         group = groups.setdefault((family, int(agents.sum())), {"features": [], "mc": [], "return_h": [], "next": [],
                                                                 "rows": 0})
         after = np.minimum(times + horizon, steps)
-        group["features"].append(net.features(obs, family, torch.from_numpy(np.maximum(limit - times, 0))))
+        constraint = episode.meta["world_config"].get("constraint", "none") if net.constraints else None
+        group["features"].append(net.features(obs, family, torch.from_numpy(np.maximum(limit - times, 0)),
+                                              constraint))
         group["mc"].append(mc[:steps])
         group["return_h"].append(mc[:steps] - gamma ** horizon * mc[after])
         group["next"].append(np.where(times + horizon < steps, group["rows"] + times + horizon, -1))
@@ -160,7 +168,12 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
         clear_for_overwrite("pretrain-mlp", cfg.run_dir)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
-    net = ObservationValueNet(cfg.critic)
+    critic = cfg.critic
+    if cfg.constraint_code:
+        from marl_vlcm.envs.offroad.constraints import CONSTRAINT_NAMES
+
+        critic = dataclasses.replace(critic, constraints=list(CONSTRAINT_NAMES))
+    net = ObservationValueNet(critic)
     start = time.perf_counter()
     tables = step_tables(net, setting["data"], setting["gamma"], setting["horizon"])
     set_statistics(net, tables)
@@ -191,9 +204,9 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
             print(f"pretrain-mlp step {step}/{cfg.steps} loss {history[-1]['loss']:.4f}", flush=True)
     run_dir = Path(cfg.run_dir)
     quality = fit_quality(net, tables)
-    training = {**setting, "like": cfg.like, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
+    training = {**setting, "like": cfg.like, "constraint_code": cfg.constraint_code, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
                 "ema": cfg.ema, "seed": cfg.seed, "states": int(sizes.sum()), **quality}
-    save_pretrained(run_dir / "checkpoint", net, cfg.critic, training)
+    save_pretrained(run_dir / "checkpoint", net, critic, training)
     summary = {**training, "wall_s": time.perf_counter() - start, "history": history, "config": asdict(cfg)}
     with atomic_path(run_dir / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=1, default=str))
