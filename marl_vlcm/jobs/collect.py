@@ -151,15 +151,30 @@ class LevelPolicy:
         return dict(zip(agents, actions))
 
 
+def reward_terms(infos: dict[str, dict], agents: list[str]) -> list[list[float]] | None:
+    """``[agent][term]`` of one step: the base reward (every component but the world's constraint's) then
+    the term of every constraint the world computes (``infos[a]["constraint_terms"]``); ``None`` for a
+    world without constraints."""
+    if not all("constraint_terms" in infos.get(a, {}) for a in agents):
+        return None
+    return [[sum(v for k, v in infos[a]["reward_components"].items() if k != "constraint"),
+             *infos[a]["constraint_terms"].values()] for a in agents]
+
+
 def record_episode(env, policy: LevelPolicy, seed: int, frames: bool = True) -> Episode:
-    """Run one seeded episode and record everything the dataset stores (``meta`` without level fields)."""
+    """Run one seeded episode and record everything the dataset stores (``meta`` without level fields).
+
+    In a world with task constraints (Offroad) the episode also stores each step's reward decomposed into
+    the base term and every constraint's term (``reward_terms``, names in ``meta["reward_terms"]``) and the
+    prompt the world would have under each constraint (``meta["prompts"]``), so its return under any prompt
+    of its family is exact (:mod:`marl_vlcm.data.counterfactual`)."""
     obs, _ = env.reset(seed=seed)
     policy.reset(seed)
     agents = env.possible_agents
     space = env.action_space(agents[0])
     discrete = hasattr(space, "n")
     record: dict[str, list] = {name: [] for name in ("obs", "actions", "rewards", "adjacency", "terminated",
-                                                      "truncated", "frames")}
+                                                      "truncated", "frames", "terms")}
     prompt = env.prompt
     while env.agents:
         record["obs"].append(np.stack([obs[a] for a in agents]).astype(np.float32))
@@ -167,7 +182,8 @@ def record_episode(env, policy: LevelPolicy, seed: int, frames: bool = True) -> 
         if frames:
             record["frames"].append(encode_png(env.render()))
         actions = policy.act(obs)
-        obs, rewards, terminations, truncations, _ = env.step(actions)
+        obs, rewards, terminations, truncations, infos = env.step(actions)
+        record["terms"].append(reward_terms(infos, agents))
         stacked = np.stack([np.asarray(actions[a]) for a in agents])
         record["actions"].append(stacked.astype(np.int64) if discrete else
                                  np.clip(stacked, space.low, space.high).astype(np.float32))
@@ -180,10 +196,16 @@ def record_episode(env, policy: LevelPolicy, seed: int, frames: bool = True) -> 
             "action": {"kind": "discrete", "dim": int(space.n)} if discrete else
             {"kind": "continuous", "dim": int(space.shape[-1])},
             "resolution": env.resolution, "frame_format": "png"}
+    terms = None
+    if all(step is not None for step in record["terms"]) and hasattr(env, "prompt_with"):
+        names = list(infos[agents[0]]["constraint_terms"])  # the world's constraints, in its order
+        terms = np.asarray(record["terms"], np.float32).transpose(1, 0, 2).copy()  # (n, T, 1 + constraints)
+        meta["reward_terms"] = ["base", *names]
+        meta["prompts"] = {name: env.prompt_with(name) for name in ("none", *names)}
     return Episode(meta=meta, obs=np.stack(record["obs"]), mask=np.ones((len(agents), p), bool),
                    actions=np.stack(record["actions"]), rewards=np.asarray(record["rewards"], np.float32).T.copy(),
                    adjacency=np.stack(record["adjacency"]), terminated=np.asarray(record["terminated"]),
-                   truncated=np.asarray(record["truncated"]), frames=record["frames"])
+                   truncated=np.asarray(record["truncated"]), frames=record["frames"], reward_terms=terms)
 
 
 def level_stats(returns: list[float]) -> dict[str, float]:
