@@ -1,7 +1,12 @@
-"""The language study: constraint splits, obeying and blind behaviour levels."""
+"""The language study: constraint splits and obeying / blind levels; rewards decomposed by constraint in the
+shards, counterfactual returns, check-data's decomposition check; evaluate-critic's prompt swap; the
+ablation switches (one constant prompt, the MLP with a one-hot constraint code)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
@@ -49,3 +54,222 @@ def test_blind_levels_keep_the_stamps_of_older_collections() -> None:
     """A level that obeys (the default) fingerprints as before the knob existed; a blind one says so."""
     assert "obey_constraint" not in collect.level_fingerprint(collect.LevelConfig("expert"))
     assert collect.level_fingerprint(collect.LevelConfig("blind", obey_constraint=False))["obey_constraint"] is False
+
+
+# --- decomposed rewards, counterfactual returns, check-data, prompt swap, ablation switches -----------------
+
+WORLDS = {"keep-north": "keep_out_north", "stay-close": "stay_close"}
+GAMMA = 0.99
+
+
+@pytest.fixture(scope="module")
+def lang_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two tiny constrained worlds, each with an obeying and a blind expert level (and random)."""
+    out = tmp_path_factory.mktemp("lang-data")
+    worlds = [{"env": "offroad-2ag", "name": name, "overrides": {"map_size": 24, "constraint": constraint,
+                                                                 "planner_hint": False}}
+              for name, constraint in WORLDS.items()]
+    levels = [{"name": "random", "kind": "random"}, {"name": "expert"},
+              {"name": "expert-blind", "obey_constraint": False}]
+    settings = {"out_dir": str(out), "episodes": 4, "episodes_per_shard": 2, "pilot_episodes": 0, "max_steps": 14,
+                "worlds": worlds, "levels": levels}
+    collect.run(OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(collect.CollectConfig), settings)))
+    return out
+
+
+def _episodes(directory: Path) -> list:
+    from marl_vlcm.data import ClipConfig, ClipDataset
+
+    dataset = ClipDataset(str(directory), ClipConfig(frames=False, bootstrap=False, shuffle_buffer=0))
+    return [episode for _, episode in dataset.episodes()]
+
+
+def test_shards_store_rewards_decomposed_by_constraint_exactly(lang_data: Path) -> None:
+    """Replaying an episode's actions in the same world under each other constraint earns exactly the
+    counterfactual rewards the shard's decomposition gives (the trajectory does not depend on it)."""
+    from marl_vlcm.data.counterfactual import constraint_family, constraint_rewards, decomposition_error, prompt_under
+    from marl_vlcm.envs import make
+
+    for name, constraint in WORLDS.items():
+        for episode in _episodes(lang_data / name):
+            assert episode.reward_terms.shape == (2, episode.steps, len(CONSTRAINT_NAMES))
+            assert constraint_family(episode) == list(CONSTRAINT_NAMES) and decomposition_error(episode) is None
+            np.testing.assert_allclose(constraint_rewards(episode, constraint), episode.rewards, atol=1e-5)
+            assert prompt_under(episode, constraint) == episode.meta["prompt"]
+            for other in ("none", "avoid_rough", "keep_out_east", "stay_close"):
+                world = make("offroad-2ag", map_size=24, max_steps=14, constraint=other, planner_hint=False,
+                             resolution=64)
+                world.reset(seed=episode.meta["seed"])
+                assert world.prompt == prompt_under(episode, other)
+                replayed = [list(world.step(dict(zip(world.possible_agents, a)))[1].values()) for a in episode.actions]
+                np.testing.assert_allclose(constraint_rewards(episode, other), np.asarray(replayed).T, atol=1e-5)
+
+
+def test_clip_return_under_a_prompt(lang_data: Path) -> None:
+    from marl_vlcm.data import discounted_returns
+    from marl_vlcm.data.counterfactual import clip_return, discounted_returns_under, team_rewards_under
+
+    episode = _episodes(lang_data / "keep-north")[0]
+    recorded = discounted_returns(episode.team_rewards(), GAMMA)
+    for t in (0, 5):
+        assert clip_return(episode, t, "keep_out_north", GAMMA) == pytest.approx(recorded[t], abs=1e-4)
+        free = team_rewards_under(episode, "none")[t:t + 3]
+        assert clip_return(episode, t, "none", GAMMA, horizon=3) == pytest.approx(
+            free[0] + GAMMA * free[1] + GAMMA ** 2 * free[2])
+    assert discounted_returns_under(episode, "none", GAMMA)[0] == pytest.approx(clip_return(episode, 0, "none", GAMMA))
+    with pytest.raises(ValueError, match="constraint='fly' is invalid.*valid choices: none, avoid_rough"):
+        clip_return(episode, 0, "fly", GAMMA)
+
+
+def _rewrite_first_sample(directory: Path, change) -> None:
+    """Rewrite shard 0's first episode through ``change`` and update the manifest's checksums, so that only
+    the content check can catch it."""
+    import json
+
+    from marl_vlcm.data import decode_episode, encode_episode, read_samples, sample_digest, sha256, write_shard
+
+    manifest = json.loads((directory / "manifest.json").read_text())
+    entry = manifest["shards"][0]
+    path = directory / entry["name"]
+    samples = list(read_samples(str(path)))
+    episode = decode_episode(samples[0], str(path))
+    change(episode)
+    samples[0] = encode_episode(samples[0]["__key__"], episode)
+    write_shard(str(path), samples)
+    entry.update(bytes=path.stat().st_size, sha256=sha256(str(path)),
+                 sample_sha256={s["__key__"]: sample_digest(s) for s in samples})
+    (directory / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_check_data_verifies_the_decomposition(lang_data: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from marl_vlcm.data import DataError
+    from marl_vlcm.jobs.check_data import check_dataset
+
+    report = check_dataset(lang_data / "keep-north")
+    assert report["decomposed_rewards"] == report["samples"] == 4
+    bad = tmp_path / "bad"
+    shutil.copytree(lang_data / "keep-north", bad)
+
+    def tamper(episode) -> None:
+        episode.reward_terms[1, 3, 0] += 0.5  # agent 1, step 3, base term
+
+    _rewrite_first_sample(bad, tamper)
+    with pytest.raises(DataError, match=r"shard .*shard-00000\.tar: sample '.*-E000000' \(episode 0\): the reward "
+                                        r"terms \(base \+ keep_out_north\) do not sum to the recorded reward: agent 1, "
+                                        r"step 3"):
+        check_dataset(bad)
+
+
+def _save_untrained_vlcm(directory: Path, **card) -> Path:
+    """A tiny, untrained VLCM checkpoint: its values mean nothing; the prompt-swap bookkeeping is tested."""
+    import torch
+
+    from marl_vlcm.critics.vlcm.checkpoint import save_critic
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+
+    torch.manual_seed(0)
+    model = VisionLanguageCritic(VlcmModelConfig(gat_hidden=32, gat_heads=2)).eval()
+    return save_critic(directory, model, {"convention": "causal", "horizon": 4, "gamma": GAMMA, "actions": "previous",
+                                          "target": "mc", "step": 0, "coverage": 0.9, "worlds": ["offroad-2ag"],
+                                          "data": {"train": [], "calibration": []}, "recipe": {}, **card})
+
+
+def _evaluate(checkpoint: Path, data: Path, run_dir: Path) -> dict:
+    import json
+
+    from marl_vlcm import cli
+
+    cli.main(["evaluate-critic", f"checkpoint={checkpoint}", f"splits={{id: [{data}], ood: [{data / 'keep-north'}]}}",
+              "clips=6", "adapt_episodes=[]", "bootstrap_resamples=50", "prompt_swap=true", f"run_dir={run_dir}"])
+    return json.loads((run_dir / "evaluation.json").read_text())
+
+
+def _swap_rows(run_dir: Path) -> list[dict]:
+    import csv
+
+    return list(csv.DictReader((run_dir / "prompt_swap.csv").open()))
+
+
+def test_prompt_swap_bookkeeping(lang_data: Path, tmp_path: Path) -> None:
+    """Every test clip valued under its family's 7 prompts and an empty one; the truths are the exact
+    counterfactual returns; the figures come per world and per kind, with bootstrap intervals."""
+    from marl_vlcm.data.counterfactual import discounted_returns_under
+    from marl_vlcm.prompt_swap import METRICS
+
+    results = _evaluate(_save_untrained_vlcm(tmp_path / "ckpt"), lang_data, tmp_path / "eval")
+    swap = results["splits"]["id"]["prompt_swap"]
+    assert set(swap["worlds"]) == set(WORLDS) and set(swap["kinds"]) == {"keep_out", "stay_close"}
+    assert set(results["splits"]["ood"]["prompt_swap"]["worlds"]) == {"keep-north"}
+    for group in (*swap["worlds"].values(), *swap["kinds"].values()):
+        assert group["clips"] == 6  # clips=6 per world, one world per kind here
+        assert group["swapped"] == group["clips"] * (len(CONSTRAINT_NAMES) - 1)
+        for metric in METRICS:
+            assert np.isfinite(group[metric]) and len(group["ci"][metric]) == 2, metric
+        lo, hi = group["ci"]["swap_mse"]
+        assert lo <= group["swap_mse"] <= hi
+    rows = [r for r in _swap_rows(tmp_path / "eval") if r["split"] == "id"]
+    assert len(rows) == 12 * (len(CONSTRAINT_NAMES) + 1)
+    returns = {(name, e.meta["episode"]): {c: discounted_returns_under(e, c, GAMMA) for c in CONSTRAINT_NAMES}
+               for name in WORLDS for e in _episodes(lang_data / name)}
+    anchors = {}
+    for row in rows:
+        assert row["true_constraint"] == WORLDS[row["world"]]
+        if row["constraint"] == "empty":
+            continue
+        table = returns[(row["world"], int(row["episode"]))][row["constraint"]]
+        # the anchor is the step whose counterfactual returns match the row's truths (exact, to float32 csv)
+        anchors.setdefault((row["world"], row["clip"]), set()).add(
+            tuple(np.flatnonzero(np.isclose(table, float(row["truth"]), rtol=1e-5, atol=1e-5))))
+    assert all(set.intersection(*map(set, steps)) for steps in anchors.values())
+    assert "Prompt swap" in (tmp_path / "eval" / "table.md").read_text()
+
+
+def test_constant_prompt_removes_the_language(lang_data: Path, tmp_path: Path) -> None:
+    """A checkpoint pretrained with one constant prompt is valued with it whatever the clip's prompt: the
+    swap moves nothing."""
+    results = _evaluate(_save_untrained_vlcm(tmp_path / "ckpt", constant_prompt="Drive."), lang_data, tmp_path / "eval")
+    assert results["splits"]["id"]["prompt_swap"]["worlds"]["keep-north"]["empty_shift"] == 0.0
+    by_clip: dict[tuple, set] = {}
+    for row in _swap_rows(tmp_path / "eval"):
+        by_clip.setdefault((row["split"], row["world"], row["clip"]), set()).add(row["value"])
+    assert all(len(values) == 1 for values in by_clip.values())
+
+
+def test_pretrain_with_a_constant_prompt(lang_data: Path, tmp_path: Path) -> None:
+    from marl_vlcm import cli
+    from marl_vlcm.critics.vlcm.checkpoint import read_card
+    from marl_vlcm.data import ClipConfig, ClipDataset, dataset_dirs
+
+    config = ClipConfig(horizon=4, clips_per_episode=1, shuffle_buffer=0, frames=False, bootstrap=False,
+                        constant_prompt="Drive.")
+    clips = list(ClipDataset(dataset_dirs([str(lang_data)]), config))
+    assert clips and {c["prompt"] for c in clips} == {"Drive."}
+    run = tmp_path / "pretrain"
+    cli.main(["pretrain", f"data.train=[{lang_data}]", f"run_dir={run}", "steps=1", "data.clip.horizon=4",
+              "data.clip.clips_per_episode=2", "data.clip.shuffle_buffer=4", "data.workers=0", "batch_size=2",
+              "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=1",
+              "stats_clips=4", "data.clip.constant_prompt=Drive."])
+    assert read_card(run / "checkpoint")["constant_prompt"] == "Drive."
+
+
+@pytest.mark.parametrize("code", [False, True])
+def test_mlp_control_with_and_without_the_constraint_code(lang_data: Path, tmp_path: Path, code: bool) -> None:
+    """``pretrain-mlp constraint_code=true`` reads the one-hot code of the prompt's constraint: swapping the
+    prompt moves its values; without the code the values ignore the prompt."""
+    import json
+
+    from marl_vlcm import cli
+
+    run = tmp_path / "mlp"
+    cli.main(["pretrain-mlp", f"data=[{lang_data}]", "target=mc", "steps=20", "batch_size=16",
+              "critic.hidden=[16,16]", f"run_dir={run}", f"constraint_code={str(code).lower()}"])
+    config = json.loads((run / "checkpoint" / "config.json").read_text())
+    assert config["constraints"] == (list(CONSTRAINT_NAMES) if code else [])
+    results = _evaluate(run / "checkpoint", lang_data, tmp_path / "eval")
+    assert results["mode"] == "pretrain-mlp"
+    by_clip: dict[tuple, set] = {}
+    for row in _swap_rows(tmp_path / "eval"):
+        by_clip.setdefault((row["split"], row["world"], row["clip"]), set()).add(row["value"])
+    assert all((len(values) > 1) == code for values in by_clip.values())

@@ -85,6 +85,8 @@ class ClipConfig:
         actions: ``current`` (step ``t`` carries ``a_t``, the paper's) or ``previous`` (``a_{t-1}``, zero at
             the episode start): a state value ``V(s_t)`` used as MAPPO's baseline must not see the action
             it is the baseline of, so the MAPPO critic is trained on ``previous``.
+        constant_prompt: give every clip this prompt instead of its episode's (``None``: the episode's): the
+            ablation with the language removed, since one constant text carries nothing about the task.
         shuffle_buffer: clips held for shuffling (``0``: stream order).
         seed: seeds shard order, anchors and shuffling (with the epoch).
         on_error: ``raise`` on bad data, or ``skip`` it (logged and counted in :attr:`ClipDataset.skipped`):
@@ -103,6 +105,7 @@ class ClipConfig:
     frames: bool = True
     bootstrap: bool = True
     actions: str = "current"
+    constant_prompt: str | None = None
     shuffle_buffer: int = 256
     seed: int = 0
     on_error: str = "raise"
@@ -392,7 +395,8 @@ def window(episode: Episode, start: int, length: int, mc: np.ndarray, frame_cach
         "time_left": torch.from_numpy(np.where(valid, np.maximum(limit - times, 0), 0).astype(np.float32)),
         "step_mc_return": torch.from_numpy(np.where(valid, mc[idx], 0.0).astype(np.float32)),
         "obs_mask": torch.from_numpy(episode.mask), "action_mask": torch.ones(actions.shape[-1], dtype=torch.bool),
-        "prompt": meta["prompt"], "world": meta["world"], "layout": episode_layout(meta),
+        "prompt": meta["prompt"] if cfg.constant_prompt is None else cfg.constant_prompt, "world": meta["world"],
+        "layout": episode_layout(meta),
         "level": meta["level"], "key": meta["key"],
     }
     if cfg.frames:

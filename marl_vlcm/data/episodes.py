@@ -8,7 +8,10 @@ A sample (key ``<world>-L<level>-E<episode>``) holds:
   ``mask (n, p)`` bool (valid agent/dims), ``actions`` int64 ``(T, n)`` (discrete) or float32
   ``(T, n, d)`` (continuous), ``rewards (n, T)`` float32 (the paper's ``R``), ``adjacency (T, n, n)`` uint8,
   ``terminated (T,)`` / ``truncated (T,)`` bool (set on the step that ended the episode),
-  ``frame_offsets (T + 1,)`` int64;
+  ``frame_offsets (T + 1,)`` int64; in a world with task constraints also ``reward_terms (n, T, K)`` float32,
+  each step's reward decomposed into the base term and the term of every constraint of the world (names in
+  ``meta.json`` ``reward_terms``, ``"base"`` first; the meta's ``prompts`` holds the prompt of each
+  constraint), so the return under any prompt of the family is exact (:mod:`marl_vlcm.data.counterfactual`);
 * ``frames.pngs``: the BEV frames ``I_t`` seen before actions ``a_t``, one lossless PNG per step,
   concatenated (frame ``t`` is bytes ``frame_offsets[t]:frame_offsets[t+1]``). One tar member per
   episode rather than one per frame: tar pads every member to 512-byte blocks plus a 512-byte header,
@@ -33,6 +36,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 ARRAY_KEYS = ("obs", "mask", "actions", "rewards", "adjacency", "terminated", "truncated")
+OPTIONAL_ARRAY_KEYS = ("reward_terms",)  # stored only by worlds with task constraints
 ACTION_KINDS = ("discrete", "continuous")
 
 
@@ -53,6 +57,7 @@ class Episode:
     terminated: np.ndarray
     truncated: np.ndarray
     frames: list[bytes | memoryview] = field(default_factory=list)  # PNG bytes, one per step
+    reward_terms: np.ndarray | None = None  # (n, T, K) float32: base term, then each constraint's
 
     @property
     def steps(self) -> int:
@@ -91,7 +96,9 @@ def encode_episode(key: str, episode: Episode) -> dict[str, Any]:
         raise ValueError(f"sample key {key!r} is invalid: it must not contain '.' or '/'")
     arrays = io.BytesIO()
     offsets = np.cumsum([0] + [len(png) for png in episode.frames], dtype=np.int64)
-    np.savez_compressed(arrays, frame_offsets=offsets, **{name: getattr(episode, name) for name in ARRAY_KEYS})
+    optional = {name: getattr(episode, name) for name in OPTIONAL_ARRAY_KEYS if getattr(episode, name) is not None}
+    np.savez_compressed(arrays, frame_offsets=offsets, **{name: getattr(episode, name) for name in ARRAY_KEYS},
+                        **optional)
     return {"__key__": key, "meta.json": json.dumps(episode.meta, sort_keys=True).encode(),
             "arrays.npz": arrays.getvalue(), "frames.pngs": b"".join(episode.frames)}
 
@@ -106,6 +113,7 @@ def decode_episode(sample: dict[str, Any], url: str = "?") -> Episode:
             raise ValueError(f"schema_version {version!r} is not supported (expected {SCHEMA_VERSION})")
         with np.load(io.BytesIO(sample["arrays.npz"]), allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in ARRAY_KEYS}
+            arrays.update({name: npz[name] for name in OPTIONAL_ARRAY_KEYS if name in npz.files})
             offsets = npz["frame_offsets"]
         blob = sample["frames.pngs"]
         if len(offsets) != int(meta["steps"]) + 1 or offsets[-1] != len(blob):
@@ -144,8 +152,19 @@ def check_episode(episode: Episode) -> None:
         if array.shape != shape or array.dtype != dtype:
             raise ValueError(f"{name} has shape {array.shape} and dtype {array.dtype}; "
                              f"expected {shape} {np.dtype(dtype)}")
-    for name in ("obs", "rewards", "actions"):
+    if episode.reward_terms is not None:
+        names = meta.get("reward_terms")
+        if not isinstance(names, list) or not names or names[0] != "base":
+            raise ValueError(f"reward_terms is stored but meta.json reward_terms is {names!r}; expected the term "
+                             "names, 'base' first")
+        shape = (n, steps, len(names))
+        if episode.reward_terms.shape != shape or episode.reward_terms.dtype != np.float32:
+            raise ValueError(f"reward_terms has shape {episode.reward_terms.shape} and dtype "
+                             f"{episode.reward_terms.dtype}; expected {shape} float32")
+    for name in ("obs", "rewards", "actions", "reward_terms"):
         array = getattr(episode, name)
+        if array is None:
+            continue
         if array.dtype.kind == "f" and not np.isfinite(array).all():
             raise ValueError(f"{name} holds non-finite values (first at index "
                              f"{tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])})")

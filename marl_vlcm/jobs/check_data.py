@@ -1,5 +1,6 @@
-"""``marl-vlcm check-data DIR``: verify a collected dataset (checksums, schema, counts) and print its
-return statistics; exits non-zero naming the shard and sample key at the first fault."""
+"""``marl-vlcm check-data DIR``: verify a collected dataset (checksums, schema, counts, and that each step's
+decomposed reward sums to the recorded one where the world stores it) and print its return statistics;
+exits non-zero naming the shard and sample key at the first fault."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from omegaconf import MISSING
 from tqdm import tqdm
 
 from marl_vlcm.data import DataError, decode_episode, decode_png, read_samples, verify_shard
+from marl_vlcm.data.counterfactual import decomposition_error, has_reward_terms
 
 MANIFEST = "manifest.json"
 
@@ -38,7 +40,7 @@ def check_dataset(directory: str | Path, decode_frames: bool = False) -> dict[st
         raise DataError(f"{directory}: no {MANIFEST} (not a dataset, or its collection is unfinished)")
     manifest = json.loads(manifest_path.read_text())
     returns: dict[int, list[float]] = {}
-    samples = frames = 0
+    samples = frames = decomposed = 0
     levels = {lv["level"]: lv["name"] for lv in manifest["levels"]}
     for shard in tqdm(manifest["shards"], desc=f"check-data {directory.name}", unit="shard", dynamic_ncols=True):
         path = directory / shard["name"]
@@ -54,6 +56,10 @@ def check_dataset(directory: str | Path, decode_frames: bool = False) -> dict[st
                                 f"{meta.get('level')} {meta.get('level_name')!r}, but the manifest's level "
                                 f"{meta.get('level')} of {manifest['world']!r} is {levels.get(meta.get('level'))!r} "
                                 "(mislabelled)")
+            fault = decomposition_error(episode)
+            if fault is not None:
+                raise DataError(f"shard {path}: sample {meta['key']!r} (episode {meta.get('episode', '?')}): {fault}")
+            decomposed += has_reward_terms(episode)
             if decode_frames:
                 resolution = episode.meta["resolution"]
                 for t, png in enumerate(episode.frames):
@@ -72,7 +78,7 @@ def check_dataset(directory: str | Path, decode_frames: bool = False) -> dict[st
     stats = {levels.get(lv, str(lv)): {"episodes": len(r), "mean": float(np.mean(r)), "std": float(np.std(r))}
              for lv, r in sorted(returns.items())}
     return {"dir": str(directory), "world": manifest["world"], "shards": len(manifest["shards"]),
-            "samples": samples, "frames": frames, "levels": stats}
+            "samples": samples, "frames": frames, "decomposed_rewards": decomposed, "levels": stats}
 
 
 def dataset_dirs(directory: str | Path) -> list[Path]:
@@ -91,7 +97,9 @@ def run(cfg: CheckDataConfig) -> dict[str, Any]:
         except DataError as exc:
             raise SystemExit(f"check-data: FAILED: {exc}") from exc
         print(f"{report['dir']}: {report['world']}: {report['shards']} shards, {report['samples']} episodes, "
-              f"{report['frames']} frames: OK")
+              f"{report['frames']} frames"
+              + (f", rewards decomposed by constraint in {report['decomposed_rewards']}"
+                 if report["decomposed_rewards"] else "") + ": OK")
         for name, s in report["levels"].items():
             print(f"  {name:<16} {s['episodes']:5d} episodes  return {s['mean']:8.3f} ± {s['std']:.3f}")
         reports.append(report)

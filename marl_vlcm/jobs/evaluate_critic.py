@@ -7,6 +7,11 @@ of one episode are correlated, so the episodes, not the clips, are the independe
 spread evenly over a world's episodes (``clips // episodes`` or one more each). ``adapt_episodes`` adds
 the coverage of a new world when its conformal margin is recalibrated on its first ``k`` episodes (the way
 a critic is deployed to a new task), measured on the world's later episodes.
+
+``prompt_swap=true`` also values every test clip of a world with task constraints under every other prompt
+of its family and under an empty prompt, against its exact counterfactual returns (:mod:`marl_vlcm.prompt_swap`).
+``checkpoint`` may also be a ``marl-vlcm pretrain-mlp`` checkpoint (the observation-MLP controls, with or
+without the one-hot constraint code), valued on the same clips with no interval.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import torch
 from omegaconf import MISSING
 
 from marl_vlcm.io import atomic_path, read_json
+from marl_vlcm.prompt_swap import prompt_swap_results, prompt_swap_table
 
 METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 
@@ -43,6 +49,8 @@ class EvaluateCriticConfig:
             scored on the world's episodes from ``max(adapt_episodes)`` on, so all ``k`` share one test
             set and no calibration episode is tested. ``[]``: no adaptation table.
         adapt_clips_per_episode: calibration clips drawn from each of those first episodes.
+        prompt_swap: add the prompt-swap figures (per world and per constraint kind) of the worlds whose data
+            store decomposed rewards; the others are skipped with a warning.
     """
 
     checkpoint: str = MISSING
@@ -56,6 +64,7 @@ class EvaluateCriticConfig:
     confidence: float = 0.95
     adapt_episodes: list[int] = field(default_factory=lambda: [0, 1, 2, 5])
     adapt_clips_per_episode: int = 16
+    prompt_swap: bool = False
     run_dir: str = "${checkpoint}/../evaluation"
 
     def __post_init__(self) -> None:
@@ -105,6 +114,67 @@ def episode_index(meta: dict[str, Any]) -> int:
     return int(found.group(1))
 
 
+class ObservationCriticValues:
+    """A ``pretrain-mlp`` checkpoint as the value model of ``evaluate-critic``: the value of each clip's valued
+    step from the agents' observations and the steps left (and, for a ``constraint_code`` critic, the code of
+    the constraint the clip's prompt states; none for a prompt that states none). No interval: lower = upper."""
+
+    def __init__(self, directory: str) -> None:
+        from marl_vlcm.critics.mlp.config import MlpCriticConfig
+        from marl_vlcm.critics.mlp.model import ARCHITECTURE, ObservationValueNet, load_pretrained
+
+        saved, weights = load_pretrained(directory)
+        config = MlpCriticConfig(**{k: saved[k] for k in ARCHITECTURE if k in saved})
+        self.net = ObservationValueNet(config)
+        self.net.load_state_dict(weights)
+        self.net.eval()
+        training = saved.get("training", {})
+        kind = "mlp-observations" + ("+constraint-code" if config.constraints else "")
+        self.card = {"horizon": 1, "convention": "causal", "gamma": float(training.get("gamma", 0.99)),
+                     "actions": "current", "target": training.get("target"), "coverage": 0.9,
+                     "model": {"backbone": kind, "mode": "pretrain-mlp"}}
+
+    @torch.no_grad()
+    def estimates(self, batch) -> dict[str, torch.Tensor]:
+        """``{"value", "lower", "upper"}`` ``[B]`` of a collated clip batch."""
+        from marl_vlcm.envs.info import world_family
+        from marl_vlcm.envs.offroad.constraints import constraint_of_prompt
+
+        rows = torch.arange(batch.batch_size[0])
+        at = batch["value_index"]
+        obs, left, agents = batch["obs"][rows, at], batch["time_left"][rows, at], batch["agent_mask"]
+        prompts, worlds = batch.get_non_tensor("prompt"), batch.get_non_tensor("world")
+        values = []
+        for b in range(len(rows)):
+            family = self.net.family_index(world_family(worlds[b]))
+            code = constraint_of_prompt(prompts[b]) if self.net.constraints else None
+            values.append(self.net(self.net.features(obs[b], family, left[b], code), family, agents[b]))
+        value = torch.stack(values)
+        return {"value": value, "lower": value, "upper": value}
+
+
+def is_mlp_checkpoint(directory: str) -> bool:
+    """Whether ``directory`` holds a ``pretrain-mlp`` checkpoint (its config has the observation layout)."""
+    config = Path(directory) / "config.json"
+    return config.is_file() and "obs_width" in json.loads(config.read_text())
+
+
+def clip_estimates(model, batch) -> dict[str, torch.Tensor]:
+    """Value and interval ``[B]`` of each clip's valued step, from a VLCM or an :class:`ObservationCriticValues`."""
+    if isinstance(model, ObservationCriticValues):
+        return model.estimates(batch)
+    from marl_vlcm.critics.vlcm.model import clip_values
+
+    return clip_values(model(batch), batch["value_index"])
+
+
+def held_out_anchors(episode, count: int, seed: int) -> list[int]:
+    """The ``count`` test anchors of an episode, drawn as :func:`predict` draws them (seeded by its key), so
+    the prompt swap values the same clips as the main table."""
+    draw = random.Random(zlib.crc32(f"{seed}/{episode.meta['key']}".encode()))
+    return sorted(draw.sample(range(episode.steps), min(int(count), episode.steps)))
+
+
 def clip_allocation(episodes: int, clips: int, seed: int) -> np.ndarray:
     """Test clips of each episode index: ``clips // episodes`` each, and one more for ``clips % episodes``
     episodes drawn at random (seeded), so no episode holds more than one clip above another."""
@@ -123,7 +193,6 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
     with arrays ``pred, truth, lower, upper`` (float) and ``episode`` (collection index) per clip."""
     from tqdm import tqdm
 
-    from marl_vlcm.critics.vlcm.model import clip_values
     from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips, episode_clips
 
     per_world: dict[str, dict[str, Any]] = {}
@@ -136,7 +205,8 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
         n_episodes = int(manifest["episodes"])
         counts = clip_allocation(n_episodes, clips, seed)
         cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
-                         actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed)
+                         actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed,
+                         constant_prompt=card.get("constant_prompt"))
         name = Path(directory).name
         if name in per_world:
             raise ValueError(f"{directory}: a second world named {name!r} in one split (its results would mix with "
@@ -149,7 +219,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
             nonlocal seconds, batches
             batch = collate_clips([item for *_, item in pending])
             start = time.perf_counter()
-            last = clip_values(model(batch), batch["value_index"])
+            last = clip_estimates(model, batch)
             seconds += time.perf_counter() - start
             batches += 1
             for (role, index, _), p, lo, hi, y in zip(pending, last["value"].tolist(), last["lower"].tolist(),
@@ -182,6 +252,68 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
     bar.close()
     tested = sum(len(w["test"]["pred"]) + len(w["adapt"]["pred"]) for w in per_world.values())
     return {"worlds": per_world, "s_per_iteration": seconds / max(batches, 1), "s_per_clip": seconds / max(tested, 1)}
+
+
+@torch.no_grad()
+def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size: int,
+                        seed: int) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
+    """The prompt-swap rows of each world in ``dirs`` whose episodes store decomposed rewards: every test
+    clip (the main table's) under every prompt of its family and under an empty prompt, with its exact
+    counterfactual return (``card["gamma"]``) under each constraint. Returns ``(rows per world, the
+    directories skipped for storing no decomposition)``; rows as :data:`marl_vlcm.prompt_swap.ROW_FIELDS`."""
+    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips, episode_clips
+    from marl_vlcm.data.counterfactual import (
+        constraint_family,
+        discounted_returns_under,
+        has_reward_terms,
+        prompt_under,
+        recorded_constraint,
+    )
+    from marl_vlcm.prompt_swap import EMPTY, ROW_FIELDS
+
+    constant = card.get("constant_prompt")  # a critic pretrained without language reads its constant text only
+    worlds, skipped = {}, []
+    for directory in dirs:
+        n_episodes = int(json.loads((Path(directory) / "manifest.json").read_text())["episodes"])
+        counts = clip_allocation(n_episodes, clips, seed)
+        cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
+                         actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed)
+        rows: dict[str, list] = {k: [] for k in ROW_FIELDS}
+        pending: list[tuple[dict[str, Any], dict[str, Any]]] = []
+
+        def flush() -> None:
+            values = clip_estimates(model, collate_clips([item for item, _ in pending]))["value"].tolist()
+            for (_, row), value in zip(pending, values):
+                for key in ROW_FIELDS:
+                    rows[key].append(value if key == "value" else row[key])
+            pending.clear()
+
+        clip_id, decomposed = 0, True
+        for _, episode in ClipDataset(directory, cfg, rank=0, world_size=1).episodes():
+            if not has_reward_terms(episode):
+                decomposed = False
+                break
+            index, true = episode_index(episode.meta), recorded_constraint(episode)
+            family = constraint_family(episode)
+            returns = {c: discounted_returns_under(episode, c, cfg.gamma) for c in family}
+            for item in episode_clips(episode, cfg, at=held_out_anchors(episode, counts[index], seed)):
+                t = int(item["anchor"])
+                for constraint in (*family, EMPTY):
+                    prompt = EMPTY if constraint == EMPTY else prompt_under(episode, constraint)
+                    pending.append(({**item, "prompt": prompt if constant is None else constant},
+                                    {"clip": clip_id, "episode": index, "constraint": constraint,
+                                     "true_constraint": true,
+                                     "truth": float("nan") if constraint == EMPTY else float(returns[constraint][t])}))
+                    if len(pending) >= batch_size:
+                        flush()
+                clip_id += 1
+        if pending:
+            flush()
+        if not decomposed or not rows["clip"]:
+            skipped.append(directory)
+            continue
+        worlds[Path(directory).name] = {k: np.asarray(v) for k, v in rows.items()}
+    return worlds, skipped
 
 
 def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, resamples: int, confidence: float,
@@ -229,7 +361,7 @@ def validate(cfg: EvaluateCriticConfig) -> None:
 
     check_positive("batch_size", cfg.batch_size, "int")
     check_seed("seed", cfg.seed)
-    if Path(cfg.checkpoint).is_dir():  # a hub id is checked once downloaded, in run
+    if Path(cfg.checkpoint).is_dir() and not is_mlp_checkpoint(cfg.checkpoint):  # a hub id: checked in run
         check_card(cfg.checkpoint, read_card(cfg.checkpoint))
         check_finite_weights(cfg.checkpoint)
     if not cfg.splits:
@@ -238,6 +370,13 @@ def validate(cfg: EvaluateCriticConfig) -> None:
         if not dirs:
             raise ValueError(f"splits.{split}=[] is invalid: expected at least one dataset directory")
         dataset_dirs(list(dirs))
+
+
+def constraint_kinds() -> dict[str, str]:
+    """The kind of each task constraint (``keep_out_north`` -> ``keep_out``), for the per-kind figures."""
+    from marl_vlcm.envs.offroad.constraints import CONSTRAINTS
+
+    return {name: c.kind for name, c in CONSTRAINTS.items()}
 
 
 def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
@@ -262,14 +401,19 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
                                 f"no adaptive coverage (collect more episodes, or lower adapt_episodes)")
     for warning in warnings:
         print(f"warning: {warning}")
-    overrides = {"backbone": cfg.backbone} if cfg.backbone else {}
-    model, card = load_critic(cfg.checkpoint, **overrides)
-    check_card(cfg.checkpoint, card)
-    bad = non_finite_tensors(model.trainable_state_dict())
-    if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
-        raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) ({', '.join(bad[:4])}); "
-                         "refusing to evaluate it")
-    model.eval()
+    mlp = is_mlp_checkpoint(cfg.checkpoint)
+    if mlp:
+        model = ObservationCriticValues(cfg.checkpoint)
+        card = model.card
+    else:
+        overrides = {"backbone": cfg.backbone} if cfg.backbone else {}
+        model, card = load_critic(cfg.checkpoint, **overrides)
+        check_card(cfg.checkpoint, card)
+        bad = non_finite_tensors(model.trainable_state_dict())
+        if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
+            raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) ({', '.join(bad[:4])}); "
+                             "refusing to evaluate it")
+        model.eval()
     coverage = float(card.get("coverage", 0.9))
     boot = {"resamples": cfg.bootstrap_resamples, "confidence": cfg.confidence, "seed": cfg.seed}
     results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "backbone": card["model"]["backbone"],
@@ -278,7 +422,7 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
                                "bootstrap": {"unit": "episode", "resamples": cfg.bootstrap_resamples,
                                              "confidence": cfg.confidence, "seed": cfg.seed},
                                "adapt_episodes": ks, "warnings": warnings, "splits": {}}
-    scatter, rows = {}, []
+    scatter, rows, swap_rows = {}, [], []
     columns = ("pred", "truth", "lower", "upper")
     for split, dirs in sources.items():
         predictions = predict(model, card, dirs, cfg.clips, cfg.batch_size, cfg.seed,
@@ -303,6 +447,15 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
             "worlds": worlds, "adaptive": adaptive}
         for f, v in families.items():
             scatter[f"{split} {f}"] = (np.asarray(v["truth"]), np.asarray(v["pred"]))
+        if cfg.prompt_swap:
+            swap_worlds, skipped = predict_prompt_swap(model, card, dirs, cfg.clips, cfg.batch_size, cfg.seed)
+            for directory in skipped:
+                warning = f"{directory}: its episodes store no decomposed rewards: no prompt swap"
+                print(f"warning: {warning}")
+                warnings.append(warning)
+            if swap_worlds:
+                results["splits"][split]["prompt_swap"] = prompt_swap_results(swap_worlds, constraint_kinds(), **boot)
+                swap_rows += [(split, name, rows) for name, rows in swap_worlds.items()]
     out = Path(cfg.run_dir)
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "evaluation.json") as tmp:
@@ -310,11 +463,20 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     with atomic_path(out / "predictions.csv") as tmp:  # one row per test clip, for analyses beyond the table
         tmp.write_text("split,world,truth,pred,lower,upper,episode\n"
                        + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n" for s, w, t, p, lo, hi, e in rows))
+    if swap_rows:  # one row per (test clip, prompt) of the prompt swap
+        with atomic_path(out / "prompt_swap.csv") as tmp:
+            tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(
+                f"{s},{w},{c},{e},{k or 'empty'},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
+                for c, e, k, t, v, y in zip(*(r[f] for f in ("clip", "episode", "constraint", "true_constraint",
+                                                              "value", "truth")))))
     table = table_ii(results)
+    if any("prompt_swap" in entry for entry in results["splits"].values()):
+        table += "\n\n" + prompt_swap_table(results)
     with atomic_path(out / "table.md") as tmp:
         tmp.write_text(table + "\n")
     plot_value_scatter(scatter, out / "values.png")
-    if not cfg.backbone:  # the checkpoint's model card gets its Table II (unless evaluated on another backbone)
+    # the checkpoint's model card gets its Table II (unless evaluated on another backbone; an MLP has none)
+    if not cfg.backbone and not mlp:
         try:
             write_model_card(cfg.checkpoint, card, evaluation=table)
         except OSError as error:  # e.g. a read-only hub cache

@@ -204,7 +204,8 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
             print(f"pretrain-mlp step {step}/{cfg.steps} loss {history[-1]['loss']:.4f}", flush=True)
     run_dir = Path(cfg.run_dir)
     quality = fit_quality(net, tables)
-    training = {**setting, "like": cfg.like, "constraint_code": cfg.constraint_code, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
+    training = {**setting, "like": cfg.like, "constraint_code": cfg.constraint_code, "steps": cfg.steps,
+                "batch_size": cfg.batch_size, "lr": cfg.lr,
                 "ema": cfg.ema, "seed": cfg.seed, "states": int(sizes.sum()), **quality}
     save_pretrained(run_dir / "checkpoint", net, critic, training)
     summary = {**training, "wall_s": time.perf_counter() - start, "history": history, "config": asdict(cfg)}

@@ -87,10 +87,12 @@ class VlcmCritic(Critic):
         super().__init__()
         self.cfg, self.world = cfg, world
         model_cfg, self.horizon, self.gamma = cfg.model, cfg.horizon, None
+        self.constant_prompt: str | None = None
         if cfg.checkpoint is not None:
             card = check_mappo_checkpoint(cfg.checkpoint)
             model_cfg = model_config(card)
             self.horizon, self.gamma = card["horizon"], card["gamma"]
+            self.constant_prompt = card.get("constant_prompt")  # pretrained with the language removed
         lora = cfg.mode == "lora"
         if cfg.checkpoint is None or (lora and model_cfg.mode != "lora"):
             # no checkpoint, or a frozen one tuned by MAPPO: fresh adapters where ``lora_layers`` puts them
@@ -406,7 +408,10 @@ class VlcmCritic(Critic):
         self._layers["h"][index, :h.shape[1]] = h
 
     def prompt(self, seed: int) -> str:
-        """The world's prompt for the episode seeded ``seed``, as the env layer declares it."""
+        """The world's prompt for the episode seeded ``seed``, as the env layer declares it (the checkpoint's
+        one constant prompt where it was pretrained with ``data.clip.constant_prompt``)."""
+        if self.constant_prompt is not None:
+            return self.constant_prompt
         return self.world.prompt(seed)
 
     def naive_values(self, batch: TensorDictBase, which: str = "root") -> torch.Tensor:

@@ -408,6 +408,7 @@ class VlcmTrainer:
         clip = self.cfg.data.clip
         return {"convention": clip.convention, "horizon": clip.horizon, "gamma": clip.gamma, "actions": clip.actions,
                 "target": self.cfg.target,
+                **({"constant_prompt": clip.constant_prompt} if clip.constant_prompt is not None else {}),
                 "step": self.step, "coverage": self.cfg.coverage, "worlds": sorted(self.best),
                 "data": {"train": list(self.cfg.data.train), "calibration": list(self.cfg.data.calibration),
                          "manifest_sha256": dict(self.data_sha256)},

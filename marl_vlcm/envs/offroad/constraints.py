@@ -90,6 +90,13 @@ def constraint_terms(positions: np.ndarray, traversability: np.ndarray, active: 
     return terms
 
 
+def constraint_of_prompt(prompt: str) -> str | None:
+    """The constraint an offroad prompt states (by its clause), ``None`` when it states none of them (e.g.
+    an empty prompt)."""
+    found = [c.name for c in _ALL if c.clause in prompt]
+    return found[0] if len(found) == 1 else None
+
+
 def clause(name: str) -> str:
     """The prompt clause of constraint ``name``."""
     return check_constraint(name).clause
