@@ -166,8 +166,7 @@ def _save_untrained_vlcm(directory: Path, **card) -> Path:
     """A tiny, untrained VLCM checkpoint: its values mean nothing; the prompt-swap bookkeeping is tested."""
     import torch
 
-    from marl_vlcm.critics.vlcm.checkpoint import save_critic
-    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig, save_critic
 
     torch.manual_seed(0)
     model = VisionLanguageCritic(VlcmModelConfig(gat_hidden=32, gat_heads=2)).eval()
@@ -239,8 +238,8 @@ def test_constant_prompt_removes_the_language(lang_data: Path, tmp_path: Path) -
 
 def test_pretrain_with_a_constant_prompt(lang_data: Path, tmp_path: Path) -> None:
     from marl_vlcm import cli
-    from marl_vlcm.critics.vlcm.checkpoint import read_card
     from marl_vlcm.data import ClipConfig, ClipDataset, dataset_dirs
+    from marl_vlcm.hub import read_card
 
     config = ClipConfig(horizon=4, clips_per_episode=1, shuffle_buffer=0, frames=False, bootstrap=False,
                         constant_prompt="Drive.")
