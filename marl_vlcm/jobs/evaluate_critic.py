@@ -156,7 +156,10 @@ class ObservationCriticValues:
 def is_mlp_checkpoint(directory: str) -> bool:
     """Whether ``directory`` holds a ``pretrain-mlp`` checkpoint (its config has the observation layout)."""
     config = Path(directory) / "config.json"
-    return config.is_file() and "obs_width" in json.loads(config.read_text())
+    try:
+        return config.is_file() and "obs_width" in json.loads(config.read_text())
+    except ValueError:  # not JSON: the MA-VLCM checks say so
+        return False
 
 
 def clip_estimates(model, batch) -> dict[str, torch.Tensor]:
