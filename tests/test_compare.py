@@ -175,9 +175,9 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(grid, "run_job", in_process)
         with pytest.raises(SystemExit, match="no run of this grid is finished"):  # a report leaves it out, saying why
-            compare.run(tiny(run, checkpoint, report_only=True, **one))
+            compare.run(tiny(run, checkpoint, report_only=True, replay=True, **one))
         assert f"left out {run_dir}: made by other code" in (run / "compare.log").read_text()
-        compare.run(tiny(run, checkpoint, **one))
+        compare.run(tiny(run, checkpoint, replay=True, **one))
         assert summary.stat().st_mtime_ns == before  # reused, not rerun
         record = json.loads(saved.read_text())
         assert record["code"] != {"version": "0.0.9", "scoped_sha256": "other"}
@@ -189,7 +189,7 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
         finished = json.loads(summary.read_text())
         finished["curve"][0]["train/loss_critic"] += 1.0
         summary.write_text(json.dumps(finished))
-        compare.run(tiny(run, checkpoint, **one))
+        compare.run(tiny(run, checkpoint, replay=True, **one))
         assert (run_dir.parent / "seed1.stale1" / "summary.json").is_file()
         assert "its replay differs in train/loss_critic" in (run / "compare.log").read_text()
 

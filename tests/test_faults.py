@@ -710,7 +710,7 @@ def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path,
     other_code(run_dir)
     monkeypatch.setattr(grid, "run_job", grid_in_process)
     monkeypatch.setattr(train_job, "evaluate", functools.partial(evaluation.evaluate, deterministic=False))
-    results = compare.run(tiny_compare(run, checkpoint))
+    results = compare.run(tiny_compare(run, checkpoint, replay=True))
     log = (run / "compare.log").read_text()
     assert "its replay differs in eval/" in log and "train/loss_critic" not in log.split("its replay differs in")[1]
     assert json.loads((run_dir.with_name("seed0.stale1") / "summary.json").read_text()) == before  # kept

@@ -83,8 +83,10 @@ class CompareConfig:
         parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
         threads: torch and OpenMP threads of every run (``None``: torch's default); not part of a run's
             record, so a grid can be continued with another ``parallel`` / ``threads``.
-        replay: whether a finished run made by other code is replayed (its first iteration and first
-            evaluation) and reused when this code reproduces it; ``false``: rerun it.
+        replay: ``false`` (the default): a finished run made by other code (a changed code scope) is rerun.
+            ``true``: it is replayed up to its first evaluation and reused when this code reproduces every
+            metric the statistics read there; an edit whose effect begins later passes that check, so use
+            it only for edits known to leave later iterations alone (e.g. logging).
         report_only: run nothing; report the finished runs that match their record and list the others (a
             partial grid, e.g. between sittings).
     """
@@ -111,7 +113,7 @@ class CompareConfig:
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
     parallel: int = 1
     threads: int | None = None
-    replay: bool = True
+    replay: bool = False
     report_only: bool = False
     run_dir: str = "runs/compare"
     defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
