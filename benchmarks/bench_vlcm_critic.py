@@ -219,7 +219,8 @@ def time_parts(trainer, timer: PartTimer) -> None:
     timer.wrap(model.backbone, "hidden_states_from", "language model")
 
 
-def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool, run_dir: Path) -> tuple[dict, dict]:
+def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool, run_dir: Path,
+                  names: list[str]) -> tuple[dict, dict]:
     """The trainers of every mode at ``preset`` (built in this process) and the setup they share."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
@@ -231,7 +232,7 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
     setup = {**MODE_PRESETS[preset], **(QUICK[preset] if quick else {})}
     overrides = MODE_PRESETS[preset]["overrides"] + (QUICK[preset]["overrides"] if quick else [])
     trainers = {}
-    for name, critic in MODES.items():
+    for name, critic in ((n, MODES[n]) for n in names):
         extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else (
             [f"critic.checkpoint={checkpoint}"] if checkpoint else [])
         shutil.rmtree(run_dir / name, ignore_errors=True)
@@ -245,9 +246,11 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
                       "overrides": overrides}
 
 
-def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int, quick: bool) -> dict:
+def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int, quick: bool,
+                  names: list[str]) -> dict:
     """Per-iteration seconds of each mode's trainer and their pair ratios over the MLP's (module docstring)."""
-    trainers, setup = mode_trainers(preset, checkpoint, threads, quick, ROOT / "runs" / "bench_vlcm_critic" / preset)
+    trainers, setup = mode_trainers(preset, checkpoint, threads, quick, ROOT / "runs" / "bench_vlcm_critic" / preset,
+                                    names)
     timer = PartTimer()
     for trainer in trainers.values():
         time_parts(trainer, timer)
@@ -316,13 +319,14 @@ def main_modes(args: argparse.Namespace) -> None:
                      "command": " ".join(sys.argv), "modes": {}, "valuation": {}}
     started = time.perf_counter()
     for preset in MODE_PRESETS:
-        results["modes"][preset] = out = compare_modes(preset, pairs, checkpoint, args.threads or 1, args.quick)
+        results["modes"][preset] = out = compare_modes(preset, pairs, checkpoint, args.threads or 1, args.quick,
+                                                       ["mlp", *args.mode_names])
         for name, m in out["mean"].items():
             ratio = "" if name == "mlp" else (f" = {out['ratio_over_mlp'][name]:.2f}x MLP (pairs "
                                               f"{[round(x, 2) for x in out['pair_ratios'][name]]})")
             print(f"{preset} {name}: iteration {m['iteration_s']:.2f} s (collection {m['collection_s']:.2f}, "
                   f"critic {m['critic_s']:.2f}, update {m['training_s']:.2f}){ratio}")
-    for preset in MODE_PRESETS:
+    for preset in [] if args.skip_valuation else MODE_PRESETS:
         results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick)
         for name, s in v["mean_s"].items():
             print(f"{preset} valuation {name}: {s:.2f} s (max |difference| {v['max_abs_difference'][name]:.1e})")
@@ -345,6 +349,9 @@ def main() -> None:
                         help="every VLCM mode over the MLP critic at preset=offroad and preset=rware (section 3)")
     parser.add_argument("--pairs", type=int, default=3, help="--modes: alternating pairs after the warm-up")
     parser.add_argument("--quick", action="store_true", help="--modes: tiny batches and one pair (a smoke run)")
+    parser.add_argument("--mode-names", nargs="+", default=[m for m in MODES if m != "mlp"],
+                        choices=[m for m in MODES if m != "mlp"], help="--modes: the VLCM modes (each against mlp)")
+    parser.add_argument("--skip-valuation", action="store_true", help="--modes: leave out the valuation switches")
     args = parser.parse_args()
     if args.modes:
         main_modes(args)
