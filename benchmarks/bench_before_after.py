@@ -92,7 +92,8 @@ def main() -> None:
                "return_test": returns_test(runs)}
     path = write_results(args.name, results)
     ratio, test = results["ratio"], results["return_test"]
-    print(f"\n| code | frames/s (mean ± std over seeds) | median per iteration | return, last iteration |\n|---|---|---|---|")
+    print("\n| code | frames/s (mean ± std over seeds) | median per iteration | return, last iteration |\n"
+          "|---|---|---|---|")
     for name, s in summary.items():
         print(f"| {name} | {s['train_fps']['mean']:.0f} ± {s['train_fps']['std']:.0f} | "
               f"{s['iteration_fps_median']:.0f} | {s['final_team_return']['mean']:.3f} ± "

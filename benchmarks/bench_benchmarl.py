@@ -286,7 +286,8 @@ def table(results: dict) -> str:
         s = part["summary"]
         seeds = ",".join(str(r["seed"]) for r in part["runs"])
         low, high = s["iteration_fps_range"]
-        rows.append(f"| {name} | {seeds} | {fmt(s['train_fps'])} | {s['iteration_fps_median']:.0f} ({low:.0f}-{high:.0f}) "
+        rows.append(f"| {name} | {seeds} | {fmt(s['train_fps'])} | "
+                    f"{s['iteration_fps_median']:.0f} ({low:.0f}-{high:.0f}) "
                     f"| {fmt(s['fps'])} | {fmt(s['final_team_return'], 3)} |")
     for name, ratio in results.get("ratio_over_benchmarl", {}).items():
         low, high = ratio["train_fps_per_seed_range"] or [math.nan, math.nan]
@@ -340,7 +341,8 @@ def main() -> None:
     if args.baseline_ref and not args.skip_ours:
         commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", args.baseline_ref], capture_output=True,
                                 text=True, check=True).stdout.strip()
-        ours["baseline_fp32"] = (["precision=fp32", *args.ours_extra], export_baseline(commit, runs_dir / "baseline_src"))
+        ours["baseline_fp32"] = (["precision=fp32", *args.ours_extra],
+                                 export_baseline(commit, runs_dir / "baseline_src"))
         results["baseline_commit"] = commit
     if not args.skip_ours:
         ours.update({f"ours_{p}": ([f"precision={p}", *args.ours_extra], REPO) for p in args.ours_precisions})
@@ -405,7 +407,8 @@ def main() -> None:
             print(f"{name} return - {against}: {test['difference']:+.3f} (standard error "
                   f"{test['standard_error']:.3f}, Welch p={test['welch_p']:.2f}): "
                   + ("not testable with one seed a side" if test["no_worse_beyond_noise"] is None else
-                     f"{'no worse' if test['no_worse_beyond_noise'] else 'WORSE'} beyond seed noise (difference >= -2 SE)"))
+                     f"{'no worse' if test['no_worse_beyond_noise'] else 'WORSE'} beyond seed noise "
+                     "(difference >= -2 SE)"))
     for name in results["systems"]:
         for err in results[name]["errors"]:
             print(f"\n{name} seed {err['seed']} failed:\n{err['error']}")

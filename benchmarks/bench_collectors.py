@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from common import write_results
+
 from marl_vlcm.algorithms.collectors import local_ray_cluster
 
 ROOT = Path(__file__).resolve().parents[1]

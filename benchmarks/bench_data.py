@@ -20,9 +20,8 @@ import shutil
 import time
 from pathlib import Path
 
-import torch
-
 from common import write_results
+
 from marl_vlcm import cli
 from marl_vlcm.data import ClipConfig, clip_loader
 from marl_vlcm.plots import plot_return_spectrum

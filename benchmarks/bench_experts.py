@@ -13,8 +13,8 @@ import argparse
 import time
 
 import numpy as np
-
 from common import write_results
+
 from marl_vlcm.envs import ExpertKnobs, make, make_expert
 
 KNOBS = {

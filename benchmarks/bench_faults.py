@@ -53,7 +53,8 @@ def summary(cases: list[dict], wall: float) -> dict:
         entry["ran"] += case["outcome"] != "skipped"
         entry["held"] += case["outcome"] == "held"
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
-    return {"commit": commit.strip(), "ran": sum(c["outcome"] != "skipped" for c in cases), "held": sum(c["outcome"] == "held" for c in cases),
+    return {"commit": commit.strip(), "ran": sum(c["outcome"] != "skipped" for c in cases),
+            "held": sum(c["outcome"] == "held" for c in cases),
             "skipped": sum(c["outcome"] == "skipped" for c in cases), "wall_s": round(wall, 1), "by_kind": by_kind,
             "failed": [c["name"] for c in cases if c["outcome"] == "failed"], "cases": cases}
 

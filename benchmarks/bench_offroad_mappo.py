@@ -27,18 +27,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
-
-from common import RESULTS, write_results
-from marl_vlcm.envs import ExpertKnobs, make, make_expert
 import torch
+from common import RESULTS, write_results
+from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_vlcm.algorithms.actor import ActorConfig, make_actor
 from marl_vlcm.checkpoint import load_checkpoint
+from marl_vlcm.envs import ExpertKnobs, make, make_expert
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
-from marl_vlcm.stats import frames_to
 from marl_vlcm.keys import DONE, EPISODE_RETURN
+from marl_vlcm.stats import frames_to
 
 WORLD = "offroad-3ag"
 PRESET = "offroad"
@@ -172,7 +171,8 @@ def main() -> None:
         to_target = None if reached is None else int(reached)
         runs[seed] = {
             "final_return": final["eval/team_return"],
-            "final_return_stochastic": stochastic_return(run_dir / "checkpoint.pt", args.episodes, args.eval_seed), "final_success": final.get("eval/success"),
+            "final_return_stochastic": stochastic_return(run_dir / "checkpoint.pt", args.episodes, args.eval_seed),
+            "final_success": final.get("eval/success"),
             "final_episode_length": final["eval/episode_length"], "ratio": final["eval/team_return"] / ref_mean,
             "frames_to_90pct": to_target, "curve_expert": curve_ref, "curve_expert_std": curve_ref_std,
             "curve_ratio_final": summary["final_eval_return"] / curve_ref,
@@ -206,7 +206,8 @@ def main() -> None:
     png = plot(runs, ref_mean, RESULTS / "offroad_mappo.png", f"{WORLD}: MAPPO (preset={PRESET}) vs expert")
     print("| seed | final return (det.) | ratio | success | stochastic | frames to 90% |\n|---|---|---|---|---|---|")
     for seed, r in runs.items():
-        print(f"| {seed} | {r['final_return']:.2f} | {r['ratio']:.2f} | {r['final_success']} | {r['final_return_stochastic']:.2f} | "
+        print(f"| {seed} | {r['final_return']:.2f} | {r['ratio']:.2f} | {r['final_success']} | "
+              f"{r['final_return_stochastic']:.2f} | "
               f"{r['frames_to_90pct']} |")
     print(f"mean {finals.mean():.2f} ± {finals.std():.2f} = {results['ratio_to_expert']:.0%} of expert "
           f"{ref_mean:.2f} ± {ref_std:.2f}")

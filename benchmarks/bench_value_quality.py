@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 import torch
+from common import write_results
 from tensordict import TensorDict
 
-from common import write_results
 from marl_vlcm.algorithms.value_quality import value_quality
 
 

@@ -9,7 +9,8 @@ clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PI
 Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``; the README
 figures: ``--mode lora --steps 2400 --minutes 28 --tag mc-lr1e-3-norm --extra data.clip.clips_per_episode=32
 target=mc data.clip.bootstrap=false lr=1e-3``
-(writes ``benchmarks/results/vlcm_tiny_<mode>[_<tag>].json``; ``--tag`` keeps variants apart, in ``runs/vlcm/tiny-<mode>[-<tag>]``).
+(writes ``benchmarks/results/vlcm_tiny_<mode>[_<tag>].json``; ``--tag`` keeps variants apart, in
+``runs/vlcm/tiny-<mode>[-<tag>]``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import time
 from pathlib import Path
 
 from common import write_results
+
 from marl_vlcm import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,12 +51,14 @@ def main() -> None:
     suffix = f"-{args.tag}" if args.tag else ""
     run_dir = ROOT / "runs" / "vlcm" / f"tiny-{args.mode}{suffix}"
     start = time.perf_counter()
-    cli.main(["pretrain", f"data.train=[{dirs['train']}]", f"data.calibration=[{dirs['calib']}]", f"model.mode={args.mode}",
+    cli.main(["pretrain", f"data.train=[{dirs['train']}]", f"data.calibration=[{dirs['calib']}]",
+              f"model.mode={args.mode}",
               f"steps={args.steps}", f"time_limit_s={args.minutes * 60}", f"run_dir={run_dir}", "logger.wandb=false",
               "checkpoint_every=100", *args.extra])
     train_s = time.perf_counter() - start
     cli.main(["evaluate-critic", f"checkpoint={run_dir / 'checkpoint'}",
-              f"+splits={{id: [{dirs['test']}], ood: [{dirs['ood']}]}}", "clips=100", f"run_dir={run_dir / 'evaluation'}"])
+              f"+splits={{id: [{dirs['test']}], ood: [{dirs['ood']}]}}", "clips=100",
+              f"run_dir={run_dir / 'evaluation'}"])
     evaluation = json.loads((run_dir / "evaluation" / "evaluation.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
     checks = {}

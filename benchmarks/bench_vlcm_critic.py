@@ -45,8 +45,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from common import write_results
+
 from marl_vlcm.critics import make_critic
 from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
@@ -54,7 +54,8 @@ from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = "offroad-3ag"
 # the iteration settings of each measured setup (``--preset``)
-# (``preset=offroad`` itself sets the MLP critic's widths, which critic=vlcm has not: its other settings are spelled out)
+# (``preset=offroad`` itself sets the MLP critic's widths, which critic=vlcm has not: its other settings are
+# spelled out)
 OFFROAD = ["algorithm.gamma=0.99", "algorithm.lmbda=0.95", "algorithm.entropy_coef=0.0", "algorithm.epochs=5",
            "algorithm.minibatches=8", "actor.hidden=[128,128]", "actor.lr=5e-4"]
 SETUPS = {"bench": {"envs": 16, "frames": 3200, "overrides": [], "mlp": []},

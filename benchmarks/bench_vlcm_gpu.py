@@ -18,9 +18,9 @@ import argparse
 import time
 
 import torch
+from common import write_results
 from tensordict import NonTensorStack, TensorDict
 
-from common import write_results
 from marl_vlcm.critics.vlcm.backbones import reference_backbone
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig, trainable_parameters
 

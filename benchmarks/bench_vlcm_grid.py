@@ -18,6 +18,7 @@ from pathlib import Path
 
 from bench_vlcm import ROOT, ensure_data
 from common import RESULTS, write_results
+
 from marl_vlcm import cli
 
 # bench_vlcm.py's README configuration (its --extra and budget), shared by every variant
@@ -41,7 +42,9 @@ def main() -> None:
     results = json.loads((args.run_dir / "results.json").read_text())
     shutil.copyfile(args.run_dir / "table.md", RESULTS / "vlcm_grid_tiny.md")
     shutil.copyfile(args.run_dir / "boxplots.png", RESULTS / "vlcm_grid_tiny_boxplots.png")
-    print(f"wrote {write_results('vlcm_grid_tiny', {'pretrain_overrides': BEST, 'reused_lora': str(args.reuse_lora), 'variants': results})}")
+    path = write_results("vlcm_grid_tiny", {"pretrain_overrides": BEST, "reused_lora": str(args.reuse_lora),
+                                            "variants": results})
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-
 from common import write_results
+
 from marl_vlcm import cli
 from marl_vlcm.critics.vlcm.model import TIME_LEFT_SCALE, VisionLanguageCritic, VlcmModelConfig, world_layout
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
@@ -37,7 +37,8 @@ def slot_nodes(batch, cfg: VlcmModelConfig) -> torch.Tensor:
     layout = world_layout("offroad-3ag")
     n = batch["obs"].shape[2]
     obs, slots = batch["obs"], layout.others(n)
-    moved = torch.cat([obs[..., :layout.own], obs[..., layout.own + slots:], obs[..., layout.own:layout.own + slots]], -1)
+    moved = torch.cat([obs[..., :layout.own], obs[..., layout.own + slots:],
+                       obs[..., layout.own:layout.own + slots]], -1)
     left = (batch["time_left"] / TIME_LEFT_SCALE).clamp(max=1.0)[..., None, None].expand(*obs.shape[:3], 1)
     x = torch.cat([F.pad(moved, (0, cfg.obs_width - moved.shape[-1])),
                    F.pad(batch["actions"], (0, cfg.action_width - batch["actions"].shape[-1])), left], -1)
@@ -49,7 +50,8 @@ def shift(train: torch.Tensor, test: torch.Tensor) -> dict:
     varies = ~(test == train[:1]).all(0)
     z = (test - train.mean(0)) / train.std(0).clamp(min=0.1)
     return {"columns": train.shape[-1], "constant_in_training_varying_at_test": int((constant & varies).sum()),
-            "max_abs_z": round(float(z.abs().max()), 2), "share_beyond_5": round(float((z.abs() > 5).float().mean()), 5)}
+            "max_abs_z": round(float(z.abs().max()), 2),
+            "share_beyond_5": round(float((z.abs() > 5).float().mean()), 5)}
 
 
 def main() -> None:

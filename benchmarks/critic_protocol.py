@@ -20,7 +20,8 @@ clips), the per-seed values with their own CIs, train s/step, and one line per c
 on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_protocol.json`` and ``.md``.
 
 Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each; on the 2-core machine, two
-runs at a time, a TD run of 300 steps takes ~28 min and an MC run ~18 min at the median step, the data collection ~45 min):
+runs at a time, a TD run of 300 steps takes ~28 min and an MC run ~18 min at the median step, the data
+collection ~45 min):
 ``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
 ``--tiny --out /tmp/critic_protocol`` (minutes). ``--report`` runs nothing and writes the results of the runs
 finished so far (the same flags select the plan; the files list the finished and unfinished runs).
@@ -107,7 +108,7 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
         collections = {"on": worlds if "on" in args.hints else shared, "off": unhinted if "off" in args.hints else []}
         for hint, mine in collections.items():
             out = root / "data" / f"hint-{hint}" / name
-            def command_for(chosen: list[dict]) -> list[str]:
+            def command_for(chosen: list[dict], seed=seed, episodes=episodes, out=out) -> list[str]:
                 return ["collect", f"worlds={hydra_value(chosen)}", f"seed={seed}", f"episodes={episodes}",
                         f"out_dir={out}", *([f"max_steps={args.max_steps}"] if args.max_steps else [])]
 
@@ -136,7 +137,8 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
     return dirs
 
 
-def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data: dict[str, list[str]]) -> dict[str, Any]:
+def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int,
+               data: dict[str, list[str]]) -> dict[str, Any]:
     """Everything a run's results depend on (compared on resume)."""
     pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]", f"data.calibration=[{','.join(data['calib'])}]",
                 f"model.mode={args.mode}", f"steps={args.steps}", f"checkpoint_every={max(1, args.steps // 4)}",
@@ -144,7 +146,8 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int, data
                 *COMMON, *RECIPES[recipe],
                 *args.pretrain_extra]
     evaluate = [f"+splits={{id: [{','.join(data['test-id'])}], ood: [{','.join(data['test-ood'])}]}}",
-                f"clips={args.clips}", f"bootstrap_resamples={args.resamples}", f"adapt_episodes={hydra_value(args.adapt)}"]
+                f"clips={args.clips}", f"bootstrap_resamples={args.resamples}",
+                f"adapt_episodes={hydra_value(args.adapt)}"]
     return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "pretrain": pretrain, "evaluate": evaluate}
 
 
@@ -156,7 +159,8 @@ def grid_run(config: dict[str, Any], run_dir: Path):
     log = run_dir / "run.log"
     pretrain, evaluation = config["pretrain"], run_dir / "evaluation"
     return GridRun(run_dir.name, run_dir, [
-        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log, run_dir / "trainer_state.pt"),
+        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log,
+             run_dir / "trainer_state.pt"),
         Step("evaluate-critic", [f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"], f"run_dir={evaluation}"],
              evaluation / "evaluation.json", log)], record=config)
 
@@ -280,7 +284,8 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
                 continue
             for metric in METRICS:
                 ma, mb = a["worlds"][world]["mean"], b["worlds"][world]["mean"]
-                rows.append({"comparison": label, "world": world, "metric": metric, "a": ma[metric], "a_ci": ma["ci"][metric],
+                rows.append({"comparison": label, "world": world, "metric": metric, "a": ma[metric],
+                             "a_ci": ma["ci"][metric],
                              "b": mb[metric], "b_ci": mb["ci"][metric],
                              "separate": intervals_separate(ma["ci"][metric], mb["ci"][metric])})
     return rows
@@ -328,9 +333,10 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
                                            for a in next(iter(r["worlds"].values()))["adaptive"]) + " |",
                   "|---|" + "---|" * sum(len(next(iter(r["worlds"].values()))["adaptive"]) for r in recipes.values())]
         for world in worlds:
-            lines.append(f"| {world} | " + " | ".join(f"{cell(a['picp'], a['ci']['picp'])}, MPIW {cell(a['mpiw'], a['ci']['mpiw'])}"
-                                                     for r in recipes.values()
-                                                     for a in r["worlds"].get(world, {}).get("adaptive", [])) + " |")
+            lines.append(f"| {world} | " + " | ".join(f"{cell(a['picp'], a['ci']['picp'])}, "
+                                                      f"MPIW {cell(a['mpiw'], a['ci']['mpiw'])}"
+                                                      for r in recipes.values()
+                                                      for a in r["worlds"].get(world, {}).get("adaptive", [])) + " |")
         lines.append("")
     lines += ["## Comparisons", "", "One line per comparison, world and metric: do the seed-mean CIs separate?", ""]
     for row in rows:

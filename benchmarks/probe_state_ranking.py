@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import write_results
 from scipy.stats import spearmanr
 
-from common import write_results
 from marl_vlcm.data import decode_episode, discounted_returns, read_samples
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +27,8 @@ H = 32
 
 
 def load(directory: Path) -> list:
-    return [decode_episode(s, str(shard)) for shard in sorted(directory.glob("*.tar")) for s in read_samples(str(shard))]
+    return [decode_episode(s, str(shard))
+            for shard in sorted(directory.glob("*.tar")) for s in read_samples(str(shard))]
 
 
 def sequences(episodes: list, time_left: bool) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,7 +14,8 @@ One iteration of the given config (default: VMAS balance with ``preset=benchmarl
   (construction + log-probability), critic forward, and the rest of ``MAPPOLoss`` (ratio, clipping, losses).
 
 FLOPs: the matmuls of one minibatch's loss forward + backward (recorded with a ``TorchDispatchMode``, 2 m k n
-each; the elementwise ops are left out), times the number of minibatches. Peak: the same matmul shapes (recorded from that minibatch) timed
+each; the elementwise ops are left out), times the number of minibatches. Peak: the same matmul shapes
+(recorded from that minibatch) timed
 back to back with ``torch.mm`` at the update's thread count, and a 1024^3 fp32 matmul, best of several runs.
 
 Run: ``python benchmarks/profile_learner.py [--threads 2] [--epochs N] [override ...]``, e.g.
@@ -32,9 +33,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
-
 from common import write_results
+from torch.utils._python_dispatch import TorchDispatchMode
 
 DEFAULT_OVERRIDES = ["env=vmas/balance", "critic=mlp", "preset=benchmarl"]
 MATMULS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default}
@@ -322,7 +322,8 @@ def main() -> None:
           + ", ".join(f"{k} {v:.2f}" for k, v in collection["ms_per_step"].items()))
     print("update, ms per step: " + ", ".join(f"{k} {v:.2f}" for k, v in per_step_ms.items()))
     print("loss forward, ms per step: " + ", ".join(f"{k} {1000 * v:.2f}" for k, v in split.items()))
-    print(f"FLOPs per step {flops_per_step / 1e6:.0f} M, per update {flops_per_step * steps_full / 1e9:.0f} G; achieved "
+    print(f"FLOPs per step {flops_per_step / 1e6:.0f} M, per update {flops_per_step * steps_full / 1e9:.0f} G; "
+          "achieved "
           f"{achieved / 1e9:.1f} GFLOP/s = {achieved / same_shapes_peak:.0%} of the same-shapes matmul peak "
           f"({same_shapes_peak / 1e9:.1f} GFLOP/s; 1024^3: {square_peak / 1e9:.1f} GFLOP/s) at {args.threads} "
           f"threads; at that peak the update would take {flops_per_step * steps_full / same_shapes_peak:.2f} s")

@@ -108,7 +108,6 @@ def main() -> None:
         return
     sys.path.insert(0, str(Path(__file__).parent))
     import torch
-
     from common import write_results
 
     sources = {"after": ROOT} | ({"before": Path(args.before).resolve()} if args.before else {})

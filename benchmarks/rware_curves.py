@@ -204,7 +204,8 @@ def plot(curves: dict, path: Path, title: str = "MAPPO") -> None:
             ax.plot(*zip(*run["train_binned"]), lw=1, alpha=0.5, ls="--", label=f"seed {seed} (train)")
         if "eval_mean" in entry:
             mean = entry["eval_mean"]
-            ax.plot(mean["frames"], mean["mean"], "k-", lw=2, label=f"eval mean ({seed_count(mean['seeds'])} per point)")
+            ax.plot(mean["frames"], mean["mean"], "k-", lw=2,
+                    label=f"eval mean ({seed_count(mean['seeds'])} per point)")
             ax.fill_between(mean["frames"], mean["ci95_low"], mean["ci95_high"], color="k", alpha=0.15)
         expert_lines(ax, entry)
         ax.set(xlabel="frames (env steps)", ylabel="team return (mean over agents)",

@@ -23,6 +23,7 @@ from importlib.metadata import version
 from pathlib import Path
 
 from common import RESULTS, write_results
+
 from marl_vlcm.envs import make_config
 from marl_vlcm.envs.rware.differential import Mismatch, compare
 

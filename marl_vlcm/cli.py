@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> None:
         module.run(job_cfg)
 
     flags, overrides = _split_flags(overrides)
-    sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=${run_dir}", "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
+    sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=${run_dir}",
+                "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
                 "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none",
                 *overrides]
     _entry()

@@ -142,7 +142,8 @@ def probability_of_improvement(scores: dict[str, np.ndarray], baseline: str, rep
     with _seeded(seed):
         point, ci = library.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
                                                    confidence_interval_size=CONFIDENCE)
-    return {k.split(",")[0]: Interval(float(np.ravel(point[k])[0]), float(np.ravel(ci[k])[0]), float(np.ravel(ci[k])[1]))
+    return {k.split(",")[0]: Interval(float(np.ravel(point[k])[0]), float(np.ravel(ci[k])[0]),
+                                      float(np.ravel(ci[k])[1]))
             for k in pairs}
 
 

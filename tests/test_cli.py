@@ -22,5 +22,7 @@ def test_demo_writes_videos_and_config(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_unknown_job_lists_valid_ones() -> None:
-    with pytest.raises(SystemExit, match="valid jobs: check-data, collect, compare, critic-grid, demo, evaluate-critic, evaluate-policy, pipeline, plot-sweep, pretrain, pretrain-mlp, train"):
+    with pytest.raises(SystemExit,
+                       match="valid jobs: check-data, collect, compare, critic-grid, demo, evaluate-critic, "
+                             "evaluate-policy, pipeline, plot-sweep, pretrain, pretrain-mlp, train"):
         cli.main(["dmeo"])

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from marl_vlcm.jobs.evaluate_critic import adaptive_coverage, clip_allocation, metrics_with_ci
-from marl_vlcm.stats import (cluster_bootstrap, cluster_indices, cluster_resamples, format_with_ci,
-                             intervals_separate)
+from marl_vlcm.stats import cluster_bootstrap, cluster_indices, cluster_resamples, format_with_ci, intervals_separate
 
 
 def clustered_sample(clusters: int = 20, per_cluster: int = 10, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -53,7 +52,8 @@ def test_intervals_separate_and_clip_allocation() -> None:
     assert counts.sum() == 20 and set(counts.tolist()) == {2, 3}
     assert clip_allocation(episodes=100, clips=50, seed=0).max() == 1
     assert format_with_ci(0.12345, [0.1, 0.2]) == "0.123 [0.100, 0.200]" and format_with_ci(1.0, None) == "1.000"
-    assert format_with_ci(0.5, [float("nan"), 1.0]) == "0.500" and format_with_ci(-0.2, [-0.3, 0.1], "+.2f") == "-0.20 [-0.30, +0.10]"
+    assert (format_with_ci(0.5, [float("nan"), 1.0]) == "0.500"
+            and format_with_ci(-0.2, [-0.3, 0.1], "+.2f") == "-0.20 [-0.30, +0.10]")
 
 
 def test_metrics_with_ci_cluster_by_episode() -> None:

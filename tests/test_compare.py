@@ -104,7 +104,8 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     saved = json.loads((run / "results.json").read_text())
     assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
     report = (run / "report.md").read_text()
-    for text in ("## Who won", "## Across tasks (rliable)", "| task | critic | seeds | final return | AUC |", "Spearman (MC)",
+    for text in ("## Who won", "## Across tasks (rliable)", "| task | critic | seeds | final return | AUC |",
+                 "Spearman (MC)",
                  "**offroad-2ag** (ID)", "**rware-tiny-2ag** (OOD)"):
         assert text in report, text
     # RWARE in 80 frames: nothing learns, and the report says so rather than naming a winner
@@ -149,8 +150,10 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
         log = (run / "compare.log").read_text()
         assert f"reuse {summary.parent}" in log
         tiny_overrides = tiny(run, checkpoint).train_overrides
-        compare.run(tiny(run, checkpoint, critics=["mlp"], train_overrides=[*tiny_overrides, "algorithm.epochs=2"], **one))
-        assert summary.stat().st_mtime_ns != before and (summary.parent.parent / "seed0.stale1" / "summary.json").is_file()
+        compare.run(tiny(run, checkpoint, critics=["mlp"], train_overrides=[*tiny_overrides, "algorithm.epochs=2"],
+                         **one))
+        assert (summary.stat().st_mtime_ns != before
+                and (summary.parent.parent / "seed0.stale1" / "summary.json").is_file())
         assert "arguments changed" in (run / "compare.log").read_text()
         # the pretrained critic's checkpoint changes: its run is rerun, and the log says why
         mlp_checkpoint(checkpoint, 1)

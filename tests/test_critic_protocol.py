@@ -89,7 +89,8 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     from marl_vlcm.envs.offroad.config import OffroadConfig
 
     hints = ["on", "off"] if "planner_hint" in {f.name for f in dataclasses.fields(OffroadConfig)} else ["on"]
-    args = ["--tiny", "--seeds", "0", "--hints", *hints, "--root", str(tmp_path / "root"), "--out", str(tmp_path / "out"),
+    args = ["--tiny", "--seeds", "0", "--hints", *hints, "--root", str(tmp_path / "root"), "--out",
+            str(tmp_path / "out"),
             "--parallel", "2"]
     payload = protocol.main(args)
     assert set(payload["results"]) == {f"hint-{h}" for h in hints}

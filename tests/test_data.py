@@ -13,8 +13,18 @@ import torch
 from omegaconf import OmegaConf
 
 from marl_vlcm import cli
-from marl_vlcm.data import (ClipConfig, ClipDataset, DataError, Episode, clip_loader, collate_clips,
-                            discounted_returns, encode_png, episode_clips, split_shards)
+from marl_vlcm.data import (
+    ClipConfig,
+    ClipDataset,
+    DataError,
+    Episode,
+    clip_loader,
+    collate_clips,
+    discounted_returns,
+    encode_png,
+    episode_clips,
+    split_shards,
+)
 from marl_vlcm.jobs import collect
 from marl_vlcm.jobs.check_data import check_dataset
 
@@ -62,7 +72,8 @@ def test_clip_targets_match_direct_sums(convention: str) -> None:
         valid = (times >= 0) & (times < 11)
         # the clip's value is read where its anchor sits (causal) or after the whole clip (forward)
         expected_index = (min(horizon, 11 - t) - 1) if convention == "forward" else t - start
-        assert int(clip["value_index"]) == expected_index and times[expected_index] == (t if convention == "causal" else times[valid][-1])
+        assert (int(clip["value_index"]) == expected_index
+                and times[expected_index] == (t if convention == "causal" else times[valid][-1]))
         assert clip["valid"].tolist() == valid.tolist()
         assert clip["times"].tolist() == np.where(valid, times, -1).tolist()
         assert clip["time_left"].tolist() == np.where(valid, 16 - times, 0).tolist()  # max_steps = 11 + 5
@@ -76,7 +87,8 @@ def test_clip_targets_match_direct_sums(convention: str) -> None:
         # bootstrap: V = G_t^(H) + gamma^H (1 - rho) Vbar(tau_{t+H}); tau starts at t+H (forward) or is the
         # causal window ending at t+H
         boot = clip["bootstrap"]
-        b_times = np.arange(t + horizon, t + horizon + 3) if convention == "forward" else np.arange(t + 1, t + horizon + 1)
+        b_times = (np.arange(t + horizon, t + horizon + 3) if convention == "forward"
+                   else np.arange(t + 1, t + horizon + 1))
         b_valid = (b_times < 11) & (t + horizon < 11)
         assert boot["valid"].tolist() == b_valid.tolist()
         assert torch.equal(boot["obs"][b_valid], torch.from_numpy(episode.obs[b_times[b_valid]]))
@@ -290,7 +302,8 @@ def test_skipped_samples_reach_the_training_metrics(dataset: Path, tmp_path: Pat
     corrupt(dataset / "shard-00001.tar", bad / "shard-00001.tar", "flip")
     run_dir = tmp_path / "run"
     cli.main(["pretrain", f"data.train=[{bad}]", f"run_dir={run_dir}", "data.clip.horizon=4", "data.clip.on_error=skip",
-              "data.clip.shuffle_buffer=0", "data.clip.clips_per_episode=1", "data.workers=2", "batch_size=2", "micro_batch=2",
+              "data.clip.shuffle_buffer=0", "data.clip.clips_per_episode=1", "data.workers=2", "batch_size=2",
+              "micro_batch=2",
               "steps=6", "stats_clips=8",
               "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=1"])
     history = json.loads((run_dir / "summary.json").read_text())["history"]

@@ -25,7 +25,8 @@ def test_parallel_api_without_the_planner_hint() -> None:
     parallel_api_test(make("offroad-3ag", max_steps=30, planner_hint=False), num_cycles=40)
 
 
-@pytest.mark.parametrize(("name", "overrides"), [(name, {}) for name in ALL] + [("offroad-3ag", {"planner_hint": False})])
+@pytest.mark.parametrize(("name", "overrides"),
+                         [(name, {}) for name in ALL] + [("offroad-3ag", {"planner_hint": False})])
 def test_world_contract(name: str, overrides: dict) -> None:
     env = make(name, max_steps=15, resolution=64, **overrides)
     assert isinstance(env, MultiAgentWorld)

@@ -278,9 +278,11 @@ def test_loader_verifies_the_manifest(dataset: Path, tmp_path: Path, fault: str)
     bad = copy_dataset(dataset, tmp_path / "bad")
     shard = bad / "shard-00000.tar"
     key = {"meta": lambda: relabel(shard), "arrays": lambda: flip(shard, "arrays.npz"),
-           "checksum": lambda: edit_manifest(bad, sha256="0" * 64), "count": lambda: edit_manifest(bad, samples=1)}[fault]()
+           "checksum": lambda: edit_manifest(bad, sha256="0" * 64),
+           "count": lambda: edit_manifest(bad, samples=1)}[fault]()
     pattern = {"meta": rf"shard-00000\.tar.*{key}.*digest", "arrays": rf"shard-00000\.tar.*{key}",
-               "checksum": r"shard-00000\.tar.*checksum was edited", "count": r"shard-00000\.tar: 2 samples, the manifest lists 1"}
+               "checksum": r"shard-00000\.tar.*checksum was edited",
+               "count": r"shard-00000\.tar: 2 samples, the manifest lists 1"}
     with pytest.raises(DataError, match=pattern[fault]):
         clips(bad)
     with pytest.raises(SystemExit, match=pattern[fault]):
@@ -421,9 +423,11 @@ def test_killed_at_a_random_time_resumes_to_equal_results(dataset: Path, train_r
                                                           pretrain_reference: Path, tmp_path: Path, job: str,
                                                           seed: int) -> None:
     run_dir = tmp_path / "killed"
-    args = {"train": [*TRAIN, f"run_dir={run_dir}"], "pretrain": [*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={run_dir}"],
+    args = {"train": [*TRAIN, f"run_dir={run_dir}"],
+            "pretrain": [*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={run_dir}"],
             "collect": [*COLLECT, f"out_dir={run_dir}", "pilot_episodes=2", *LEVELS]}[job]
-    kill_at_random_time([sys.executable, "-m", "marl_vlcm.cli", *args], seed=zlib.crc32(f"{job}/{seed}".encode()), low=3.0, high=12.0)
+    kill_at_random_time([sys.executable, "-m", "marl_vlcm.cli", *args], seed=zlib.crc32(f"{job}/{seed}".encode()),
+                        low=3.0, high=12.0)
     state = {"train": "checkpoint.pt", "pretrain": "trainer_state.pt", "collect": None}[job]
     resume = [f"resume={str((run_dir / state).exists()).lower()}"] if state else []
     final = driver("none", "0", *args, *resume)

@@ -36,7 +36,8 @@ def wandb_records(path: Path) -> list:
     return records
 
 
-def test_wandb_offline_logs_one_step_per_iteration_with_run_names(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_wandb_offline_logs_one_step_per_iteration_with_run_names(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_INIT_TIMEOUT", "600")  # wandb's service starts slowly on a loaded machine
     run_dir = tmp_path / "run"

@@ -106,7 +106,8 @@ def test_update_trains_actor_and_critic_and_reduces_value_loss() -> None:
         before = {k: v.clone() for k, v in learner.state_dict().items() if "actor" in k or "critic" in k}
         learner.advantages(td)
         first = learner.update(td, torch.Generator().manual_seed(0))
-        assert all(key in first for key in ("loss_objective", "loss_critic", "entropy", "actor_grad_norm", "critic_grad_norm"))
+        assert all(key in first for key in ("loss_objective", "loss_critic", "entropy", "actor_grad_norm",
+                                            "critic_grad_norm"))
         after = learner.state_dict()
         assert any(not torch.equal(before[k], after[k]) for k in before if "actor" in k)
         assert any(not torch.equal(before[k], after[k]) for k in before if "critic" in k)
@@ -282,7 +283,8 @@ def test_recurrent_update_trains_the_gru_on_chunks() -> None:
     env = make_train_env("rware-tiny-2ag", 4, seed=0, max_steps=10)
     actor = make_actor(ActorConfig(hidden=[16, 16], rnn=True), env)
     add_actor_inputs(env, actor)
-    critic = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("rware-tiny-2ag", 2, 0, env.observation_spec[STATE].shape[-1]))
+    critic = make_critic(MlpCriticConfig(hidden=[16]),
+                         WorldInfo("rware-tiny-2ag", 2, 0, env.observation_spec[STATE].shape[-1]))
     learner = Mappo(MappoConfig(epochs=1, minibatches=2, chunk_length=5), actor, critic, 1e-2, 1e-3)
     with torch.no_grad():
         batch = env.rollout(20, actor, break_when_any_done=False)

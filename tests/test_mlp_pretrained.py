@@ -51,7 +51,8 @@ def test_critic_loads_the_checkpoint_on_any_team_size(pretrained: Path, env_name
 def test_train_runs_with_the_pretrained_critic(pretrained: Path, tmp_path: Path) -> None:
     run = tmp_path / "train"
     cli.main(["train", "env=offroad-2ag", "critic=mlp", f"critic.checkpoint={pretrained / 'checkpoint'}",
-              "total_frames=40", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "+env.overrides.map_size=24",
+              "total_frames=40", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10",
+              "+env.overrides.map_size=24",
               "logger.wandb=false", "eval.episodes=0", "algorithm.minibatches=2", f"run_dir={run}"])
     curve = json.loads((run / "summary.json").read_text())["curve"]
     assert {"train/value_ev_mc", "train/value_spearman_mc", "train/value_mc_fraction"} <= set(curve[0])

@@ -7,7 +7,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from marl_vlcm.envs.offroad.config import OffroadConfig
@@ -94,7 +93,7 @@ def test_matches_single_worlds(action_type: str, team_reward: bool) -> None:
         obs, _ = world.reset(seed=int(env.world_seeds[b]))
         np.testing.assert_array_equal(td["agents", "observation"][b].numpy(), np.stack(list(obs.values())))
     torch.manual_seed(1)
-    for step in range(env.config.max_steps):
+    for _step in range(env.config.max_steps):
         td = env.step(td.set(("agents", "action"), env.action_spec.rand()["agents", "action"]))
         actions = td["agents", "action"].numpy()
         for b, world in enumerate(worlds):

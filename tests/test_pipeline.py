@@ -19,7 +19,8 @@ def test_pipeline_runs_every_stage(tmp_path: Path) -> None:
     root = tmp_path / "pipeline"
     cli.main(["pipeline", f"run_dir={root}", *TINY])
     report = (root / "report.md").read_text()
-    for heading in ("## 1. Dataset", "## 2. MA-VLCM value estimation", "## 3. MAPPO with each critic", "| ID | offroad |",
+    for heading in ("## 1. Dataset", "## 2. MA-VLCM value estimation", "## 3. MAPPO with each critic",
+                    "| ID | offroad |",
                     "vlcm-frozen", "## Who won"):
         assert heading in report, heading
     assert "| set | world | episodes | random | expert |" in report  # one row per set and world, levels as columns
@@ -27,7 +28,8 @@ def test_pipeline_runs_every_stage(tmp_path: Path) -> None:
     page = (root / "report.html").read_text()
     assert page.count("<img src=\"data:image/png;base64,") >= 3 and "<table>" in page  # plots embedded
     assert (root / "compare" / "report.html").exists()
-    assert set(json.loads((root / "timings.json").read_text())) == {"collect", "pretrain", "evaluate", "compare", "report"}
+    stages = {"collect", "pretrain", "evaluate", "compare", "report"}
+    assert set(json.loads((root / "timings.json").read_text())) == stages
     assert (root / "compare" / "offroad-2ag.png").exists() and (root / "evaluation" / "values.png").exists()
     results = json.loads((root / "compare" / "results.json").read_text())
     assert set(results["tasks"]["offroad-2ag"]["critics"]) == {"mlp", "vlcm-frozen"}

@@ -84,7 +84,8 @@ def test_quickstart_runs_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
             cli.main(tiny(args))
         except SystemExit as exc:
             raise AssertionError(f"quickstart command failed: marl-vlcm {shlex.join(tiny(args))}") from exc
-    for path in ("data/id-train/offroad-2ag/manifest.json", "runs/vlcm/checkpoint/config.json", "runs/train/mlp/summary.json",
+    for path in ("data/id-train/offroad-2ag/manifest.json", "runs/vlcm/checkpoint/config.json",
+                 "runs/train/mlp/summary.json",
                  "runs/compare/results.json", "runs/pipeline/report.md"):
         assert (tmp_path / path).exists(), path
 

@@ -28,7 +28,8 @@ def test_finished_runs_keep_no_checkpoint() -> None:
     """An unfinished long run commits its latest ``checkpoint.pt`` only; a finished one (``summary.json``
     written) keeps its logs and summary, not its weights."""
     paths = {path for _, path in tracked_files()}
-    finished = [p for p in paths if p.endswith("/checkpoint.pt") and p.replace("checkpoint.pt", "summary.json") in paths]
+    finished = [p for p in paths
+                if p.endswith("/checkpoint.pt") and p.replace("checkpoint.pt", "summary.json") in paths]
     stages = [p for p in paths if "/checkpoints/" in p and p.startswith("benchmarks/runs/")]
     assert not finished, f"checkpoints of finished runs committed: {finished}"
     assert not stages, f"stage checkpoints of long runs committed: {stages}"

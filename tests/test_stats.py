@@ -58,6 +58,7 @@ def test_rliable_aggregates(tmp_path) -> None:
     assert iqm["mlp"].low <= iqm["mlp"].value <= iqm["mlp"].high
     improvement = stats.probability_of_improvement(scores, "mlp", reps=200)
     assert set(improvement) == {"vlcm-frozen"} and improvement["vlcm-frozen"].value == pytest.approx(1.0)
-    assert stats.aggregate_iqm(scores, reps=200, seed=3)["mlp"].low == stats.aggregate_iqm(scores, reps=200, seed=3)["mlp"].low
+    assert (stats.aggregate_iqm(scores, reps=200, seed=3)["mlp"].low
+            == stats.aggregate_iqm(scores, reps=200, seed=3)["mlp"].low)
     path = stats.plot_performance_profiles(scores, tmp_path / "profiles.png", reps=50)
     assert path.stat().st_size > 1000

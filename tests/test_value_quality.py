@@ -38,7 +38,8 @@ def test_value_quality_is_perfect_for_the_true_returns_and_blind_to_the_tail() -
     values = torch.from_numpy(returns).float()
     values[:, 10:] = 1e6  # the unfinished tail is excluded: wrong values there must not matter
     metrics = value_quality(synthetic_batch(values, rewards, done), gamma=0.9)
-    assert metrics["train/value_ev_mc"] == pytest.approx(1.0) and metrics["train/value_spearman_mc"] == pytest.approx(1.0)
+    assert metrics["train/value_ev_mc"] == pytest.approx(1.0)
+    assert metrics["train/value_spearman_mc"] == pytest.approx(1.0)
     assert metrics["train/value_mc_fraction"] == pytest.approx(0.5)
     # a constant critic explains nothing; a reversed one ranks backwards
     flat = value_quality(synthetic_batch(torch.zeros(3, 20), rewards, done), 0.9)
@@ -48,7 +49,8 @@ def test_value_quality_is_perfect_for_the_true_returns_and_blind_to_the_tail() -
 
 
 def test_no_finished_episode_gives_nan_not_an_error() -> None:
-    metrics = value_quality(synthetic_batch(torch.zeros(2, 5), torch.ones(2, 5), torch.zeros(2, 5, dtype=torch.bool)), 0.99)
+    metrics = value_quality(synthetic_batch(torch.zeros(2, 5), torch.ones(2, 5), torch.zeros(2, 5, dtype=torch.bool)),
+                            0.99)
     assert math.isnan(metrics["train/value_ev_mc"]) and metrics["train/value_mc_fraction"] == 0.0
 
 

@@ -19,8 +19,16 @@ from marl_vlcm import cli
 from marl_vlcm.critics.vlcm import losses
 from marl_vlcm.critics.vlcm.backbones import load_backbone, save_tiny
 from marl_vlcm.critics.vlcm.checkpoint import load_trainable_state, model_config
-from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, clip_values,
-                                          is_lora_target, load_critic, save_critic, trainable_parameters)
+from marl_vlcm.critics.vlcm.model import (
+    GraphEncoder,
+    VisionLanguageCritic,
+    VlcmModelConfig,
+    clip_values,
+    is_lora_target,
+    load_critic,
+    save_critic,
+    trainable_parameters,
+)
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 from marl_vlcm.jobs.evaluate_critic import value_metrics
 
@@ -40,7 +48,8 @@ def data(tiny_dataset) -> Path:
 
 @pytest.fixture(scope="module")
 def batch(data: Path) -> TensorDict:
-    clips = list(ClipDataset(str(data), ClipConfig(horizon=6, convention="causal", clips_per_episode=2, shuffle_buffer=0)))
+    clips = list(ClipDataset(str(data),
+                             ClipConfig(horizon=6, convention="causal", clips_per_episode=2, shuffle_buffer=0)))
     return collate_clips(clips[:4])
 
 
@@ -55,7 +64,8 @@ def test_offline_loading_path_matches_in_memory_model(backbone_dir: Path) -> Non
     frames = torch.randint(0, 255, (3, 3, 80, 80), dtype=torch.uint8)  # resized to 64 px in torch
     loaded = load_backbone(str(backbone_dir), local_only=True)
     built = load_backbone("tiny")
-    assert loaded.image_size == 64 and loaded.tokenizer("Two agents").input_ids == built.tokenizer("Two agents").input_ids
+    assert loaded.image_size == 64
+    assert loaded.tokenizer("Two agents").input_ids == built.tokenizer("Two agents").input_ids
     torch.testing.assert_close(loaded.frame_tokens(frames), built.frame_tokens(frames))
     assert loaded.frame_tokens(frames).shape == (3, 16, 64)
     embeds = built.embed(torch.tensor([[5, 6, 7]]))
@@ -91,7 +101,8 @@ def test_per_step_values_equal_truncated_clips(batch: TensorDict) -> None:
     with torch.no_grad():
         values = critic(full)["value"]
         for k in (0, 2, 5):
-            cut = TensorDict({key: full[key][:, :k + 1] for key in ("obs", "actions", "adjacency", "valid", "time_left", "frames")},
+            cut = TensorDict({key: full[key][:, :k + 1]
+                              for key in ("obs", "actions", "adjacency", "valid", "time_left", "frames")},
                              batch_size=[2])
             for key in ("agent_mask", "obs_mask", "action_mask"):
                 cut[key] = full[key]
@@ -223,7 +234,8 @@ def test_reference_architecture_has_the_published_size() -> None:
         vlm = LlavaOnevisionForConditionalGeneration(config)
     count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
     assert round(count(vlm) / 1e6, 1) == 893.7
-    assert round(count(vlm.model.vision_tower) / 1e6, 1) == 397.7 and round(count(vlm.model.language_model) / 1e6, 1) == 494.1
+    assert (round(count(vlm.model.vision_tower) / 1e6, 1) == 397.7
+            and round(count(vlm.model.language_model) / 1e6, 1) == 494.1)
     one_layer = reference_backbone("llava-onevision-0.5b", dtype=torch.float32, layers=1)
     assert one_layer.frame_tokens(torch.zeros(2, 3, 384, 384, dtype=torch.uint8)).shape == (2, 196, 896)
     with pytest.raises(ValueError, match="no reference config for backbone 'tiny'; valid: llava-onevision-0.5b"):
@@ -309,7 +321,8 @@ def test_pretrain_resumes_exactly_and_ema_moves(data: Path, tmp_path: Path) -> N
         torch.testing.assert_close(a[key], b[key], atol=0, rtol=0, msg=key)
     state = torch.load(full / "trainer_state.pt", weights_only=True)
     summary = json.loads((full / "summary.json").read_text())
-    assert summary["steps"] == 4 and {"loss/value", "loss/rank", "loss/latent", "loss/interval"} <= set(summary["final"])
+    assert summary["steps"] == 4
+    assert {"loss/value", "loss/rank", "loss/latent", "loss/interval"} <= set(summary["final"])
     assert (full / "losses.png").exists() and (full / "csv").is_dir()
     # EMA: theta_bar = alpha theta_bar + (1 - alpha) theta after every step: between init and the weights
     head = "value_head.weight"
@@ -484,7 +497,8 @@ def test_critic_grid_trains_evaluates_and_tabulates_variants(data: Path, tmp_pat
     table = (out / "table.md").read_text()
     assert "| **no-gat** |" in table and "| | Spearman rho |" in table and "ID offroad" in table
     mse = results["no-gat"]["evaluation"]["splits"]["id"]["families"]["offroad"]
-    assert f"| | MSE | {mse['mse']:.3f} [{mse['ci']['mse'][0]:.3f}, {mse['ci']['mse'][1]:.3f}] |" in table  # with its CI
+    # with its CI
+    assert f"| | MSE | {mse['mse']:.3f} [{mse['ci']['mse'][0]:.3f}, {mse['ci']['mse'][1]:.3f}] |" in table
     assert (out / "boxplots.png").stat().st_size > 0
 
 

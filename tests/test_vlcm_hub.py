@@ -29,7 +29,8 @@ def batch(tmp_path_factory: pytest.TempPathFactory) -> TensorDict:
     out = tmp_path_factory.mktemp("hub-data") / "offroad"
     cli.main(["collect", "env=offroad-2ag", f"out_dir={out}", "episodes=2", "+overrides.max_steps=8",
               "+overrides.map_size=24", "pilot_episodes=0", "levels=[{name: random, kind: random}, {name: expert}]"])
-    clips = list(ClipDataset(str(out), ClipConfig(horizon=6, convention="causal", clips_per_episode=2, shuffle_buffer=0)))
+    clips = list(ClipDataset(str(out),
+                             ClipConfig(horizon=6, convention="causal", clips_per_episode=2, shuffle_buffer=0)))
     return collate_clips(clips[:3])
 
 
@@ -154,12 +155,14 @@ def test_push_to_hub_uploads_the_saved_folder(monkeypatch: pytest.MonkeyPatch) -
 
     def upload_folder(self, *, repo_id, folder_path, **kwargs):
         uploaded["repo_id"] = repo_id
-        uploaded["files"] = sorted(p.relative_to(folder_path).as_posix() for p in Path(folder_path).rglob("*") if p.is_file())
+        uploaded["files"] = sorted(p.relative_to(folder_path).as_posix()
+                                   for p in Path(folder_path).rglob("*") if p.is_file())
         return "commit-url"
 
     monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", lambda self, **kwargs: Repo())
     monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
     assert trained("lora").push_to_hub("someone/ma-vlcm-tiny") == "commit-url"
     assert uploaded["repo_id"] == "someone/ma-vlcm-tiny"
-    assert {"config.json", "model.safetensors", "adapter/adapter_model.safetensors", "README.md"} <= set(uploaded["files"])
+    expected = {"config.json", "model.safetensors", "adapter/adapter_model.safetensors", "README.md"}
+    assert expected <= set(uploaded["files"])
 

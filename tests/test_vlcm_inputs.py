@@ -8,10 +8,14 @@ import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
 
-from marl_vlcm.critics.vlcm.model import (GraphEncoder, VisionLanguageCritic, VlcmModelConfig, graph_features,
-                                          world_layout)
+from marl_vlcm.critics.vlcm.model import (
+    GraphEncoder,
+    VisionLanguageCritic,
+    VlcmModelConfig,
+    graph_features,
+    world_layout,
+)
 from marl_vlcm.envs import make
-from marl_vlcm.envs.info import ObservationLayout
 from marl_vlcm.envs.offroad.config import PER_OTHER_FEATURES
 from marl_vlcm.envs.registry import observation_layout
 
@@ -78,7 +82,8 @@ def test_a_larger_team_uses_no_input_column_that_was_constant_in_training(small:
     the other agents' observation slots (the check's control) would put the extra robots into columns that
     were always zero for the smaller team."""
     graph = GraphEncoder(VlcmModelConfig(**SMALL))
-    train_nodes, train_edges = graph_input_columns(graph, small, *((16, 500) if small.startswith("rware") else (2, STEPS)))
+    train_nodes, train_edges = graph_input_columns(graph, small,
+                                                   *((16, 500) if small.startswith("rware") else (2, STEPS)))
     test_nodes, test_edges = graph_input_columns(graph, large)
     assert train_nodes.shape[-1] == test_nodes.shape[-1] and train_edges.shape[-1] == test_edges.shape[-1]
     assert new_columns(train_nodes, test_nodes) == [] and new_columns(train_edges, test_edges) == []
@@ -183,7 +188,7 @@ def test_the_planner_hint_option_narrows_the_offroad_layout() -> None:
 
 
 def collect(out, *extra: str):
-    from marl_vlcm import cli, hub
+    from marl_vlcm import cli
 
     cli.main(["collect", "env=offroad-2ag", f"out_dir={out}", "episodes=2", "+overrides.max_steps=8",
               "+overrides.map_size=24", "episodes_per_shard=2", "pilot_episodes=0",

@@ -17,7 +17,8 @@ TRAIN = ["critic=mlp", "seed=0", "total_frames=160", "frames_per_batch=80", "env
          "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
          "eval.episodes=2", "eval.video=false", "logger.wandb=false"]
 COLLECT = ["env=offroad-2ag", "+overrides.map_size=24", "+overrides.max_steps=12", "episodes=4",
-           "episodes_per_shard=2", "pilot_episodes=1", "seed=0", "levels=[{name: random, kind: random}, {name: expert}]"]
+           "episodes_per_shard=2", "pilot_episodes=1", "seed=0",
+           "levels=[{name: random, kind: random}, {name: expert}]"]
 PRETRAIN = ["steps=3", "seed=0", "data.clip.horizon=4", "data.clip.clips_per_episode=2", "data.clip.shuffle_buffer=4",
             "data.workers=0", "batch_size=2", "micro_batch=2", "model.gat_hidden=16", "model.gat_heads=2",
             "warmup_steps=1", "stats_clips=8", "logger.wandb=false", "checkpoint_every=3"]

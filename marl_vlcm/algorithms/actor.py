@@ -115,7 +115,8 @@ class RecurrentAgentNet(nn.Module):
         self.gru = nn.GRU(width, self.hidden_size, batch_first=True)
         self.head = nn.Linear(self.hidden_size, n_outputs)
 
-    def forward(self, obs: torch.Tensor, state: torch.Tensor, is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: torch.Tensor, state: torch.Tensor,
+                is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.encoder(obs)
         if recurrent_mode():
             hidden = self._sequences(x, state, is_init)

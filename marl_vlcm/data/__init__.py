@@ -3,12 +3,41 @@ numpy, PIL and webdataset only) and the clip loader with its TD and Monte-Carlo 
 (:mod:`marl_vlcm.data.clips`: torch). ``collect`` writes the shards, ``check-data`` verifies them, and both
 critics' pretraining and ``evaluate-critic`` read them; nothing here knows a critic."""
 
-from marl_vlcm.data.clips import (ClipConfig, ClipDataset, FrameError, action_features, anchors, clip_loader,
-                                  collate_clips, dataset_dirs, discounted_returns, episode_clips, episode_layout,
-                                  resize_frames, shard_urls, split_shards, window)
-from marl_vlcm.data.episodes import (ACTION_KINDS, ARRAY_KEYS, SCHEMA_VERSION, DataError, Episode, ShardCheck,
-                                     check_episode, decode_episode, decode_png, encode_episode, encode_png,
-                                     read_samples, sample_digest, sha256, verify_shard, write_shard)
+from marl_vlcm.data.clips import (
+    ClipConfig,
+    ClipDataset,
+    FrameError,
+    action_features,
+    anchors,
+    clip_loader,
+    collate_clips,
+    dataset_dirs,
+    discounted_returns,
+    episode_clips,
+    episode_layout,
+    resize_frames,
+    shard_urls,
+    split_shards,
+    window,
+)
+from marl_vlcm.data.episodes import (
+    ACTION_KINDS,
+    ARRAY_KEYS,
+    SCHEMA_VERSION,
+    DataError,
+    Episode,
+    ShardCheck,
+    check_episode,
+    decode_episode,
+    decode_png,
+    encode_episode,
+    encode_png,
+    read_samples,
+    sample_digest,
+    sha256,
+    verify_shard,
+    write_shard,
+)
 
 __all__ = ["ACTION_KINDS", "ARRAY_KEYS", "SCHEMA_VERSION", "ClipConfig", "ClipDataset", "DataError", "Episode",
            "FrameError", "ShardCheck", "action_features", "anchors", "check_episode", "clip_loader", "collate_clips",

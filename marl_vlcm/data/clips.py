@@ -49,8 +49,15 @@ import torch
 import torch.nn.functional as F
 from tensordict import NonTensorStack, TensorDict
 
-from marl_vlcm.data.episodes import (DataError, Episode, ShardCheck, decode_episode, decode_png, read_samples,
-                                     verify_shard)
+from marl_vlcm.data.episodes import (
+    DataError,
+    Episode,
+    ShardCheck,
+    decode_episode,
+    decode_png,
+    read_samples,
+    verify_shard,
+)
 from marl_vlcm.envs.info import ObservationLayout, world_family
 from marl_vlcm.envs.registry import observation_layout
 
@@ -160,7 +167,8 @@ def dataset_dirs(sources: list[str]) -> list[str]:
     return dirs
 
 
-def shard_urls(sources: Sequence[str], entries: dict[str, dict[str, Any]] | None = None) -> list[tuple[str, int | None]]:
+def shard_urls(sources: Sequence[str],
+               entries: dict[str, dict[str, Any]] | None = None) -> list[tuple[str, int | None]]:
     """``(url, expected samples or None)`` for each shard of ``sources``: dataset directories (their
     ``manifest.json`` lists the shards and counts), shard paths or URLs. ``entries`` (if given) receives
     each listed shard's manifest entry (checksums), by url."""
@@ -475,7 +483,8 @@ def collate_clips(items: list[dict[str, Any]]) -> TensorDict:
 
 
 def clip_loader(sources: Sequence[str] | str, config: ClipConfig | None = None, *, batch_size: int = 8,
-                workers: int = 2, rank: int | None = None, world_size: int | None = None) -> torch.utils.data.DataLoader:
+                workers: int = 2, rank: int | None = None,
+                world_size: int | None = None) -> torch.utils.data.DataLoader:
     """A ``DataLoader`` of batched clips (:func:`collate_clips`) over ``sources``."""
     dataset = ClipDataset(sources, config, rank=rank, world_size=world_size)
     return torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=workers,

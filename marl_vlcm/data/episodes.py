@@ -2,7 +2,8 @@
 
 A sample (key ``<world>-L<level>-E<episode>``) holds:
 
-* ``meta.json``: schema version, world name and config (its ``max_steps`` is the time limit), prompt, policy level (index and name), seed,
+* ``meta.json``: schema version, world name and config (its ``max_steps`` is the time limit), prompt, policy
+  level (index and name), seed,
   number of agents, observation and action layout, number of steps ``T``, frame resolution;
 * ``arrays.npz`` (``np.savez_compressed``, loaded with ``allow_pickle=False``): ``obs (T, n, p)`` float32,
   ``mask (n, p)`` bool (valid agent/dims), ``actions`` int64 ``(T, n)`` (discrete) or float32

@@ -12,10 +12,8 @@ import importlib.util
 from typing import Any
 
 import torch
-
 from tensordict import TensorDictBase
-from torchrl.envs import (EnvBase, FlattenObservation, RewardSum, SerialEnv, StepCounter, Transform,
-                          TransformedEnv)
+from torchrl.envs import EnvBase, FlattenObservation, RewardSum, SerialEnv, StepCounter, Transform, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from marl_vlcm.envs.base import MultiAgentWorld

@@ -7,7 +7,8 @@ a killed run restarted with the same arguments skips its finished shards (after 
 and ends with the same files. Before collecting, ``pilot_episodes`` per level check that the levels do
 not collapse to one return and order them worst to best; the order is saved in ``collect.json``, and a
 restart reuses it instead of running the pilot again, so a level index means the same level in every
-shard (whatever ``pilot_episodes`` the restart is given). ``worlds=[...]`` (the split presets under ``marl_vlcm/conf/split``) collects several
+shard (whatever ``pilot_episodes`` the restart is given). ``worlds=[...]`` (the split presets under
+``marl_vlcm/conf/split``) collects several
 worlds, each into ``out_dir/<name>``.
 """
 
@@ -26,8 +27,17 @@ from omegaconf import MISSING
 from tqdm import tqdm
 
 from marl_vlcm.checkpoint import config_differences
-from marl_vlcm.data import (SCHEMA_VERSION, DataError, Episode, check_episode, encode_episode, encode_png,
-                            sample_digest, sha256, write_shard)
+from marl_vlcm.data import (
+    SCHEMA_VERSION,
+    DataError,
+    Episode,
+    check_episode,
+    encode_episode,
+    encode_png,
+    sample_digest,
+    sha256,
+    write_shard,
+)
 from marl_vlcm.envs import ExpertKnobs, make, make_expert, names
 from marl_vlcm.io import atomic_path, read_json, remove_stale_temps
 
@@ -406,7 +416,8 @@ class WorldCollector:
             tmp.write_text(json.dumps(manifest, indent=1))
         from marl_vlcm.plots import plot_return_spectrum
 
-        plot_return_spectrum({self.env_name: ([lv.name for lv in self.levels], records)}, self.out_dir / "return_spectrum.png")
+        plot_return_spectrum({self.env_name: ([lv.name for lv in self.levels], records)},
+                             self.out_dir / "return_spectrum.png")
         print(f"{self.env_name}: {len(records)} episodes, {frames} frames, "
               f"{manifest['bytes_per_frame']:.0f} B/frame (PNG) -> {self.out_dir}")
         for s in per_level:

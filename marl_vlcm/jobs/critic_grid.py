@@ -146,12 +146,14 @@ def grid_table(results: dict[str, Any]) -> str:
     for name, r in results.items():
         splits = r["evaluation"]["splits"]
         s_per_clip = sum(e["s_per_clip"] for e in splits.values()) / len(splits)
-        lines.append(f"| **{name}** | train s/step, inference s/clip | {r['train_s_per_step'] or float('nan'):.3f} s/step "
+        lines.append(f"| **{name}** | train s/step, inference s/clip | "
+                     f"{r['train_s_per_step'] or float('nan'):.3f} s/step "
                      f"({r['steps']} steps), {s_per_clip:.4f} s/clip |" + " |" * (len(columns) - 1))
         for key, label in METRICS:
             cells = [splits.get(s, {}).get("families", {}).get(f, {}) for s, f in columns]
-            lines.append(f"| | {label} | " + " | ".join(format_with_ci(m.get(key, float("nan")), m.get("ci", {}).get(key))
-                                                     for m in cells) + " |")
+            lines.append(f"| | {label} | "
+                         + " | ".join(format_with_ci(m.get(key, float("nan")), m.get("ci", {}).get(key))
+                                      for m in cells) + " |")
     return "\n".join(lines)
 
 

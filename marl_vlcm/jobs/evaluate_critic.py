@@ -218,7 +218,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
                                             **{role: {k: [] for k in fields} for role in ("test", "adapt")}})
         pending: list[tuple[str, int, dict[str, Any]]] = []
 
-        def flush() -> None:
+        def flush(pending=pending, store=store, name=name) -> None:  # this world's, bound where it is defined
             nonlocal seconds, batches
             batch = collate_clips([item for *_, item in pending])
             start = time.perf_counter()
@@ -284,7 +284,7 @@ def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int
         rows: dict[str, list] = {k: [] for k in ROW_FIELDS}
         pending: list[tuple[dict[str, Any], dict[str, Any]]] = []
 
-        def flush() -> None:
+        def flush(pending=pending, rows=rows) -> None:  # this world's, bound where it is defined
             values = clip_estimates(model, collate_clips([item for item, _ in pending]))["value"].tolist()
             for (_, row), value in zip(pending, values):
                 for key in ROW_FIELDS:
@@ -331,7 +331,8 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
     test, adapt = world["test"], world["adapt"]
     held = test["episode"] >= max(ks)
     if not held.any():
-        raise ValueError(f"adapt_episodes={ks} leaves no test episode (the world has {len(np.unique(test['episode']))})")
+        raise ValueError(f"adapt_episodes={ks} leaves no test episode "
+                         f"(the world has {len(np.unique(test['episode']))})")
     lower, upper, truth, episodes = (test[k][held] for k in ("lower", "upper", "truth", "episode"))
     rows = []
     for k in ks:
@@ -345,7 +346,8 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
         lo, hi = lower - shift, upper + shift
 
         def figures(i: np.ndarray, lo=lo, hi=hi) -> dict[str, float]:
-            return {"picp": float(np.mean((truth[i] >= lo[i]) & (truth[i] <= hi[i]))), "mpiw": float(np.mean(hi[i] - lo[i]))}
+            return {"picp": float(np.mean((truth[i] >= lo[i]) & (truth[i] <= hi[i]))),
+                    "mpiw": float(np.mean(hi[i] - lo[i]))}
 
         ci = cluster_bootstrap(figures, episodes, resamples=resamples, confidence=confidence, seed=seed)
         rows.append({"k": k, "calibration_clips": int(mine.sum()) if k else 0, "margin_shift": float(shift),
@@ -414,7 +416,8 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
         check_card(cfg.checkpoint, card)
         bad = non_finite_tensors(model.trainable_state_dict())
         if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
-            raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) ({', '.join(bad[:4])}); "
+            raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) "
+                             f"({', '.join(bad[:4])}); "
                              "refusing to evaluate it")
         model.eval()
     coverage = float(card.get("coverage", 0.9))
@@ -465,7 +468,8 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
         tmp.write_text(json.dumps(results, indent=1))
     with atomic_path(out / "predictions.csv") as tmp:  # one row per test clip, for analyses beyond the table
         tmp.write_text("split,world,truth,pred,lower,upper,episode\n"
-                       + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n" for s, w, t, p, lo, hi, e in rows))
+                       + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n"
+                                 for s, w, t, p, lo, hi, e in rows))
     if swap_rows:  # one row per (test clip, prompt) of the prompt swap
         with atomic_path(out / "prompt_swap.csv") as tmp:
             tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(

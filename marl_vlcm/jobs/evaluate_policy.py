@@ -51,7 +51,8 @@ def run(cfg: EvaluatePolicyConfig) -> dict[str, float]:
     actor, env_cfg = load_actor(cfg.checkpoint)
     env_kwargs = {"team_reward": env_cfg.team_reward, "backend": getattr(env_cfg, "backend", "batched"),
                   **env_cfg.world_overrides()}
-    metrics = evaluate(actor, env_cfg.name, cfg.episodes, cfg.seed, episode_limit(env_cfg.name, env_cfg.world_overrides()),
+    metrics = evaluate(actor, env_cfg.name, cfg.episodes, cfg.seed,
+                       episode_limit(env_cfg.name, env_cfg.world_overrides()),
                        deterministic=cfg.deterministic, **env_kwargs)
     out = Path(cfg.run_dir)
     out.mkdir(parents=True, exist_ok=True)

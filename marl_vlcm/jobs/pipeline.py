@@ -100,7 +100,8 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
                           f"max_steps={cfg.max_steps}", f"out_dir={data / name}", *levels)
         elif stage == "pretrain":
             marl_vlcm(log, "pretrain", f"data.train=[{data / 'train'}]", f"data.calibration=[{data / 'calib'}]",
-                      f"steps={cfg.pretrain_steps}", f"data.clip.horizon={cfg.horizon}", "data.clip.clips_per_episode=16",
+                      f"steps={cfg.pretrain_steps}", f"data.clip.horizon={cfg.horizon}",
+                      "data.clip.clips_per_episode=16",
                       *logger_args(cfg.logger), f"run_dir={root / 'pretrain'}",
                       grid.override("resume", (root / "pretrain" / "trainer_state.pt").is_file()))
         elif stage == "evaluate":

@@ -24,7 +24,6 @@ def validate(cfg: MlpPretrainConfig) -> None:
 
 def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
     from marl_vlcm.critics.mlp.pretrain import run as pretrain
-
     from marl_vlcm.run_dir import check_run_dir
 
     validate(cfg)

@@ -23,13 +23,17 @@ from torchrl.collectors import Collector
 from tqdm import tqdm
 
 from marl_vlcm.algorithms.actor import add_actor_inputs, make_actor
-from marl_vlcm.algorithms.collectors import (check_collector, check_collector_installed, collector_envs,
-                                              make_collector)
+from marl_vlcm.algorithms.collectors import check_collector, check_collector_installed, collector_envs, make_collector
 from marl_vlcm.algorithms.evaluation import SUCCESS, evaluate, record_video
 from marl_vlcm.algorithms.mappo import Mappo
 from marl_vlcm.algorithms.value_quality import value_quality
-from marl_vlcm.checkpoint import (config_differences, default_values, load_checkpoint, non_finite_tensors,
-                                  save_checkpoint)
+from marl_vlcm.checkpoint import (
+    config_differences,
+    default_values,
+    load_checkpoint,
+    non_finite_tensors,
+    save_checkpoint,
+)
 from marl_vlcm.critics import critic_names, make_critic
 from marl_vlcm.critics.base import AutocastCritic
 from marl_vlcm.critics.registry import critic_env_kwargs
@@ -39,14 +43,15 @@ from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F
 from marl_vlcm.keys import DONE, EPISODE_RETURN
 from marl_vlcm.metrics_logger import MetricsLogger
 from marl_vlcm.nn import autocast_dtype, check_device
-from marl_vlcm.precision import check_precision, resolve_precision
 from marl_vlcm.plots import plot_run
+from marl_vlcm.precision import check_precision, resolve_precision
 from marl_vlcm.run_dir import check_run_dir, clear_for_overwrite
 from marl_vlcm.validation import check_interval, check_non_negative, check_positive, check_seed
 
 CHECKPOINT = "checkpoint.pt"
 # Config fields a resumed run may change (a longer run, other logging or evaluation, another device or
-# directory; ``precision`` only to the one the checkpoint was trained in, see ``Trainer._load``); every other field must equal the checkpoint's, or the resumed run is not the one it continues.
+# directory; ``precision`` only to the one the checkpoint was trained in, see ``Trainer._load``); every other
+# field must equal the checkpoint's, or the resumed run is not the one it continues.
 RESUME_MAY_CHANGE = ("total_frames", "run_dir", "resume", "overwrite", "logger", "eval", "checkpoint_every",
                      "keep_checkpoints", "threads", "device", "precision", "collector.threads", "defaults")
 
@@ -101,7 +106,8 @@ def validate(cfg: TrainConfig) -> None:
                          f"must divide the {steps} steps per env of a batch (frames_per_batch / env.num_envs)")
     if cfg.actor.rnn and envs * steps // cfg.algorithm.chunk_length < cfg.algorithm.minibatches:
         raise ValueError(f"algorithm.minibatches={cfg.algorithm.minibatches} is invalid with actor.rnn=true: a batch "
-                         f"has only {envs * steps // cfg.algorithm.chunk_length} chunks of algorithm.chunk_length steps")
+                         f"has only {envs * steps // cfg.algorithm.chunk_length} chunks of algorithm.chunk_length "
+                         "steps")
     if cfg.total_frames < cfg.frames_per_batch:
         raise ValueError(f"total_frames={cfg.total_frames} is invalid: less than one batch "
                          f"(frames_per_batch={cfg.frames_per_batch})")
@@ -189,7 +195,8 @@ class Trainer:
         self._batches = None if isinstance(self.collector, Collector) else iter(self.collector)
         self.logger = MetricsLogger(self.run_dir, cfg.logger, OmegaConf.to_container(OmegaConf.structured(cfg)),
                                     resume_step=self.iteration * cfg.frames_per_batch if self.iteration else None,
-                                    job="train", name=f"{cfg.env.name}-{cfg.critic.name}-seed{cfg.seed}".replace("/", "-"),
+                                    job="train",
+                                    name=f"{cfg.env.name}-{cfg.critic.name}-seed{cfg.seed}".replace("/", "-"),
                                     group=f"{cfg.env.name}-{cfg.critic.name}".replace("/", "-"),
                                     tags=["train", cfg.env.name, cfg.critic.name, f"seed{cfg.seed}"])
 
@@ -264,7 +271,8 @@ class Trainer:
         saved = Path(self.run_dir) / CHECKPOINT
         last = f"the last good checkpoint is {saved}" if saved.exists() else "no checkpoint was written"
         # losses and entropy only: explained variance is NaN by definition on constant targets
-        bad_losses = {k: v for k, v in losses.items() if (k.startswith("loss") or k == "entropy") and not np.isfinite(v)}
+        bad_losses = {k: v for k, v in losses.items()
+                      if (k.startswith("loss") or k == "entropy") and not np.isfinite(v)}
         bad = non_finite_tensors(self.learner.state_dict())
         if bad_losses or bad:
             what = ", ".join([f"loss {k}={v}" for k, v in bad_losses.items()]

@@ -1,7 +1,8 @@
 """Vision-language backbones of the MA-VLCM, loaded through ``transformers`` from a hub id or a directory.
 
 ``tiny`` is an ``LlavaOnevisionForConditionalGeneration`` built from a small config with random weights
-and an offline BPE tokenizer trained on a fixed corpus of the worlds' prompts (``tiny_corpus.txt``) (the default on CPU and in tests);
+and an offline BPE tokenizer trained on a fixed corpus of the worlds' prompts (``tiny_corpus.txt``) (the default
+on CPU and in tests);
 :func:`save_tiny` writes it with ``save_pretrained`` so it loads through the same path as a hub id.
 The VLCM reads three things from a backbone: per-frame visual tokens (computed once per frame and
 reusable), text embeddings and the language model's last hidden states for ``inputs_embeds``.
@@ -82,7 +83,8 @@ def tiny_config(vocab_size: int):
     text = Qwen2Config(vocab_size=vocab_size, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
                        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=8192,
                        tie_word_embeddings=True)
-    return LlavaOnevisionConfig(vision_config=vision, text_config=text, image_token_index=SPECIAL_TOKENS.index("<image>"),
+    return LlavaOnevisionConfig(vision_config=vision, text_config=text,
+                                image_token_index=SPECIAL_TOKENS.index("<image>"),
                                 video_token_index=SPECIAL_TOKENS.index("<video>"), vision_feature_layer=-1,
                                 vision_feature_select_strategy="full", image_grid_pinpoints=[[TINY_IMAGE, TINY_IMAGE]])
 
@@ -100,7 +102,8 @@ def save_tiny(directory: str | Path, seed: int = 0) -> Path:
     model.save_pretrained(directory)
     tokenizer.save_pretrained(directory)
     (directory / "preprocessor_config.json").write_text(json.dumps(
-        {"image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5], "size": {"height": TINY_IMAGE, "width": TINY_IMAGE}}))
+        {"image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
+         "size": {"height": TINY_IMAGE, "width": TINY_IMAGE}}))
     return directory
 
 
@@ -330,8 +333,12 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
     or local directory, through ``from_pretrained`` with ``trust_remote_code=False`` (code shipped with a
     model is never run, and no prompt asks). ``revision`` pins a hub backbone's commit; ``tokenizer``: the
     one saved with a checkpoint, used instead of building the tiny one."""
-    from transformers import (AutoConfig, AutoTokenizer, LlavaNextVideoForConditionalGeneration,
-                              LlavaOnevisionForConditionalGeneration)
+    from transformers import (
+        AutoConfig,
+        AutoTokenizer,
+        LlavaNextVideoForConditionalGeneration,
+        LlavaOnevisionForConditionalGeneration,
+    )
 
     if name_or_path == "tiny":
         from transformers import LlavaOnevisionForConditionalGeneration as Tiny

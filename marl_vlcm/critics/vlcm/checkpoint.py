@@ -88,7 +88,8 @@ def write_tensors(directory: str | Path, state: dict[str, torch.Tensor], lora_co
     state = {k: v.detach().contiguous().cpu() for k, v in state.items()}
     adapters = {adapter_key(k): v for k, v in state.items() if "lora_" in k}
     # bytes written from Python: a failed write raises OSError (the Rust writer can fail silently on a full disk)
-    (directory / WEIGHTS).write_bytes(save({k: v for k, v in state.items() if "lora_" not in k}, metadata={"format": "pt"}))
+    (directory / WEIGHTS).write_bytes(save({k: v for k, v in state.items() if "lora_" not in k},
+                                           metadata={"format": "pt"}))
     if adapters:
         if lora_config is None:
             raise ValueError(f"{len(adapters)} adapter tensors to save but no lora_config describes them")
@@ -139,7 +140,8 @@ def checkpoint_tokenizer(directory: str | Path, card: dict[str, Any] | None = No
         return None
     from transformers import PreTrainedTokenizerFast
 
-    tokenizer = PreTrainedTokenizerFast(tokenizer_file=str(path), pad_token=SPECIAL_TOKENS[0], unk_token=SPECIAL_TOKENS[1])
+    tokenizer = PreTrainedTokenizerFast(tokenizer_file=str(path), pad_token=SPECIAL_TOKENS[0],
+                                        unk_token=SPECIAL_TOKENS[1])
     expected = (card or read_card(directory))["backbone_fingerprint"].get("tokenizer_sha256")
     if tokenizer_fingerprint(tokenizer) != expected:
         raise ValueError(f"{path} does not match the fingerprint in {CONFIG} ({expected}): the file was changed")
@@ -172,7 +174,8 @@ def write_model_card(directory: str | Path, config: dict[str, Any], evaluation: 
     model = config["model"]
     if evaluation is None and (directory / MODEL_CARD).is_file():
         old = (directory / MODEL_CARD).read_text()
-        evaluation = old.split("## Evaluation\n\n", 1)[1].split("\n## ", 1)[0].strip() if "## Evaluation\n\n" in old else None
+        evaluation = (old.split("## Evaluation\n\n", 1)[1].split("\n## ", 1)[0].strip()
+                      if "## Evaluation\n\n" in old else None)
     base = model["backbone"] if "/" in model["backbone"] and not Path(model["backbone"]).exists() else None
     recipe = config.get("recipe", {})
     lines = ["---", "library_name: marl-vlcm", "tags: [ma-vlcm, multi-agent-reinforcement-learning, value-function]"]
@@ -181,16 +184,20 @@ def write_model_card(directory: str | Path, config: dict[str, Any], evaluation: 
               "A multi-agent vision-language critic (marl-vlcm): it reads a bird's-eye-view clip of a team, the task "
               "prompt and graph-attention tokens of the agents' states, and predicts the team's discounted return.", "",
               "## Model", "",
-              f"- backbone: `{model['backbone']}`, revision `{model.get('backbone_revision') or 'none (built in code or a local folder)'}`",
-              f"- mode: `{model['mode']}`" + (f" (LoRA r={model['lora_rank']}, alpha={model['lora_alpha']}; adapters in "
+              f"- backbone: `{model['backbone']}`, revision "
+              f"`{model.get('backbone_revision') or 'none (built in code or a local folder)'}`",
+              f"- mode: `{model['mode']}`" + (f" (LoRA r={model['lora_rank']}, alpha={model['lora_alpha']}; "
+                                              "adapters in "
                                               "`adapter/`)" if model["mode"] == "lora" else ""),
-              f"- graph module: {'GATv2, width ' + str(model['gat_hidden']) if model.get('graph', True) else 'none (ablation)'}",
+              "- graph module: "
+              f"{'GATv2, width ' + str(model['gat_hidden']) if model.get('graph', True) else 'none (ablation)'}",
               f"- clips: {config.get('convention', '?')} convention, horizon {config.get('horizon', '?')}, gamma "
               f"{config.get('gamma', '?')}, actions {config.get('actions', '?')}", "",
               "## Training data", "",
               f"- worlds: {', '.join(config.get('worlds', [])) or 'not recorded'}",
               f"- datasets: {_datasets(config.get('data', {})) or 'not recorded'}"
-              + (f"; calibration: {', '.join(config['data']['calibration'])}" if config.get("data", {}).get("calibration") else ""),
+              + (f"; calibration: {', '.join(config['data']['calibration'])}"
+                 if config.get("data", {}).get("calibration") else ""),
               "", "## Recipe", "",
               f"- steps: {config.get('step', '?')}; target: {config.get('target', '?')}; interval coverage: "
               f"{config.get('coverage', '?')}"]

@@ -34,8 +34,8 @@ class VlcmModelConfig:
             scaled by 1/500 and capped at 1): the return-to-go of a time-limited episode depends on it
             (Pardo et al., 2018, "Time limits in reinforcement learning") and no frame shows it.
         input_norm: standardise the graph's node features per world family with the training data's
-            mean and std, and its edge features likewise (set at the start of pretraining, saved with the model): RWARE's grid
-            coordinates reach 19 beside one-hot features, Offroad's features lie within about 1.
+            mean and std, and its edge features likewise (set at the start of pretraining, saved with the model):
+            RWARE's grid coordinates reach 19 beside one-hot features, Offroad's features lie within about 1.
         graph: the graph module over the agents' states (``False``: the no-GAT ablation, whose ``<OBS>_t``
             tokens are only the learned ``<OBS>`` and time embeddings, so the VLM reads frames and prompt
             alone, and the value head has no skip from ``h_t``).

@@ -113,11 +113,13 @@ class VlcmCritic(Critic):
                              f"{depth} LM layers; valid: 1..{depth}, or null (all)")
         if lora and cfg.train_graph and tuned < depth:
             raise ValueError(f"critic.train_graph=true is invalid with critic.lora_layers={cfg.lora_layers} "
-                             f"(of {depth}): the graph's <OBS> embeddings enter the LM's first layer, so a trained graph needs every "
+                             f"(of {depth}): the graph's <OBS> embeddings enter the LM's first layer, so a trained "
+                             "graph needs every "
                              "layer recomputed with gradient; set critic.train_graph=false, or critic.lora_layers=null")
         if lora and model_cfg.lora_layers is not None and model_cfg.lora_layers < tuned:
             raise ValueError(f"critic.lora_layers={cfg.lora_layers} is invalid with "
-                             f"critic.checkpoint={cfg.checkpoint}: its adapters are in the top {model_cfg.lora_layers} LM layers only")
+                             f"critic.checkpoint={cfg.checkpoint}: its adapters are in the top "
+                             f"{model_cfg.lora_layers} LM layers only")
         self.first_tuned_layer = depth - tuned  # the LM layers from here carry trained adapters (``lora``)
         self.trains_graph = cfg.trains_graph
         if cfg.mode in ("frozen", "head"):
@@ -189,7 +191,8 @@ class VlcmCritic(Critic):
                              "the dataset's scale, which PopArt normalisation would misread; set "
                              "algorithm.value_norm=false (preset=vlcm does)")
         if self.gamma is not None and abs(algorithm.gamma - self.gamma) > 1e-9:
-            raise ValueError(f"algorithm.gamma={algorithm.gamma} is invalid with critic.checkpoint={self.cfg.checkpoint}:"
+            raise ValueError(f"algorithm.gamma={algorithm.gamma} is invalid with "
+                             f"critic.checkpoint={self.cfg.checkpoint}:"
                              f" it predicts returns discounted with gamma={self.gamma}")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

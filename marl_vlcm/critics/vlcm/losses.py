@@ -32,7 +32,8 @@ def latent_contrastive_loss(embedding: torch.Tensor, positive: torch.Tensor, gro
     z = F.normalize(embedding.float(), dim=-1)
     distance = 1.0 - z @ z.T
     same = torch.tensor([[a == b for b in groups] for a in groups], device=z.device)
-    pos_pairs = same & positive[:, None] & positive[None, :] & ~torch.eye(len(groups), dtype=torch.bool, device=z.device)
+    pos_pairs = (same & positive[:, None] & positive[None, :]
+                 & ~torch.eye(len(groups), dtype=torch.bool, device=z.device))
     neg_to_pos = same & ~positive[:, None] & positive[None, :]
     loss = embedding.sum() * 0.0
     if pos_pairs.any():

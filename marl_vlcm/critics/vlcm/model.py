@@ -23,9 +23,18 @@ from tensordict import TensorDict
 from torch import nn
 
 from marl_vlcm.critics.vlcm.backbones import BACKBONES, load_backbone
-from marl_vlcm.critics.vlcm.checkpoint import (FILE_ENTRIES, TOKENIZER, backbone_fingerprint, check_fingerprint,
-                                               checkpoint_tokenizer, load_trainable_state, model_config,
-                                               write_atomically, write_card, write_tensors)
+from marl_vlcm.critics.vlcm.checkpoint import (
+    FILE_ENTRIES,
+    TOKENIZER,
+    backbone_fingerprint,
+    check_fingerprint,
+    checkpoint_tokenizer,
+    load_trainable_state,
+    model_config,
+    write_atomically,
+    write_card,
+    write_tensors,
+)
 from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig, world_family  # noqa: F401  (re-exported)
 from marl_vlcm.envs.info import ObservationLayout
 from marl_vlcm.envs.registry import observation_layout
@@ -284,7 +293,8 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         horizon, gamma, step, ...), into ``directory`` (not atomic: see :func:`save_critic`)."""
         directory = Path(directory)
         cfg = asdict(self.cfg)
-        cfg["backbone_revision"] = cfg.get("backbone_revision") or getattr(self.backbone.model.config, "_commit_hash", None)
+        cfg["backbone_revision"] = (cfg.get("backbone_revision")
+                                    or getattr(self.backbone.model.config, "_commit_hash", None))
         state = self.trainable_state_dict()
         lora_config = None
         if any("lora_" in k for k in state):
@@ -490,7 +500,8 @@ def save_critic(directory: str | Path, model: VisionLanguageCritic, card: dict[s
     return write_atomically(directory, lambda tmp: model.write_checkpoint(tmp, card))
 
 
-def load_critic(directory: str | Path, backbone=None, **model_overrides: Any) -> tuple[VisionLanguageCritic, dict[str, Any]]:
+def load_critic(directory: str | Path, backbone=None,
+                **model_overrides: Any) -> tuple[VisionLanguageCritic, dict[str, Any]]:
     """The :class:`VisionLanguageCritic` of a checkpoint folder and its card. ``backbone``: an already loaded
     one to reuse (not yet wrapped with adapters); it must match the checkpoint's fingerprint."""
     card = read_card(directory)
@@ -501,7 +512,8 @@ def load_critic(directory: str | Path, backbone=None, **model_overrides: Any) ->
     return model, card
 
 
-def load_weights(model: VisionLanguageCritic, directory: str | Path, allow_new_adapters: bool = False) -> dict[str, Any]:
+def load_weights(model: VisionLanguageCritic, directory: str | Path,
+                 allow_new_adapters: bool = False) -> dict[str, Any]:
     """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint.
     ``allow_new_adapters``: a ``frozen`` checkpoint may seed a ``lora`` model (its fresh adapters start
     as the identity: LoRA's B matrices are zero)."""

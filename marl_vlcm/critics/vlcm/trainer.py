@@ -30,11 +30,21 @@ import torch
 from torch.func import functional_call
 from tqdm import tqdm
 
-from marl_vlcm.checkpoint import (config_differences, default_values, load_checkpoint, non_finite_tensors,
-                                  save_checkpoint)
+from marl_vlcm.checkpoint import (
+    config_differences,
+    default_values,
+    load_checkpoint,
+    non_finite_tensors,
+    save_checkpoint,
+)
 from marl_vlcm.critics.vlcm.backbones import tiny_corpus_sha256
-from marl_vlcm.critics.vlcm.losses import (conformal_margin, latent_contrastive_loss, pinball_loss, ranking_loss,
-                                           value_loss)
+from marl_vlcm.critics.vlcm.losses import (
+    conformal_margin,
+    latent_contrastive_loss,
+    pinball_loss,
+    ranking_loss,
+    value_loss,
+)
 from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values, load_weights, save_critic
 from marl_vlcm.data import ClipDataset, collate_clips, dataset_dirs, shard_urls
 from marl_vlcm.hub import read_card
@@ -251,7 +261,8 @@ class VlcmTrainer:
 
     def _stream(self, dataset: ClipDataset, skip: int):
         """One stream's micro-batches, epoch after epoch, after its first ``skip``."""
-        loader = torch.utils.data.DataLoader(dataset, batch_size=self.cfg.micro_batch, num_workers=self.cfg.data.workers,
+        loader = torch.utils.data.DataLoader(dataset, batch_size=self.cfg.micro_batch,
+                                             num_workers=self.cfg.data.workers,
                                              collate_fn=collate_clips, drop_last=True)
         index, epoch = 0, 0
         while True:
@@ -294,7 +305,8 @@ class VlcmTrainer:
             terms["steps"] = cfg.step_loss_weight * value_loss(out["raw_value"][valid], step_target[valid])
         positive = batch["level"] == torch.tensor([self.best.get(w, -1) for w in worlds], device=self.device)
         terms["rank"] = cfg.con_weight * ranking_loss(last["raw_value"], target, worlds, cfg.rank_margin)
-        terms["latent"] = cfg.con_weight * latent_contrastive_loss(last["embedding"], positive, worlds, cfg.latent_margin)
+        terms["latent"] = cfg.con_weight * latent_contrastive_loss(last["embedding"], positive, worlds,
+                                                                   cfg.latent_margin)
         mc = (batch["mc_return"] - shift) / scale
         quantiles = (last["quantiles"] - shift[:, None]) / scale[:, None]
         terms["interval"] = cfg.interval_weight * pinball_loss(quantiles, mc, QUANTILES)
@@ -309,7 +321,8 @@ class VlcmTrainer:
 
             variant = f"{cfg.model.backbone}-{cfg.model.mode}".replace("/", "-")
             self.logger = MetricsLogger(self.run_dir, cfg.logger, asdict(cfg), resume_step=self.step or None,
-                                        job="pretrain", name=f"pretrain-{variant}-seed{cfg.seed}", group=f"pretrain-{variant}",
+                                        job="pretrain", name=f"pretrain-{variant}-seed{cfg.seed}",
+                                        group=f"pretrain-{variant}",
                                         tags=["pretrain", cfg.model.backbone, cfg.model.mode, f"seed{cfg.seed}"])
         per_step = self.accumulation * self.dist.world_size
         stream = self.micro_batches(skip=self.step * per_step)
@@ -333,7 +346,8 @@ class VlcmTrainer:
                     loss, terms = self.learner(batch)
                     if not torch.isfinite(loss):
                         raise FloatingPointError(
-                            f"non-finite loss ({float(loss.detach())}) at step {self.step} ({terms}); stopped. The last "
+                            f"non-finite loss ({float(loss.detach())}) at step {self.step} ({terms}); stopped. "
+                            "The last "
                             f"good checkpoint is {self.run_dir / CHECKPOINT} (step {self._saved_step()})")
                     (loss / self.accumulation).backward()
                 for k, v in terms.items():
@@ -351,7 +365,8 @@ class VlcmTrainer:
             self.step += 1
             seconds = time.perf_counter() - start
             metrics.update({"data/skipped_samples": sum(d.skipped_total for d in self.datasets),
-                            "data/decoded_episodes": sum(d.decoded_total for d in self.datasets), "grad_norm": float(norm),
+                            "data/decoded_episodes": sum(d.decoded_total for d in self.datasets),
+                            "grad_norm": float(norm),
                             "lr": self.scheduler.get_last_lr()[0], "time/s_per_step": seconds,
                             "time/clips_per_s": cfg.batch_size / seconds, "step": self.step})
             self.history.append(metrics)
@@ -381,7 +396,8 @@ class VlcmTrainer:
         cfg = self.cfg
         self.model.eval()
         self.model.conformal_margin.zero_()
-        clip_cfg = self._clip_config(bootstrap=False, shuffle_buffer=0, clips_per_episode=cfg.calibration_clips_per_episode)
+        clip_cfg = self._clip_config(bootstrap=False, shuffle_buffer=0,
+                                     clips_per_episode=cfg.calibration_clips_per_episode)
         loader = torch.utils.data.DataLoader(ClipDataset(dataset_dirs(list(cfg.data.calibration)), clip_cfg, rank=0,
                                                          world_size=1),
                                              batch_size=cfg.micro_batch, collate_fn=collate_clips)
@@ -484,7 +500,8 @@ class VlcmTrainer:
         else:
             card = load_weights(self.model, self.run_dir / CHECKPOINT)
             if card["step"] != state["step"]:
-                raise ValueError(f"{self.run_dir}: checkpoint step {card['step']} != trainer state step {state['step']}")
+                raise ValueError(f"{self.run_dir}: checkpoint step {card['step']} != trainer state step "
+                                 f"{state['step']}")
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.ema = state["ema"]

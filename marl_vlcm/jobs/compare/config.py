@@ -19,7 +19,8 @@ CRITICS: dict[str, list[str]] = {
     # not in the default grid: mlp-pretrained's architecture from scratch, which separates its inputs
     # (observations and steps left) from its pretraining
     "mlp-obs": ["critic=mlp", "critic.inputs=observations"],
-    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
+    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", "algorithm.value_norm=false",
+                    "critic.checkpoint={checkpoint}"],
     "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
 }
 # critic -> the job setting naming the checkpoint it loads
@@ -53,7 +54,8 @@ def default_tasks() -> list[CompareTask]:
             CompareTask("offroad-3ag-t7", "offroad-3ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
             CompareTask("offroad-5ag-t7", "offroad-5ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
             # twice the frames: MAPPO's critic from scratch is still climbing at 614k frames on this task
-            CompareTask("offroad-3ag-t7-avoid-rough", "offroad-3ag", "ood", {"terrain_seed": 7, "constraint": "avoid_rough"},
+            CompareTask("offroad-3ag-t7-avoid-rough", "offroad-3ag", "ood",
+                        {"terrain_seed": 7, "constraint": "avoid_rough"},
                         "offroad", total_frames=1_228_800, seeds=offroad),
             CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "id", {}, "rware", seeds=rware),
             CompareTask("rware-tiny-4ag", "rware-tiny-4ag", "ood", {}, "rware", seeds=rware)]
