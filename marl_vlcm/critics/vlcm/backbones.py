@@ -327,6 +327,17 @@ def check_backbone(name_or_path: str) -> str:
     return source
 
 
+def _without_custom_code(load, refusal: str):
+    """``load()``; transformers' refusal of a folder's own code (under ``trust_remote_code=False``) becomes a
+    ``ValueError`` saying ``refusal``."""
+    try:
+        return load()
+    except ValueError as exc:
+        if "custom code" not in str(exc) and "trust_remote_code" not in str(exc):
+            raise
+        raise ValueError(refusal) from exc
+
+
 def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_implementation: str = "sdpa",
                   local_only: bool = False, revision: str | None = None, tokenizer: Any = None) -> Backbone:
     """A backbone by registered name (``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``), hub id
@@ -356,14 +367,11 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
     # config maps to its own Python code (``auto_map``) is loaded with transformers' built-in classes or
     # refused; the code is never run, and transformers never asks (it would prompt on a terminal if unset)
     never_run_code = {"trust_remote_code": False, "local_files_only": local_only, "revision": revision}
-    try:
-        config = AutoConfig.from_pretrained(source, **never_run_code)
-    except ValueError as exc:
-        if "custom code" not in str(exc) and "trust_remote_code" not in str(exc):
-            raise
-        raise ValueError(f"backbone {source!r} needs its own Python code to load (auto_map in its config); "
-                         f"marl-vlcm never runs code from a model (trust_remote_code=False): use a backbone of a "
-                         f"supported transformers model type ({', '.join(SUPPORTED_TYPES)})") from exc
+    config = _without_custom_code(
+        lambda: AutoConfig.from_pretrained(source, **never_run_code),
+        f"backbone {source!r} needs its own Python code to load (auto_map in its config); marl-vlcm never runs "
+        f"code from a model (trust_remote_code=False): use a backbone of a supported transformers model type "
+        f"({', '.join(SUPPORTED_TYPES)})")
     classes = {"llava_onevision": LlavaOnevisionForConditionalGeneration,
                "llava_next_video": LlavaNextVideoForConditionalGeneration}
     if config.model_type not in classes:
@@ -371,12 +379,8 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
                          f"{', '.join(SUPPORTED_TYPES)}")
     model = classes[config.model_type].from_pretrained(source, dtype=dtype, attn_implementation=attn_implementation,
                                                        **never_run_code)
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(source, **never_run_code)
-    except ValueError as exc:
-        if "custom code" not in str(exc) and "trust_remote_code" not in str(exc):
-            raise
-        raise ValueError(f"backbone {source!r}: its tokenizer needs its own Python code to load (auto_map in "
-                         "tokenizer_config.json); marl-vlcm never runs code from a model "
-                         "(trust_remote_code=False)") from exc
+    tokenizer = _without_custom_code(
+        lambda: AutoTokenizer.from_pretrained(source, **never_run_code),
+        f"backbone {source!r}: its tokenizer needs its own Python code to load (auto_map in "
+        "tokenizer_config.json); marl-vlcm never runs code from a model (trust_remote_code=False)")
     return Backbone(model, tokenizer, _preprocessor(source, local_only, revision), name_or_path)
