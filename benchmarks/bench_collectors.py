@@ -20,9 +20,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import write_results
-
 from marl_vlcm.algorithms.collectors import local_ray_cluster
+
+from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 

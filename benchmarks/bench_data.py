@@ -20,11 +20,11 @@ import shutil
 import time
 from pathlib import Path
 
-from common import write_results
-
 from marl_vlcm import cli
 from marl_vlcm.data import ClipConfig, clip_loader
 from marl_vlcm.plots import plot_return_spectrum
+
+from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLDS = ("rware-tiny-2ag", "offroad-3ag")

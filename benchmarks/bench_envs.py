@@ -15,10 +15,11 @@ import time
 import gymnasium as gym
 import numpy as np
 import rware  # noqa: F401  (registers the reference gym ids)
-from common import best_rate, write_results
 
 from marl_vlcm.envs import make, make_config
 from marl_vlcm.envs.offroad.world import OffroadBatch
+
+from common import best_rate, write_results
 
 STEPS = 3000
 REPEATS = 7

@@ -13,9 +13,10 @@ import argparse
 import time
 
 import numpy as np
-from common import write_results
 
 from marl_vlcm.envs import ExpertKnobs, make, make_expert
+
+from common import write_results
 
 KNOBS = {
     "expert": ExpertKnobs(),

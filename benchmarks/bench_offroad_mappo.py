@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, write_results
 from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -38,6 +37,8 @@ from marl_vlcm.envs import ExpertKnobs, make, make_expert
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
 from marl_vlcm.keys import DONE, EPISODE_RETURN
 from marl_vlcm.stats import frames_to
+
+from common import RESULTS, write_results
 
 WORLD = "offroad-3ag"
 PRESET = "offroad"

@@ -24,12 +24,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from common import best_rate, write_results  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from marl_vlcm.envs import make_config  # noqa: E402
 from marl_vlcm.envs.rware import RwareBatch  # noqa: E402
 from marl_vlcm.envs.rware.env import make_warehouse  # noqa: E402
+
+from common import best_rate, write_results  # noqa: E402
 
 WORLDS = ("rware-tiny-2ag", "rware-tiny-4ag", "rware-small-4ag")
 BATCHES = (1, 64, 256, 1024)

@@ -19,10 +19,11 @@ import time
 from pathlib import Path
 
 import torch
-from common import write_results
 from tensordict import TensorDict
 
 from marl_vlcm.algorithms.value_quality import value_quality
+
+from common import write_results
 
 
 def synthetic(envs: int, steps: int, agents: int, episode: int) -> TensorDict:

@@ -20,9 +20,9 @@ import json
 import time
 from pathlib import Path
 
-from common import write_results
-
 from marl_vlcm import cli
+
+from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = {"train": ("id", 0, 200), "test": ("id", 1, 20), "calib": ("id", 3, 20), "ood": ("ood", 2, 20)}

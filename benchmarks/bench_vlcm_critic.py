@@ -45,11 +45,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import write_results
 
 from marl_vlcm.critics import make_critic
 from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
+
+from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = "offroad-3ag"

@@ -18,11 +18,12 @@ import argparse
 import time
 
 import torch
-from common import write_results
 from tensordict import NonTensorStack, TensorDict
 
 from marl_vlcm.critics.vlcm.backbones import reference_backbone
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig, trainable_parameters
+
+from common import write_results
 
 WORLD, AGENTS, OBS_DIM, ACTION_DIM = "offroad-3ag", 3, 46, 2
 

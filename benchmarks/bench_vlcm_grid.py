@@ -16,10 +16,10 @@ import json
 import shutil
 from pathlib import Path
 
+from marl_vlcm import cli
+
 from bench_vlcm import ROOT, ensure_data
 from common import RESULTS, write_results
-
-from marl_vlcm import cli
 
 # bench_vlcm.py's README configuration (its --extra and budget), shared by every variant
 BEST = ["steps=2400", "time_limit_s=1680", "checkpoint_every=100", "data.clip.clips_per_episode=32", "target=mc",

@@ -19,11 +19,12 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from common import write_results
 
 from marl_vlcm import cli
 from marl_vlcm.critics.vlcm.model import TIME_LEFT_SCALE, VisionLanguageCritic, VlcmModelConfig, world_layout
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
+
+from common import write_results
 
 
 def collect(out: Path, n: int, episodes: int) -> Path:

@@ -42,9 +42,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from common import machine  # noqa: E402
-
 from marl_vlcm.grid import hydra_value  # noqa: E402
+
+from common import machine  # noqa: E402
 
 RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
            "mc": ["target=mc", "data.clip.bootstrap=false"]}

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import write_results
 from scipy.stats import spearmanr
 
 from marl_vlcm.data import decode_episode, discounted_returns, read_samples
+
+from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 H = 32

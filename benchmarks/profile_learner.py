@@ -33,8 +33,9 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-from common import write_results
 from torch.utils._python_dispatch import TorchDispatchMode
+
+from common import write_results
 
 DEFAULT_OVERRIDES = ["env=vmas/balance", "critic=mlp", "preset=benchmarl"]
 MATMULS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default}

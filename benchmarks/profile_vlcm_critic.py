@@ -108,6 +108,7 @@ def main() -> None:
         return
     sys.path.insert(0, str(Path(__file__).parent))
     import torch
+
     from common import write_results
 
     sources = {"after": ROOT} | ({"before": Path(args.before).resolve()} if args.before else {})

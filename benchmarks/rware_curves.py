@@ -31,6 +31,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from common import RESULTS, write_results
 
 ROOT = Path(__file__).resolve().parents[1]

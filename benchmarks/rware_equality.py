@@ -22,10 +22,10 @@ import subprocess
 from importlib.metadata import version
 from pathlib import Path
 
-from common import RESULTS, write_results
-
 from marl_vlcm.envs import make_config
 from marl_vlcm.envs.rware.differential import Mismatch, compare
+
+from common import RESULTS, write_results
 
 # (label, registered name, overrides): every size / agent count / difficulty family, a larger sensor range,
 # request-queue sizes 1 to 8 (through the difficulty) and custom layouts crowded enough for cycles and ties.

@@ -3,10 +3,13 @@ per test process."""
 
 from __future__ import annotations
 
+import ast
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "marl_vlcm"
 
 # a MAPPO run of two iterations on small networks (add env=, critic= and run_dir=)
 TINY_TRAIN = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
@@ -42,3 +45,22 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path
         return made[key]
 
     return collect
+
+
+def package_sources(root: Path = PACKAGE) -> dict[str, tuple[str, bool]]:
+    """``{module: (source, is_package)}`` of every module under ``root`` (the import tests read them)."""
+    def name(path: Path) -> str:
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+    return {name(p): (p.read_text(), p.name == "__init__.py") for p in sorted(root.rglob("*.py"))}
+
+
+def import_from_base(node: ast.ImportFrom, module: str, is_package: bool) -> str:
+    """The absolute module that ``from <base> import ...`` in ``module`` names, relative forms resolved."""
+    base = node.module or ""
+    if not node.level:
+        return base
+    anchor = (module if is_package else module.rpartition(".")[0]).split(".")
+    anchor = anchor[:len(anchor) - node.level + 1]
+    return ".".join(anchor + ([base] if base else []))

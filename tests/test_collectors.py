@@ -9,11 +9,12 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import TINY_TRAIN
 
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.jobs.train import validate
 from marl_vlcm.jobs.train_config import CollectorConfig, EnvConfig, TrainConfig
+
+from conftest import TINY_TRAIN
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["env=offroad-3ag", "critic=mlp", *(a for a in TINY_TRAIN if not a.startswith("env.num_envs")),

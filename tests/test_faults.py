@@ -1075,7 +1075,7 @@ class CustomConfig(PretrainedConfig):
 
 
 class CustomTokenizer(PreTrainedTokenizerFast):
-    pass
+    """Never imported by marl-vlcm: loading refuses a folder's own code."""
 '''
 
 

@@ -6,19 +6,8 @@ type checkers and never run; they are left out."""
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "marl_vlcm"
-
-
-def module_name(path: Path, root: Path = PACKAGE) -> str:
-    parts = path.relative_to(root.parent).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def package_sources(root: Path = PACKAGE) -> dict[str, tuple[str, bool]]:
-    """``{module: (source, is_package)}`` of every module under ``root``."""
-    return {module_name(p, root): (p.read_text(), p.name == "__init__.py") for p in sorted(root.rglob("*.py"))}
+from conftest import import_from_base, package_sources
 
 
 def runtime_nodes(tree: ast.AST) -> list[ast.AST]:
@@ -39,7 +28,6 @@ def import_targets(source: str, module: str, is_package: bool, modules: set[str]
     """The modules of ``modules`` that ``module`` imports anywhere in its source: ``import a.b`` names
     ``a.b``; ``from a import b`` names ``a.b`` when that is a module, else ``a``; relative forms resolve
     against ``module``'s package. A name outside ``modules`` falls back to its longest known prefix."""
-    package = module if is_package else module.rpartition(".")[0]
     found: set[str] = set()
 
     def known(name: str) -> str | None:
@@ -51,11 +39,7 @@ def import_targets(source: str, module: str, is_package: bool, modules: set[str]
         if isinstance(node, ast.Import):
             names = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                anchor = package.split(".")
-                anchor = anchor[:len(anchor) - node.level + 1]
-                base = ".".join(anchor + ([base] if base else []))
+            base = import_from_base(node, module, is_package)
             full = [f"{base}.{alias.name}" if base else alias.name for alias in node.names]
             names = [name if name in modules else base for name in full]
         else:

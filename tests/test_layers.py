@@ -7,36 +7,26 @@ top."""
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
 import pytest
 
 from marl_vlcm.cli import JOBS
 
-PACKAGE = Path(__file__).resolve().parents[1] / "marl_vlcm"
+from conftest import import_from_base, package_sources
+
 ENVS_MUST_NOT_IMPORT = ("marl_vlcm.data", "marl_vlcm.critics", "marl_vlcm.algorithms", "marl_vlcm.jobs")
 DATA_MUST_NOT_IMPORT = ("marl_vlcm.critics", "marl_vlcm.algorithms", "marl_vlcm.jobs")
 CRITICS_MUST_NOT_IMPORT = ("marl_vlcm.algorithms", "marl_vlcm.jobs")
 
 
-def module_name(path: Path) -> str:
-    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
 def imported_modules(source: str, module: str, is_package: bool = False) -> set[str]:
     """Every module ``module``'s source imports (``from a import b`` counts ``a`` and ``a.b``)."""
     found: set[str] = set()
-    package = module if is_package else module.rpartition(".")[0]
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                anchor = package.split(".")
-                anchor = anchor[:len(anchor) - node.level + 1]
-                base = ".".join(anchor + ([base] if base else []))
+            base = import_from_base(node, module, is_package)
             found.add(base)
             found.update(f"{base}.{alias.name}" for alias in node.names)
     return found
@@ -69,10 +59,6 @@ def violations(sources: dict[str, tuple[str, bool]], jobs: set[str]) -> list[str
         if module in jobs:
             bad += [f"{module} -> {m}" for m in sorted(imports & (jobs - {module}))]
     return bad
-
-
-def package_sources() -> dict[str, tuple[str, bool]]:
-    return {module_name(p): (p.read_text(), p.name == "__init__.py") for p in PACKAGE.rglob("*.py")}
 
 
 def test_layers_point_one_way() -> None:

@@ -10,7 +10,6 @@ import networkx as nx
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_TRAIN
 from omegaconf import OmegaConf
 from rware.warehouse import Direction
 from torchrl.envs.utils import check_env_specs
@@ -25,6 +24,8 @@ from marl_vlcm.envs.rware.env import RwareWorld
 from marl_vlcm.envs.torchrl_env import make_train_env
 from marl_vlcm.jobs.train import Trainer, validate
 from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
+
+from conftest import TINY_TRAIN
 
 RWARE = [name for name in names() if name.startswith("rware")]
 CROWDED = {"layout": "g..x/..../x..x/xxxx", "n_agents": 8, "difficulty": "hard", "max_steps": 50}

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from conftest import TINY_TRAIN
 
 ROOT = Path(__file__).resolve().parents[1]

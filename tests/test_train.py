@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_TRAIN
 from omegaconf import OmegaConf
 
 from marl_vlcm import cli
@@ -17,6 +16,8 @@ from marl_vlcm.checkpoint import config_differences, default_values
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.jobs.train import Trainer, validate
 from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
+
+from conftest import TINY_TRAIN
 
 TINY = TINY_TRAIN
 
