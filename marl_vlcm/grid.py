@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm.io import atomic_path
+from marl_vlcm.io import GarbledFileError, atomic_path, read_json
 
 # the model card of a checkpoint folder: rewritten by ``evaluate-critic``, read by no model
 MODEL_CARDS = ("README.md",)
@@ -81,19 +81,6 @@ def override(key: str, value: Any) -> str:
 
 
 # -- files ------------------------------------------------------------------------------------------------
-
-class GarbledFileError(ValueError):
-    """A JSON file a run wrote that does not parse (the message names it)."""
-
-
-def read_json(path: str | os.PathLike) -> Any:
-    """The JSON content of ``path``; a file that does not parse raises :class:`GarbledFileError` naming it."""
-    path = Path(path)
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise GarbledFileError(f"{path} is not valid JSON ({error})") from error
-
 
 def write_json(path: str | os.PathLike, value: Any) -> None:
     """Write ``value`` as JSON to ``path`` atomically."""

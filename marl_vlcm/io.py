@@ -89,15 +89,18 @@ def remove_stale_temps(directory: str | os.PathLike, name: str | None = None) ->
     return removed
 
 
+class GarbledFileError(ValueError):
+    """A JSON file that does not parse (the message names it)."""
+
+
 def read_json(path: str | os.PathLike) -> Any:
-    """The JSON document in ``path``; a file that is not valid JSON raises a ``ValueError`` naming it (the
-    decoder's own message names only a line and column)."""
+    """The JSON document in ``path``; a file that is not valid JSON raises :class:`GarbledFileError` naming it
+    (the decoder's own message names only a line and column)."""
     path = Path(path)
-    text = path.read_text()
     try:
-        return json.loads(text)
-    except ValueError as exc:
-        raise ValueError(f"{path} is not valid JSON ({exc}): the file is damaged or was edited; restore or "
+        return json.loads(path.read_text())
+    except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError alike
+        raise GarbledFileError(f"{path} is not valid JSON ({exc}): the file is damaged or was edited; restore or "
                          "rewrite it") from exc
 
 

@@ -14,7 +14,8 @@ from typing import Any
 
 from omegaconf import MISSING
 
-from marl_vlcm.grid import is_stale, read_json
+from marl_vlcm.grid import is_stale
+from marl_vlcm.io import read_json
 
 # settings that do not make two runs different experiments
 SAME_EXPERIMENT = ("seed", "run_dir", "resume", "threads", "device", "checkpoint_every", "keep_checkpoints",
