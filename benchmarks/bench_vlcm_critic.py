@@ -20,7 +20,7 @@
    round a warm-up, left out), ``--pairs`` pairs; each iteration is split into parts (collection; the
    valuation's vision tower, graph module, language model and rest; the update's critic forward and rest),
    and the wall-clock of a 614,400-frame Offroad run per mode is extrapolated from its iterations. Then the
-   frozen valuation's switches (``critic.frame_batch``, ``critic.graph_all_windows``,
+   frozen valuation's switches (``critic.frame_batch``,
    ``critic.attn_implementation``), each on its own against the defaults, on one collected batch of the
    preset (``estimate_values`` alternating, with the largest value difference to the defaults).
    ``--quick``: tiny batches and one pair, to check that it runs end to end.
@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from marl_vlcm.critics import make_critic
-from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
+from marl_vlcm.critics.vlcm.config import VlcmCriticConfig, VlcmModelConfig
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 
 from common import write_results
@@ -175,7 +175,6 @@ QUICK = {"offroad": {"envs": 4, "frames": 160, "overrides": ["env.max_steps=30",
 RUN_FRAMES = 614_400  # one Offroad run of the comparison
 # the frozen valuation's switches, each on its own against the defaults
 VALUATION_VARIANTS = {"default": {}, "frame_batch=64": {"frame_batch": 64}, "frame_batch=1024": {"frame_batch": 1024},
-                      "graph_all_windows=true": {"graph_all_windows": True},
                       "attn_implementation=eager": {"attn_implementation": "eager"}}
 
 
@@ -222,7 +221,7 @@ def time_parts(trainer, timer: PartTimer) -> None:
 
 
 def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool, run_dir: Path,
-                  names: list[str]) -> tuple[dict, dict]:
+                  names: list[str], backbone: str | None = None) -> tuple[dict, dict]:
     """The trainers of every mode at ``preset`` (built in this process) and the setup they share."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
@@ -236,7 +235,7 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
     trainers = {}
     for name, critic in ((n, MODES[n]) for n in names):
         extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else (
-            [f"critic.checkpoint={checkpoint}"] if checkpoint else [])
+            [f"critic.checkpoint={checkpoint}"] if checkpoint else [f"critic.model.backbone={backbone or 'tiny'}"])
         shutil.rmtree(run_dir / name, ignore_errors=True)
         with initialize_config_module("marl_vlcm.conf", version_base="1.3"):
             cfg = compose("train", [f"env={setup['world']}", f"run_dir={run_dir / name}",
@@ -249,10 +248,10 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
 
 
 def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int, quick: bool,
-                  names: list[str]) -> dict:
+                  names: list[str], backbone: str | None = None) -> dict:
     """Per-iteration seconds of each mode's trainer and their pair ratios over the MLP's (module docstring)."""
     trainers, setup = mode_trainers(preset, checkpoint, threads, quick, ROOT / "runs" / "bench_vlcm_critic" / preset,
-                                    names)
+                                    names, backbone)
     timer = PartTimer()
     for trainer in trainers.values():
         time_parts(trainer, timer)
@@ -285,7 +284,8 @@ def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int,
             "ratio_over_mlp": {name: mean[name]["iteration_s"] / mean["mlp"]["iteration_s"] for name in ratios}}
 
 
-def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: bool) -> dict:
+def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: bool,
+                       backbone: str | None = None) -> dict:
     """``estimate_values`` seconds of the frozen critic with each of :data:`VALUATION_VARIANTS`, on one batch
     of the preset's size (random actions), alternating, and each one's largest value difference to the
     defaults'."""
@@ -295,7 +295,9 @@ def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: b
     critics = {}
     for name, fields in VALUATION_VARIANTS.items():
         torch.manual_seed(0)
-        critics[name] = make_critic(VlcmCriticConfig(checkpoint=checkpoint, **fields), world_info(env, world))
+        model = VlcmModelConfig(backbone=backbone or "tiny")
+        critics[name] = make_critic(VlcmCriticConfig(checkpoint=checkpoint, model=model, **fields),
+                                    world_info(env, world))
     torch.manual_seed(0)
     batch = env.rollout(steps, break_when_any_done=False)
     seconds: dict[str, list[float]] = {name: [] for name in critics}
@@ -317,23 +319,27 @@ def main_modes(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads or 1)
     checkpoint = args.checkpoint if Path(args.checkpoint, "config.json").exists() else None
     pairs = 1 if args.quick else args.pairs
-    results: dict = {"checkpoint": checkpoint, "threads": args.threads or 1, "quick": args.quick,
+    backbone = None if checkpoint else args.backbone
+    results: dict = {"checkpoint": checkpoint, "backbone": backbone or "tiny", "threads": args.threads or 1,
+                     "quick": args.quick,
                      "command": " ".join(sys.argv), "modes": {}, "valuation": {}}
     started = time.perf_counter()
     for preset in MODE_PRESETS:
         results["modes"][preset] = out = compare_modes(preset, pairs, checkpoint, args.threads or 1, args.quick,
-                                                       ["mlp", *args.mode_names])
+                                                       ["mlp", *args.mode_names], backbone)
         for name, m in out["mean"].items():
             ratio = "" if name == "mlp" else (f" = {out['ratio_over_mlp'][name]:.2f}x MLP (pairs "
                                               f"{[round(x, 2) for x in out['pair_ratios'][name]]})")
             print(f"{preset} {name}: iteration {m['iteration_s']:.2f} s (collection {m['collection_s']:.2f}, "
                   f"critic {m['critic_s']:.2f}, update {m['training_s']:.2f}){ratio}")
     for preset in [] if args.skip_valuation else MODE_PRESETS:
-        results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick)
+        results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick, backbone)
         for name, s in v["mean_s"].items():
             print(f"{preset} valuation {name}: {s:.2f} s (max |difference| {v['max_abs_difference'][name]:.1e})")
     results["wall_s"] = time.perf_counter() - started
-    print(f"wrote {write_results('vlcm_critic_modes' + ('_quick' if args.quick else ''), results)}")
+    name = "vlcm_critic_modes" + (f"_{backbone}" if backbone and backbone != "tiny" else "")
+    name += "_quick" if args.quick else ""
+    print(f"wrote {write_results(name, results)}")
 
 
 def main() -> None:
@@ -354,6 +360,9 @@ def main() -> None:
     parser.add_argument("--mode-names", nargs="+", default=[m for m in MODES if m != "mlp"],
                         choices=[m for m in MODES if m != "mlp"], help="--modes: the VLCM modes (each against mlp)")
     parser.add_argument("--skip-valuation", action="store_true", help="--modes: leave out the valuation switches")
+    parser.add_argument("--backbone", default="tiny", choices=["tiny", "tiny-4tok"],
+                        help="--modes without a checkpoint: the VLCM's backbone (results "
+                             "vlcm_critic_modes_<backbone>.json for another than tiny)")
     args = parser.parse_args()
     if args.modes:
         main_modes(args)

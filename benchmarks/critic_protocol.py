@@ -373,6 +373,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
     parser.add_argument("--adapt", nargs="+", type=int, default=[0, 1, 2, 5], help="adaptive conformal k")
     parser.add_argument("--pretrain-extra", nargs="*", default=[], help="more pretrain overrides (every run)")
+    parser.add_argument("--tag", default=None,
+                        help="a variant of the plan on the same data (another backbone or budget, say): its runs are "
+                             "<tag>-<recipe>-hint-<h>-seed<s>, its results critic_protocol[_causal]_<tag>.{json,md}")
     parser.add_argument("--tiny", action="store_true", help="a minutes-long smoke at tiny scale (not for results)")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: write the results of the runs finished so far (a partial grid)")
@@ -383,8 +386,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.pretrain_extra = TINY_PRETRAIN + args.pretrain_extra
     args.threads = args.threads or None
     causal = args.clips_kind == "causal"
+    if args.tag is not None and not args.tag.replace("-", "").replace("_", "").isalnum():
+        raise SystemExit(f"--tag {args.tag!r} is invalid; valid: letters, digits, '-' and '_'")
     if args.out is None:
-        args.out = ROOT / "benchmarks" / "results" / ("critic_protocol_causal" if causal else "critic_protocol")
+        name = ("critic_protocol_causal" if causal else "critic_protocol") + (f"_{args.tag}" if args.tag else "")
+        args.out = ROOT / "benchmarks" / "results" / name
     runs_dir = "runs-causal" if causal else "runs"
     root = args.root.resolve()
     started = time.perf_counter()
@@ -392,7 +398,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     plan = [(recipe, hint, seed) for hint in args.hints for recipe in args.recipes for seed in args.seeds]
     from marl_vlcm.grid import file_logger, run_grid
 
-    names = {key: f"{key[0]}-hint-{key[1]}-seed{key[2]}" for key in plan}
+    prefix = f"{args.tag}-" if args.tag else ""
+    names = {key: f"{prefix}{key[0]}-hint-{key[1]}-seed{key[2]}" for key in plan}
     configs = {key: run_config(args, *key, data[key[1]]) for key in plan}
     finished = run_grid([grid_run(configs[key], root / runs_dir / names[key]) for key in plan], parallel=args.parallel,
                         threads=args.threads, report_only=args.report, record_name="protocol.json",
@@ -406,8 +413,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     meta = {"machine": machine(), "command": "python benchmarks/critic_protocol.py " + " ".join(argv or sys.argv[1:]),
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "common_overrides": CLIPS[args.clips_kind] + COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
-            "finished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in runs],
-            "unfinished_runs": [f"{r}-hint-{h}-seed{s}" for r, h, s in plan if (r, h, s) not in runs],
+            "finished_runs": [names[key] for key in runs],
+            "unfinished_runs": [names[key] for key in plan if key not in runs],
             "wall_s": time.perf_counter() - started}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {**meta, "results": results, "comparisons": rows}

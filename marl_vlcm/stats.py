@@ -97,6 +97,101 @@ def normalise(scores: np.ndarray, random: float, expert: float) -> np.ndarray:
     return (np.asarray(scores, np.float64) - random) / span
 
 
+# -- paired contrasts: BCa bootstrap, Holm, censored thresholds ------------------------------------------
+
+@dataclass
+class Contrast:
+    """A paired difference ``mean(a - b)`` over the seeds both sides share, its BCa 95% CI, the BCa
+    bootstrap p-value of no difference, and (after :func:`holm`) that p-value Holm-adjusted."""
+
+    value: float
+    low: float
+    high: float
+    p_value: float
+    seeds: int
+    p_holm: float | None = None
+
+    def text(self, digits: int = 2) -> str:
+        holm = "" if self.p_holm is None else f", Holm p {self.p_holm:.3f}"
+        return (f"{self.value:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}] "
+                f"({self.seeds} paired seeds{holm})")
+
+
+def _normal_cdf(x: np.ndarray | float) -> np.ndarray:
+    from scipy.special import ndtr
+
+    return ndtr(x)
+
+
+def _normal_ppf(q: np.ndarray | float) -> np.ndarray:
+    from scipy.special import ndtri
+
+    return ndtri(q)
+
+
+def paired_contrast(a: Sequence[float], b: Sequence[float], reps: int = 10000, seed: int = 0) -> Contrast:
+    """``mean(a - b)`` of paired per-seed scores (``a[i]``, ``b[i]`` from seed ``i``) with a BCa bootstrap
+    95% CI (Efron and Tibshirani, 1993, 14.3: bias-corrected and accelerated, which fixes the percentile
+    interval's under-coverage of skewed means over few seeds) and the BCa achieved significance level of
+    ``mean = 0`` (ibid. 15.4), two-sided. Pairs with a NaN side are dropped; with fewer than 2 pairs, or
+    differences all equal, the interval is the point and the p-value 1 (0 where they are all equal and not 0)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired scores need two 1-d arrays of one length, got shapes {a.shape} and {b.shape}")
+    d = (a - b)[np.isfinite(a) & np.isfinite(b)]
+    n = len(d)
+    point = float(d.mean()) if n else float("nan")
+    if n < 2 or np.ptp(d) == 0:
+        p = 1.0 if n < 2 or point == 0 else 0.0
+        return Contrast(point, point, point, p, n)
+    rng = np.random.default_rng(seed)
+    boot = d[rng.integers(0, n, size=(reps, n))].mean(1)
+    # bias correction (ties count half) and acceleration from the jackknife means
+    z0 = _normal_ppf((np.sum(boot < point) + 0.5 * np.sum(boot == point)) / reps)
+    jack = (d.sum() - d) / (n - 1)
+    spread = jack.mean() - jack
+    accel = float(np.sum(spread ** 3) / (6.0 * np.sum(spread ** 2) ** 1.5)) if np.any(spread) else 0.0
+
+    def bound(alpha: float) -> float:
+        z = z0 + _normal_ppf(alpha)
+        return float(np.quantile(boot, float(_normal_cdf(z0 + z / (1 - accel * z)))))
+
+    tail = (1 - CONFIDENCE) / 2
+    # the ASL: the BCa level at which a bound reaches 0
+    below = np.clip(np.mean(boot <= 0.0), 0.5 / reps, 1 - 0.5 / reps)
+    w = _normal_ppf(below) - z0
+    level = float(_normal_cdf(w / (1 + accel * w) - z0))
+    return Contrast(point, bound(tail), bound(1 - tail), float(min(1.0, 2 * min(level, 1 - level))), n)
+
+
+def holm(contrasts: dict[str, Contrast], alpha: float = 1 - CONFIDENCE) -> dict[str, bool]:
+    """Set each contrast's Holm-adjusted p-value (Holm, 1979: step-down over the family, so the chance of
+    any false claim among them stays under ``alpha``) and return which differences it declares."""
+    names = sorted(contrasts, key=lambda k: contrasts[k].p_value)
+    m, running = len(names), 0.0
+    for rank, name in enumerate(names):
+        running = max(running, min(1.0, (m - rank) * contrasts[name].p_value))
+        contrasts[name].p_holm = running
+    return {name: contrasts[name].p_holm < alpha for name in contrasts}
+
+
+def censored_frames_to(reached: Sequence[float | None], budget: float) -> dict[str, Any]:
+    """Frames to a threshold as censored data: each seed's frames at the first point at or above it, or
+    ``None`` (censored at ``budget``, the run's length). Returns the fraction of seeds that reach it and the
+    Kaplan-Meier median over ALL seeds (with every censoring at the budget: the first frames by which at
+    least half of the seeds have reached it), so the seeds that never reach it are not dropped: a number when
+    at least half of them reach it, else ``None`` and "> budget"."""
+    if not reached:
+        return {"reached": 0, "seeds": 0, "fraction": float("nan"), "median": None, "median_text": "no runs"}
+    times = sorted(float(t) for t in reached if t is not None)
+    n = len(reached)
+    half = (n + 1) // 2  # seeds that make at least half
+    median = times[half - 1] if len(times) >= half else None
+    text = f"{median:,.0f}" if median is not None else f"> {budget:,.0f}"
+    return {"reached": len(times), "seeds": n, "fraction": len(times) / n, "median": median,
+            "median_text": f"{text} ({len(times)}/{n} reach it)"}
+
+
 # -- across tasks: rliable ------------------------------------------------------------------------------
 
 @contextlib.contextmanager
@@ -123,12 +218,26 @@ def _rliable():
 
 def aggregate_iqm(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, Interval]:
     """Interquartile mean over all (run, task) normalised scores of each critic (``[runs, tasks]``), with
-    stratified-bootstrap 95% CIs (rliable)."""
+    stratified-bootstrap 95% CIs (rliable): :func:`aggregate_scores`'s IQM."""
+    return {k: v["iqm"] for k, v in aggregate_scores(scores, reps, seed).items()}
+
+
+AGGREGATES = ("iqm", "mean", "optimality_gap")
+
+
+def aggregate_scores(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, dict[str, Interval]]:
+    """Per critic (``scores``: ``[runs, tasks]`` normalised scores), rliable's interquartile mean, mean and
+    optimality gap (the mean shortfall below the expert's 1) over all (run, task) scores, each with a
+    stratified-bootstrap 95% CI (runs resampled within each task)."""
     library, metrics = _rliable()
+
+    def figures(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x), metrics.aggregate_optimality_gap(x)])
+
     with _seeded(seed):
-        point, ci = library.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-                                                   confidence_interval_size=CONFIDENCE)
-    return {k: Interval(float(point[k][0]), float(ci[k][0, 0]), float(ci[k][1, 0])) for k in scores}
+        point, ci = library.get_interval_estimates(scores, figures, reps=reps, confidence_interval_size=CONFIDENCE)
+    return {k: {name: Interval(float(point[k][i]), float(ci[k][0, i]), float(ci[k][1, i]))
+                for i, name in enumerate(AGGREGATES)} for k in scores}
 
 
 def probability_of_improvement(scores: dict[str, np.ndarray], baseline: str, reps: int = 1000,

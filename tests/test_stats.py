@@ -62,3 +62,61 @@ def test_rliable_aggregates(tmp_path) -> None:
             == stats.aggregate_iqm(scores, reps=200, seed=3)["mlp"].low)
     path = stats.plot_performance_profiles(scores, tmp_path / "profiles.png", reps=50)
     assert path.stat().st_size > 1000
+
+
+def test_paired_contrast_is_bca_and_pairs_the_seeds() -> None:
+    """The BCa interval matches scipy's BCa on the paired differences; pairing removes a shared seed effect
+    that an unpaired comparison cannot see through; degenerate inputs give the point."""
+    from scipy.stats import bootstrap
+
+    rng = np.random.default_rng(1)
+    seed_effect = rng.normal(0, 5, 8)  # seeds differ a lot, both critics alike
+    a, b = seed_effect + 1.0 + rng.normal(0, 0.3, 8), seed_effect + rng.normal(0, 0.3, 8)
+    contrast = stats.paired_contrast(a, b, reps=20000)
+    reference = bootstrap(((a - b),), np.mean, method="BCa", n_resamples=20000, random_state=0).confidence_interval
+    assert contrast.value == pytest.approx(float(np.mean(a - b)))
+    assert contrast.low == pytest.approx(reference.low, abs=0.05) and contrast.high == pytest.approx(reference.high,
+                                                                                                      abs=0.05)
+    assert contrast.low > 0 and contrast.p_value < 0.01 and contrast.seeds == 8
+    assert stats.bootstrap_difference(a, b).low < 0  # unpaired: the seed effect swamps the difference
+    null = stats.paired_contrast(seed_effect + rng.normal(0, 1, 8), seed_effect + rng.normal(0, 1, 8), reps=5000)
+    assert null.low < 0 < null.high and null.p_value > 0.05
+    assert stats.paired_contrast([1.0, np.nan, 3.0], [0.0, 1.0, 2.0]).seeds == 2  # a NaN drops its pair
+    same = stats.paired_contrast([2.0, 3.0, 4.0], [1.0, 2.0, 3.0])
+    assert (same.low, same.high, same.p_value) == (1.0, 1.0, 0.0)
+    with pytest.raises(ValueError, match="one length"):
+        stats.paired_contrast([1.0, 2.0], [1.0])
+
+
+def test_holm_adjusts_step_down() -> None:
+    """Holm's adjusted p-values on a textbook family: sorted p (0.01, 0.04, 0.03, 0.20) -> 0.04, 0.09, 0.09, 0.20."""
+    family = {name: stats.Contrast(0.0, 0.0, 0.0, p, 5) for name, p in
+              (("a", 0.01), ("b", 0.04), ("c", 0.03), ("d", 0.20))}
+    declared = stats.holm(family)
+    assert {k: round(v.p_holm, 4) for k, v in family.items()} == {"a": 0.04, "b": 0.09, "c": 0.09, "d": 0.2}
+    assert declared == {"a": True, "b": False, "c": False, "d": False}
+    assert "Holm p 0.040" in family["a"].text()
+
+
+def test_censored_frames_to_keeps_the_seeds_that_never_reach() -> None:
+    """One seed of five reaching it has no median (it lies past the budget), not that seed's frames."""
+    budget = 614_400
+    survivor = stats.censored_frames_to([614_400, None, None, None, None], budget)
+    assert survivor["median"] is None and survivor["fraction"] == 0.2
+    assert survivor["median_text"] == "> 614,400 (1/5 reach it)"
+    three = stats.censored_frames_to([100.0, None, 300.0, 200.0, None], budget)
+    assert three["median"] == 300.0 and three["reached"] == 3  # the 3rd of 5 seeds, the others after it
+    assert stats.censored_frames_to([100.0, 200.0, None, None], budget)["median"] == 200.0  # half by 200
+    assert stats.censored_frames_to([], budget)["median"] is None
+
+
+def test_aggregate_scores_iqm_mean_and_optimality_gap() -> None:
+    """rliable's IQM, mean and optimality gap with CIs; an expert-level critic has a gap near 0."""
+    rng = np.random.default_rng(0)
+    scores = {"weak": rng.normal(0.4, 0.05, (5, 3)), "expert": rng.normal(1.0, 0.02, (5, 3))}
+    out = stats.aggregate_scores(scores, reps=200)
+    assert set(out["weak"]) == set(stats.AGGREGATES)
+    assert out["weak"]["mean"].value == pytest.approx(scores["weak"].mean())
+    assert out["weak"]["optimality_gap"].value == pytest.approx(np.mean(1 - np.minimum(scores["weak"], 1)))
+    assert out["expert"]["optimality_gap"].high < 0.05 < out["weak"]["optimality_gap"].low
+    assert stats.aggregate_iqm(scores, reps=200)["weak"] == out["weak"]["iqm"]

@@ -70,8 +70,25 @@ def test_offline_loading_path_matches_in_memory_model(backbone_dir: Path) -> Non
     assert loaded.frame_tokens(frames).shape == (3, 16, 64)
     embeds = built.embed(torch.tensor([[5, 6, 7]]))
     torch.testing.assert_close(loaded.hidden_states(embeds), built.hidden_states(embeds))
-    with pytest.raises(ValueError, match="unknown backbone 'nope'; valid: tiny, llava-onevision-0.5b"):
+    with pytest.raises(ValueError, match="unknown backbone 'nope'; valid: tiny, tiny-4tok, llava-onevision-0.5b"):
         load_backbone("nope")
+
+
+def test_tiny_4tok_has_a_quarter_of_the_visual_tokens(tmp_path: Path, batch: TensorDict) -> None:
+    """``tiny-4tok`` (16 px patches) gives 4 tokens per 64 px frame, loads by path like ``tiny``, values a
+    clip batch, and a checkpoint of it does not load onto ``tiny``'s vision tower."""
+    frames = torch.randint(0, 255, (3, 3, 64, 64), dtype=torch.uint8)
+    built = load_backbone("tiny-4tok")
+    loaded = load_backbone(str(save_tiny(tmp_path / "backbone", name="tiny-4tok")), local_only=True)
+    assert built.frame_tokens(frames).shape == (3, 4, 64)
+    torch.testing.assert_close(loaded.frame_tokens(frames), built.frame_tokens(frames))
+    critic = model(backbone="tiny-4tok")
+    with torch.no_grad():
+        assert torch.isfinite(critic(batch)["value"]).all()
+    save_critic(tmp_path / "ckpt", critic, {"convention": "causal", "horizon": 6, "gamma": 0.99, "step": 0})
+    assert load_critic(tmp_path / "ckpt")[0].cfg.backbone == "tiny-4tok"
+    with pytest.raises(ValueError, match="was trained on backbone"):
+        load_critic(tmp_path / "ckpt", backbone=load_backbone("tiny"))
 
 
 @pytest.mark.parametrize("mode", ["frozen", "lora"])

@@ -33,12 +33,16 @@ class BackboneSpec:
 
 
 BACKBONES: dict[str, BackboneSpec] = {
-    "tiny": BackboneSpec(None, "random LLaVA-OneVision architecture, 64 px, 16 tokens/frame, 2+2 layers"),
+    "tiny": BackboneSpec(None, "random LLaVA-OneVision architecture, 64 px, 8 px patches, 16 tokens/frame, 2+2 layers"),
+    "tiny-4tok": BackboneSpec(None, "tiny with 16 px patches: 64 px, 4 tokens/frame, 2+2 layers"),
     "llava-onevision-0.5b": BackboneSpec("llava-hf/llava-onevision-qwen2-0.5b-ov-hf",
                                          "LLaVA-OneVision-Qwen2-0.5B: 384 px, 196 tokens/frame"),
     "llava-next-video-7b": BackboneSpec("llava-hf/LLaVA-NeXT-Video-7B-32K-hf", "LLaVA-NeXT-Video-7B: 144 tokens/frame"),
 }
-TINY_IMAGE, TINY_PATCH = 64, 8
+TINY_IMAGE = 64
+# the patch side of each built (``source=None``) backbone: 8 px patches pooled 2x2 give 16 tokens per frame,
+# 16 px patches 4 (a quarter of the vision tower's tokens, and 5 LM tokens per step instead of 17)
+TINY_PATCH = {"tiny": 8, "tiny-4tok": 16}
 SPECIAL_TOKENS = ("<|pad|>", "<|unk|>", "<image>", "<video>", "<obs>")
 
 
@@ -73,13 +77,18 @@ def tiny_tokenizer():
     return PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token="<|pad|>", unk_token="<|unk|>")
 
 
-def tiny_config(vocab_size: int):
-    """The tiny LLaVA-OneVision config: SigLIP 64 px / 8 px patches (16 tokens per frame after 2x2
-    pooling), Qwen2 with 64 hidden units, 2 layers each."""
+def is_built(name: str) -> bool:
+    """Whether backbone ``name`` is built in code from a config (a ``tiny`` one), not loaded from a source."""
+    return name in BACKBONES and BACKBONES[name].source is None
+
+
+def tiny_config(vocab_size: int, patch: int = TINY_PATCH["tiny"]):
+    """The tiny LLaVA-OneVision config: SigLIP 64 px / ``patch`` px patches (16 tokens per frame after 2x2
+    pooling at 8 px, 4 at 16 px), Qwen2 with 64 hidden units, 2 layers each."""
     from transformers import LlavaOnevisionConfig, Qwen2Config, SiglipVisionConfig
 
     vision = SiglipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                                image_size=TINY_IMAGE, patch_size=TINY_PATCH)
+                                image_size=TINY_IMAGE, patch_size=patch)
     text = Qwen2Config(vocab_size=vocab_size, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
                        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=8192,
                        tie_word_embeddings=True)
@@ -89,8 +98,8 @@ def tiny_config(vocab_size: int):
                                 vision_feature_select_strategy="full", image_grid_pinpoints=[[TINY_IMAGE, TINY_IMAGE]])
 
 
-def save_tiny(directory: str | Path, seed: int = 0) -> Path:
-    """Write the tiny backbone (random weights from ``seed``), its tokenizer and preprocessor config
+def save_tiny(directory: str | Path, seed: int = 0, name: str = "tiny") -> Path:
+    """Write the tiny backbone ``name`` (random weights from ``seed``), its tokenizer and preprocessor config
     to ``directory``, as ``from_pretrained`` expects."""
     from transformers import LlavaOnevisionForConditionalGeneration
 
@@ -98,7 +107,7 @@ def save_tiny(directory: str | Path, seed: int = 0) -> Path:
     tokenizer = tiny_tokenizer()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = LlavaOnevisionForConditionalGeneration(tiny_config(len(tokenizer)))
+        model = LlavaOnevisionForConditionalGeneration(tiny_config(len(tokenizer), TINY_PATCH[name]))
     model.save_pretrained(directory)
     tokenizer.save_pretrained(directory)
     (directory / "preprocessor_config.json").write_text(json.dumps(
@@ -340,8 +349,8 @@ def _without_custom_code(load, refusal: str):
 
 def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_implementation: str = "sdpa",
                   local_only: bool = False, revision: str | None = None, tokenizer: Any = None) -> Backbone:
-    """A backbone by registered name (``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``), hub id
-    or local directory, through ``from_pretrained`` with ``trust_remote_code=False`` (code shipped with a
+    """A backbone by registered name (``tiny``, ``tiny-4tok``, ``llava-onevision-0.5b``, ``llava-next-video-7b``),
+    hub id or local directory, through ``from_pretrained`` with ``trust_remote_code=False`` (code shipped with a
     model is never run, and no prompt asks). ``revision`` pins a hub backbone's commit; ``tokenizer``: the
     one saved with a checkpoint, used instead of building the tiny one."""
     from transformers import (
@@ -351,17 +360,17 @@ def load_backbone(name_or_path: str, dtype: torch.dtype = torch.float32, attn_im
         LlavaOnevisionForConditionalGeneration,
     )
 
-    if name_or_path == "tiny":
+    if is_built(name_or_path):
         from transformers import LlavaOnevisionForConditionalGeneration as Tiny
 
         tokenizer = tokenizer if tokenizer is not None else tiny_tokenizer()
         with torch.random.fork_rng(devices=[]):  # the same weights every time, the caller's RNG untouched
             torch.manual_seed(0)
-            model = Tiny(tiny_config(len(tokenizer))).to(dtype)
+            model = Tiny(tiny_config(len(tokenizer), TINY_PATCH[name_or_path])).to(dtype)
         for config in (model.config, model.config.text_config, model.config.vision_config):
             config._attn_implementation = attn_implementation
         preprocessor = {"image_mean": [0.5] * 3, "image_std": [0.5] * 3, "size": {"height": TINY_IMAGE}}
-        return Backbone(model, tokenizer, preprocessor, "tiny")
+        return Backbone(model, tokenizer, preprocessor, name_or_path)
     source = check_backbone(name_or_path)
     # trust_remote_code=False at every entry point: a folder or hub repository whose config or tokenizer
     # config maps to its own Python code (``auto_map``) is loaded with transformers' built-in classes or

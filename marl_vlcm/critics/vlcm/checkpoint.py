@@ -55,13 +55,16 @@ def backbone_fingerprint(backbone) -> dict[str, Any]:
     config = backbone.model.config
     return {"name": backbone.name, "model_type": config.model_type, "hidden_size": backbone.hidden_size,
             "vocab_size": int(config.text_config.vocab_size), "layers": int(config.text_config.num_hidden_layers),
-            "tokenizer_sha256": tokenizer_fingerprint(backbone.tokenizer)}
+            "tokenizer_sha256": tokenizer_fingerprint(backbone.tokenizer),
+            "image_size": int(config.vision_config.image_size), "patch_size": int(config.vision_config.patch_size)}
 
 
 def check_fingerprint(directory: str | Path, card: dict[str, Any], backbone) -> None:
     """Raise ``ValueError`` when ``backbone`` is not the one the checkpoint in ``directory`` was trained on."""
     found, saved = backbone_fingerprint(backbone), card["backbone_fingerprint"]
-    if {k: v for k, v in found.items() if k != "name"} != {k: v for k, v in saved.items() if k != "name"}:
+    # cards written before the vision tower's image and patch size were recorded leave them unchecked
+    checked = {k: v for k, v in found.items() if k != "name" and k in saved}
+    if checked != {k: v for k, v in saved.items() if k != "name"}:
         raise ValueError(f"checkpoint {directory} was trained on backbone {saved}, not on {found}")
 
 

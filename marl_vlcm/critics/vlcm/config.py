@@ -16,7 +16,8 @@ class VlcmModelConfig:
     """Architecture of the MA-VLCM.
 
     Attributes:
-        backbone: ``tiny``, ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
+        backbone: ``tiny``, ``tiny-4tok`` (16 px patches: a quarter of ``tiny``'s visual tokens),
+            ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
         backbone_revision: the hub revision (branch, tag or commit) of the backbone; checkpoints record the
             commit they were trained on, so a reloaded model gets the same weights.
         mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
@@ -108,11 +109,9 @@ class VlcmCriticConfig:
         model: the architecture when there is no checkpoint.
         horizon: clip length when there is no checkpoint (else the checkpoint's).
         bev_resolution: side of the BEV frames the env renders for the critic (at the vision tower's input
-            size, 64 px for ``tiny``, frames are not resized).
+            size, 64 px for ``tiny`` and ``tiny-4tok``, frames are not resized).
         window_batch: windows per forward.
         frame_batch: frames per vision-tower call in the valuation pass.
-        graph_all_windows: the valuation pass runs the graph module once over all of a batch's windows
-            rather than once per ``window_batch`` windows (same values, fewer small calls).
         attn_implementation: the backbone's attention kernels (``sdpa``: PyTorch's fused attention;
             ``eager``: the plain matmul-softmax, for comparison).
     """
@@ -130,7 +129,6 @@ class VlcmCriticConfig:
     train_graph: bool | None = None
     layer_cache: bool = True
     frame_batch: int = 256
-    graph_all_windows: bool = False
     attn_implementation: str = "sdpa"
 
     def __post_init__(self) -> None:

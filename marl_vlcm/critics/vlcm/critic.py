@@ -323,15 +323,26 @@ class VlcmCritic(Critic):
             "valid": valid, "time_left": (self.time_limit - step_count).clamp(min=0)[take] * valid,
             "agent_mask": torch.ones(w, n, dtype=torch.bool), "obs_mask": torch.ones(w, n, p, dtype=torch.bool),
             "action_mask": torch.ones(w, actions.shape[-1], dtype=torch.bool)}, batch_size=[w])
-        frames, batch_size = per_state("frame")[:count], self.cfg.frame_batch
-        tokens = torch.cat([self.model.backbone.frame_tokens(frames[i:i + batch_size].movedim(-1, -3))
-                            for i in range(0, count, batch_size)])
-        windows["frame_tokens"] = torch.cat([tokens, tokens.new_zeros(1, *tokens.shape[1:])])[take]
+        # the root frames as they lie in the batch (a view), then the ``next`` frames at episode ends; their
+        # tokens (a sixth of a 64 px frame's bytes at 4 tokens, a quarter at 16) go where the states are
+        frames = batch.get("frame")
+        roots = frames.reshape(envs * steps, *frames.shape[2:])
+        tokens = self._frame_tokens(roots)
+        everyone = tokens.new_zeros(count + 1, *tokens.shape[1:])
+        everyone[root] = tokens
+        everyone[ends] = self._frame_tokens(batch.get(("next", "frame")).reshape(roots.shape)[end_steps])
+        windows["frame_tokens"] = everyone[take]
         seeds = per_state("world_seed")[take[:, 0], 0].tolist()  # each window's episode
         windows["prompt"] = NonTensorStack.from_list([self.prompt(int(s)) for s in seeds])
         windows["world"] = NonTensorStack.from_list([self.world.name] * w)
         windows["layout"] = NonTensorStack.from_list([self.world.layout] * w)
         return windows
+
+    def _frame_tokens(self, frames: torch.Tensor) -> torch.Tensor:
+        """``[N, r, r, 3]`` uint8 frames -> ``[N, k, width]`` visual tokens, ``critic.frame_batch`` at a time."""
+        size = self.cfg.frame_batch
+        return torch.cat([self.model.backbone.frame_tokens(frames[i:i + size].movedim(-1, -3))
+                          for i in range(0, len(frames), size)])
 
     def _action_features(self, actions: torch.Tensor) -> torch.Tensor:
         if self.world.discrete:
@@ -366,9 +377,6 @@ class VlcmCritic(Critic):
         count = windows.batch_size[0]
         values = torch.zeros(count, self.horizon, device=device)
         features = None
-        obs = None  # the graph module over all windows at once (no gradient: the valuation pass)
-        if cache_rows is None and self.cfg.graph_all_windows and not torch.is_grad_enabled():
-            obs = self.model.obs_embeddings(windows)
         worlds = windows.get_non_tensor("world")
         for length in torch.unique(lengths):
             group = order[lengths[order] == length]
@@ -386,10 +394,8 @@ class VlcmCritic(Critic):
                     if cut < self.horizon:
                         for key in STEP_KEYS:
                             chosen[key] = chosen[key][:, :cut]
-                    part = None if obs is None else (obs[0][index, :cut], obs[1][index, :cut])
                     out, kept = self.model.forward_keeping(chosen, frame_tokens=chosen["frame_tokens"],
-                                                           keep_layer=self.first_tuned_layer if keep_layers else None,
-                                                           obs=part)
+                                                           keep_layer=self.first_tuned_layer if keep_layers else None)
                     if keep_layers:
                         self._keep(index, kept, out["h"], count, int(lengths.max()), windows["frame_tokens"].shape[2])
                 values[index, :cut] = out["value"]

@@ -22,7 +22,7 @@ from huggingface_hub import ModelHubMixin
 from tensordict import TensorDict
 from torch import nn
 
-from marl_vlcm.critics.vlcm.backbones import BACKBONES, load_backbone
+from marl_vlcm.critics.vlcm.backbones import BACKBONES, is_built, load_backbone
 from marl_vlcm.critics.vlcm.checkpoint import (
     FILE_ENTRIES,
     TOKENIZER,
@@ -305,7 +305,7 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
                                      target_modules=self.lora_targets(), bias="none", base_model_name_or_path=source,
                                      revision=cfg["backbone_revision"])
         write_tensors(directory, state, lora_config)
-        if self.backbone.name == "tiny":  # built, not downloaded: the tokenizer travels with the checkpoint
+        if is_built(self.backbone.name):  # built, not downloaded: the tokenizer travels with the checkpoint
             (directory / TOKENIZER).write_text(self.backbone.tokenizer.backend_tokenizer.to_str())
         write_card(directory, {**card, "format": FORMAT, "format_version": FORMAT_VERSION, "model": cfg,
                                "backbone_fingerprint": backbone_fingerprint(self.backbone)})
@@ -383,16 +383,14 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
                                  clip.get("time_left", None), clip["agent_mask"].sum(-1).tolist(),
                                  clip["obs_mask"].any(-2).sum(-1).tolist())
 
-    def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor,
-                 obs: tuple[torch.Tensor, torch.Tensor] | None = None
+    def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Input embeddings ``[B, S, width]``, attention mask ``[B, S]``, positions of ``<OBS>_t``
-        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``; ``obs``: the clips'
-        :meth:`obs_embeddings` when already computed."""
+        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``."""
         b, steps, k, width = frame_tokens.shape
         if steps > self.cfg.max_steps:
             raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
-        h, e_obs = self.obs_embeddings(clip) if obs is None else obs
+        h, e_obs = self.obs_embeddings(clip)
         dtype = self.backbone.dtype  # the LM's (bf16 on GPU); graph and heads stay fp32
         body = torch.cat([frame_tokens.to(dtype), e_obs.to(dtype)[:, :, None]], 2).flatten(1, 2)  # [B, L*(k+1), w]
         # steps outside the episode are masked out, except those after a clip's last valid step: in a
@@ -431,15 +429,14 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         return self.forward_keeping(clip, frame_tokens)[0]
 
     def forward_keeping(self, clip: TensorDict, frame_tokens: torch.Tensor | None = None,
-                        keep_layer: int | None = None, obs: tuple[torch.Tensor, torch.Tensor] | None = None
+                        keep_layer: int | None = None
                         ) -> tuple[TensorDict, torch.Tensor | None]:
         """:meth:`forward`, and with ``keep_layer`` the LM's hidden states ``[B, S, width]`` entering layer
         ``keep_layer`` (``0``: the input embeddings), from which :meth:`forward_from_layer` recomputes the
-        layers above (the ``<OBS>_t`` tokens are at ``position_of_obs``). ``obs``: the clips'
-        :meth:`obs_embeddings` when already computed."""
+        layers above (the ``<OBS>_t`` tokens are at ``position_of_obs``)."""
         if frame_tokens is None:
             frame_tokens = self.frame_tokens(clip["frames"])
-        embeds, mask, positions, h = self.sequence(clip, frame_tokens, obs)
+        embeds, mask, positions, h = self.sequence(clip, frame_tokens)
         position_ids = (mask.cumsum(-1) - 1).clamp(min=0)
         phi = self.backbone.hidden_states_at(embeds, mask, position_ids, positions, keep_layer=keep_layer)
         phi, kept = phi if keep_layer is not None else (phi, None)

@@ -37,7 +37,7 @@ from marl_vlcm.checkpoint import (
     non_finite_tensors,
     save_checkpoint,
 )
-from marl_vlcm.critics.vlcm.backbones import tiny_corpus_sha256
+from marl_vlcm.critics.vlcm.backbones import is_built, tiny_corpus_sha256
 from marl_vlcm.critics.vlcm.losses import (
     conformal_margin,
     latent_contrastive_loss,
@@ -430,7 +430,7 @@ class VlcmTrainer:
                          "manifest_sha256": dict(self.data_sha256)},
                 "recipe": {key: getattr(self.cfg, key) for key in ("lr", "batch_size", "steps", "ema", "con_weight",
                                                                    "weight_decay", "warmup_steps", "seed")},
-                **({"tokenizer_corpus_sha256": tiny_corpus_sha256()} if self.cfg.model.backbone == "tiny" else {})}
+                **({"tokenizer_corpus_sha256": tiny_corpus_sha256()} if is_built(self.cfg.model.backbone) else {})}
 
     def _saved_step(self) -> int | None:
         try:
