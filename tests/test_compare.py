@@ -41,7 +41,7 @@ def test_defaults_are_the_protocol() -> None:
     assert {"critic.checkpoint=mlp", "total_frames=20000000", "env.num_envs=32"} <= set(pretrained)
 
 
-@pytest.mark.parametrize("critic", ["mlp-pretrained", "vlcm-frozen", "mlp-obs"])
+@pytest.mark.parametrize("critic", list(compare.CRITICS))
 @pytest.mark.parametrize("task", ["offroad-5ag-t7", "rware-tiny-4ag"])
 def test_every_protocol_run_composes_as_a_train_config(task: str, critic: str, capsys) -> None:
     cfg = CompareConfig(checkpoint="vlcm", mlp_checkpoint="mlp")
@@ -52,7 +52,7 @@ def test_every_protocol_run_composes_as_a_train_config(task: str, critic: str, c
 
 
 def test_bad_settings_are_refused_before_any_run() -> None:
-    with pytest.raises(ValueError, match=r"critics \['nope'\] are invalid; valid: mlp, mlp-pretrained"):
+    with pytest.raises(ValueError, match=r"critics \['nope'\] are invalid; valid: mlp, mlp-obs, mlp-pretrained"):
         compare.validate(CompareConfig(critics=["nope"]))
     with pytest.raises(ValueError, match="mlp-pretrained needs mlp_checkpoint="):
         compare.validate(CompareConfig(critics=["mlp-pretrained"]))

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from marl_vlcm import cli
+from marl_vlcm.algorithms.mappo import MappoConfig
 from marl_vlcm.critics import make_critic
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, load_pretrained, save_pretrained
@@ -56,6 +57,26 @@ def test_train_runs_with_the_pretrained_critic(pretrained: Path, tmp_path: Path)
               "logger.wandb=false", "eval.episodes=0", "algorithm.minibatches=2", f"run_dir={run}"])
     curve = json.loads((run / "summary.json").read_text())["curve"]
     assert {"train/value_ev_mc", "train/value_spearman_mc", "train/value_mc_fraction"} <= set(curve[0])
+
+
+def test_frozen_pretrained_critic_trains_nothing(pretrained: Path, tmp_path: Path) -> None:
+    """``critic.frozen=true``: MAPPO keeps the checkpoint's weights bit for bit (the frozen control of a
+    frozen MA-VLCM); it needs a checkpoint and unnormalised values."""
+    run = tmp_path / "train"
+    args = ["train", "env=offroad-2ag", "critic=mlp", f"critic.checkpoint={pretrained / 'checkpoint'}",
+            "critic.frozen=true", "total_frames=40", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10",
+            "+env.overrides.map_size=24", "logger.wandb=false", "eval.episodes=0", "algorithm.minibatches=2"]
+    cli.main([*args, "algorithm.value_norm=false", f"run_dir={run}"])
+    learner = torch.load(run / "checkpoint.pt", weights_only=True)["learner"]
+    _, weights = load_pretrained(pretrained / "checkpoint")
+    assert all(torch.equal(learner[f"critic.net.{k}"], v) for k, v in weights.items())
+    env = make_train_env("offroad-2ag", 2, seed=0, max_steps=10, map_size=24)
+    critic = make_critic(MlpCriticConfig(checkpoint=str(pretrained / "checkpoint"), frozen=True),
+                         world_info(env, "offroad-2ag", {"max_steps": 10, "map_size": 24}))
+    with pytest.raises(ValueError, match="algorithm.value_norm=true is invalid with critic.frozen=true"):
+        critic.check_algorithm(MappoConfig(value_norm=True))
+    with pytest.raises(ValueError, match="critic.frozen=true needs critic.checkpoint"):
+        MlpCriticConfig(frozen=True)
 
 
 def test_a_checkpoint_that_does_not_fit_is_refused(tmp_path: Path) -> None:

@@ -272,7 +272,8 @@ def randomise_adapters(critic) -> None:
 def test_top_layer_lora_from_kept_hidden_states_equals_the_full_recompute(name: str) -> None:
     """``critic.lora_layers=1``: adapters in the top LM layer only; the loss's values, and the gradients of
     the adapters and heads, from the hidden states the valuation pass kept equal those of every layer
-    recomputed, on a minibatch with episode ends and resets inside."""
+    recomputed, on a minibatch with episode ends and resets inside (and, on Offroad, prompts of several
+    lengths, left-padded into one batch)."""
     critic, rollout = modes_critic(name, "lora", lora_layers=1)
     depth = critic.model.lm_layers
     adapters = [n for n, p in critic.named_parameters() if "lora_" in n]
@@ -284,9 +285,11 @@ def test_top_layer_lora_from_kept_hidden_states_equals_the_full_recompute(name: 
     critic.estimate_values(rollout)
     assert critic._layers["hidden"].shape[0] == critic._windows.batch_size[0]
     flat = rollout.reshape(-1)
-    index = torch.arange(11)  # env 0's states: an episode end and a reset inside
+    index = torch.arange(22)  # both envs' states: episode ends and resets inside
     assert flat["next", "done"][index].any()
-    target = torch.randn(11, generator=torch.Generator().manual_seed(2))
+    lengths = {len(critic.model.prompt_ids(p)) for p in critic._windows.get_non_tensor("prompt")}
+    assert len(lengths) > 1 or name.startswith("rware")  # Offroad: prompts of several lengths share a batch
+    target = torch.randn(22, generator=torch.Generator().manual_seed(2))
 
     def loss_and_grads(cached: bool) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         critic.layer_cache = cached

@@ -47,10 +47,14 @@ class MlpCriticConfig:
     time_left: bool = True
     constraints: list[str] = field(default_factory=list)
     checkpoint: str | None = None
+    frozen: bool = False
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUTS:
             raise ValueError(f"critic.inputs={self.inputs!r} is invalid; valid: {', '.join(INPUTS)}")
+        if self.frozen and self.checkpoint is None:
+            raise ValueError("critic.frozen=true needs critic.checkpoint (a marl-vlcm pretrain-mlp checkpoint): a "
+                             "frozen critic from scratch would value every state with random weights")
 
     def check(self) -> None:
         """Before any work: a positive ``lr`` and, when set, a ``checkpoint`` that is a pretrain-mlp one."""

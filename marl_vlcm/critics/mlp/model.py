@@ -127,6 +127,14 @@ class MlpCritic(Critic):
             except RuntimeError as exc:
                 raise ValueError(f"critic.checkpoint={cfg.checkpoint} does not fit env={world.name!r} "
                                  f"(state_dim={world.state_dim}): {exc}") from exc
+        if cfg.frozen:
+            self.net.requires_grad_(False)
+
+    def check_algorithm(self, algorithm) -> None:
+        if self.cfg.frozen and algorithm.value_norm:
+            raise ValueError("algorithm.value_norm=true is invalid with critic.frozen=true: a frozen critic predicts "
+                             "returns on its pretraining scale, which PopArt normalisation would misread; set "
+                             "algorithm.value_norm=false")
 
     def forward(self, tensordict):
         if self.cfg.inputs == "state":

@@ -252,35 +252,49 @@ class Backbone(nn.Module):
                     out.hidden_states[keep_layer])
         return self._layers_at_positions(inputs_embeds, position_ids, positions, 0, keep_layer)
 
-    def hidden_states_from(self, hidden: torch.Tensor, position_ids: torch.Tensor | None, positions: torch.Tensor,
-                           start: int) -> torch.Tensor:
+    def hidden_states_from(self, hidden: torch.Tensor, positions: torch.Tensor, start: int,
+                           padding: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`hidden_states_at` from the hidden states ``(B, S, hidden)`` entering layer ``start`` (kept by
-        ``keep_layer``): layers ``start..`` only, on an unpadded batch of a Qwen2/Llama-style LM with SDPA
-        attention (a ``ValueError`` otherwise)."""
+        ``keep_layer``): layers ``start..`` only, on a Qwen2/Llama-style LM with SDPA attention (a
+        ``ValueError`` otherwise). ``padding``: ``(B,)`` pad tokens on the left of each row (masked out as
+        keys, positions counted from each row's first real token), so rows of several prompt lengths go
+        in one batch."""
         if not self._last_layer_at_positions(None):
             raise ValueError(f"recomputing the top layers of backbone {self.name!r} needs a Qwen2/Llama-style LM with "
                              f"attn_implementation='sdpa' (this one: "
                              f"{self.language_model.config._attn_implementation!r}, "
                              f"{type(self.language_model.layers[-1].self_attn).__name__})")
-        return self._layers_at_positions(hidden, position_ids, positions, start, None)
+        position_ids, real = None, None
+        if padding is not None and bool(padding.any()):
+            index = torch.arange(hidden.shape[1], device=hidden.device)[None]
+            position_ids, real = (index - padding[:, None]).clamp(min=0), index >= padding[:, None]
+        return self._layers_at_positions(hidden, position_ids, positions, start, None, real)
 
     def _layers_at_positions(self, x: torch.Tensor, position_ids: torch.Tensor | None, positions: torch.Tensor,
-                             start: int, keep_layer: int | None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+                             start: int, keep_layer: int | None, real: torch.Tensor | None = None
+                             ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Layers ``start..`` of the LM on the hidden states ``x`` entering layer ``start``, the last one at
-        ``positions`` only, then the final norm (:meth:`hidden_states_at`'s short path)."""
+        ``positions`` only, then the final norm (:meth:`hidden_states_at`'s short path). ``real``: ``(B, S)``
+        the tokens that are not left padding (``None``: all)."""
         lm = self.language_model
         if position_ids is None:
             position_ids = torch.arange(x.shape[1], device=x.device).expand(x.shape[0], -1)
         cos, sin = lm.rotary_emb(x, position_ids)
         kept = x if keep_layer == start else None
-        for index in range(start, len(lm.layers) - 1):  # attention_mask None: SDPA's causal kernel, as the model
-            x = lm.layers[index](x, attention_mask=None, position_ids=position_ids, position_embeddings=(cos, sin))
+        length = x.shape[1]
+        mask = None  # SDPA's causal kernel, as the model runs an unpadded batch
+        if real is not None:  # causal over the real keys; a pad token sees itself only (no empty softmax row)
+            steps = torch.arange(length, device=x.device)
+            causal = steps[None, :] <= steps[:, None]
+            mask = ((causal[None] & real[:, None, :]) | torch.eye(length, dtype=torch.bool, device=x.device))[:, None]
+        for index in range(start, len(lm.layers) - 1):
+            x = lm.layers[index](x, attention_mask=mask, position_ids=position_ids, position_embeddings=(cos, sin))
             if keep_layer == index + 1:
                 kept = x
         last = lm.layers[-1]
         attn = last.self_attn
         rotate = sys.modules[type(attn).__module__].apply_rotary_pos_emb
-        b, length = x.shape[:2]
+        b = x.shape[0]
         normed = last.input_layernorm(x)
         heads = lambda t: t.view(*t.shape[:2], -1, attn.head_dim).transpose(1, 2)  # noqa: E731
         pick = lambda t: torch.gather(t, 1, positions[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
@@ -289,6 +303,8 @@ class Backbone(nn.Module):
         query = rotate(query, query, pick(cos), pick(sin))[0]
         key = rotate(key, key, cos, sin)[1]
         causal = torch.arange(length, device=x.device) <= positions[..., None]  # (B, L, S): keys up to each query
+        if real is not None:
+            causal = causal & real[:, None, :]
         out = F.scaled_dot_product_attention(query, key, value, attn_mask=causal[:, None], scale=attn.scaling,
                                              enable_gqa=query.shape[1] != key.shape[1])
         hidden = pick(x) + attn.o_proj(out.transpose(1, 2).reshape(b, positions.shape[1], -1))

@@ -355,11 +355,33 @@ class VlcmCritic(Critic):
         if self._windows is None:
             raise RuntimeError("critic=vlcm: forward before estimate_values on the batch")
         unique, inverse = torch.unique(window, return_inverse=True)
-        rows = unique if self.layer_cache else None
-        return self._values(self._windows[unique], cache_rows=rows)[0][inverse, position]
+        values = self._values_from_kept(unique) if self.layer_cache else self._values(self._windows[unique])[0]
+        return values[inverse, position]
 
-    def _values(self, windows: TensorDict, keep_features: bool = False, keep_layers: bool = False,
-                cache_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _values_from_kept(self, rows: torch.Tensor) -> torch.Tensor:
+        """``[len(rows), H]`` values of windows ``rows`` from their kept hidden states (:meth:`_keep`): LM
+        layers ``first_tuned_layer..`` and the heads only, in batches of ``window_batch`` windows, longest
+        first, each cut after its longest window's last state. Windows of several prompt lengths share a
+        batch, their prompts left-padded (masked out): fewer, larger calls than one per prompt length."""
+        windows = self._windows[rows]
+        lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
+        steps = windows["valid"].sum(1)
+        per_step = windows["frame_tokens"].shape[2] + 1
+        worlds = windows.get_non_tensor("world")
+        values = torch.zeros(len(rows), self.horizon, device=self.model.value_shift.device)
+        for batch in torch.argsort(self.horizon - steps, stable=True).split(self.cfg.window_batch):
+            cut, longest = int(steps[batch].max()), int(lengths[batch].max())
+            padding = longest - lengths[batch]
+            source = torch.arange(longest + cut * per_step)[None] - padding[:, None]  # [B, S]: each row's token
+            hidden = self._layers["hidden"][rows[batch, None], source.clamp(min=0)] * (source >= 0)[..., None]
+            out = self.model.forward_from_layer(hidden, self._layers["h"][rows[batch], :cut],
+                                                [worlds[j] for j in batch.tolist()], longest, self.first_tuned_layer,
+                                                padding.to(hidden.device))
+            values[batch, :cut] = out["value"]
+        return values
+
+    def _values(self, windows: TensorDict, keep_features: bool = False,
+                keep_layers: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``[W, H]`` values of windows (zero past a window's last state), in batches of at most
         ``window_batch`` windows whose prompts have one length (a batch without padding runs attention on
         SDPA's causal kernel, without a mask), longest windows first, each batch cut after its longest
@@ -368,8 +390,7 @@ class VlcmCritic(Critic):
 
         ``keep_features``: also return the heads' features ``[W, H, width + gat_hidden]`` (``[Phi, h]``).
         ``keep_layers``: keep in :attr:`_layers` each window's hidden states entering LM layer
-        ``first_tuned_layer`` and its ``h``. ``cache_rows``: the rows there of ``windows``, whose values are
-        then computed from those hidden states (layers ``first_tuned_layer..`` and the heads only)."""
+        ``first_tuned_layer`` and its ``h`` (:meth:`_values_from_kept` starts from them)."""
         lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
         steps = windows["valid"].sum(1)
         order = torch.argsort(lengths * (self.horizon + 1) + (self.horizon - steps), stable=True)
@@ -377,27 +398,19 @@ class VlcmCritic(Critic):
         count = windows.batch_size[0]
         values = torch.zeros(count, self.horizon, device=device)
         features = None
-        worlds = windows.get_non_tensor("world")
         for length in torch.unique(lengths):
             group = order[lengths[order] == length]
             for i in range(0, len(group), self.cfg.window_batch):
                 index = group[i:i + self.cfg.window_batch]
                 cut = int(steps[index].max())
-                if cache_rows is not None:
-                    rows = cache_rows[index]
-                    tokens = int(length) + cut * (windows["frame_tokens"].shape[2] + 1)
-                    out = self.model.forward_from_layer(
-                        self._layers["hidden"][rows, :tokens], self._layers["h"][rows, :cut],
-                        [worlds[j] for j in index.tolist()], int(length), self.first_tuned_layer)
-                else:
-                    chosen = windows[index]
-                    if cut < self.horizon:
-                        for key in STEP_KEYS:
-                            chosen[key] = chosen[key][:, :cut]
-                    out, kept = self.model.forward_keeping(chosen, frame_tokens=chosen["frame_tokens"],
-                                                           keep_layer=self.first_tuned_layer if keep_layers else None)
-                    if keep_layers:
-                        self._keep(index, kept, out["h"], count, int(lengths.max()), windows["frame_tokens"].shape[2])
+                chosen = windows[index]
+                if cut < self.horizon:
+                    for key in STEP_KEYS:
+                        chosen[key] = chosen[key][:, :cut]
+                out, kept = self.model.forward_keeping(chosen, frame_tokens=chosen["frame_tokens"],
+                                                       keep_layer=self.first_tuned_layer if keep_layers else None)
+                if keep_layers:
+                    self._keep(index, kept, out["h"], count, int(lengths.max()), windows["frame_tokens"].shape[2])
                 values[index, :cut] = out["value"]
                 if keep_features:
                     if features is None:

@@ -443,14 +443,15 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         return self.outputs(phi.float(), h, clip.get_non_tensor("world")), kept
 
     def forward_from_layer(self, hidden: torch.Tensor, h: torch.Tensor, worlds: list[str], prompt_length: int,
-                           start: int) -> TensorDict:
-        """:meth:`forward`'s outputs from the hidden states ``[B, S, width]`` entering LM layer ``start`` of an
-        unpadded batch whose prompts have ``prompt_length`` tokens (:meth:`forward_keeping`), and the graph's
-        ``h [B, L, gat_hidden]``: layers ``start..`` and the heads only."""
+                           start: int, padding: torch.Tensor | None = None) -> TensorDict:
+        """:meth:`forward`'s outputs from the hidden states ``[B, S, width]`` entering LM layer ``start``
+        (:meth:`forward_keeping`) of a batch whose prompts take ``prompt_length`` tokens, ``padding [B]`` of
+        them left padding (``None``: none), and the graph's ``h [B, L, gat_hidden]``: layers ``start..`` and
+        the heads only."""
         steps = h.shape[1]
         positions = self.position_of_obs(prompt_length, steps, hidden.shape[1], hidden.device)
         positions = positions.expand(hidden.shape[0], -1)
-        phi = self.backbone.hidden_states_from(hidden, None, positions, start)
+        phi = self.backbone.hidden_states_from(hidden, positions, start, padding)
         return self.outputs(phi.float(), h, worlds)
 
     def position_of_obs(self, prompt_length: int, steps: int, length: int, device=None) -> torch.Tensor:

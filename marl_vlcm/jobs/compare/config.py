@@ -12,19 +12,27 @@ from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig, TrainConfig
 from marl_vlcm.precision import resolve_precision
 
-# critic -> its own train overrides; "{checkpoint}" / "{mlp_checkpoint}" are the job's checkpoints
+# critic -> its own train overrides; "{checkpoint}" / "{mlp_checkpoint}" are the job's checkpoints. Every critic
+# but ``mlp`` (MAPPO's standard critic, as MAPPO runs it: global state, PopArt value normalisation) predicts
+# returns on their own scale (``algorithm.value_norm=false``), so that each matched pair differs in one thing:
+# pretraining (mlp-obs / mlp-pretrained), the representation frozen (mlp-pretrained-frozen / vlcm-frozen) or
+# tuned (mlp-pretrained / vlcm-head, vlcm-lora)
+UNNORMALISED = "algorithm.value_norm=false"
 CRITICS: dict[str, list[str]] = {
-    "mlp": ["critic=mlp"],  # the learned critic as MAPPO runs it (value normalisation on)
-    "mlp-pretrained": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}"],
-    # not in the default grid: mlp-pretrained's architecture from scratch, which separates its inputs
-    # (observations and steps left) from its pretraining
-    "mlp-obs": ["critic=mlp", "critic.inputs=observations"],
-    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", "algorithm.value_norm=false",
-                    "critic.checkpoint={checkpoint}"],
-    "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "algorithm.value_norm=false", "critic.checkpoint={checkpoint}"],
+    "mlp": ["critic=mlp"],
+    # mlp-pretrained's architecture and inputs (observations and steps left) from scratch
+    "mlp-obs": ["critic=mlp", "critic.inputs=observations", UNNORMALISED],
+    "mlp-pretrained": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}", UNNORMALISED],
+    "mlp-pretrained-frozen": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}", "critic.frozen=true", UNNORMALISED],
+    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", UNNORMALISED, "critic.checkpoint={checkpoint}"],
+    "vlcm-head": ["critic=vlcm", "critic.mode=head", UNNORMALISED, "critic.checkpoint={checkpoint}"],
+    # adapters in the top LM layer (benchmarks/README.md: the MAPPO iteration by critic mode)
+    "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "critic.lora_layers=1", UNNORMALISED,
+                  "critic.checkpoint={checkpoint}"],
 }
 # critic -> the job setting naming the checkpoint it loads
-CHECKPOINT_OF = {"mlp-pretrained": "mlp_checkpoint", "vlcm-frozen": "checkpoint", "vlcm-lora": "checkpoint"}
+CHECKPOINT_OF = {"mlp-pretrained": "mlp_checkpoint", "mlp-pretrained-frozen": "mlp_checkpoint",
+                 "vlcm-frozen": "checkpoint", "vlcm-head": "checkpoint", "vlcm-lora": "checkpoint"}
 BASELINE = "mlp"
 # the split labels of a task: in the training distribution of the pretrained critics, or out of it
 SPLITS = ("id", "ood")
