@@ -119,3 +119,30 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     with pytest.raises(SystemExit, match="no run of this plan is finished yet"):
         protocol.main([*args, "--pretrain-extra", "lr=1e-4", "--report"])
     assert summary.stat().st_mtime_ns == stamp and not list((tmp_path / "root/runs").glob("*.stale*"))
+
+
+def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
+    """``benchmarks/protocol_variants.py``: a variant with smaller errors on the same clips is better on
+    Spearman and MSE (the paired CI excludes 0); a variant equal to the reference is inside the noise;
+    variants evaluated on other clips are refused."""
+    spec = importlib.util.spec_from_file_location("protocol_variants", ROOT / "benchmarks" / "protocol_variants.py")
+    variants = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(variants)
+    rng = np.random.default_rng(0)
+    episode = np.repeat(np.arange(30), 4)
+    truth = rng.normal(0, 1, 30)[episode] + rng.normal(0, 0.2, episode.size)
+
+    def seeds(noise: float, name: str) -> list[dict]:
+        return [variants.read_predictions(write_predictions(tmp_path / f"{name}{i}.csv", truth,
+                                                            truth + rng.normal(0, noise, truth.size), episode))
+                for i in range(3)]
+
+    reference = seeds(0.8, "ref")
+    better = variants.paired_differences(seeds(0.2, "good"), reference, resamples=300)["id/w"]
+    assert better["verdict"]["spearman"] == "better" and better["verdict"]["mse"] == "better"
+    assert better["difference"]["mse"] < 0 < better["difference"]["spearman"]
+    same = variants.paired_differences(reference, reference, resamples=300)["id/w"]
+    assert set(same["verdict"].values()) == {"inside"} and same["difference"]["spearman"] == 0.0
+    shifted = [{key: {**value, "episode": value["episode"] + 1} for key, value in p.items()} for p in reference]
+    with pytest.raises(ValueError, match="evaluated on different clips"):
+        variants.paired_differences(shifted, reference, resamples=10)

@@ -1,0 +1,155 @@
+"""Paired comparisons of variants of the critic protocol run on the same data and test clips
+(``benchmarks/critic_protocol.py --tag``): another backbone, another pretraining budget.
+
+Every run of a plan is evaluated on the same test clips, so two variants pair clip by clip and seed by
+seed. For each split and world, the difference ``variant - reference`` of every metric of the seed-mean
+predictions gets a 95% CI from one episode bootstrap shared by both variants and all their seeds (a
+resample draws the same episodes for everyone): what the variant changes, with the noise of the test set
+and of the seeds it was trained with.
+
+Verdict per (split, world, metric): ``better`` / ``worse`` when the CI excludes 0 (for ``mse``, ``mae``,
+lower is better; ``|bias|`` and ``|picp - 0.9|`` are compared the same way), else ``inside`` the noise.
+
+Run (after both variants' runs are finished):
+``.venv/bin/python benchmarks/protocol_variants.py --variant tiny4tok --reference tiny``
+(``--recipe mc --hint off --seeds 0 1 2 --clips-kind causal`` by default; writes
+``benchmarks/results/protocol_<variant>_vs_<reference>.{json,md}``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from critic_protocol import METRICS, read_predictions  # noqa: E402
+
+from common import machine  # noqa: E402
+
+# metrics where the variant is better when the difference is below zero; |bias| and coverage error are
+# compared as distances from their ideal (0, and the intervals' nominal 0.9)
+LOWER_IS_BETTER = {"mse", "mae", "abs_bias", "coverage_error", "mpiw"}
+NOMINAL_COVERAGE = 0.9
+
+
+def run_name(tag: str, recipe: str, hint: str, seed: int) -> str:
+    return f"{tag}-{recipe}-hint-{hint}-seed{seed}"
+
+
+def variant_predictions(runs: Path, tag: str, recipe: str, hint: str, seeds: list[int]
+                        ) -> list[dict[tuple[str, str], dict[str, np.ndarray]]]:
+    """Each seed's test predictions of a variant (a ``SystemExit`` names a run whose evaluation is missing)."""
+    out = []
+    for seed in seeds:
+        path = runs / run_name(tag, recipe, hint, seed) / "evaluation" / "predictions.csv"
+        if not path.exists():
+            raise SystemExit(f"{path} does not exist: run benchmarks/critic_protocol.py --tag {tag} first")
+        out.append(read_predictions(str(path)))
+    return out
+
+
+def figures(per_seed: list[dict[str, np.ndarray]], rows: np.ndarray) -> dict[str, float]:
+    """The seed mean of every metric on clip ``rows``, with ``abs_bias`` and ``coverage_error`` added."""
+    from marl_vlcm.jobs.evaluate_critic import value_metrics
+
+    values = [value_metrics(p["pred"][rows], p["truth"][rows], p["lower"][rows], p["upper"][rows]) for p in per_seed]
+    mean = {k: float(np.mean([v[k] for v in values])) for k in METRICS}
+    mean["abs_bias"] = float(np.mean([abs(v["bias"]) for v in values]))
+    mean["coverage_error"] = float(np.mean([abs(v["picp"] - NOMINAL_COVERAGE) for v in values]))
+    return mean
+
+
+def paired_differences(variant: list[dict], reference: list[dict], resamples: int, seed: int = 0) -> dict[str, Any]:
+    """Per ``split/world``: both variants' seed-mean figures and their difference with a 95% CI from one
+    episode bootstrap over the shared test clips, and the verdict per metric (module docstring)."""
+    from marl_vlcm.stats import cluster_bootstrap
+
+    out: dict[str, Any] = {}
+    for key in variant[0]:
+        a, b = [p[key] for p in variant], [p[key] for p in reference]
+        truth, episodes = b[0]["truth"], b[0]["episode"]
+        for p in a + b:
+            if not (np.allclose(p["truth"], truth) and np.array_equal(p["episode"], episodes)):
+                raise ValueError(f"{key}: the variants were evaluated on different clips: they do not pair")
+
+        def difference(rows: np.ndarray, a=a, b=b) -> dict[str, float]:
+            fa, fb = figures(a, rows), figures(b, rows)
+            return {k: fa[k] - fb[k] for k in fa}
+
+        everything = np.arange(len(truth))
+        point, ci = difference(everything), cluster_bootstrap(difference, episodes, resamples=resamples, seed=seed)
+        verdicts = {}
+        for metric, (low, high) in ci.items():
+            if not (np.isfinite(low) and np.isfinite(high)) or low <= 0 <= high:
+                verdicts[metric] = "inside"
+            else:
+                above = low > 0
+                verdicts[metric] = "worse" if above == (metric in LOWER_IS_BETTER) else "better"
+        out["/".join(key)] = {"variant": figures(a, everything), "reference": figures(b, everything),
+                              "difference": point, "ci": {k: list(v) for k, v in ci.items()}, "verdict": verdicts,
+                              "clips": int(len(truth)), "episodes": int(len(np.unique(episodes)))}
+    return out
+
+
+def markdown(results: dict[str, Any], meta: dict[str, Any], metrics: list[str]) -> str:
+    from marl_vlcm.stats import format_with_ci
+
+    lines = [f"# {meta['variant']} against {meta['reference']} (paired, episode bootstrap)", "",
+             f"`{meta['command']}`; {meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}.", "",
+             "| split/world | " + " | ".join(f"{m}: {meta['variant']} / {meta['reference']} / difference [95% CI]"
+                                            for m in metrics) + " |",
+             "|---|" + "---|" * len(metrics)]
+    for key, entry in results.items():
+        cells = [f"{entry['variant'][m]:.3f} / {entry['reference'][m]:.3f} / "
+                 f"{format_with_ci(entry['difference'][m], entry['ci'][m], '+.3f')} ({entry['verdict'][m]})"
+                 for m in metrics]
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol")
+    parser.add_argument("--clips-kind", default="causal", choices=["forward", "causal"])
+    parser.add_argument("--variant", required=True, help="the --tag of the variant")
+    parser.add_argument("--reference", required=True, help="the --tag of the reference")
+    parser.add_argument("--recipe", default="mc")
+    parser.add_argument("--hint", default="off", choices=["on", "off"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--resamples", type=int, default=2000)
+    parser.add_argument("--metrics", nargs="+", default=["spearman", "mse", "abs_bias", "coverage_error"])
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    runs = args.root / ("runs-causal" if args.clips_kind == "causal" else "runs")
+    variant = variant_predictions(runs, args.variant, args.recipe, args.hint, args.seeds)
+    reference = variant_predictions(runs, args.reference, args.recipe, args.hint, args.seeds)
+    results = paired_differences(variant, reference, args.resamples)
+    meta = {"machine": machine(), "command": "python benchmarks/protocol_variants.py " + " ".join(argv or sys.argv[1:]),
+            "variant": args.variant, "reference": args.reference, "recipe": args.recipe, "hint": args.hint,
+            "seeds": args.seeds, "resamples": args.resamples}
+    for tag in (args.variant, args.reference):
+        summaries = [json.loads((runs / run_name(tag, args.recipe, args.hint, s) / "summary.json").read_text())
+                     for s in args.seeds]
+        meta[f"{tag}_steps"] = [s["steps"] for s in summaries]
+        meta[f"{tag}_train_wall_s"] = [s.get("train_wall_s") for s in summaries]
+    out = args.out or ROOT / "benchmarks" / "results" / f"protocol_{args.variant}_vs_{args.reference}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {**meta, "results": results}
+    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, meta, args.metrics))):
+        path = out.with_suffix(suffix)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    print(markdown(results, meta, args.metrics))
+    return payload
+
+
+if __name__ == "__main__":
+    main()
