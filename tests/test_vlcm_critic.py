@@ -14,7 +14,7 @@ from marl_vlcm.critics import make_critic
 from marl_vlcm.critics.vlcm.checkpoint import load_trainable_state
 from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
-from marl_vlcm.keys import STATE_VALUE
+from marl_vlcm.keys import STATE_VALUE, VALUE_TARGET
 
 SMALL_MODEL = ["model.gat_hidden=32", "model.gat_heads=2"]
 SMALL_CRITIC = [f"critic.{o}" for o in SMALL_MODEL]  # the same, for a critic without a checkpoint
@@ -226,10 +226,10 @@ def modes_critic(name: str, mode: str, checkpoint: Path | None = None, **cfg_ove
     return critic, rollout
 
 
-def test_head_mode_trains_the_value_head_on_kept_features(pretrained: Path) -> None:
+def test_head_mode_trains_the_heads_on_kept_features(pretrained: Path) -> None:
     critic, rollout = modes_critic("offroad-3ag", "head", pretrained)
     trainable = {n for n, p in critic.named_parameters() if p.requires_grad}
-    assert trainable == {"model.value_head.weight", "model.value_head.bias"}
+    assert trainable == {f"model.{head}.{p}" for head in ("value_head", "interval_head") for p in ("weight", "bias")}
     critic.estimate_values(rollout)
     assert rollout["vlcm", "features"].shape[:2] == (2, 11)
     flat = rollout.reshape(-1)
@@ -240,18 +240,27 @@ def test_head_mode_trains_the_value_head_on_kept_features(pretrained: Path) -> N
     value.sum().backward()
     assert critic.model.value_head.weight.grad.abs().sum() > 0
     assert critic.model.interval_head.weight.grad is None and critic.model.obs_proj.weight.grad is None
+    # the interval head: its pinball loss against the value targets, from the same kept features
+    minibatch.set(VALUE_TARGET, value.detach() + 1.0)
+    critic.zero_grad(set_to_none=True)
+    loss = critic.auxiliary_loss(minibatch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    loss.backward()
+    assert critic.model.interval_head.weight.grad.abs().sum() > 0 and critic.model.value_head.weight.grad is None
 
 
-def test_train_with_head_mode_tunes_the_value_head_only(pretrained: Path, tmp_path: Path) -> None:
+def test_train_with_head_mode_tunes_the_heads_only(pretrained: Path, tmp_path: Path) -> None:
     run_dir = tmp_path / "head"
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
               f"run_dir={run_dir}", *TINY_TRAIN])
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     saved = load_trainable_state(pretrained)
-    assert not torch.equal(learner["critic.model.value_head.weight"], saved["value_head.weight"])
-    for key in ("interval_head.weight", "obs_proj.weight", "obs_token"):  # frozen: as pretrained
+    for key in ("value_head.weight", "interval_head.weight"):  # tuned
+        assert not torch.equal(learner[f"critic.model.{key}"], saved[key]), key
+    for key in ("obs_proj.weight", "obs_token"):  # frozen: as pretrained
         assert torch.equal(learner[f"critic.model.{key}"], saved[key]), key
     assert not any(".backbone." in key for key in learner)  # frozen backbone weights are not saved
+    assert "train/loss_critic_auxiliary" in json.loads((run_dir / "summary.json").read_text())["curve"][-1]
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
               f"run_dir={run_dir}", *TINY_TRAIN, "total_frames=240", "resume=true"])
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]

@@ -141,7 +141,8 @@ class Mappo(torch.nn.Module):
         self.critic.estimate_values(batch)
         return self.gae(batch)
 
-    METRICS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "explained_variance")
+    METRICS = ("loss_objective", "loss_critic", "loss_critic_auxiliary", "loss_entropy", "entropy",
+               "explained_variance")
 
     def update(self, batch: TensorDictBase, generator: torch.Generator) -> dict[str, float]:
         """``epochs`` passes of ``minibatches`` PPO steps over a ``[*B, T]`` batch that
@@ -177,6 +178,9 @@ class Mappo(torch.nn.Module):
     def _step(self, minibatch: TensorDictBase) -> torch.Tensor:
         """One PPO step on ``minibatch``; its metrics as one tensor (read once per update, not per step)."""
         out = self.loss(minibatch)
+        auxiliary = self.critic.auxiliary_loss(minibatch)
+        if auxiliary is not None:
+            out.set("loss_critic_auxiliary", auxiliary)
         total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()

@@ -37,6 +37,12 @@ class Critic(TensorDictModuleBase):
         (a recurrent actor), or ``None`` (single states). A critic whose :meth:`minibatch_groups` must then
         be whole chunks adapts its groups to them; most ignore it."""
 
+    def auxiliary_loss(self, minibatch: TensorDictBase) -> torch.Tensor | None:
+        """A loss of the critic's own that MAPPO adds to its value loss on each minibatch (which carries
+        the critic's ``in_keys`` and ``VALUE_TARGET``), or ``None`` (most critics): e.g. the interval head
+        of a head-tuned MA-VLCM, fitted to the value targets as it was to the returns in pretraining."""
+        return None
+
     @torch.no_grad()
     def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
         """Write ``STATE_VALUE`` at the root and under ``"next"`` of a ``[*B, T]`` rollout, once.
@@ -80,3 +86,8 @@ class AutocastCritic(Critic):
 
     def set_sequence_chunks(self, length: int | None) -> None:
         self.critic.set_sequence_chunks(length)
+
+    def auxiliary_loss(self, minibatch: TensorDictBase) -> torch.Tensor | None:
+        with torch.autocast(self.device_type, dtype=self.dtype):
+            loss = self.critic.auxiliary_loss(minibatch)
+        return None if loss is None else loss.float()

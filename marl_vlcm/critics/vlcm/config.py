@@ -87,9 +87,10 @@ class VlcmCriticConfig:
             per batch, without gradient, in every mode):
 
             - ``frozen``: nothing; the loss reads back the values of the batch's valuation pass.
-            - ``head``: the value head only, on the features ``[Phi, h]`` the valuation pass computed and kept
-              per state, so an epoch costs a head forward and backward. The interval (quantile) head is not
-              read by MAPPO's loss, so it gets no gradient and keeps its pretrained weights.
+            - ``head``: the value and interval heads only, on the features ``[Phi, h]`` the valuation pass
+              computed and kept per state, so an epoch costs a head forward and backward: the value head on
+              MAPPO's value loss, the interval head on a pinball loss against the value targets
+              (:meth:`VlcmCritic.auxiliary_loss`, logged as ``loss_critic_auxiliary``).
             - ``lora``: LoRA adapters in the language model (``lora_layers``), the heads, and the graph
               module with the ``<OBS>`` embedding when ``train_graph``; the loss recomputes the windows of
               its minibatch with gradient.

@@ -17,7 +17,8 @@ What the loss computes per mode (``critic.mode``, see :class:`VlcmCriticConfig`)
 
 - ``frozen``: it reads these values back.
 - ``head``: the valuation pass also keeps each state's head features ``[Phi, h]``; the loss runs the value
-  head on them, with gradient.
+  head on them, with gradient, and the interval head's pinball loss against the value targets
+  (:meth:`VlcmCritic.auxiliary_loss`).
 - ``lora``: the loss recomputes the windows of its minibatch with gradient (visual tokens stay cached,
   without gradient), and MAPPO's minibatches are made of whole windows (:meth:`VlcmCritic.minibatch_groups`),
   so an epoch computes each window once. With a frozen graph (``critic.train_graph=false``) the valuation
@@ -41,9 +42,10 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 from marl_vlcm.critics.base import Critic
 from marl_vlcm.critics.vlcm.checkpoint import checkpoint_tokenizer, model_config
-from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_weights
+from marl_vlcm.critics.vlcm.losses import pinball_loss
+from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, load_weights
 from marl_vlcm.hub import check_mappo_checkpoint
-from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE
+from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE, VALUE_TARGET
 
 WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
 FEATURES, BLOCK = ("vlcm", "features"), ("vlcm", "block")  # ``head`` mode's per-state features; chunk blocks
@@ -127,6 +129,7 @@ class VlcmCritic(Critic):
             self._merge_adapters()
             if cfg.mode == "head":
                 self.model.value_head.requires_grad_(True)
+                self.model.interval_head.requires_grad_(True)
         else:
             if cfg.lora_layers is not None:
                 self._merge_adapters(below=self.first_tuned_layer)
@@ -208,6 +211,18 @@ class VlcmCritic(Critic):
             value = tensordict.get(CACHED)
         tensordict.set(STATE_VALUE, value[..., None, None].expand(*value.shape, self.world.n_agents, 1))
         return tensordict
+
+    def auxiliary_loss(self, minibatch: TensorDictBase) -> torch.Tensor | None:
+        """In ``head`` mode, the interval head's pinball loss on the kept features against MAPPO's value
+        targets (in the model's normalised units, as in pretraining), so the head-tuned critic's intervals
+        follow its values; ``None`` in the other modes."""
+        if self.cfg.mode != "head":
+            return None
+        family = self.model.family_index([self.world.name])[0]
+        raw = torch.sort(self.model.interval_head(minibatch.get(FEATURES)), -1).values
+        target = minibatch.get(VALUE_TARGET)[..., 0, 0]
+        normalised = (target - self.model.value_shift[family]) / self.model.value_scale[family]
+        return pinball_loss(raw.reshape(-1, raw.shape[-1]), normalised.reshape(-1), QUANTILES)
 
     def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
         """In ``lora`` mode, the window of each state (a minibatch recomputes the windows of its states with

@@ -1,0 +1,185 @@
+"""The MA-VLCM's quality against pretraining steps (the budget curve) and the budget it is trained at.
+
+For each budget ``B`` of ``--budgets``, the critic protocol's plan (``--recipe``, ``--hint``, ``--seeds``;
+``benchmarks/critic_protocol.py``) pretrains one run per seed of ``B`` optimizer steps, its schedule (warm-up,
+cosine decay) set to that length, under the tag ``<tag>-s<B>`` (``--reuse B=TAG``: a finished plan of that
+many steps under another tag), on the protocol's data, and evaluates it on the ``id-test`` and ``ood-test``
+clips. Then, per budget and world: Spearman, MSE, bias and PICP of the seed mean with episode-bootstrap CIs
+(the protocol's), the core-hours of a run (its pretraining wall-clock with one torch thread; its data-loader
+worker adds 10-20% of a core), and a plot of Spearman against steps and core-hours.
+
+The chosen budget: the smallest budget whose doubling raises the OOD Spearman of no OOD world with a paired
+95% CI above zero (``benchmarks/protocol_variants.py``: the same clips, episode bootstrap over both budgets'
+seeds). When the largest budget still improves on the one before, it is chosen and the report says the
+curve had not levelled off.
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/pretrain_budget.py --tag tiny4tok --reuse 300=tiny4tok
+--extra model.backbone=tiny-4tok [--parallel 2]`` (resumable: a rerun skips finished runs, and a killed run
+resumes from its trainer state); ``--report`` writes the figures of the budgets whose runs are all finished
+(``benchmarks/results/pretrain_budget_<tag>.{json,md,png}``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import critic_protocol  # noqa: E402
+import protocol_variants  # noqa: E402
+
+from common import machine  # noqa: E402
+
+SHOWN = ("spearman", "mse", "bias", "picp")
+
+
+def budget_tags(args: argparse.Namespace) -> dict[int, str]:
+    reuse = dict(item.split("=", 1) for item in args.reuse)
+    return {b: reuse.get(str(b), f"{args.tag}-s{b}") for b in args.budgets}
+
+
+def protocol_args(args: argparse.Namespace, budget: int, tag: str, report: bool) -> list[str]:
+    out = args.root / "budget" / f"critic_protocol_{tag}"
+    return ["--root", str(args.root), "--clips-kind", args.clips_kind, "--recipes", args.recipe, "--hints", args.hint,
+            "--seeds", *map(str, args.seeds), "--steps", str(budget), "--tag", tag, "--parallel", str(args.parallel),
+            "--out", str(out), *(["--pretrain-extra", *args.extra] if args.extra else []),
+            *(["--report"] if report else []), *(["--tiny"] if args.tiny else [])]
+
+
+def budget_results(args: argparse.Namespace, budget: int, tag: str) -> dict[str, Any] | None:
+    """The protocol's aggregated figures of a budget whose runs are all finished (else ``None``)."""
+    try:
+        payload = critic_protocol.main(protocol_args(args, budget, tag, report=True))
+    except SystemExit:
+        return None
+    if payload["unfinished_runs"]:
+        return None
+    entry = payload["results"][f"hint-{args.hint}"][args.recipe]
+    if sorted(entry["steps"]) != [budget] * len(args.seeds):
+        raise SystemExit(f"tag {tag}: its runs have {entry['steps']} steps, not {budget}")
+    return entry
+
+
+def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[str, Any]:
+    """The chosen budget by the module docstring's rule, with the paired OOD Spearman difference of each
+    doubling (or step to the next finished budget) per OOD world."""
+    runs = args.root / ("runs-causal" if args.clips_kind == "causal" else "runs")
+    budgets = sorted(finished)
+    steps_up = []
+    for low, high in zip(budgets, budgets[1:]):
+        a = protocol_variants.variant_predictions(runs, finished[high], args.recipe, args.hint, args.seeds)
+        b = protocol_variants.variant_predictions(runs, finished[low], args.recipe, args.hint, args.seeds)
+        diff = protocol_variants.paired_differences(a, b, args.resamples)
+        ood = {k: {"difference": v["difference"]["spearman"], "ci": v["ci"]["spearman"],
+                   "verdict": v["verdict"]["spearman"]} for k, v in diff.items() if k.startswith("ood/")}
+        steps_up.append({"from": low, "to": high, "ood_spearman": ood,
+                         "improves": any(v["verdict"] == "better" for v in ood.values())})
+    chosen = next((s["from"] for s in steps_up if not s["improves"]), budgets[-1] if budgets else None)
+    levelled = any(not s["improves"] for s in steps_up)
+    return {"chosen": chosen, "levelled_off": levelled, "steps_up": steps_up,
+            "rule": "the smallest budget whose next budget raises the OOD Spearman of no OOD world with a paired "
+                    "95% episode-bootstrap CI above zero"}
+
+
+def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from marl_vlcm.plots import save_figure
+
+    budgets = sorted(curve)
+    worlds = sorted({w for b in budgets for w in curve[b]["worlds"]})
+    hours = [float(np.mean(curve[b]["train_wall_s"])) / 3600 for b in budgets]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
+    for row, split in enumerate(("id", "ood")):
+        for col, (xs, label) in enumerate(((budgets, "pretraining steps"), (hours, "core-hours per run"))):
+            ax = axes[row, col]
+            for world in (w for w in worlds if w.startswith(split + "/")):
+                means = [curve[b]["worlds"][world]["mean"] for b in budgets]
+                y = np.array([m["spearman"] for m in means])
+                ci = np.array([m["ci"]["spearman"] for m in means])
+                ax.errorbar(xs, y, yerr=[y - ci[:, 0], ci[:, 1] - y], marker="o", capsize=3, label=world)
+            ax.set_xscale("log", base=2)
+            ax.set_xlabel(label)
+            ax.set_ylabel(f"{split} Spearman (seed mean, 95% CI)")
+            ax.grid(alpha=0.3)
+        axes[row, 0].legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dict[str, Any]) -> str:
+    from marl_vlcm.stats import format_with_ci
+
+    budgets = sorted(curve)
+    lines = [f"# Pretraining budget curve: {meta['tag']}", "", f"`{meta['command']}`", "",
+             f"{meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}; one thread per run.", "",
+             "| world | steps | core-hours/run | " + " | ".join(SHOWN) + " |", "|---|---|---|" + "---|" * len(SHOWN)]
+    for world in sorted({w for b in budgets for w in curve[b]["worlds"]}):
+        for b in budgets:
+            m = curve[b]["worlds"][world]["mean"]
+            hours = float(np.mean(curve[b]["train_wall_s"])) / 3600
+            lines.append(f"| {world} | {b} | {hours:.2f} | "
+                         + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in SHOWN) + " |")
+    lines += ["", f"Rule: {choice['rule']}.", ""]
+    for step in choice["steps_up"]:
+        cells = ", ".join(f"{w} {format_with_ci(v['difference'], v['ci'], '+.3f')} ({v['verdict']})"
+                          for w, v in step["ood_spearman"].items())
+        lines.append(f"- {step['from']} -> {step['to']} steps: {cells}")
+    tail = "" if choice["levelled_off"] else " (still improving at the largest finished budget)"
+    lines += ["", f"Chosen budget: {choice['chosen']} steps{tail}."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol")
+    parser.add_argument("--tag", required=True, help="the variant (runs <tag>-s<steps>-...)")
+    parser.add_argument("--budgets", nargs="+", type=int, default=[300, 600, 1200, 2400])
+    parser.add_argument("--reuse", nargs="*", default=[], help="BUDGET=TAG: a finished plan of that budget")
+    parser.add_argument("--extra", nargs="*", default=[], help="more pretrain overrides (every run)")
+    parser.add_argument("--recipe", default="mc", choices=list(critic_protocol.RECIPES))
+    parser.add_argument("--hint", default="off", choices=list(critic_protocol.HINTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--clips-kind", default="causal", choices=list(critic_protocol.CLIPS))
+    parser.add_argument("--parallel", type=int, default=1)
+    parser.add_argument("--resamples", type=int, default=2000)
+    parser.add_argument("--report", action="store_true", help="run nothing: the figures of the finished budgets")
+    parser.add_argument("--tiny", action="store_true", help="the protocol's minutes-long smoke scale (not for results)")
+    parser.add_argument("--out", type=Path, default=None, help="results prefix (default benchmarks/results/...)")
+    args = parser.parse_args(argv)
+    tags = budget_tags(args)
+    if not args.report:
+        for budget, tag in tags.items():  # the cheapest first: a sitting that ends early leaves whole budgets
+            critic_protocol.main(protocol_args(args, budget, tag, report=False))
+    curve = {b: r for b, t in tags.items() if (r := budget_results(args, b, t)) is not None}
+    if not curve:
+        raise SystemExit("no budget has all its runs finished yet")
+    choice = choose_budget(args, {b: tags[b] for b in curve})
+    meta = {"machine": machine(), "command": "python benchmarks/pretrain_budget.py " + " ".join(argv or sys.argv[1:]),
+            "tag": args.tag, "tags": {str(b): t for b, t in tags.items()}, "recipe": args.recipe, "hint": args.hint,
+            "seeds": args.seeds, "finished_budgets": sorted(curve),
+            "unfinished_budgets": [b for b in args.budgets if b not in curve]}
+    out = args.out or ROOT / "benchmarks" / "results" / f"pretrain_budget_{args.tag}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {**meta, "choice": choice, "curve": {str(b): curve[b] for b in sorted(curve)}}
+    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(curve, choice, meta))):
+        path = out.with_suffix(suffix)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    plot(curve, out.with_suffix(".png"))
+    print(markdown(curve, choice, meta))
+    return payload
+
+
+if __name__ == "__main__":
+    main()
