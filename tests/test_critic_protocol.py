@@ -146,3 +146,20 @@ def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
     shifted = [{key: {**value, "episode": value["episode"] + 1} for key, value in p.items()} for p in reference]
     with pytest.raises(ValueError, match="evaluated on different clips"):
         variants.paired_differences(shifted, reference, resamples=10)
+
+
+@pytest.mark.slow
+def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
+    """``benchmarks/pretrain_budget.py --tiny``: two budgets of two seeds, their paired OOD comparison, the
+    chosen budget by the rule, the table and the plot; a rerun with ``--report`` reads the same runs."""
+    spec = importlib.util.spec_from_file_location("pretrain_budget", ROOT / "benchmarks" / "pretrain_budget.py")
+    budget = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(budget)
+    args = ["--tag", "smoke", "--tiny", "--budgets", "2", "4", "--seeds", "0", "1", "--root", str(tmp_path / "root"),
+            "--out", str(tmp_path / "result")]
+    payload = budget.main(args)
+    assert payload["finished_budgets"] == [2, 4] and payload["choice"]["chosen"] in (2, 4)
+    step = payload["choice"]["steps_up"][0]
+    assert (step["from"], step["to"]) == (2, 4) and all(k.startswith("ood/") for k in step["ood_spearman"])
+    assert (tmp_path / "result.png").stat().st_size > 1000 and "Chosen budget" in (tmp_path / "result.md").read_text()
+    assert budget.main([*args, "--report"])["curve"].keys() == payload["curve"].keys()
