@@ -192,6 +192,50 @@ def censored_frames_to(reached: Sequence[float | None], budget: float) -> dict[s
             "median_text": f"{text} ({len(times)}/{n} reach it)"}
 
 
+def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, str]], planned_seeds: int,
+                   reps: int = 10000) -> dict[str, Any]:
+    """The paired contrasts of one task (``entry``: :func:`task_statistics`): for each ``(name, a, b)``, the
+    difference ``a - b`` of the final return and of the AUC over the seeds both critics ran
+    (:func:`paired_contrast`). A contrast whose critics do not both have all ``planned_seeds`` seeds is
+    listed as waiting, with no figure (no verdict on part of a pairing). Either side may be ``"best"``: the
+    critic other than the other side with the highest mean final return on this task (chosen after the
+    fact, which the report says)."""
+    out: dict[str, Any] = {}
+    critics = entry["critics"]
+
+    def resolve(critic: str, other: str) -> str | None:
+        if critic != "best":
+            return critic
+        others = [c for c in critics if c != other and len(critics[c]["seeds"]) >= planned_seeds]
+        return max(others, key=lambda c: float(np.mean(critics[c]["final"])), default=None)
+
+    for name, a, b in contrasts:
+        a, b = resolve(a, b), resolve(b, a)
+        present = [c for c in (a, b) if c is not None and len(critics.get(c, {}).get("seeds", [])) >= planned_seeds]
+        if len(present) < 2:
+            out[name] = {"a": a, "b": b, "waiting": True}
+            continue
+        seeds = sorted(set(critics[a]["seeds"]) & set(critics[b]["seeds"]))
+        row: dict[str, Any] = {"a": a, "b": b, "waiting": False, "seeds": seeds}
+        for measure in ("final", "auc"):
+            by_seed = [dict(zip(critics[c]["seeds"], critics[c][measure])) for c in (a, b)]
+            row[measure] = paired_contrast([by_seed[0][k] for k in seeds], [by_seed[1][k] for k in seeds], reps)
+        out[name] = row
+    return out
+
+
+def correct_contrasts(tasks: dict[str, dict[str, Any]]) -> int:
+    """Holm over every figure of every task's :func:`task_contrasts` (the report's family of claims): sets
+    each one's ``p_holm`` and ``declared``, and turns the :class:`Contrast` objects into dicts; returns the
+    size of the family."""
+    family = {(t, name, m): row[m] for t, rows in tasks.items() for name, row in rows.items()
+              if not row["waiting"] for m in ("final", "auc")}
+    declared = holm(family)
+    for (t, name, m), contrast in family.items():
+        tasks[t][name][m] = {**asdict(contrast), "declared": declared[(t, name, m)]}
+    return len(family)
+
+
 # -- across tasks: rliable ------------------------------------------------------------------------------
 
 @contextlib.contextmanager
@@ -302,7 +346,8 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
     ``chance + margin`` (``chance``: the random policy's return, else 0). No critic learned (also said
     with fewer seeds, when no run scores above that bar): nobody is named; fewer than ``MIN_SEEDS`` seeds
     of any critic otherwise: no verdict. Otherwise the best mean wins only when the 95% CI of its
-    difference to the runner-up excludes 0; else it is a tie between them.
+    difference to the runner-up excludes 0 (paired over seeds, BCa, when both ran the same seeds); else it
+    is a tie between them.
     """
     chance_text = "zero" if chance is None else f"the random policy's {chance:.2f}"
     floor = (0.0 if chance is None else chance) + margin
@@ -327,7 +372,10 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
     if len(ranked) < 2:
         return Verdict("winner", best, f"{best} (the only critic): {intervals[best].text()}")
     second = ranked[1]
-    diff = bootstrap_difference(np.asarray(scores[best]), np.asarray(scores[second]), reps, seed)
+    if len(scores[best]) == len(scores[second]):  # the same seeds, in order: a paired BCa difference
+        diff = paired_contrast(scores[best], scores[second], reps, seed)
+    else:
+        diff = bootstrap_difference(np.asarray(scores[best]), np.asarray(scores[second]), reps, seed)
     if diff.low > 0:
         return Verdict("winner", best, f"{best} wins: {diff.value:+.2f} over {second}, 95% CI [{diff.low:+.2f}, "
                                        f"{diff.high:+.2f}] excludes a tie")
@@ -370,6 +418,7 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
         final = np.nanmean(values[:, -final_points:], 1) if values.shape[1] else np.full(len(curves), np.nan)
         auc = area_under_curve(x, values) if values.shape[1] else np.full(len(curves), np.nan)
         reach = frames_to(x, values, threshold) if threshold is not None else [None] * len(curves)
+        budget = float(x[-1]) if len(x) else float("nan")
         quality = {}
         for key in value_keys:
             per_seed = [np.nanmean([p[key] for p in c if key in p and np.isfinite(p[key])] or [np.nan]) for c in curves]
@@ -380,7 +429,8 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             "seeds": [s["seed"] for s in summaries], "final": finals[critic],
             "final_ci": asdict(bootstrap_mean(final, reps)),
             "auc": [float(v) for v in auc], "auc_ci": asdict(bootstrap_mean(auc, reps)),
-            "frames_to_90": reach, "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries]}
+            "frames_to_90": reach, "frames_to_90_censored": censored_frames_to(reach, budget),
+            "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries]}
         entry["curves"][critic] = {key: band(curves, key, reps) for key in (metric, *value_keys)}
     margin = learn_margin * (expert - random) if expert is not None and random is not None and expert > random else 0.0
     entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
@@ -390,10 +440,10 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
 def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], critics: Sequence[str],
                       baseline: str, reps: int, min_runs: int, plot_dir) -> dict[str, Any]:
     """Per world family (``families``: family -> task names; ``results``: task -> :func:`task_statistics`):
-    rliable IQM of the normalised final return and AUC, probability of improvement over ``baseline`` and a
-    performance-profile plot ``profiles_<family>.png`` in ``plot_dir``. Tasks without an expert better than
-    the random policy are left out; so are the critics with fewer than ``min_runs`` runs on some task (a
-    bootstrap over fewer seeds gives intervals that mean nothing)."""
+    rliable IQM, mean and optimality gap of the normalised final return and AUC, probability of improvement
+    over ``baseline`` and a performance-profile plot ``profiles_<family>.png`` in ``plot_dir``. Tasks without
+    an expert better than the random policy are left out; so are the critics with fewer than ``min_runs``
+    runs on some task (a bootstrap over fewer seeds gives intervals that mean nothing)."""
     from pathlib import Path
 
     out: dict[str, Any] = {}
@@ -416,7 +466,9 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
                                              results[t]["references"]["random"], results[t]["references"]["expert"])
                                    for t in usable], 1) for c in ready}
             entry[measure] = {"scores": {c: v.tolist() for c, v in scores.items()}}
-            entry[measure]["iqm"] = {c: asdict(v) for c, v in aggregate_iqm(scores, reps).items()}
+            figures = aggregate_scores(scores, reps)
+            for name in AGGREGATES:
+                entry[measure][name] = {c: asdict(v[name]) for c, v in figures.items()}
             if baseline in scores:
                 improvement = probability_of_improvement(scores, baseline, reps)
                 entry[measure]["probability_of_improvement"] = {c: asdict(v) for c, v in improvement.items()}

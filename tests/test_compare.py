@@ -20,25 +20,27 @@ from marl_vlcm.jobs.compare import CompareConfig, CompareTask, runs
 def test_defaults_are_the_protocol() -> None:
     cfg = CompareConfig(checkpoint="vlcm", mlp_checkpoint="mlp")
     tasks = {t.name: t for t in cfg.tasks}
-    assert set(tasks) == {"offroad-3ag-t0", "offroad-3ag-t7", "offroad-5ag-t7", "offroad-3ag-t7-avoid-rough",
-                          "rware-tiny-2ag", "rware-tiny-4ag"}
-    assert tasks["offroad-5ag-t7"].env == "offroad-5ag" and tasks["offroad-3ag-t7-avoid-rough"].overrides == {
-        "terrain_seed": 7, "constraint": "avoid_rough"}
+    assert set(tasks) == {"offroad-3ag-t0", "offroad-3ag-t7", "offroad-5ag-t7", "offroad-3ag-t7-keep-out-north",
+                          "offroad-3ag-t7-keep-out-west", "rware-tiny-2ag", "rware-tiny-4ag"}
+    assert tasks["offroad-5ag-t7"].env == "offroad-5ag" and tasks["offroad-3ag-t7-keep-out-west"].overrides == {
+        "terrain_seed": 7, "planner_hint": False, "constraint": "keep_out_west"}
+    assert all(t.overrides["planner_hint"] is False for t in cfg.tasks if t.env.startswith("offroad"))
     assert [t.split for t in cfg.tasks].count("id") == 2
     assert compare.task_seeds(cfg, tasks["offroad-3ag-t0"]) == [0, 1, 2, 3, 4]
     assert compare.task_seeds(cfg, tasks["rware-tiny-4ag"]) == [0, 1, 2]
-    assert compare.frames(cfg, tasks["offroad-3ag-t7"]) >= 600_000
-    assert compare.frames(cfg, tasks["offroad-3ag-t7-avoid-rough"]) == 2 * compare.frames(cfg, tasks["offroad-3ag-t7"])
-    assert cfg.critics == ["mlp", "mlp-pretrained", "vlcm-frozen", "vlcm-lora"]
+    assert compare.frames(cfg, tasks["offroad-3ag-t7"]) >= 1_200_000
+    assert compare.frames(cfg, tasks["rware-tiny-2ag"]) == 5_000_000
+    assert cfg.critics == list(compare.CRITICS)
+    assert compare.task_critics(cfg, tasks["rware-tiny-4ag"]) == ["mlp", "mlp-pretrained", "vlcm-head"]
     mlp = compare.train_args(cfg, tasks["offroad-3ag-t0"], "mlp", 0, Path("r"))
     vlcm = compare.train_args(cfg, tasks["offroad-3ag-t0"], "vlcm-lora", 0, Path("r"))
     assert "critic.hidden=[128, 128]" in mlp and not any(a.startswith("critic.hidden") for a in vlcm)
     assert {"critic.checkpoint=vlcm", "algorithm.value_norm=false", "critic.mode=lora"} <= set(vlcm)
     shared = lambda args: {a for a in args if not a.startswith(("critic", "algorithm.value_norm"))}  # noqa: E731
     assert shared(mlp) == shared(vlcm)  # the same frames and hyperparameters but the critic's own
-    assert {"env.num_envs=128", "total_frames=614400", "eval.every_frames=38400"} <= set(mlp)
+    assert {"env.num_envs=128", "total_frames=1228800", "eval.every_frames=76800"} <= set(mlp)
     pretrained = compare.train_args(cfg, tasks["rware-tiny-2ag"], "mlp-pretrained", 1, Path("r"))
-    assert {"critic.checkpoint=mlp", "total_frames=20000000", "env.num_envs=32"} <= set(pretrained)
+    assert {"critic.checkpoint=mlp", "total_frames=5000000", "env.num_envs=32"} <= set(pretrained)
 
 
 @pytest.mark.parametrize("critic", list(compare.CRITICS))
@@ -74,7 +76,8 @@ def mlp_checkpoint(path: Path, seed: int) -> Path:
 def tiny(root: Path, checkpoint: Path, **kw) -> CompareConfig:
     tasks = [CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24}),
              CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "ood")]
-    settings = dict(run_dir=str(root), mlp_checkpoint=str(checkpoint), tasks=tasks, critics=["mlp", "mlp-pretrained"],
+    settings = dict(run_dir=str(root), mlp_checkpoint=str(checkpoint), tasks=tasks,
+                    critics=["mlp", "mlp-obs", "mlp-pretrained"],
                     seeds=[0, 1, 2], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
                     eval_points=2, reference_episodes=1, bootstrap_reps=100,
                     train_overrides=["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"])
@@ -96,7 +99,15 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     run = root / "run"
     assert set(results["tasks"]) == {"offroad-2ag", "rware-tiny-2ag"}
     offroad = results["tasks"]["offroad-2ag"]
-    assert set(offroad["critics"]) == {"mlp", "mlp-pretrained"} and offroad["references"]["expert"] is not None
+    assert set(offroad["critics"]) == {"mlp", "mlp-obs", "mlp-pretrained"}
+    assert offroad["references"]["expert"] is not None
+    # the paired contrasts whose critics ran, Holm-corrected over both tasks' figures
+    assert set(offroad["contrasts"]) == {"pretraining", "best against mlp"} and results["contrast_family"] == 8
+    pretraining = offroad["contrasts"]["pretraining"]
+    assert (pretraining["a"], pretraining["b"], pretraining["seeds"]) == ("mlp-pretrained", "mlp-obs", [0, 1, 2])
+    assert pretraining["final"]["p_holm"] >= pretraining["final"]["p_value"] and "declared" in pretraining["auc"]
+    assert offroad["contrasts"]["best against mlp"]["a"] in ("mlp-obs", "mlp-pretrained")
+    assert offroad["critics"]["mlp"]["frames_to_90_censored"]["seeds"] == 3
     entry = offroad["critics"]["mlp"]
     assert len(entry["final"]) == 3 and {"value", "low", "high"} <= set(entry["final_ci"])
     assert set(entry["value_quality"]) == {"train/value_ev_mc", "train/value_spearman_mc"}
@@ -104,7 +115,8 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     saved = json.loads((run / "results.json").read_text())
     assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
     report = (run / "report.md").read_text()
-    for text in ("## Who won", "## Across tasks (rliable)", "| task | critic | seeds | final return | AUC |",
+    for text in ("## Who won", "## Across tasks (rliable)", "## Contrasts (paired over seeds)", "reach it)",
+                 "optimality gap final", "| task | critic | seeds | final return | AUC |",
                  "Spearman (MC)",
                  "**offroad-2ag** (ID)", "**rware-tiny-2ag** (OOD)"):
         assert text in report, text

@@ -35,20 +35,22 @@ from marl_vlcm import grid
 from marl_vlcm.jobs.compare import config as _config
 from marl_vlcm.jobs.compare.config import (
     BASELINE,
+    CONTRASTS,
     CRITICS,
     VALUE_KEYS,
     CompareConfig,
     CompareTask,
     default_tasks,
     frames,
+    task_critics,
     task_seeds,
     train_args,
 )
 from marl_vlcm.jobs.compare.references import reference_returns
 from marl_vlcm.jobs.compare.runs import RECORD, grid_runs, jobs, run_key
 
-__all__ = ["BASELINE", "CRITICS", "CompareConfig", "CompareTask", "default_tasks", "frames", "register_configs",
-           "run", "task_seeds", "train_args", "validate"]
+__all__ = ["BASELINE", "CONTRASTS", "CRITICS", "CompareConfig", "CompareTask", "default_tasks", "frames",
+           "register_configs", "run", "task_seeds", "train_args", "validate"]
 
 # runs per task (on every task of a family) below which the rliable aggregates are not computed: a
 # bootstrap over fewer seeds gives intervals that mean nothing
@@ -100,7 +102,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     pending = [run.name for run in runs if not finished[run.name]]
     by_task: dict[str, dict[str, list[dict]]] = {
         t.name: {c: [summaries[k] for s in task_seeds(cfg, t) if (k := run_key(t, c, s)) in summaries]
-                 for c in cfg.critics} for t in cfg.tasks}
+                 for c in task_critics(cfg, t)} for t in cfg.tasks}
     by_task = {t: {c: r for c, r in critics.items() if r} for t, critics in by_task.items()}
     tasks = [t for t in cfg.tasks if by_task[t.name]]
     if not tasks:
@@ -120,12 +122,20 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                            + (entry["curves"][c][key]["n"],) for c in entry["curves"]})
                   for key, label in ((cfg.metric, cfg.metric.replace("/", " ")), *VALUE_KEYS.items())]
         plot_bands(panels, root / f"{task.name}.png", f"{task.name} ({task.split.upper()})", refs)
+    # the paired contrasts whose critics this grid has, Holm-corrected together across tasks
+    contrasts = [c for c in CONTRASTS if all(x == "best" or x in cfg.critics for x in c[1:])]
+    for task in tasks:
+        results["tasks"][task.name]["contrasts"] = stats.task_contrasts(
+            results["tasks"][task.name], contrasts, len(task_seeds(cfg, task)), cfg.bootstrap_reps)
+    results["contrast_family"] = stats.correct_contrasts({t.name: results["tasks"][t.name]["contrasts"]
+                                                          for t in tasks})
     families: dict[str, list[str]] = {}
     for task in tasks:
         families.setdefault(world_family(task.env), []).append(task.name)
     results["aggregate"] = stats.family_aggregates(families, results["tasks"], cfg.critics, BASELINE,
                                                    cfg.bootstrap_reps, MIN_AGGREGATE_RUNS, root)
-    text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS)
+    text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS,
+                  results["contrast_family"])
     write_reports(root, text, "marl-vlcm critic comparison")
     grid.write_json(root / "results.json", results)
     print(text)

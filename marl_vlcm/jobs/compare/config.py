@@ -34,6 +34,14 @@ CRITICS: dict[str, list[str]] = {
 CHECKPOINT_OF = {"mlp-pretrained": "mlp_checkpoint", "mlp-pretrained-frozen": "mlp_checkpoint",
                  "vlcm-frozen": "checkpoint", "vlcm-head": "checkpoint", "vlcm-lora": "checkpoint"}
 BASELINE = "mlp"
+# the contrasts the report states, each the paired difference a - b over seeds (all Holm-corrected together):
+# what pretraining adds, what the vision-language representation adds frozen and tuned, and the standard
+# MAPPO critic against the best of the others ("best": chosen per task after the runs)
+CONTRASTS = (("pretraining", "mlp-pretrained", "mlp-obs"),
+             ("representation, frozen", "vlcm-frozen", "mlp-pretrained-frozen"),
+             ("representation, tuned (head)", "vlcm-head", "mlp-pretrained"),
+             ("representation, tuned (LoRA)", "vlcm-lora", "mlp-pretrained"),
+             ("best against mlp", "best", "mlp"))
 # the split labels of a task: in the training distribution of the pretrained critics, or out of it
 SPLITS = ("id", "ood")
 METRICS = ("eval/team_return", "train/team_return")
@@ -44,7 +52,7 @@ VALUE_KEYS = {"train/value_ev_mc": "explained variance (MC)", "train/value_spear
 class CompareTask:
     """One task. ``split``: ``id`` or ``ood``; ``preset``: the ``marl_vlcm/conf/preset`` file whose settings
     every run gets; ``total_frames`` / ``seeds``: its budget (``None``: the job's ``budgets[<family>]`` /
-    ``seeds``)."""
+    ``seeds``); ``critics``: the job's critics it runs (``None``: all of them)."""
 
     name: str = "rware-tiny-2ag"
     env: str = "rware-tiny-2ag"
@@ -53,29 +61,51 @@ class CompareTask:
     preset: str | None = None
     total_frames: int | None = None
     seeds: list[int] | None = None
+    critics: list[str] | None = None
 
 
 def default_tasks() -> list[CompareTask]:
-    """The protocol's tasks (the splits under ``marl_vlcm/conf/split``)."""
+    """The protocol's tasks, with the planner hint off for the actor and every critic (its cost-to-go would
+    hand every critic the return): Offroad terrain 0 (ID), terrain 7 and the 5-robot team on it (OOD), two
+    language tasks of the constraint family on terrain 7 (``keep_out_north``, seen in pretraining, and
+    ``keep_out_west``, held out of it; stated in the prompt only); RWARE ``tiny-2ag`` (ID) and ``tiny-4ag``
+    (OOD) with the MLP critics and the head-tuned VLCM."""
     offroad, rware = [0, 1, 2, 3, 4], [0, 1, 2]
-    return [CompareTask("offroad-3ag-t0", "offroad-3ag", "id", {"terrain_seed": 0}, "offroad", seeds=offroad),
-            CompareTask("offroad-3ag-t7", "offroad-3ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
-            CompareTask("offroad-5ag-t7", "offroad-5ag", "ood", {"terrain_seed": 7}, "offroad", seeds=offroad),
-            # twice the frames: MAPPO's critic from scratch is still climbing at 614k frames on this task
-            CompareTask("offroad-3ag-t7-avoid-rough", "offroad-3ag", "ood",
-                        {"terrain_seed": 7, "constraint": "avoid_rough"},
-                        "offroad", total_frames=1_228_800, seeds=offroad),
-            CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "id", {}, "rware", seeds=rware),
-            CompareTask("rware-tiny-4ag", "rware-tiny-4ag", "ood", {}, "rware", seeds=rware)]
+    unhinted = {"planner_hint": False}
+
+    def terrain(seed: int, **more: Any) -> dict[str, Any]:
+        return {"terrain_seed": seed, **unhinted, **more}
+
+    return [CompareTask("offroad-3ag-t0", "offroad-3ag", "id", terrain(0), "offroad", seeds=offroad),
+            CompareTask("offroad-3ag-t7", "offroad-3ag", "ood", terrain(7), "offroad", seeds=offroad),
+            CompareTask("offroad-5ag-t7", "offroad-5ag", "ood", terrain(7), "offroad", seeds=offroad),
+            CompareTask("offroad-3ag-t7-keep-out-north", "offroad-3ag", "ood",
+                        terrain(7, constraint="keep_out_north"), "offroad", seeds=offroad),
+            CompareTask("offroad-3ag-t7-keep-out-west", "offroad-3ag", "ood",
+                        terrain(7, constraint="keep_out_west"), "offroad", seeds=offroad),
+            CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "id", {}, "rware", seeds=rware,
+                        critics=list(RWARE_CRITICS)),
+            CompareTask("rware-tiny-4ag", "rware-tiny-4ag", "ood", {}, "rware", seeds=rware,
+                        critics=list(RWARE_CRITICS))]
+
+
+# RWARE's cells: the MLP critics and the head-tuned VLCM (the best other VLCM mode joins once the Offroad
+# cells name it)
+RWARE_CRITICS = ["mlp", "mlp-pretrained", "vlcm-head"]
+
+
+def task_critics(cfg: "CompareConfig", task: CompareTask) -> list[str]:
+    """The critics ``task`` runs: the job's, less those its own ``critics`` leaves out."""
+    return [c for c in cfg.critics if task.critics is None or c in task.critics]
 
 
 @dataclass
 class CompareConfig:
     """Attributes:
         checkpoint: the pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``) of the ``vlcm-*`` critics.
-        mlp_checkpoint: the ``marl-vlcm pretrain-mlp`` checkpoint of ``mlp-pretrained``.
-        tasks: tasks to train on; critics: keys of ``CRITICS`` (``mlp-obs``, not a default: the
-            ``mlp-pretrained`` architecture trained from scratch).
+        mlp_checkpoint: the ``marl-vlcm pretrain-mlp`` checkpoint of ``mlp-pretrained(-frozen)``.
+        tasks: tasks to train on; critics: keys of ``CRITICS`` (all of them by default: the contrasts of
+            ``CONTRASTS`` need every one).
         seeds: training seeds of every task (``None``: each task's own).
         budgets: frames per run by world family, for tasks without their own ``total_frames``.
         total_frames / frames_per_batch / num_envs / max_steps: set for every run when not ``None`` (smoke
@@ -104,10 +134,10 @@ class CompareConfig:
     checkpoint: str | None = None
     mlp_checkpoint: str | None = None
     tasks: list[CompareTask] = field(default_factory=default_tasks)
-    critics: list[str] = field(default_factory=lambda: ["mlp", "mlp-pretrained", "vlcm-frozen", "vlcm-lora"])
+    critics: list[str] = field(default_factory=lambda: list(CRITICS))
     seeds: list[int] | None = None
-    # RWARE: 20M frames, where the MLP critic's curve has levelled off (``benchmarks/rware_curves.py``)
-    budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 614_400, "rware": 20_000_000})
+    # Offroad: 64 batches of 19,200 (hint off, MAPPO from scratch is still climbing at 614k frames); RWARE: 5M
+    budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 1_228_800, "rware": 5_000_000})
     total_frames: int | None = None
     frames_per_batch: int | None = None
     num_envs: int | None = None
@@ -208,6 +238,10 @@ def validate(cfg: CompareConfig) -> None:
     bad = [c for c in cfg.critics if c not in CRITICS]
     if bad:
         raise ValueError(f"critics {bad} are invalid; valid: {', '.join(CRITICS)}")
+    for task in cfg.tasks:
+        bad = [c for c in task.critics or [] if c not in CRITICS]
+        if bad:
+            raise ValueError(f"task {task.name}: critics {bad} are invalid; valid: {', '.join(CRITICS)}")
     if not cfg.critics:
         raise ValueError(f"critics=[] is invalid; valid: one or more of {', '.join(CRITICS)}")
     for critic in cfg.critics:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_vlcm.jobs.compare.config import VALUE_KEYS, CompareConfig, CompareTask, frames, task_seeds
+from marl_vlcm.jobs.compare.config import VALUE_KEYS, CompareConfig, CompareTask, frames, task_critics, task_seeds
 from marl_vlcm.stats import Interval, improvement_text
 
 REPORT = Template("""# Critic comparison
@@ -18,15 +18,25 @@ ${partial}MAPPO with each critic on each task, the same frames and hyperparamete
 own (the VLCM critics run without value normalisation, which they refuse). Scores read `${metric}`${metric_note}; \
 final return: the mean of each run's last ${final_points} point(s). Brackets: 95% bootstrap CIs over seeds. AUC: the \
 mean return over training (area under the curve / frames). Frames to 90%: the first point at or above 90% of the \
-zero-noise expert's return (mean over the seeds that reach it). Value quality: the critic's explained variance and \
-Spearman against the discounted returns MAPPO's own rollouts realised (episodes ending within a batch; unfinished \
-tails excluded), averaged over training.
+zero-noise expert's return, as censored data: the median over all seeds with the unreached ones counted past the \
+budget ("> budget" when fewer than half reach it), and how many reach it. Value quality: the critic's explained \
+variance and Spearman against the discounted returns MAPPO's own rollouts realised (episodes ending within a \
+batch; unfinished tails excluded), averaged over training.
 
 ${tasks}
 
 ## Results per task
 
 ${results}
+
+## Contrasts (paired over seeds)
+
+Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with a BCa \
+bootstrap 95% CI, and its p-value Holm-corrected over all ${family} figures of this table; **declared** where the \
+corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
+with the highest mean final return on the task other than mlp, chosen after the runs.
+
+${contrasts}
 
 ## Who won
 
@@ -37,8 +47,9 @@ ${verdicts}
 
 ## Across tasks (rliable)
 
-Normalised score: (return - random) / (expert - random). IQM: interquartile mean over runs x tasks, with \
-stratified-bootstrap 95% CIs; P(X > mlp): probability of improvement (Agarwal et al., 2021).
+Normalised score: (return - random) / (expert - random). IQM: interquartile mean over runs x tasks; mean; optimality \
+gap: the mean shortfall below the expert's 1; each with stratified-bootstrap 95% CIs; P(X > mlp): probability of \
+improvement (Agarwal et al., 2021). The per-task table above stays the primary result: no aggregate hides a task.
 
 ${families}
 ## Learning curves and value quality
@@ -78,11 +89,21 @@ def _number(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
-def _reach(frames_to_90: list[float | None]) -> str:
-    reached = [r for r in frames_to_90 if r is not None]
-    if not reached:
-        return f"never (0/{len(frames_to_90)})"
-    return f"{np.mean(reached):,.0f} ({len(reached)}/{len(frames_to_90)})"
+def _contrast_rows(tasks: list[CompareTask], results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for task in tasks:
+        for name, row in results[task.name].get("contrasts", {}).items():
+            pair = f"{row['a']} - {row['b']}"
+            if row["waiting"]:
+                rows.append([task.name, name, pair, "waiting for seeds", "", ""])
+                continue
+            cells = []
+            for measure in ("final", "auc"):
+                c = row[measure]
+                cells.append(f"{c['value']:+.2f} [{c['low']:+.2f}, {c['high']:+.2f}], Holm p {c['p_holm']:.3f}"
+                             + (" **declared**" if c["declared"] else ""))
+            rows.append([task.name, name, pair, len(row["seeds"]), *cells])
+    return rows
 
 
 def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: int) -> str:
@@ -94,12 +115,14 @@ def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: in
                                     if waiting else "")]
     rows = []
     for critic in entry["critics"]:
-        cells = [Interval(**entry[m]["iqm"][critic]).text() for m in ("final", "auc")]
+        cells = [Interval(**entry[m][name][critic]).text() for m in ("final", "auc")
+                 for name in ("iqm", "mean", "optimality_gap")]
         for m in ("final", "auc"):
             p = entry[m].get("probability_of_improvement", {}).get(critic)
             cells.append(Interval(**p).text() if p else "-")
         rows.append([critic, *cells])
-    parts.append(markdown_table(["critic", "IQM final", "IQM AUC", "P(X > mlp) final", "P(X > mlp) AUC"], rows))
+    parts.append(markdown_table(["critic", "IQM final", "mean final", "optimality gap final", "IQM AUC", "mean AUC",
+                                 "optimality gap AUC", "P(X > mlp) final", "P(X > mlp) AUC"], rows))
     lines = [f"- {critic}: P(X > mlp) = {Interval(**p).text()}: {improvement_text(p)}"
              for critic, p in entry["final"].get("probability_of_improvement", {}).items()]
     if lines:
@@ -110,7 +133,7 @@ def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: in
 
 
 def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any],
-           pending: Sequence[str] = (), min_runs: int = 3) -> str:
+           pending: Sequence[str] = (), min_runs: int = 3, contrast_family: int = 0) -> str:
     """``report.md``: protocol, references, per-task table and who won, aggregates, plots; a partial grid
     (``pending`` runs) says so first."""
     partial = ""
@@ -118,6 +141,7 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         planned = {t.name: len(task_seeds(cfg, t)) for t in cfg.tasks}
         done = {(t, c): len(r["seeds"]) for t, entry in results.items() for c, r in entry["critics"].items()}
         table = markdown_table(["task", *cfg.critics], [[t.name, *(f"{done.get((t.name, c), 0)} / {planned[t.name]}"
+                                                                  if c in task_critics(cfg, t) else "-"
                                                                   for c in cfg.critics)] for t in cfg.tasks])
         partial = PARTIAL.substitute(pending=len(pending), table=table)
     task_rows = [[t.name, t.split.upper(), f"{t.env} {t.overrides or ''}", len(task_seeds(cfg, t)),
@@ -130,7 +154,8 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
             ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")})
                        for key in VALUE_KEYS)
             result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])),
-                                ci_text(Interval(**c["auc_ci"])), _reach(c["frames_to_90"]), ci_text(ev), ci_text(rho),
+                                ci_text(Interval(**c["auc_ci"])), c["frames_to_90_censored"]["median_text"],
+                                ci_text(ev), ci_text(rho),
                                 f"{np.mean(c['wall_s']):.0f}"])
     note = EVAL_NOTE.substitute(episodes=cfg.eval_episodes, points=cfg.eval_points) \
         if cfg.metric.startswith("eval/") else TRAIN_NOTE
@@ -140,7 +165,9 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
                              task_rows),
         results=markdown_table(["task", "critic", "seeds", "final return", "AUC", "frames to 90% of expert", "EV (MC)",
                                 "Spearman (MC)", "wall-clock (s)"], result_rows),
-        margin=f"{cfg.learn_margin:.0%}",
+        margin=f"{cfg.learn_margin:.0%}", family=contrast_family,
+        contrasts=markdown_table(["task", "contrast", "a - b", "seeds", "final return", "AUC"],
+                                 _contrast_rows(tasks, results)),
         verdicts="\n".join(f"- **{t.name}** ({t.split.upper()}): {results[t.name]['verdict']['text']}" for t in tasks),
         families="".join(_family(cfg, family, entry, min_runs) for family, entry in aggregates.items()),
         plots="\n".join(f"![{t.name}]({t.name}.png)\n" for t in tasks))

@@ -10,7 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from marl_vlcm import grid
-from marl_vlcm.jobs.compare.config import CHECKPOINT_OF, CompareConfig, CompareTask, task_seeds, train_args
+from marl_vlcm.jobs.compare.config import (
+    CHECKPOINT_OF,
+    CompareConfig,
+    CompareTask,
+    task_critics,
+    task_seeds,
+    train_args,
+)
 
 RECORD = "compare_run.json"
 # train settings that do not change a run's results (a grid may continue with others)
@@ -23,7 +30,7 @@ def run_key(task: CompareTask, critic: str, seed: int) -> str:
 
 def jobs(cfg: CompareConfig) -> list[tuple[CompareTask, str, int]]:
     """Every (task, critic, seed) of the grid, in its order."""
-    return [(t, c, s) for t in cfg.tasks for c in cfg.critics for s in task_seeds(cfg, t)]
+    return [(t, c, s) for t in cfg.tasks for c in task_critics(cfg, t) for s in task_seeds(cfg, t)]
 
 
 def resolved(config: Any) -> dict[str, Any]:
