@@ -403,9 +403,11 @@ def band(curves: list[list[dict]], key: str, reps: int) -> dict[str, Any]:
 
 
 def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | None], metric: str,
-                    value_keys: Sequence[str], final_points: int, reps: int, learn_margin: float) -> dict[str, Any]:
+                    value_keys: Sequence[str], final_points: int, reps: int, learn_margin: float,
+                    sampled_metric: str | None = None) -> dict[str, Any]:
     """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
-    the last ``final_points`` points of ``metric``), AUC, frames to 90% of the expert and the value quality
+    the last ``final_points`` points of ``metric``; with ``sampled_metric``, that of the sampled policy too),
+    AUC, frames to 90% of the expert and the value quality
     (``value_keys`` averaged over training), each with a 95% CI over seeds; the curves with bands; the
     :func:`verdict` (a critic learned above the random return + ``learn_margin`` x the expert's margin)."""
     expert, random = references["expert"], references["random"]
@@ -425,9 +427,15 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             quality[key] = {"per_seed": [float(v) for v in per_seed],
                             **asdict(bootstrap_mean(np.asarray(per_seed), reps))}
         finals[critic] = [float(v) for v in final]
+        sampled = np.full(len(curves), np.nan)
+        if sampled_metric is not None:  # the sampled policy's final return, beside the deterministic one
+            _, sampled_values = curve_matrix(curves, sampled_metric)
+            if sampled_values.shape[1]:
+                sampled = np.nanmean(sampled_values[:, -final_points:], 1)
         entry["critics"][critic] = {
             "seeds": [s["seed"] for s in summaries], "final": finals[critic],
             "final_ci": asdict(bootstrap_mean(final, reps)),
+            "final_sampled": [float(v) for v in sampled], "final_sampled_ci": asdict(bootstrap_mean(sampled, reps)),
             "auc": [float(v) for v in auc], "auc_ci": asdict(bootstrap_mean(auc, reps)),
             "frames_to_90": reach, "frames_to_90_censored": censored_frames_to(reach, budget),
             "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries]}

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -108,6 +109,8 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert pretraining["final"]["p_holm"] >= pretraining["final"]["p_value"] and "declared" in pretraining["auc"]
     assert offroad["contrasts"]["best against mlp"]["a"] in ("mlp-obs", "mlp-pretrained")
     assert offroad["critics"]["mlp"]["frames_to_90_censored"]["seeds"] == 3
+    assert len(offroad["critics"]["mlp"]["final_sampled"]) == 3  # eval.sampled: the sampled policy's return
+    assert all(np.isfinite(offroad["critics"]["mlp"]["final_sampled"]))
     entry = offroad["critics"]["mlp"]
     assert len(entry["final"]) == 3 and {"value", "low", "high"} <= set(entry["final_ci"])
     assert set(entry["value_quality"]) == {"train/value_ev_mc", "train/value_spearman_mc"}
@@ -116,7 +119,7 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
     report = (run / "report.md").read_text()
     for text in ("## Who won", "## Across tasks (rliable)", "## Contrasts (paired over seeds)", "reach it)",
-                 "optimality gap final", "| task | critic | seeds | final return | AUC |",
+                 "optimality gap final", "| final return (sampled policy) | AUC |",
                  "Spearman (MC)",
                  "**offroad-2ag** (ID)", "**rware-tiny-2ag** (OOD)"):
         assert text in report, text

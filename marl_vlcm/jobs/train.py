@@ -282,8 +282,13 @@ class Trainer:
 
     def _evaluate(self, video: bool) -> dict[str, float]:
         cfg, start = self.cfg, time.perf_counter()
-        metrics = evaluate(self.actor, cfg.env.name, cfg.eval.episodes, seed=10_000 + cfg.seed,
-                           steps=episode_limit(cfg.env.name, cfg.env.world_overrides()), **self.env_kwargs)
+        steps = episode_limit(cfg.env.name, cfg.env.world_overrides())
+        metrics = evaluate(self.actor, cfg.env.name, cfg.eval.episodes, seed=10_000 + cfg.seed, steps=steps,
+                           **self.env_kwargs)
+        if cfg.eval.sampled:
+            sampled = evaluate(self.actor, cfg.env.name, cfg.eval.episodes, seed=10_000 + cfg.seed, steps=steps,
+                               deterministic=False, **self.env_kwargs)
+            metrics.update({k.replace("eval/", "eval_sampled/", 1): v for k, v in sampled.items()})
         if video and cfg.eval.video:
             record_video(self.actor, cfg.env.name, self.run_dir / "eval.gif", seed=10_000 + cfg.seed,
                          **cfg.env.world_overrides())

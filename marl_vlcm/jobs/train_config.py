@@ -71,11 +71,13 @@ class LoggerConfig:
 @dataclass
 class EvalConfig:
     """Deterministic-policy evaluation every ``every_frames`` (0: only at the end), with a BEV video;
-    ``episodes=0`` turns evaluation off."""
+    ``episodes=0`` turns evaluation off. ``sampled``: also evaluate the sampled policy (actions drawn from
+    the distributions, as in training) on the same episode seeds, logged as ``eval_sampled/*``."""
 
     every_frames: int = 0
     episodes: int = 4
     video: bool = True
+    sampled: bool = False
 
 
 @dataclass

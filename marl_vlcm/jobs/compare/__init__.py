@@ -37,6 +37,7 @@ from marl_vlcm.jobs.compare.config import (
     BASELINE,
     CONTRASTS,
     CRITICS,
+    SAMPLED,
     VALUE_KEYS,
     CompareConfig,
     CompareTask,
@@ -116,7 +117,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                                  root / "references.json")
         entry = {"split": task.split, "env": task.env, "overrides": task.overrides,
                  **stats.task_statistics(by_task[task.name], refs, cfg.metric, list(VALUE_KEYS), cfg.final_points,
-                                         cfg.bootstrap_reps, cfg.learn_margin)}
+                                         cfg.bootstrap_reps, cfg.learn_margin, SAMPLED)}
         results["tasks"][task.name] = entry
         panels = [(label, {c: tuple(np.asarray(entry["curves"][c][key][f]) for f in ("frames", "mean", "low", "high"))
                            + (entry["curves"][c][key]["n"],) for c in entry["curves"]})

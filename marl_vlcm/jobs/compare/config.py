@@ -45,6 +45,7 @@ CONTRASTS = (("pretraining", "mlp-pretrained", "mlp-obs"),
 # the split labels of a task: in the training distribution of the pretrained critics, or out of it
 SPLITS = ("id", "ood")
 METRICS = ("eval/team_return", "train/team_return")
+SAMPLED = "eval_sampled/team_return"  # reported beside the deterministic return, read by no statistic
 VALUE_KEYS = {"train/value_ev_mc": "explained variance (MC)", "train/value_spearman_mc": "Spearman (MC)"}
 
 
@@ -216,6 +217,7 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
         settings["eval.every_frames"] = max(1, round(total / max(cfg.eval_points, 1) / batch)) * batch
         settings["eval.episodes"] = cfg.eval_episodes
         settings["eval.video"] = False
+        settings["eval.sampled"] = True  # the sampled policy's return, reported beside the deterministic one
     else:
         settings["eval.episodes"] = 0
     own = [a.format(checkpoint=cfg.checkpoint, mlp_checkpoint=cfg.mlp_checkpoint) for a in CRITICS[critic]]

@@ -153,7 +153,8 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         for critic, c in results[task.name]["critics"].items():
             ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")})
                        for key in VALUE_KEYS)
-            result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])),
+            sampled = ci_text(Interval(**c["final_sampled_ci"])) if "final_sampled_ci" in c else "n/a"
+            result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])), sampled,
                                 ci_text(Interval(**c["auc_ci"])), c["frames_to_90_censored"]["median_text"],
                                 ci_text(ev), ci_text(rho),
                                 f"{np.mean(c['wall_s']):.0f}"])
@@ -163,8 +164,8 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         partial=partial, metric=cfg.metric, metric_note=note, final_points=cfg.final_points,
         tasks=markdown_table(["task", "split", "world", "seeds", "frames", "random policy", "zero-noise expert"],
                              task_rows),
-        results=markdown_table(["task", "critic", "seeds", "final return", "AUC", "frames to 90% of expert", "EV (MC)",
-                                "Spearman (MC)", "wall-clock (s)"], result_rows),
+        results=markdown_table(["task", "critic", "seeds", "final return", "final return (sampled policy)", "AUC",
+                                "frames to 90% of expert", "EV (MC)", "Spearman (MC)", "wall-clock (s)"], result_rows),
         margin=f"{cfg.learn_margin:.0%}", family=contrast_family,
         contrasts=markdown_table(["task", "contrast", "a - b", "seeds", "final return", "AUC"],
                                  _contrast_rows(tasks, results)),
