@@ -314,12 +314,45 @@ def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: b
             "max_abs_difference": {name: float((v - values["default"]).abs().max()) for name, v in values.items()}}
 
 
+def full_runs(names: list[str], backbone: str, threads: int, run_root: Path) -> dict:
+    """One ``marl-vlcm train`` run of :data:`RUN_FRAMES` Offroad frames per mode at ``preset=offroad``'s
+    MAPPO settings (no evaluation), each a subprocess on ``threads`` threads, one after the other: its
+    wall-clock (the run's own ``wall_s``, and the subprocess's) and the load average around it."""
+    setup = MODE_PRESETS["offroad"]
+    out = {}
+    for name in names:
+        run_dir = run_root / name
+        shutil.rmtree(run_dir, ignore_errors=True)
+        extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else [f"critic.model.backbone={backbone}"]
+        args = [sys.executable, "-m", "marl_vlcm.cli", "train", f"env={setup['world']}", f"run_dir={run_dir}",
+                f"total_frames={RUN_FRAMES}", f"frames_per_batch={setup['frames']}", f"env.num_envs={setup['envs']}",
+                "logger.wandb=false", "eval.episodes=0", f"threads={threads}", *setup["overrides"],
+                "algorithm.value_norm=false", *MODES[name], *extra]
+        before, start = load(), time.perf_counter()
+        subprocess.run(args, cwd=ROOT, check=True, capture_output=True,
+                       env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+        wall = time.perf_counter() - start
+        summary = json.loads((run_dir / "summary.json").read_text())
+        out[name] = {"frames": summary["frames"], "run_wall_s": summary.get("wall_s"), "process_wall_s": wall,
+                     "hours": wall / 3600, "load_before": before, "load_after": load(), "command": args[2:]}
+        print(f"614,400-frame run {name}: {wall / 60:.1f} min (load {before} -> {out[name]['load_after']})",
+              flush=True)
+    return out
+
+
 def main_modes(args: argparse.Namespace) -> None:
     """``--modes``: every mode over the MLP critic at both presets, then the valuation's switches."""
     torch.set_num_threads(args.threads or 1)
     checkpoint = args.checkpoint if Path(args.checkpoint, "config.json").exists() else None
     pairs = 1 if args.quick else args.pairs
     backbone = None if checkpoint else args.backbone
+    if args.full_runs:
+        names = ["mlp", *args.mode_names] if args.with_mlp else list(args.mode_names)
+        runs = full_runs(names, args.backbone, args.threads or 1, ROOT / "runs" / "bench_vlcm_critic" / "614k")
+        label = "_".join(n.replace("vlcm_", "") for n in names)
+        path = write_results(f"vlcm_critic_runs_{args.backbone}_{label}", {"command": " ".join(sys.argv), "runs": runs})
+        print(f"wrote {path}")
+        return
     results: dict = {"checkpoint": checkpoint, "backbone": backbone or "tiny", "threads": args.threads or 1,
                      "quick": args.quick,
                      "command": " ".join(sys.argv), "modes": {}, "valuation": {}}
@@ -360,6 +393,10 @@ def main() -> None:
     parser.add_argument("--mode-names", nargs="+", default=[m for m in MODES if m != "mlp"],
                         choices=[m for m in MODES if m != "mlp"], help="--modes: the VLCM modes (each against mlp)")
     parser.add_argument("--skip-valuation", action="store_true", help="--modes: leave out the valuation switches")
+    parser.add_argument("--full-runs", action="store_true",
+                        help="--modes: one 614,400-frame Offroad train run per mode (--mode-names; --with-mlp adds "
+                             "mlp), its wall-clock (results vlcm_critic_runs_<backbone>_<modes>.json)")
+    parser.add_argument("--with-mlp", action="store_true", help="--full-runs: also the MLP critic's run")
     parser.add_argument("--backbone", default="tiny", choices=["tiny", "tiny-4tok"],
                         help="--modes without a checkpoint: the VLCM's backbone (results "
                              "vlcm_critic_modes_<backbone>.json for another than tiny)")
