@@ -117,6 +117,7 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert offroad["verdict"]["kind"] in ("winner", "tie", "nobody")
     saved = json.loads((run / "results.json").read_text())
     assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
+    assert saved["checkpoints"]["mlp_checkpoint"][0]["mappo_seeds"] == [0, 1, 2]
     report = (run / "report.md").read_text()
     for text in ("## Who won", "## Across tasks (rliable)", "## Contrasts (paired over seeds)", "reach it)",
                  "optimality gap final", "| final return (sampled policy) | AUC |",
@@ -297,3 +298,24 @@ def test_editing_another_critic_or_world_leaves_a_run_in_scope_unchanged() -> No
     assert not grid.out_of_scope("critics/mlp/model.py", ["env=offroad-3ag", "critic=my-plugin"])
     for kept in ("jobs/train.py", "algorithms/mappo.py", "critics/base.py", "envs/torchrl_env.py"):
         assert not grid.out_of_scope(kept, mlp_offroad)
+
+
+def test_each_mappo_seed_loads_its_pretraining_seed(tmp_path: Path) -> None:
+    """``mlp_checkpoints=[a, b]``: MAPPO seed k loads entry k mod 2, its run record fingerprints that one,
+    and ``results.json``'s provenance lists which seeds load which; a single and a list together are refused."""
+    from marl_vlcm.jobs.compare.runs import checkpoint_provenance, record
+
+    paths = [str(mlp_checkpoint(tmp_path / f"mlp{i}", i)) for i in range(2)]
+    cfg = CompareConfig(mlp_checkpoints=paths, critics=["mlp-pretrained"], seeds=[0, 1, 2])
+    task = cfg.tasks[0]
+    loaded = [next(a for a in compare.train_args(cfg, task, "mlp-pretrained", s, Path("r"))
+                   if a.startswith("critic.checkpoint=")) for s in range(3)]
+    assert loaded == [f"critic.checkpoint={paths[i]}" for i in (0, 1, 0)]
+    records = [record(cfg, compare.train_args(cfg, task, "mlp-pretrained", s, Path("r")), "mlp-pretrained")
+               for s in range(2)]
+    assert records[0]["checkpoints"]["mlp"] != records[1]["checkpoints"]["mlp"]  # each seed's own weights
+    provenance = checkpoint_provenance(cfg)["mlp_checkpoint"]
+    assert [row["mappo_seeds"] for row in provenance] == [[0, 2], [1]]
+    compare.validate(cfg)
+    with pytest.raises(ValueError, match="mlp_checkpoint= and mlp_checkpoints= are both set"):
+        compare.validate(CompareConfig(mlp_checkpoint=paths[0], mlp_checkpoints=paths, critics=["mlp-pretrained"]))

@@ -48,7 +48,7 @@ from marl_vlcm.jobs.compare.config import (
     train_args,
 )
 from marl_vlcm.jobs.compare.references import reference_returns
-from marl_vlcm.jobs.compare.runs import RECORD, grid_runs, jobs, run_key
+from marl_vlcm.jobs.compare.runs import RECORD, checkpoint_provenance, grid_runs, jobs, run_key
 
 __all__ = ["BASELINE", "CONTRASTS", "CRITICS", "CompareConfig", "CompareTask", "default_tasks", "frames",
            "register_configs", "run", "task_seeds", "train_args", "validate"]
@@ -111,7 +111,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     if pending:
         log(f"report of a partial grid: {len(runs) - len(pending)} of {len(runs)} runs finished")
     results: dict[str, Any] = {"config": {k: v for k, v in asdict(cfg).items() if k != "defaults"}, "code": code,
-                               "pending_runs": pending, "tasks": {}}
+                               "checkpoints": checkpoint_provenance(cfg), "pending_runs": pending, "tasks": {}}
     for task in tasks:
         refs = reference_returns(task.env, task.overrides, cfg.max_steps, cfg.reference_episodes,
                                  root / "references.json")

@@ -105,6 +105,9 @@ class CompareConfig:
     """Attributes:
         checkpoint: the pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``) of the ``vlcm-*`` critics.
         mlp_checkpoint: the ``marl-vlcm pretrain-mlp`` checkpoint of ``mlp-pretrained(-frozen)``.
+        checkpoints / mlp_checkpoints: instead, one checkpoint per pretraining seed: MAPPO seed ``k`` uses
+            entry ``k mod len`` (3 pretraining seeds under 5 MAPPO seeds: 0, 1, 2, 0, 1), so the seed-to-seed
+            spread includes the pretraining's. ``results.json`` records each one's steps and seed.
         tasks: tasks to train on; critics: keys of ``CRITICS`` (all of them by default: the contrasts of
             ``CONTRASTS`` need every one).
         seeds: training seeds of every task (``None``: each task's own).
@@ -134,6 +137,8 @@ class CompareConfig:
 
     checkpoint: str | None = None
     mlp_checkpoint: str | None = None
+    checkpoints: list[str] = field(default_factory=list)
+    mlp_checkpoints: list[str] = field(default_factory=list)
     tasks: list[CompareTask] = field(default_factory=default_tasks)
     critics: list[str] = field(default_factory=lambda: list(CRITICS))
     seeds: list[int] | None = None
@@ -198,6 +203,13 @@ def task_seeds(cfg: CompareConfig, task: CompareTask) -> list[int]:
     return list(cfg.seeds if cfg.seeds is not None else task.seeds if task.seeds is not None else [0, 1, 2])
 
 
+def checkpoint_for(cfg: CompareConfig, setting: str, seed: int) -> str | None:
+    """The checkpoint of ``setting`` (``checkpoint`` or ``mlp_checkpoint``) that MAPPO seed ``seed`` loads:
+    entry ``seed mod len`` of the per-pretraining-seed list when there is one, else the single one."""
+    several = getattr(cfg, f"{setting}s")
+    return several[seed % len(several)] if several else getattr(cfg, setting)
+
+
 def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, run_dir: Path) -> list[str]:
     """The ``marl-vlcm train`` overrides of one run: the task's preset (``critic.*`` keys for the MLP critics
     only), the job's budget, the critic's own overrides, then ``train_overrides``."""
@@ -220,7 +232,8 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
         settings["eval.sampled"] = True  # the sampled policy's return, reported beside the deterministic one
     else:
         settings["eval.episodes"] = 0
-    own = [a.format(checkpoint=cfg.checkpoint, mlp_checkpoint=cfg.mlp_checkpoint) for a in CRITICS[critic]]
+    own = [a.format(checkpoint=checkpoint_for(cfg, "checkpoint", seed),
+                    mlp_checkpoint=checkpoint_for(cfg, "mlp_checkpoint", seed)) for a in CRITICS[critic]]
     args = [f"env={task.env}", f"seed={seed}", f"run_dir={run_dir}", *own,
             *[override(k, v) for k, v in settings.items() if k != "logger.wandb"], *logger_args(cfg.logger)]
     args += [override(f"+env.overrides.{k}", v) for k, v in task.overrides.items()]
@@ -248,7 +261,10 @@ def validate(cfg: CompareConfig) -> None:
         raise ValueError(f"critics=[] is invalid; valid: one or more of {', '.join(CRITICS)}")
     for critic in cfg.critics:
         setting = CHECKPOINT_OF.get(critic)
-        if setting and not getattr(cfg, setting):
+        if setting and getattr(cfg, setting) and getattr(cfg, f"{setting}s"):
+            raise ValueError(f"{setting}= and {setting}s= are both set; valid: one of them (a list gives MAPPO seed "
+                             f"k the entry k mod its length)")
+        if setting and not (getattr(cfg, setting) or getattr(cfg, f"{setting}s")):
             made_by = "marl-vlcm pretrain-mlp" if setting == "mlp_checkpoint" else "marl-vlcm pretrain"
             raise ValueError(f"critic {critic} needs {setting}=<{made_by} run_dir>/checkpoint (without it the critic "
                              "would be untrained)")

@@ -46,7 +46,8 @@ def record(cfg: CompareConfig, args: list[str], critic: str, config: Any | None 
     ``threads``), its resolved train config, its code scope (:func:`marl_vlcm.grid.code_scope`) and the
     fingerprints (weights and config) of the checkpoints its critic loads."""
     setting = CHECKPOINT_OF.get(critic)
-    loads = {"vlcm" if setting == "checkpoint" else "mlp": getattr(cfg, setting)} if setting else {}
+    chosen = [a.split("=", 1)[1] for a in args if a.startswith("critic.checkpoint=")]  # the seed's (train_args)
+    loads = {"vlcm" if setting == "checkpoint" else "mlp": chosen[-1]} if setting and chosen else {}
     out = {"args": sorted(a for a in args if not a.startswith(("run_dir=", "threads="))),
            "code": grid.code_scope(args),
            "checkpoints": {k: grid.checkpoint_fingerprint(v) for k, v in loads.items()}}
@@ -92,3 +93,29 @@ def grid_runs(cfg: CompareConfig, root: Path, configs: list[Any] | None = None) 
                                 replay_differences if cfg.replay else None,
                                 extra={"args": args, "threads": cfg.threads}))
     return out
+
+
+def checkpoint_provenance(cfg: CompareConfig) -> dict[str, list[dict[str, Any]]]:
+    """Per checkpoint setting, each pretrained checkpoint the grid loads: its path, the optimizer steps it
+    was trained for and reached, its pretraining seed, and the MAPPO seeds that load it."""
+    from marl_vlcm.critics.mlp.config import read_checkpoint_config
+    from marl_vlcm.hub import read_card
+
+    seeds = sorted({s for t in cfg.tasks for s in task_seeds(cfg, t)})
+    out: dict[str, list[dict[str, Any]]] = {}
+    for setting in ("checkpoint", "mlp_checkpoint"):
+        paths = getattr(cfg, f"{setting}s") or ([getattr(cfg, setting)] if getattr(cfg, setting) else [])
+        rows = []
+        for i, path in enumerate(paths):
+            if setting == "checkpoint":
+                card = read_card(path)
+                trained = {"steps": card.get("recipe", {}).get("steps"), "step": card.get("step"),
+                           "seed": card.get("recipe", {}).get("seed")}
+            else:
+                training = read_checkpoint_config(path)["training"]
+                trained = {"steps": training.get("steps"), "step": training.get("steps"), "seed": training.get("seed")}
+            rows.append({"path": str(path), **trained, "mappo_seeds": [s for s in seeds if s % len(paths) == i]})
+        if rows:
+            out[setting] = rows
+    return out
+
