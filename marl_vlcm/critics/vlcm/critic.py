@@ -378,11 +378,12 @@ class VlcmCritic(Critic):
         layers ``first_tuned_layer..`` and the heads only, in batches of ``window_batch`` windows, longest
         first, each cut after its longest window's last state. Windows of several prompt lengths share a
         batch, their prompts left-padded (masked out): fewer, larger calls than one per prompt length."""
-        windows = self._windows[rows]
-        lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
-        steps = windows["valid"].sum(1)
-        per_step = windows["frame_tokens"].shape[2] + 1
-        worlds = windows.get_non_tensor("world")
+        chosen = rows.tolist()  # only what is read, not a gather of the windows' tensors
+        prompts, all_worlds = self._windows.get_non_tensor("prompt"), self._windows.get_non_tensor("world")
+        lengths = torch.tensor([len(self.model.prompt_ids(prompts[j])) for j in chosen])
+        worlds = [all_worlds[j] for j in chosen]
+        steps = self._windows["valid"][rows].sum(1)
+        per_step = self._windows["frame_tokens"].shape[2] + 1
         values = torch.zeros(len(rows), self.horizon, device=self.model.value_shift.device)
         for batch in torch.argsort(self.horizon - steps, stable=True).split(self.cfg.window_batch):
             cut, longest = int(steps[batch].max()), int(lengths[batch].max())
