@@ -61,7 +61,7 @@ for seed in $SEEDS; do
 done
 
 # 3. evaluation: the main table and the prompt swap, on the same 200 test clips per world
-SPLITS="splits={id: [$ROOT/data/id-test], ood: [$ROOT/data/ood-test], heldout: [$ROOT/data/heldout-test]}"
+SPLITS="+splits={id: [$ROOT/data/id-test], ood: [$ROOT/data/ood-test], heldout: [$ROOT/data/heldout-test]}"
 for critic in vlcm constant mlp-code mlp; do
   for seed in $SEEDS; do
     out="$ROOT/$critic/seed$seed/evaluation"

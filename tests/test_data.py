@@ -150,7 +150,10 @@ def test_collection_resumes_to_identical_files(dataset: Path, tmp_path: Path, mo
         assert digest(out / name) == digest(dataset / name), name
     resumed = json.loads((out / "manifest.json").read_text())
     reference = json.loads((dataset / "manifest.json").read_text())
-    assert resumed["shards"] == reference["shards"]
+    assert resumed["shards"] == reference["shards"] and resumed["prompt"] == reference["prompt"]
+    finished = digest(out / "manifest.json")
+    cli.main(args)  # a rerun of the finished collection reuses every shard and rewrites the manifest unchanged
+    assert digest(out / "manifest.json") == finished
     with pytest.raises(ValueError, match="another config"):
         run_collect(out, seed=1)
 

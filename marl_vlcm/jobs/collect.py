@@ -289,6 +289,10 @@ class WorldCollector:
         if cfg.max_steps is not None:
             overrides = {**overrides, "max_steps": cfg.max_steps}
         self.env = make(env_name, **{**overrides, "resolution": cfg.resolution})
+        # the world's prompt before any episode (each episode's own, with its goals, is in its sidecar): the
+        # manifest must not depend on which episodes this sitting ran, so a rerun that reuses every shard
+        # rewrites it byte for byte
+        self.prompt = self.env.prompt
         self.overrides = overrides
         self.levels = list(cfg.levels)
         self.policies = [LevelPolicy(level, self.env) for level in self.levels]
@@ -402,7 +406,7 @@ class WorldCollector:
             print(f"warning: {warning}")
         frames = sum(r["steps"] for r in records)
         manifest = {
-            "schema_version": SCHEMA_VERSION, "world": self.env_name, "prompt": self.env.prompt,
+            "schema_version": SCHEMA_VERSION, "world": self.env_name, "prompt": self.prompt,
             "config": self.fingerprint(), "world_config": dataclasses.asdict(self.env.config),
             "shards": [{k: s[k] for k in ("name", "samples", "bytes", "sha256", "sample_sha256") if k in s}
                        for s in sidecars],
