@@ -81,7 +81,7 @@ def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[st
                    "verdict": v["verdict"]["spearman"]} for k, v in diff.items() if k.startswith("ood/")}
         steps_up.append({"from": low, "to": high, "ood_spearman": ood,
                          "improves": any(v["verdict"] == "better" for v in ood.values())})
-    chosen = next((s["from"] for s in steps_up if not s["improves"]), budgets[-1] if budgets else None)
+    chosen = next((s["from"] for s in steps_up if not s["improves"]), budgets[-1] if len(budgets) > 1 else None)
     levelled = any(not s["improves"] for s in steps_up)
     return {"chosen": chosen, "levelled_off": levelled, "steps_up": steps_up,
             "rule": "the smallest budget whose next budget raises the OOD Spearman of no OOD world with a paired "
@@ -134,8 +134,11 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
         cells = ", ".join(f"{w} {format_with_ci(v['difference'], v['ci'], '+.3f')} ({v['verdict']})"
                           for w, v in step["ood_spearman"].items())
         lines.append(f"- {step['from']} -> {step['to']} steps: {cells}")
-    tail = "" if choice["levelled_off"] else " (still improving at the largest finished budget)"
-    lines += ["", f"Chosen budget: {choice['chosen']} steps{tail}."]
+    if choice["chosen"] is None:
+        lines += ["", "No budget chosen yet: the rule needs two finished budgets."]
+    else:
+        tail = "" if choice["levelled_off"] else " (still improving at the largest finished budget)"
+        lines += ["", f"Chosen budget: {choice['chosen']} steps{tail}."]
     return "\n".join(lines) + "\n"
 
 
