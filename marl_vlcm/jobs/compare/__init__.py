@@ -1,13 +1,15 @@
 """``marl-vlcm compare checkpoint=VLCM mlp_checkpoint=MLP``: does a pretrained critic make MAPPO learn better
 or faster than a learned one, in and out of distribution?
 
-The defaults are the protocol: Offroad ID (``offroad-3ag``, terrain 0) and OOD (terrain 7; the 5-robot team
-on terrain 7; ``avoid_rough`` on terrain 7, a new prompt), ``preset=offroad``, 614,400 frames (32 batches;
-1,228,800 on ``avoid_rough``), 5 seeds; RWARE ``rware-tiny-2ag`` (ID) and ``rware-tiny-4ag`` (OOD),
-``preset=rware``, ``budgets.rware`` frames, 3 seeds. Critics: ``mlp`` (from scratch), ``mlp-pretrained``
-(``marl-vlcm pretrain-mlp`` on the VLCM's dataset and targets: the control for "pretrained"), ``vlcm-frozen``
-and ``vlcm-lora``. Every run gets the task's preset (its ``critic.*`` keys only for the MLP critics) and the
-same frames; the VLCM critics also need ``algorithm.value_norm=false``.
+The defaults are the protocol (docs/compare.md), with the planner hint off for the actor and every critic:
+Offroad ID (``offroad-3ag``, terrain 0) and OOD (terrain 7; the 5-robot team on terrain 7; two constraints stated
+in the prompt only, ``keep_out_north`` seen in pretraining and ``keep_out_west`` held out), ``preset=offroad``,
+1,228,800 frames, 5 seeds; RWARE ``rware-tiny-2ag`` (ID) and ``rware-tiny-4ag`` (OOD), ``preset=rware``, 5M
+frames, 3 seeds, with ``mlp``, ``mlp-pretrained`` and ``vlcm-head``. Critics (:data:`CRITICS`): ``mlp`` (MAPPO's
+own), ``mlp-obs``, ``mlp-pretrained``, ``mlp-pretrained-frozen``, ``vlcm-frozen``, ``vlcm-head`` and ``vlcm-lora``
+(top layer); every one but ``mlp`` without value normalisation, so each contrast of :data:`CONTRASTS` (a paired
+difference over seeds, BCa CI, Holm-corrected over the report) differs in one thing. ``checkpoints`` /
+``mlp_checkpoints`` give MAPPO seed k the pretraining seed k mod their length.
 
 Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, run by the grid
 runner (:mod:`marl_vlcm.grid`, whose docstring states when a finished run is reused, resumed or rerun; a
@@ -19,8 +21,9 @@ The job's modules: :mod:`.config` (tasks, critics, train arguments, validation),
 :mod:`.references` (expert and random returns), :mod:`marl_vlcm.stats` (every statistic) and
 :mod:`.report` (``report.md``). Outputs (``run_dir``): ``results.json``; per task a plot of the return (95%
 bootstrap bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
-Spearman; per world family rliable aggregates (IQM with stratified-bootstrap CIs, probability of
-improvement over ``mlp``, performance profiles); ``report.md`` and a self-contained ``report.html``.
+Spearman; the paired contrasts; per world family rliable aggregates (IQM, mean and optimality gap with
+stratified-bootstrap CIs, probability of improvement over ``mlp``, performance profiles); ``report.md`` and a
+self-contained ``report.html``.
 """
 
 from __future__ import annotations

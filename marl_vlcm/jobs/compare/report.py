@@ -15,7 +15,8 @@ from marl_vlcm.stats import Interval, improvement_text
 REPORT = Template("""# Critic comparison
 
 ${partial}MAPPO with each critic on each task, the same frames and hyperparameters for every critic but the critic's \
-own (the VLCM critics run without value normalisation, which they refuse). Scores read `${metric}`${metric_note}; \
+own (every critic but mlp runs without value normalisation: pretrained critics predict returns on their own \
+scale). Scores read `${metric}`${metric_note}; \
 final return: the mean of each run's last ${final_points} point(s). Brackets: 95% bootstrap CIs over seeds. AUC: the \
 mean return over training (area under the curve / frames). Frames to 90%: the first point at or above 90% of the \
 zero-noise expert's return, as censored data: the median over all seeds with the unreached ones counted past the \
