@@ -46,6 +46,7 @@ from marl_vlcm.grid import hydra_value  # noqa: E402
 
 from common import machine  # noqa: E402
 
+CRITICS = ("vlcm", "mlp")
 RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
            "mc": ["target=mc", "data.clip.bootstrap=false"]}
 HINTS = ("on", "off")
@@ -64,6 +65,12 @@ TINY = {"split_id": "tiny-id", "split_ood": "tiny-ood", "train_episodes": 5, "ca
 TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8",
                  "data.workers=0", "batch_size=4", "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2",
                  "warmup_steps=1", "stats_clips=16", "calibration_clips_per_episode=2"]
+TINY_PRETRAIN_MLP = ["horizon=6", "batch_size=16"]
+
+
+def runs_dir_name(critic: str, clips_kind: str) -> str:
+    """The folder under ``--root`` that holds a plan's runs."""
+    return "runs-mlp" if critic == "mlp" else "runs-causal" if clips_kind == "causal" else "runs"
 
 
 def split_worlds(split: str) -> list[dict[str, Any]]:
@@ -140,11 +147,15 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
 def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int,
                data: dict[str, list[str]]) -> dict[str, Any]:
     """Everything a run's results depend on (compared on resume)."""
-    pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]", f"data.calibration=[{','.join(data['calib'])}]",
-                f"model.mode={args.mode}", f"steps={args.steps}", f"checkpoint_every={max(1, args.steps // 4)}",
-                f"seed={seed}", *([f"threads={args.threads}"] if args.threads else []), *CLIPS[args.clips_kind],
-                *COMMON, *RECIPES[recipe],
-                *args.pretrain_extra]
+    threads = [f"threads={args.threads}"] if args.threads else []
+    if args.critic == "mlp":  # the observation-MLP control: the same training episodes, gamma, horizon and target
+        pretrain = ["pretrain-mlp", f"data=[{','.join(data['train'])}]", f"target={recipe}", f"steps={args.steps}",
+                    f"seed={seed}", *threads, *args.pretrain_extra]
+    else:
+        pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]",
+                    f"data.calibration=[{','.join(data['calib'])}]", f"model.mode={args.mode}", f"steps={args.steps}",
+                    f"checkpoint_every={max(1, args.steps // 4)}", f"seed={seed}", *threads, *CLIPS[args.clips_kind],
+                    *COMMON, *RECIPES[recipe], *args.pretrain_extra]
     evaluate = [f"+splits={{id: [{','.join(data['test-id'])}], ood: [{','.join(data['test-ood'])}]}}",
                 f"clips={args.clips}", f"bootstrap_resamples={args.resamples}",
                 f"adapt_episodes={hydra_value(args.adapt)}"]
@@ -158,9 +169,9 @@ def grid_run(config: dict[str, Any], run_dir: Path):
 
     log = run_dir / "run.log"
     pretrain, evaluation = config["pretrain"], run_dir / "evaluation"
+    resume = run_dir / "trainer_state.pt" if pretrain[0] == "pretrain" else None  # pretrain-mlp takes a minute
     return GridRun(run_dir.name, run_dir, [
-        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log,
-             run_dir / "trainer_state.pt"),
+        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log, resume),
         Step("evaluate-critic", [f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"], f"run_dir={evaluation}"],
              evaluation / "evaluation.json", log)], record=config)
 
@@ -177,8 +188,10 @@ def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
                    (line.split(",") for line in step_seconds.read_text().splitlines() if line)}
         # the median: a step that spanned a pause (a stopped or suspended job) does not move it
         train_wall_s, s_per_step = sum(seconds.values()), float(np.median(list(seconds.values())))
-    else:
+    elif "final" in summary:
         train_wall_s, s_per_step = summary.get("train_wall_s"), summary["final"].get("time/s_per_step")
+    else:  # pretrain-mlp: its wall-clock (reading the data included)
+        train_wall_s, s_per_step = summary["wall_s"], summary["wall_s"] / summary["steps"]
     return {"seed": config["seed"], "steps": summary["steps"], "train_wall_s": train_wall_s, "s_per_step": s_per_step,
             "evaluation": read_json(evaluation / "evaluation.json"), "predictions": str(evaluation / "predictions.csv")}
 
@@ -356,6 +369,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--hints", nargs="+", default=list(HINTS), choices=list(HINTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=300, help="optimizer steps of every run (equal for all recipes)")
+    parser.add_argument("--critic", default="vlcm", choices=list(CRITICS),
+                        help="vlcm: marl-vlcm pretrain; mlp: the observation-MLP control (marl-vlcm pretrain-mlp on "
+                             "the same training episodes and target; its runs go to <root>/runs-mlp and --out gets "
+                             "an _mlp suffix; it has no intervals, so its PICP is not a coverage)")
     parser.add_argument("--mode", default="lora", choices=["frozen", "lora"])
     parser.add_argument("--clips-kind", default="forward", choices=list(CLIPS),
                         help="forward: the paper's evaluation clips; causal: the clips of MAPPO's critic=vlcm (its "
@@ -383,15 +400,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.tiny:  # the tiny scale's defaults; arguments given explicitly still win
         parser.set_defaults(**TINY)
         args = parser.parse_args(argv)
-        args.pretrain_extra = TINY_PRETRAIN + args.pretrain_extra
+        args.pretrain_extra = (TINY_PRETRAIN_MLP if args.critic == "mlp" else TINY_PRETRAIN) + args.pretrain_extra
     args.threads = args.threads or None
-    causal = args.clips_kind == "causal"
     if args.tag is not None and not args.tag.replace("-", "").replace("_", "").isalnum():
         raise SystemExit(f"--tag {args.tag!r} is invalid; valid: letters, digits, '-' and '_'")
+    runs_dir = runs_dir_name(args.critic, args.clips_kind)
     if args.out is None:
-        name = ("critic_protocol_causal" if causal else "critic_protocol") + (f"_{args.tag}" if args.tag else "")
-        args.out = ROOT / "benchmarks" / "results" / name
-    runs_dir = "runs-causal" if causal else "runs"
+        name = "critic_protocol" + {"runs": "", "runs-causal": "_causal", "runs-mlp": "_mlp"}[runs_dir]
+        args.out = ROOT / "benchmarks" / "results" / (name + (f"_{args.tag}" if args.tag else ""))
     root = args.root.resolve()
     started = time.perf_counter()
     data = collect_data(args, root)

@@ -13,10 +13,13 @@ The chosen budget: the smallest budget whose doubling raises the OOD Spearman of
 seeds). When the largest budget still improves on the one before, it is chosen and the report says the
 curve had not levelled off.
 
+``--critic mlp`` draws the same curve for the observation-MLP control (``marl-vlcm pretrain-mlp`` on the same
+training episodes and target, budgets 750 to 12,000 steps of 256 states; it has no interval, so no PICP).
+
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/pretrain_budget.py --tag tiny4tok --reuse 300=tiny4tok
---extra model.backbone=tiny-4tok [--parallel 2]`` (resumable: a rerun skips finished runs, and a killed run
-resumes from its trainer state); ``--report`` writes the figures of the budgets whose runs are all finished
-(``benchmarks/results/pretrain_budget_<tag>.{json,md,png}``).
+--extra model.backbone=tiny-4tok [--parallel 2]``; the MLP's: ``... --critic mlp --tag mlp`` (resumable: a rerun
+skips finished runs, and a killed run resumes from its trainer state); ``--report`` writes the figures of the
+budgets whose runs are all finished (``benchmarks/results/pretrain_budget_<tag>.{json,md,png}``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ import protocol_variants  # noqa: E402
 from common import machine  # noqa: E402
 
 SHOWN = ("spearman", "mse", "bias", "picp")
+# doublings from the MA-VLCM's 300 steps of 4 clips; the MLP control's around its 3,000 steps of 256 states
+BUDGETS = {"vlcm": [300, 600, 1200, 2400], "mlp": [750, 1500, 3000, 6000, 12000]}
 
 
 def budget_tags(args: argparse.Namespace) -> dict[int, str]:
@@ -47,7 +52,8 @@ def budget_tags(args: argparse.Namespace) -> dict[int, str]:
 
 def protocol_args(args: argparse.Namespace, budget: int, tag: str, report: bool) -> list[str]:
     out = args.root / "budget" / f"critic_protocol_{tag}"
-    return ["--root", str(args.root), "--clips-kind", args.clips_kind, "--recipes", args.recipe, "--hints", args.hint,
+    return ["--root", str(args.root), "--critic", args.critic, "--clips-kind", args.clips_kind,
+            "--recipes", args.recipe, "--hints", args.hint,
             "--seeds", *map(str, args.seeds), "--steps", str(budget), "--tag", tag, "--parallel", str(args.parallel),
             "--out", str(out), *(["--pretrain-extra", *args.extra] if args.extra else []),
             *(["--report"] if report else []), *(["--tiny"] if args.tiny else [])]
@@ -70,7 +76,7 @@ def budget_results(args: argparse.Namespace, budget: int, tag: str) -> dict[str,
 def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[str, Any]:
     """The chosen budget by the module docstring's rule, with the paired OOD Spearman difference of each
     doubling (or step to the next finished budget) per OOD world."""
-    runs = args.root / ("runs-causal" if args.clips_kind == "causal" else "runs")
+    runs = args.root / critic_protocol.runs_dir_name(args.critic, args.clips_kind)
     budgets = sorted(finished)
     steps_up = []
     for low, high in zip(budgets, budgets[1:]):
@@ -120,15 +126,16 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     from marl_vlcm.stats import format_with_ci
 
     budgets = sorted(curve)
-    lines = [f"# Pretraining budget curve: {meta['tag']}", "", f"`{meta['command']}`", "",
+    shown = SHOWN if meta["critic"] == "vlcm" else tuple(k for k in SHOWN if k != "picp")  # the MLP has no interval
+    lines = [f"# Pretraining budget curve: {meta['tag']} ({meta['critic']})", "", f"`{meta['command']}`", "",
              f"{meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}; one thread per run.", "",
-             "| world | steps | core-hours/run | " + " | ".join(SHOWN) + " |", "|---|---|---|" + "---|" * len(SHOWN)]
+             "| world | steps | core-hours/run | " + " | ".join(shown) + " |", "|---|---|---|" + "---|" * len(shown)]
     for world in sorted({w for b in budgets for w in curve[b]["worlds"]}):
         for b in budgets:
             m = curve[b]["worlds"][world]["mean"]
             hours = float(np.mean(curve[b]["train_wall_s"])) / 3600
             lines.append(f"| {world} | {b} | {hours:.2f} | "
-                         + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in SHOWN) + " |")
+                         + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in shown) + " |")
     lines += ["", f"Rule: {choice['rule']}.", ""]
     for step in choice["steps_up"]:
         cells = ", ".join(f"{w} {format_with_ci(v['difference'], v['ci'], '+.3f')} ({v['verdict']})"
@@ -146,7 +153,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol")
     parser.add_argument("--tag", required=True, help="the variant (runs <tag>-s<steps>-...)")
-    parser.add_argument("--budgets", nargs="+", type=int, default=[300, 600, 1200, 2400])
+    parser.add_argument("--critic", default="vlcm", choices=list(critic_protocol.CRITICS),
+                        help="vlcm: the MA-VLCM; mlp: the observation-MLP control (marl-vlcm pretrain-mlp)")
+    parser.add_argument("--budgets", nargs="+", type=int, default=None,
+                        help=f"optimizer steps (default: {BUDGETS})")
     parser.add_argument("--reuse", nargs="*", default=[], help="BUDGET=TAG: a finished plan of that budget")
     parser.add_argument("--extra", nargs="*", default=[], help="more pretrain overrides (every run)")
     parser.add_argument("--recipe", default="mc", choices=list(critic_protocol.RECIPES))
@@ -159,6 +169,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--tiny", action="store_true", help="the protocol's minutes-long smoke scale (not for results)")
     parser.add_argument("--out", type=Path, default=None, help="results prefix (default benchmarks/results/...)")
     args = parser.parse_args(argv)
+    args.budgets = args.budgets or BUDGETS[args.critic]
     tags = budget_tags(args)
     if not args.report:
         for budget, tag in tags.items():  # the cheapest first: a sitting that ends early leaves whole budgets
@@ -168,7 +179,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise SystemExit("no budget has all its runs finished yet")
     choice = choose_budget(args, {b: tags[b] for b in curve})
     meta = {"machine": machine(), "command": "python benchmarks/pretrain_budget.py " + " ".join(argv or sys.argv[1:]),
-            "tag": args.tag, "tags": {str(b): t for b, t in tags.items()}, "recipe": args.recipe, "hint": args.hint,
+            "critic": args.critic, "tag": args.tag, "tags": {str(b): t for b, t in tags.items()},
+            "recipe": args.recipe, "hint": args.hint,
             "seeds": args.seeds, "finished_budgets": sorted(curve),
             "unfinished_budgets": [b for b in args.budgets if b not in curve]}
     out = args.out or ROOT / "benchmarks" / "results" / f"pretrain_budget_{args.tag}"

@@ -163,3 +163,8 @@ def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     assert (step["from"], step["to"]) == (2, 4) and all(k.startswith("ood/") for k in step["ood_spearman"])
     assert (tmp_path / "result.png").stat().st_size > 1000 and "Chosen budget" in (tmp_path / "result.md").read_text()
     assert budget.main([*args, "--report"])["curve"].keys() == payload["curve"].keys()
+    # the observation-MLP control's curve on the same data: pretrain-mlp runs of their own, no PICP column
+    mlp = budget.main(["--critic", "mlp", *args[:1], "mlp", *args[2:-1], str(tmp_path / "mlp")])
+    assert mlp["finished_budgets"] == [2, 4] and mlp["critic"] == "mlp" and mlp["choice"]["chosen"] in (2, 4)
+    assert (tmp_path / "root/runs-mlp/mlp-s4-mc-hint-off-seed1/checkpoint/config.json").exists()
+    assert "| picp |" not in (tmp_path / "mlp.md").read_text().splitlines()[6]
