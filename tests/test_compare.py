@@ -319,3 +319,25 @@ def test_each_mappo_seed_loads_its_pretraining_seed(tmp_path: Path) -> None:
     compare.validate(cfg)
     with pytest.raises(ValueError, match="mlp_checkpoint= and mlp_checkpoints= are both set"):
         compare.validate(CompareConfig(mlp_checkpoint=paths[0], mlp_checkpoints=paths, critics=["mlp-pretrained"]))
+
+
+def test_a_task_loads_its_own_pretrained_critics(tmp_path: Path) -> None:
+    """A task's own ``mlp_checkpoints`` (a language task's critics pretrained on ``id-lang``) replace the
+    job's for its runs only; the provenance names which tasks load which; a task without any is refused."""
+    from marl_vlcm.jobs.compare.runs import checkpoint_provenance
+
+    job, own = (str(mlp_checkpoint(tmp_path / name, i)) for i, name in enumerate(("job", "own")))
+    cfg = CompareConfig(mlp_checkpoint=job, critics=["mlp-pretrained"], seeds=[0, 1])
+    cfg.tasks[3].mlp_checkpoints = [own]
+
+    def loaded(task: int) -> str:
+        return next(a for a in compare.train_args(cfg, cfg.tasks[task], "mlp-pretrained", 0, Path("r"))
+                    if a.startswith("critic.checkpoint="))
+
+    assert loaded(3) == f"critic.checkpoint={own}" and loaded(0) == f"critic.checkpoint={job}"
+    rows = {row["path"]: row for row in checkpoint_provenance(cfg)["mlp_checkpoint"]}
+    assert rows[own]["tasks"] == [cfg.tasks[3].name] and cfg.tasks[3].name not in rows[job]["tasks"]
+    compare.validate(cfg)
+    cfg.mlp_checkpoint = None
+    with pytest.raises(ValueError, match=f"task {cfg.tasks[0].name} has neither"):
+        compare.validate(cfg)

@@ -53,7 +53,10 @@ VALUE_KEYS = {"train/value_ev_mc": "explained variance (MC)", "train/value_spear
 class CompareTask:
     """One task. ``split``: ``id`` or ``ood``; ``preset``: the ``marl_vlcm/conf/preset`` file whose settings
     every run gets; ``total_frames`` / ``seeds``: its budget (``None``: the job's ``budgets[<family>]`` /
-    ``seeds``); ``critics``: the job's critics it runs (``None``: all of them)."""
+    ``seeds``); ``critics``: the job's critics it runs (``None``: all of them); ``checkpoints`` /
+    ``mlp_checkpoints``: the pretrained critics this task loads instead of the job's (``None``: the job's),
+    e.g. a language task's critics pretrained on ``id-lang``, whose prompts state the constraints
+    (``tasks.3.checkpoints=[...]``)."""
 
     name: str = "rware-tiny-2ag"
     env: str = "rware-tiny-2ag"
@@ -63,6 +66,8 @@ class CompareTask:
     total_frames: int | None = None
     seeds: list[int] | None = None
     critics: list[str] | None = None
+    checkpoints: list[str] | None = None
+    mlp_checkpoints: list[str] | None = None
 
 
 def default_tasks() -> list[CompareTask]:
@@ -203,11 +208,21 @@ def task_seeds(cfg: CompareConfig, task: CompareTask) -> list[int]:
     return list(cfg.seeds if cfg.seeds is not None else task.seeds if task.seeds is not None else [0, 1, 2])
 
 
-def checkpoint_for(cfg: CompareConfig, setting: str, seed: int) -> str | None:
-    """The checkpoint of ``setting`` (``checkpoint`` or ``mlp_checkpoint``) that MAPPO seed ``seed`` loads:
-    entry ``seed mod len`` of the per-pretraining-seed list when there is one, else the single one."""
-    several = getattr(cfg, f"{setting}s")
-    return several[seed % len(several)] if several else getattr(cfg, setting)
+def checkpoint_list(cfg: CompareConfig, setting: str, task: CompareTask | None = None) -> list[str]:
+    """The checkpoints of ``setting`` (``checkpoint`` or ``mlp_checkpoint``) that ``task`` loads, one per
+    pretraining seed: the task's own list, else the job's list, else the job's single one."""
+    own = getattr(task, f"{setting}s") if task is not None else None
+    if own:
+        return list(own)
+    single = getattr(cfg, setting)
+    return list(getattr(cfg, f"{setting}s")) or ([single] if single else [])
+
+
+def checkpoint_for(cfg: CompareConfig, setting: str, seed: int, task: CompareTask | None = None) -> str | None:
+    """The checkpoint of ``setting`` that MAPPO seed ``seed`` of ``task`` loads: entry ``seed mod len`` of
+    :func:`checkpoint_list`."""
+    several = checkpoint_list(cfg, setting, task)
+    return several[seed % len(several)] if several else None
 
 
 def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, run_dir: Path) -> list[str]:
@@ -232,8 +247,8 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
         settings["eval.sampled"] = True  # the sampled policy's return, reported beside the deterministic one
     else:
         settings["eval.episodes"] = 0
-    own = [a.format(checkpoint=checkpoint_for(cfg, "checkpoint", seed),
-                    mlp_checkpoint=checkpoint_for(cfg, "mlp_checkpoint", seed)) for a in CRITICS[critic]]
+    own = [a.format(checkpoint=checkpoint_for(cfg, "checkpoint", seed, task),
+                    mlp_checkpoint=checkpoint_for(cfg, "mlp_checkpoint", seed, task)) for a in CRITICS[critic]]
     args = [f"env={task.env}", f"seed={seed}", f"run_dir={run_dir}", *own,
             *[override(k, v) for k, v in settings.items() if k != "logger.wandb"], *logger_args(cfg.logger)]
     args += [override(f"+env.overrides.{k}", v) for k, v in task.overrides.items()]
@@ -264,10 +279,12 @@ def validate(cfg: CompareConfig) -> None:
         if setting and getattr(cfg, setting) and getattr(cfg, f"{setting}s"):
             raise ValueError(f"{setting}= and {setting}s= are both set; valid: one of them (a list gives MAPPO seed "
                              f"k the entry k mod its length)")
-        if setting and not (getattr(cfg, setting) or getattr(cfg, f"{setting}s")):
-            made_by = "marl-vlcm pretrain-mlp" if setting == "mlp_checkpoint" else "marl-vlcm pretrain"
-            raise ValueError(f"critic {critic} needs {setting}=<{made_by} run_dir>/checkpoint (without it the critic "
-                             "would be untrained)")
+        for task in (t for t in cfg.tasks if setting and critic in task_critics(cfg, t)):
+            if not checkpoint_list(cfg, setting, task):
+                made_by = "marl-vlcm pretrain-mlp" if setting == "mlp_checkpoint" else "marl-vlcm pretrain"
+                raise ValueError(f"critic {critic} needs {setting}=<{made_by} run_dir>/checkpoint (or the task's "
+                                 f"own {setting}s; task {task.name} has neither; without it the critic would be "
+                                 "untrained)")
     if cfg.parallel < 1:
         raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of runs at a time")
     if cfg.metric not in METRICS:

@@ -14,6 +14,7 @@ from marl_vlcm.jobs.compare.config import (
     CHECKPOINT_OF,
     CompareConfig,
     CompareTask,
+    checkpoint_list,
     task_critics,
     task_seeds,
     train_args,
@@ -101,20 +102,25 @@ def checkpoint_provenance(cfg: CompareConfig) -> dict[str, list[dict[str, Any]]]
     from marl_vlcm.critics.mlp.config import read_checkpoint_config
     from marl_vlcm.hub import read_card
 
-    seeds = sorted({s for t in cfg.tasks for s in task_seeds(cfg, t)})
     out: dict[str, list[dict[str, Any]]] = {}
     for setting in ("checkpoint", "mlp_checkpoint"):
-        paths = getattr(cfg, f"{setting}s") or ([getattr(cfg, setting)] if getattr(cfg, setting) else [])
+        groups: dict[tuple[str, ...], list[CompareTask]] = {}  # tasks by the checkpoints they load
+        for task in cfg.tasks:
+            groups.setdefault(tuple(checkpoint_list(cfg, setting, task)), []).append(task)
         rows = []
-        for i, path in enumerate(paths):
-            if setting == "checkpoint":
-                card = read_card(path)
-                trained = {"steps": card.get("recipe", {}).get("steps"), "step": card.get("step"),
-                           "seed": card.get("recipe", {}).get("seed")}
-            else:
-                training = read_checkpoint_config(path)["training"]
-                trained = {"steps": training.get("steps"), "step": training.get("steps"), "seed": training.get("seed")}
-            rows.append({"path": str(path), **trained, "mappo_seeds": [s for s in seeds if s % len(paths) == i]})
+        for paths, tasks in ((p, t) for p, t in groups.items() if p):
+            seeds = sorted({s for t in tasks for s in task_seeds(cfg, t)})
+            for i, path in enumerate(paths):
+                if setting == "checkpoint":
+                    card = read_card(path)
+                    trained = {"steps": card.get("recipe", {}).get("steps"), "step": card.get("step"),
+                               "seed": card.get("recipe", {}).get("seed")}
+                else:
+                    training = read_checkpoint_config(path)["training"]
+                    trained = {"steps": training.get("steps"), "step": training.get("steps"),
+                               "seed": training.get("seed")}
+                rows.append({"path": str(path), **trained, "mappo_seeds": [s for s in seeds if s % len(paths) == i],
+                             "tasks": [t.name for t in tasks]})
         if rows:
             out[setting] = rows
     return out
