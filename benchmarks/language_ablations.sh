@@ -7,13 +7,16 @@
 #   constant   the same, pretrained and evaluated with one constant prompt (the language removed);
 #   mlp-code   the observation MLP plus a one-hot code of the world's constraint (knowing it without words);
 #   mlp        the observation MLP alone (knowing nothing of the constraint).
-# The recipe is the critic evaluation protocol's `mc` cell (benchmarks/critic_protocol.py): forward clips,
-# current actions, Monte-Carlo targets, lr 1e-3, 32 clips per episode, 300 optimizer steps.
+# The recipe is the one of the checkpoints `compare` serves (benchmarks/critic_protocol.py's `mc` cell with
+# causal clips): the tiny-4tok backbone, causal clips with the previous actions (what MAPPO's critic=vlcm
+# reads during a rollout, so the vlcm and mlp runs are also compare's critics for its language tasks),
+# Monte-Carlo targets, lr 1e-3, 32 clips per episode, STEPS optimizer steps for both VLCMs and MLP_STEPS
+# minibatches of 256 states for the MLPs (each its budget from benchmarks/pretrain_budget.py).
 #
 #   ROOT=runs/language PY=.venv/bin/python bash benchmarks/language_ablations.sh
 #
 # A minutes-long smoke of the whole script (not for results):
-#   ROOT=/tmp/language-smoke SEEDS=0 STEPS=4 TRAIN_EPISODES=9 CALIB_EPISODES=9 TEST_EPISODES=9 CLIPS=6 \
+#   ROOT=/tmp/language-smoke SEEDS=0 STEPS=4 MLP_STEPS=4 TRAIN_EPISODES=9 CALIB_EPISODES=9 TEST_EPISODES=9 CLIPS=6 \
 #   COLLECT_EXTRA="max_steps=10 pilot_episodes=0" PRETRAIN_EXTRA="model.gat_hidden=32 model.gat_heads=2 \
 #   batch_size=4 micro_batch=2 data.workers=0 stats_clips=8 warmup_steps=1" bash benchmarks/language_ablations.sh
 #
@@ -23,6 +26,8 @@ ROOT=${ROOT:-runs/language}
 PY=${PY:-.venv/bin/python}
 SEEDS=${SEEDS:-"0 1 2"}
 STEPS=${STEPS:-300}
+MLP_STEPS=${MLP_STEPS:-3000}
+BACKBONE=${BACKBONE:-tiny-4tok}
 CONSTANT_PROMPT=${CONSTANT_PROMPT:-"Jackal robots drive across offroad terrain."}
 TRAIN_EPISODES=${TRAIN_EPISODES:-100}
 CALIB_EPISODES=${CALIB_EPISODES:-50}
@@ -42,8 +47,8 @@ cli collect split=heldout-lang-test seed=2 "episodes=$TEST_EPISODES" "out_dir=$R
 for world in "$ROOT"/data/*/*/; do cli check-data "dir=$world"; done
 
 # 2. pretraining
-RECIPE=(model.mode=lora "steps=$STEPS" "checkpoint_every=$((STEPS / 4))" data.clip.convention=forward
-        data.clip.actions=current data.clip.clips_per_episode=32 lr=1e-3 target=mc data.clip.bootstrap=false
+RECIPE=(model.mode=lora "model.backbone=$BACKBONE" "steps=$STEPS" "checkpoint_every=$(((STEPS + 3) / 4))"
+        data.clip.convention=causal data.clip.actions=previous data.clip.clips_per_episode=32 lr=1e-3 target=mc data.clip.bootstrap=false
         logger.wandb=false "${PRETRAIN_EXTRA[@]}")
 DATA=("data.train=[$ROOT/data/train]" "data.calibration=[$ROOT/data/calib]")
 resume() { [ -f "$1/trainer_state.pt" ] && echo true || echo false; }
@@ -55,7 +60,7 @@ for seed in $SEEDS; do
       "data.clip.constant_prompt='$CONSTANT_PROMPT'"
   for code in true false; do  # the MLPs copy the VLCM card's data, gamma, horizon and target
     name=$([ "$code" = true ] && echo mlp-code || echo mlp)
-    cli pretrain-mlp "like=$ROOT/vlcm/seed$seed/checkpoint" "constraint_code=$code" "steps=$STEPS" "seed=$seed" \
+    cli pretrain-mlp "like=$ROOT/vlcm/seed$seed/checkpoint" "constraint_code=$code" "steps=$MLP_STEPS" "seed=$seed" \
         "run_dir=$ROOT/$name/seed$seed"
   done
 done

@@ -13,7 +13,8 @@ lower is better; ``|bias|`` and ``|picp - 0.9|`` are compared the same way), els
 Run (after both variants' runs are finished):
 ``.venv/bin/python benchmarks/protocol_variants.py --variant tiny4tok --reference tiny``
 (``--recipe mc --hint off --seeds 0 1 2 --clips-kind causal`` by default; writes
-``benchmarks/results/protocol_<variant>_vs_<reference>.{json,md}``).
+``benchmarks/results/protocol_<variant>_vs_<reference>.{json,md}``). Two recipes of one plan pair the same
+way: ``--variant T --reference T --variant-recipe td --reference-recipe mc`` (TD against MC at a budget).
 """
 
 from __future__ import annotations
@@ -120,7 +121,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--clips-kind", default="causal", choices=["forward", "causal"])
     parser.add_argument("--variant", required=True, help="the --tag of the variant")
     parser.add_argument("--reference", required=True, help="the --tag of the reference")
-    parser.add_argument("--recipe", default="mc")
+    parser.add_argument("--recipe", default="mc", help="the recipe of both variants' runs")
+    parser.add_argument("--variant-recipe", default=None, help="the variant's recipe instead (TD against MC: "
+                        "--variant T --reference T --variant-recipe td --reference-recipe mc)")
+    parser.add_argument("--reference-recipe", default=None, help="the reference's recipe instead")
     parser.add_argument("--hint", default="off", choices=["on", "off"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--resamples", type=int, default=2000)
@@ -128,18 +132,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     runs = args.root / ("runs-causal" if args.clips_kind == "causal" else "runs")
-    variant = variant_predictions(runs, args.variant, args.recipe, args.hint, args.seeds)
-    reference = variant_predictions(runs, args.reference, args.recipe, args.hint, args.seeds)
+    recipes = {"variant": args.variant_recipe or args.recipe, "reference": args.reference_recipe or args.recipe}
+    # a variant's label: its tag, with its recipe where the two recipes differ
+    labels = {side: getattr(args, side) + (f"-{recipes[side]}" if len(set(recipes.values())) > 1 else "")
+              for side in recipes}
+    variant = variant_predictions(runs, args.variant, recipes["variant"], args.hint, args.seeds)
+    reference = variant_predictions(runs, args.reference, recipes["reference"], args.hint, args.seeds)
     results = paired_differences(variant, reference, args.resamples)
     meta = {"machine": machine(), "command": "python benchmarks/protocol_variants.py " + " ".join(argv or sys.argv[1:]),
-            "variant": args.variant, "reference": args.reference, "recipe": args.recipe, "hint": args.hint,
+            "variant": labels["variant"], "reference": labels["reference"],
+            "recipe": " vs ".join(dict.fromkeys(recipes.values())), "hint": args.hint,
             "seeds": args.seeds, "resamples": args.resamples}
-    for tag in (args.variant, args.reference):
-        summaries = [json.loads((runs / run_name(tag, args.recipe, args.hint, s) / "summary.json").read_text())
-                     for s in args.seeds]
-        meta[f"{tag}_steps"] = [s["steps"] for s in summaries]
-        meta[f"{tag}_train_wall_s"] = [s.get("train_wall_s") for s in summaries]
-    out = args.out or ROOT / "benchmarks" / "results" / f"protocol_{args.variant}_vs_{args.reference}"
+    for side in recipes:
+        summaries = [json.loads((runs / run_name(getattr(args, side), recipes[side], args.hint, s) / "summary.json")
+                                .read_text()) for s in args.seeds]
+        meta[f"{labels[side]}_steps"] = [s["steps"] for s in summaries]
+        meta[f"{labels[side]}_train_wall_s"] = [s.get("train_wall_s") for s in summaries]
+    out = args.out or ROOT / "benchmarks" / "results" / f"protocol_{labels['variant']}_vs_{labels['reference']}"
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {**meta, "results": results}
     for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, meta, args.metrics))):

@@ -148,6 +148,28 @@ def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
         variants.paired_differences(shifted, reference, resamples=10)
 
 
+def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
+    """``--variant-recipe td --reference-recipe mc``: TD against MC runs of the same tag, labelled by recipe."""
+    spec = importlib.util.spec_from_file_location("protocol_variants", ROOT / "benchmarks" / "protocol_variants.py")
+    variants = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(variants)
+    rng = np.random.default_rng(1)
+    episode = np.repeat(np.arange(30), 4)
+    truth = rng.normal(0, 1, 30)[episode]
+    for recipe, noise in (("td", 0.1), ("mc", 0.9)):
+        for seed in (0, 1):
+            run = tmp_path / "runs-causal" / variants.run_name("t", recipe, "off", seed)
+            (run / "evaluation").mkdir(parents=True)
+            write_predictions(run / "evaluation" / "predictions.csv", truth, truth + rng.normal(0, noise, truth.size),
+                              episode)
+            (run / "summary.json").write_text(json.dumps({"steps": 10}))
+    payload = variants.main(["--root", str(tmp_path), "--variant", "t", "--reference", "t", "--variant-recipe", "td",
+                             "--reference-recipe", "mc", "--seeds", "0", "1", "--resamples", "200",
+                             "--out", str(tmp_path / "out")])
+    assert (payload["variant"], payload["reference"], payload["recipe"]) == ("t-td", "t-mc", "td vs mc")
+    assert payload["results"]["id/w"]["verdict"]["spearman"] == "better" and payload["t-td_steps"] == [10, 10]
+
+
 @pytest.mark.slow
 def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     """``benchmarks/pretrain_budget.py --tiny``: two budgets of two seeds, their paired OOD comparison, the
