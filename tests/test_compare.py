@@ -121,7 +121,7 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     report = (run / "report.md").read_text()
     for text in ("## Who won", "## Across tasks (rliable)", "## Contrasts (paired over seeds)", "reach it)",
                  "optimality gap final", "| final return (sampled policy) | AUC |",
-                 "Spearman (MC)",
+                 "Spearman (MC)", "Pretrained critics (MAPPO seed k", "| MLP | `",
                  "**offroad-2ag** (ID)", "**rware-tiny-2ag** (OOD)"):
         assert text in report, text
     # RWARE in 80 frames: nothing learns, and the report says so rather than naming a winner

@@ -139,7 +139,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     results["aggregate"] = stats.family_aggregates(families, results["tasks"], cfg.critics, BASELINE,
                                                    cfg.bootstrap_reps, MIN_AGGREGATE_RUNS, root)
     text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS,
-                  results["contrast_family"])
+                  results["contrast_family"], results["checkpoints"])
     write_reports(root, text, "marl-vlcm critic comparison")
     grid.write_json(root / "results.json", results)
     print(text)

@@ -26,7 +26,7 @@ batch; unfinished tails excluded), averaged over training.
 
 ${tasks}
 
-## Results per task
+${checkpoints}## Results per task
 
 ${results}
 
@@ -133,10 +133,24 @@ def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: in
     return FAMILY.substitute(family=family, body="\n\n".join(parts))
 
 
+def _checkpoints(provenance: dict[str, list[dict[str, Any]]]) -> str:
+    """The pretrained critics' table (``results.json["checkpoints"]``), or nothing when none is loaded."""
+    rows = [[{"checkpoint": "MA-VLCM", "mlp_checkpoint": "MLP"}[setting], f"`{row['path']}`",
+             row.get("steps"), row.get("seed"), ", ".join(map(str, row["mappo_seeds"])),
+             ", ".join(row.get("tasks", [])) or "all"]
+            for setting, entries in provenance.items() for row in entries]
+    if not rows:
+        return ""
+    return ("Pretrained critics (MAPPO seed k loads its task's entry k mod their number):\n\n"
+            + markdown_table(["critic", "checkpoint", "pretraining steps", "pretraining seed", "MAPPO seeds",
+                              "tasks"], rows) + "\n\n")
+
+
 def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any],
-           pending: Sequence[str] = (), min_runs: int = 3, contrast_family: int = 0) -> str:
-    """``report.md``: protocol, references, per-task table and who won, aggregates, plots; a partial grid
-    (``pending`` runs) says so first."""
+           pending: Sequence[str] = (), min_runs: int = 3, contrast_family: int = 0,
+           checkpoints: dict[str, list[dict[str, Any]]] | None = None) -> str:
+    """``report.md``: protocol, references, the pretrained critics, per-task table and who won, aggregates,
+    plots; a partial grid (``pending`` runs) says so first."""
     partial = ""
     if pending:
         planned = {t.name: len(task_seeds(cfg, t)) for t in cfg.tasks}
@@ -162,7 +176,8 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
     note = EVAL_NOTE.substitute(episodes=cfg.eval_episodes, points=cfg.eval_points) \
         if cfg.metric.startswith("eval/") else TRAIN_NOTE
     return REPORT.substitute(
-        partial=partial, metric=cfg.metric, metric_note=note, final_points=cfg.final_points,
+        partial=partial, checkpoints=_checkpoints(checkpoints or {}), metric=cfg.metric, metric_note=note,
+        final_points=cfg.final_points,
         tasks=markdown_table(["task", "split", "world", "seeds", "frames", "random policy", "zero-noise expert"],
                              task_rows),
         results=markdown_table(["task", "critic", "seeds", "final return", "final return (sampled policy)", "AUC",
