@@ -35,7 +35,9 @@ def test_finished_runs_keep_logs_and_unfinished_ones_their_resume_state(tmp_path
     assert keep_runs.main([str(src), str(dst), "--done", *done])["finished"] == ["a/seed0"]
     assert not (dst / "a/seed0/trainer_state.pt").exists() and not (dst / "a/seed0/checkpoint").exists()
     assert (dst / "a/seed0/evaluation/evaluation.json").is_file()
-    # --models keeps a finished pretraining run's model, the critic a later grid loads
+    # --models keeps a finished pretraining run's model, the critic a later grid loads (of the matching runs)
+    keep_runs.main([str(src), str(dst), "--done", *done, "--models", "b/*"])
+    assert not (dst / "a/seed0/checkpoint").exists()
     keep_runs.main([str(src), str(dst), "--done", *done, "--models"])
     assert (dst / "a/seed0/checkpoint/model.safetensors").is_file() and not (dst / "a/seed0/trainer_state.pt").exists()
 

@@ -6,8 +6,9 @@ holding a ``summary.json``, ``trainer_state.pt`` or ``checkpoint.pt``, not insid
 
 * a **finished** run (every ``--done`` file exists) keeps its logs, records, summaries and evaluations, not
   its resume state (``checkpoint.pt``, ``trainer_state.pt``) and, without ``--models``, not its model
-  (``checkpoint/``); ``--models`` keeps the pretrained critics a later grid loads (a ``checkpoint/`` folder
-  of a tiny MA-VLCM is about 2 MB);
+  (``checkpoint/``); ``--models [GLOB ...]`` keeps the pretrained critics a later grid loads, of every run
+  or of the runs whose path under ``SRC`` matches a pattern (a ``checkpoint/`` folder of a tiny MA-VLCM is
+  about 2 MB);
 * an **unfinished** run keeps its latest resume state too, so the grid's command resumes it.
 
 Stage checkpoints (``checkpoints/``) are never kept. A finished run's resume state left in ``DST`` by an
@@ -15,12 +16,13 @@ earlier copy is removed. Files are written atomically. To continue from a fresh 
 ``SRC`` (``cp -r DST/. SRC/``) and run the grid's command.
 
 ``python tools/keep_runs.py runs/critic_protocol/runs-causal benchmarks/runs/critic_protocol/runs-causal
---done summary.json evaluation/evaluation.json --models``
+--done summary.json evaluation/evaluation.json --models 'tiny4tok-s1200-*'``
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import os
 import shutil
 import sys
@@ -52,13 +54,16 @@ def kept_files(run: Path, finished: bool, models: bool) -> list[Path]:
     return out
 
 
-def keep(src: Path, dst: Path, done: list[str], models: bool) -> dict[str, list[str]]:
-    """Copy the kept files of every run folder under ``src`` to ``dst``; ``{"finished", "unfinished"}``."""
+def keep(src: Path, dst: Path, done: list[str], models: list[str] | None) -> dict[str, list[str]]:
+    """Copy the kept files of every run folder under ``src`` to ``dst``; ``{"finished", "unfinished"}``.
+    ``models``: the patterns of the runs whose model is kept (``[]``: every run; ``None``: none)."""
     report: dict[str, list[str]] = {"finished": [], "unfinished": []}
     for run in run_folders(src):
         finished = all((run / name).is_file() for name in done)
+        name = str(run.relative_to(src))
+        model = models is not None and (not models or any(fnmatch.fnmatch(name, p) for p in models))
         target = dst / run.relative_to(src)
-        for relative in kept_files(run, finished, models):
+        for relative in kept_files(run, finished, model):
             out = target / relative
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = out.with_name(f".{out.name}.tmp")
@@ -67,9 +72,9 @@ def keep(src: Path, dst: Path, done: list[str], models: bool) -> dict[str, list[
         if finished:  # resume state an earlier copy kept while the run was unfinished
             for name in RESUME_STATE:
                 (target / name).unlink(missing_ok=True)
-            if not models and (target / MODEL).is_dir():
+            if not model and (target / MODEL).is_dir():
                 shutil.rmtree(target / MODEL)
-        report["finished" if finished else "unfinished"].append(str(run.relative_to(src)))
+        report["finished" if finished else "unfinished"].append(name)
     return report
 
 
@@ -79,7 +84,9 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     parser.add_argument("dst", type=Path, help="the tracked copy (e.g. benchmarks/runs/compare-paper)")
     parser.add_argument("--done", nargs="+", default=["summary.json"],
                         help="files (relative to a run folder) that all exist once the run is finished")
-    parser.add_argument("--models", action="store_true", help="keep finished runs' checkpoint/ model folders")
+    parser.add_argument("--models", nargs="*", default=None, metavar="GLOB",
+                        help="keep finished runs' checkpoint/ model folders (of the runs matching a pattern; none "
+                             "given: of every run)")
     args = parser.parse_args(argv)
     if not args.src.is_dir():
         raise SystemExit(f"{args.src} is not a folder")
