@@ -59,7 +59,7 @@ def keep(src: Path, dst: Path, done: list[str], models: list[str] | None) -> dic
     ``models``: the patterns of the runs whose model is kept (``[]``: every run; ``None``: none)."""
     report: dict[str, list[str]] = {"finished": [], "unfinished": []}
     for run in run_folders(src):
-        finished = all((run / name).is_file() for name in done)
+        finished = all((run / file).is_file() for file in done)
         name = str(run.relative_to(src))
         model = models is not None and (not models or any(fnmatch.fnmatch(name, p) for p in models))
         target = dst / run.relative_to(src)
@@ -70,8 +70,8 @@ def keep(src: Path, dst: Path, done: list[str], models: list[str] | None) -> dic
             shutil.copy2(run / relative, tmp)
             os.replace(tmp, out)
         if finished:  # resume state an earlier copy kept while the run was unfinished
-            for name in RESUME_STATE:
-                (target / name).unlink(missing_ok=True)
+            for state in RESUME_STATE:
+                (target / state).unlink(missing_ok=True)
             if not model and (target / MODEL).is_dir():
                 shutil.rmtree(target / MODEL)
         report["finished" if finished else "unfinished"].append(name)
