@@ -393,6 +393,23 @@ def threshold_90(expert: float | None, random: float | None) -> float | None:
     return 0.9 * expert if expert > 0 else random + 0.9 * (expert - random)
 
 
+# the from-scratch critics whose curve decides whether a task's budget let MAPPO level off, first present first
+LEVEL_CRITICS = ("mlp-obs", "mlp")
+MIN_LEVEL_POINTS = 8
+
+
+def still_climbing(values: np.ndarray, reps: int = 10000, seed: int = 0) -> Contrast | None:
+    """Whether curves ``[seeds, points]`` still rise at the budget: the paired difference over seeds of the
+    mean of the last quarter of the points minus that of the quarter before, with its BCa 95% CI (climbing:
+    the CI lies above 0). ``None`` with fewer than ``MIN_LEVEL_POINTS`` points."""
+    points = values.shape[1] if values.ndim == 2 else 0
+    if points < MIN_LEVEL_POINTS:
+        return None
+    quarter = points // 4
+    last, before = values[:, -quarter:].mean(1), values[:, -2 * quarter:-quarter].mean(1)
+    return paired_contrast(last, before, reps, seed)
+
+
 def band(curves: list[list[dict]], key: str, reps: int) -> dict[str, Any]:
     """The mean curve of ``key`` over seeds with its 95% bootstrap band, on the points every curve has."""
     fx, fv = curve_matrix(curves, key)
@@ -408,12 +425,16 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
     """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
     the last ``final_points`` points of ``metric``; with ``sampled_metric``, that of the sampled policy too),
     AUC, frames to 90% of the expert and the value quality
-    (``value_keys`` averaged over training), each with a 95% CI over seeds; the curves with bands; the
-    :func:`verdict` (a critic learned above the random return + ``learn_margin`` x the expert's margin)."""
+    (``value_keys`` averaged over training), each with a 95% CI over seeds; each curve's last-quarter gain
+    (:func:`still_climbing`); the curves with bands; the :func:`verdict` (a critic learned above the random
+    return + ``learn_margin`` x the expert's margin). The verdict reads the final return, or the AUC (sample
+    efficiency) where the first critic of ``LEVEL_CRITICS`` the task ran is still climbing at the budget:
+    there the final return would rank critics by a race that had not ended (``basis`` says which)."""
     expert, random = references["expert"], references["random"]
     threshold = threshold_90(expert, random)
     entry: dict[str, Any] = {"references": references, "threshold_90": threshold, "critics": {}, "curves": {}}
     finals: dict[str, list[float]] = {}
+    aucs: dict[str, list[float]] = {}
     for critic, summaries in runs.items():
         curves = [s["curve"] for s in summaries]
         x, values = curve_matrix(curves, metric)
@@ -427,6 +448,8 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             quality[key] = {"per_seed": [float(v) for v in per_seed],
                             **asdict(bootstrap_mean(np.asarray(per_seed), reps))}
         finals[critic] = [float(v) for v in final]
+        aucs[critic] = [float(v) for v in auc]
+        climbing = still_climbing(values, reps) if values.shape[1] else None
         sampled = np.full(len(curves), np.nan)
         if sampled_metric is not None:  # the sampled policy's final return, beside the deterministic one
             _, sampled_values = curve_matrix(curves, sampled_metric)
@@ -438,10 +461,28 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             "final_sampled": [float(v) for v in sampled], "final_sampled_ci": asdict(bootstrap_mean(sampled, reps)),
             "auc": [float(v) for v in auc], "auc_ci": asdict(bootstrap_mean(auc, reps)),
             "frames_to_90": reach, "frames_to_90_censored": censored_frames_to(reach, budget),
-            "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries]}
+            "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries],
+            "last_quarter_gain": asdict(climbing) if climbing is not None else None,
+            "climbing": climbing is not None and climbing.low > 0}
         entry["curves"][critic] = {key: band(curves, key, reps) for key in (metric, *value_keys)}
     margin = learn_margin * (expert - random) if expert is not None and random is not None and expert > random else 0.0
-    entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
+    reference = next((c for c in LEVEL_CRITICS if c in runs), None)
+    if reference is not None and entry["critics"][reference]["climbing"]:
+        gain = Contrast(**entry["critics"][reference]["last_quarter_gain"])
+        entry["basis"] = {"measure": "auc", "reference": reference,
+                          "text": f"on AUC: {reference} is still climbing at the budget (last quarter minus the one "
+                                  f"before: {gain.text()}), so the final return would rank an unfinished race"}
+        entry["verdict"] = asdict(verdict(aucs, chance=random, margin=margin, reps=reps))
+    else:
+        if reference is None:
+            why = f"no from-scratch critic ({', '.join(LEVEL_CRITICS)}) to tell whether the budget levels off"
+        elif entry["critics"][reference]["last_quarter_gain"] is None:
+            why = f"levelling off not tested ({reference}'s curve has fewer than {MIN_LEVEL_POINTS} points)"
+        else:
+            gain = Contrast(**entry["critics"][reference]["last_quarter_gain"])
+            why = f"{reference} has levelled off (last quarter minus the one before: {gain.text()})"
+        entry["basis"] = {"measure": "final", "reference": reference, "text": f"on the final return: {why}"}
+        entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
     return entry
 
 

@@ -120,3 +120,37 @@ def test_aggregate_scores_iqm_mean_and_optimality_gap() -> None:
     assert out["weak"]["optimality_gap"].value == pytest.approx(np.mean(1 - np.minimum(scores["weak"], 1)))
     assert out["expert"]["optimality_gap"].high < 0.05 < out["weak"]["optimality_gap"].low
     assert stats.aggregate_iqm(scores, reps=200)["weak"] == out["weak"]["iqm"]
+
+
+def summaries(curves: np.ndarray, key: str = "eval/team_return") -> list[dict]:
+    """``summary.json``-like entries of seeds whose curves are the rows of ``curves``."""
+    return [{"seed": i, "wall_s": 1.0,
+             "curve": [{"frames": 100 * (j + 1), key: float(v)} for j, v in enumerate(row)]}
+            for i, row in enumerate(curves)]
+
+
+def test_still_climbing_compares_the_last_quarter_with_the_one_before() -> None:
+    rng = np.random.default_rng(0)
+    rising = np.linspace(0, 10, 16) + rng.normal(0, 0.3, (5, 16))
+    flat = np.concatenate([np.linspace(0, 10, 8), np.full(8, 10.0)]) + rng.normal(0, 0.3, (5, 16))
+    assert stats.still_climbing(rising).low > 0
+    assert stats.still_climbing(flat).low <= 0  # levelled off: not climbing
+    assert stats.still_climbing(rising[:, :6]) is None  # too few points to tell
+
+
+def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbing() -> None:
+    """mlp-obs still rising at the budget: the verdict ranks by AUC (here a tie on the final return would
+    become a win for the critic that got there first); levelled off: by the final return."""
+    rng = np.random.default_rng(1)
+    x = np.linspace(0, 1, 16)
+    early = 10 * np.minimum(x / 0.3, 1.0) + rng.normal(0, 0.2, (5, 16))  # reaches 10 early, stays
+    slow = 10 * x + rng.normal(0, 0.2, (5, 16))  # reaches 10 at the budget, still rising
+    refs = {"random": 0.0, "expert": 12.0}
+    climbing = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(slow)}, refs,
+                                     "eval/team_return", [], 1, 500, 0.05)
+    assert climbing["critics"]["mlp-obs"]["climbing"] and not climbing["critics"]["vlcm-head"]["climbing"]
+    assert climbing["basis"]["measure"] == "auc" and "still climbing" in climbing["basis"]["text"]
+    assert climbing["verdict"]["winner"] == "vlcm-head"
+    levelled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(early[::-1])}, refs,
+                                     "eval/team_return", [], 1, 500, 0.05)
+    assert levelled["basis"]["measure"] == "final" and "levelled off" in levelled["basis"]["text"]

@@ -15,14 +15,15 @@ from marl_vlcm.stats import Interval, improvement_text
 REPORT = Template("""# Critic comparison
 
 ${partial}MAPPO with each critic on each task, the same frames and hyperparameters for every critic but the critic's \
-own (every critic but mlp runs without value normalisation: pretrained critics predict returns on their own \
-scale). Scores read `${metric}`${metric_note}; \
-final return: the mean of each run's last ${final_points} point(s). Brackets: 95% bootstrap CIs over seeds. AUC: the \
-mean return over training (area under the curve / frames). Frames to 90%: the first point at or above 90% of the \
-zero-noise expert's return, as censored data: the median over all seeds with the unreached ones counted past the \
-budget ("> budget" when fewer than half reach it), and how many reach it. Value quality: the critic's explained \
-variance and Spearman against the discounted returns MAPPO's own rollouts realised (episodes ending within a \
-batch; unfinished tails excluded), averaged over training.
+own (every critic but mlp runs without value normalisation: pretrained critics predict returns on their own scale). \
+Scores read `${metric}`${metric_note}; final return: the mean of each run's last ${final_points} point(s). \
+Last-quarter gain: the mean of a curve's last quarter of points minus the quarter before, paired over seeds (BCa 95% \
+CI; "climbing" where it lies above 0). Brackets: 95% bootstrap CIs over seeds. AUC: the mean return over training \
+(area under the curve / frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as \
+censored data: the median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than \
+half reach it), and how many reach it. Value quality: the critic's explained variance and Spearman against the \
+discounted returns MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), \
+averaged over training.
 
 ${tasks}
 
@@ -41,8 +42,10 @@ ${contrasts}
 
 ## Who won
 
-Per task, on the final return: a winner only where the 95% CI of its lead over the runner-up excludes 0; nobody \
-where no critic's CI lies above the random policy's return + ${margin} of the expert's margin over it.
+Per task, on the final return, or on the AUC where the from-scratch critic (mlp-obs, else mlp) is still climbing \
+at the budget (the mean of its curve's last quarter above the quarter before, paired over seeds, BCa 95% CI above \
+0): a winner only where the 95% CI of its lead over the runner-up excludes 0; nobody where no critic's CI lies \
+above the random policy's return + ${margin} of the expert's margin over it.
 
 ${verdicts}
 
@@ -169,8 +172,11 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
             ev, rho = (Interval(**{k: c["value_quality"][key][k] for k in ("value", "low", "high")})
                        for key in VALUE_KEYS)
             sampled = ci_text(Interval(**c["final_sampled_ci"])) if "final_sampled_ci" in c else "n/a"
+            gain = c.get("last_quarter_gain")
+            gain_text = "n/a" if gain is None else (f"{gain['value']:+.2f} [{gain['low']:+.2f}, {gain['high']:+.2f}]"
+                                                    + (" climbing" if c["climbing"] else ""))
             result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])), sampled,
-                                ci_text(Interval(**c["auc_ci"])), c["frames_to_90_censored"]["median_text"],
+                                ci_text(Interval(**c["auc_ci"])), gain_text, c["frames_to_90_censored"]["median_text"],
                                 ci_text(ev), ci_text(rho),
                                 f"{np.mean(c['wall_s']):.0f}"])
     note = EVAL_NOTE.substitute(episodes=cfg.eval_episodes, points=cfg.eval_points) \
@@ -181,10 +187,12 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         tasks=markdown_table(["task", "split", "world", "seeds", "frames", "random policy", "zero-noise expert"],
                              task_rows),
         results=markdown_table(["task", "critic", "seeds", "final return", "final return (sampled policy)", "AUC",
-                                "frames to 90% of expert", "EV (MC)", "Spearman (MC)", "wall-clock (s)"], result_rows),
+                                "last-quarter gain", "frames to 90% of expert", "EV (MC)", "Spearman (MC)",
+                                "wall-clock (s)"], result_rows),
         margin=f"{cfg.learn_margin:.0%}", family=contrast_family,
         contrasts=markdown_table(["task", "contrast", "a - b", "seeds", "final return", "AUC"],
                                  _contrast_rows(tasks, results)),
-        verdicts="\n".join(f"- **{t.name}** ({t.split.upper()}): {results[t.name]['verdict']['text']}" for t in tasks),
+        verdicts="\n".join(f"- **{t.name}** ({t.split.upper()}), {results[t.name]['basis']['text']}: "
+                           f"{results[t.name]['verdict']['text']}" for t in tasks),
         families="".join(_family(cfg, family, entry, min_runs) for family, entry in aggregates.items()),
         plots="\n".join(f"![{t.name}]({t.name}.png)\n" for t in tasks))
