@@ -139,8 +139,8 @@ def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: in
 def _checkpoints(provenance: dict[str, list[dict[str, Any]]]) -> str:
     """The pretrained critics' table (``results.json["checkpoints"]``), or nothing when none is loaded."""
     rows = [[{"checkpoint": "MA-VLCM", "mlp_checkpoint": "MLP"}[setting], f"`{row['path']}`",
-             *("n/a" if row.get(k) is None else row[k] for k in ("steps", "seed")), ", ".join(map(str, row["mappo_seeds"])),
-             ", ".join(row.get("tasks", [])) or "all"]
+             *("n/a" if row.get(k) is None else row[k] for k in ("steps", "seed")),
+             ", ".join(map(str, row["mappo_seeds"])), ", ".join(row.get("tasks", [])) or "all"]
             for setting, entries in provenance.items() for row in entries]
     if not rows:
         return ""
