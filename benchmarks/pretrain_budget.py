@@ -5,8 +5,9 @@ For each budget ``B`` of ``--budgets``, the critic protocol's plan (``--recipe``
 cosine decay) set to that length, under the tag ``<tag>-s<B>`` (``--reuse B=TAG``: a finished plan of that
 many steps under another tag), on the protocol's data, and evaluates it on the ``id-test`` and ``ood-test``
 clips. Then, per budget and world: Spearman, MSE, bias and PICP of the seed mean with episode-bootstrap CIs
-(the protocol's), the core-hours of a run (its pretraining wall-clock with one torch thread; its data-loader
-worker adds 10-20% of a core), and a plot of Spearman against steps and core-hours.
+(the protocol's), the core-hours of a run (its median step's wall-clock with one torch thread times its
+steps, which a paused or shared stretch of a run does not inflate; the data-loader worker adds 10-20% of a
+core), and a plot of Spearman against steps and core-hours.
 
 The chosen budget: the smallest budget whose doubling raises the OOD Spearman of no OOD world with a paired
 95% CI above zero (``benchmarks/protocol_variants.py``: the same clips, episode bootstrap over both budgets'
@@ -94,6 +95,11 @@ def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[st
                     "95% episode-bootstrap CI above zero"}
 
 
+def core_hours(entry: dict[str, Any]) -> float:
+    """A run's core-hours at its median step (the seed mean): steps x the median step's seconds."""
+    return float(np.mean([s * n for s, n in zip(entry["s_per_step"], entry["steps"])])) / 3600
+
+
 def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
     import matplotlib
 
@@ -104,7 +110,7 @@ def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
 
     budgets = sorted(curve)
     worlds = sorted({w for b in budgets for w in curve[b]["worlds"]})
-    hours = [float(np.mean(curve[b]["train_wall_s"])) / 3600 for b in budgets]
+    hours = [core_hours(curve[b]) for b in budgets]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
     for row, split in enumerate(("id", "ood")):
         for col, (xs, label) in enumerate(((budgets, "pretraining steps"), (hours, "core-hours per run"))):
@@ -133,7 +139,7 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     for world in sorted({w for b in budgets for w in curve[b]["worlds"]}):
         for b in budgets:
             m = curve[b]["worlds"][world]["mean"]
-            hours = float(np.mean(curve[b]["train_wall_s"])) / 3600
+            hours = core_hours(curve[b])
             lines.append(f"| {world} | {b} | {hours:.2f} | "
                          + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in shown) + " |")
     lines += ["", f"Rule: {choice['rule']}.", ""]
