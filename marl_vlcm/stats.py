@@ -421,7 +421,7 @@ def band(curves: list[list[dict]], key: str, reps: int) -> dict[str, Any]:
 
 def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | None], metric: str,
                     value_keys: Sequence[str], final_points: int, reps: int, learn_margin: float,
-                    sampled_metric: str | None = None) -> dict[str, Any]:
+                    sampled_metric: str | None = None, planned: dict[str, int] | None = None) -> dict[str, Any]:
     """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
     the last ``final_points`` points of ``metric``; with ``sampled_metric``, that of the sampled policy too),
     AUC, frames to 90% of the expert and the value quality
@@ -429,7 +429,9 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
     (:func:`still_climbing`); the curves with bands; the :func:`verdict` (a critic learned above the random
     return + ``learn_margin`` x the expert's margin). The verdict reads the final return, or the AUC (sample
     efficiency) where the first critic of ``LEVEL_CRITICS`` the task ran is still climbing at the budget:
-    there the final return would rank critics by a race that had not ended (``basis`` says which)."""
+    there the final return would rank critics by a race that had not ended (``basis`` says which). With
+    ``planned`` (critic -> its planned seeds), a task where some planned critic has fewer finished seeds
+    gets no verdict yet: a ranking of the critics that happen to be finished says nothing of the others."""
     expert, random = references["expert"], references["random"]
     threshold = threshold_90(expert, random)
     entry: dict[str, Any] = {"references": references, "threshold_90": threshold, "critics": {}, "curves": {}}
@@ -483,6 +485,11 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             why = f"{reference} has levelled off (last quarter minus the one before: {gain.text()})"
         entry["basis"] = {"measure": "final", "reference": reference, "text": f"on the final return: {why}"}
         entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
+    missing = {c: (len(runs.get(c, [])), n) for c, n in (planned or {}).items() if len(runs.get(c, [])) < n}
+    if missing:
+        seeds = ", ".join(f"{c} {done} of {n}" for c, (done, n) in missing.items())
+        entry["verdict"] = asdict(Verdict("seeds", None, f"no verdict yet: a verdict needs every critic's planned "
+                                                         f"seeds ({seeds} finished)"))
     return entry
 
 

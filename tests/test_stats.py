@@ -154,3 +154,17 @@ def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbin
     levelled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(early[::-1])}, refs,
                                      "eval/team_return", [], 1, 500, 0.05)
     assert levelled["basis"]["measure"] == "final" and "levelled off" in levelled["basis"]["text"]
+
+
+def test_no_verdict_while_a_planned_critic_lacks_seeds() -> None:
+    rng = np.random.default_rng(2)
+    good, bad = 10 + rng.normal(0, 0.2, (5, 8)), 1 + rng.normal(0, 0.2, (5, 8))
+    refs = {"random": 0.0, "expert": 12.0}
+    runs = {"vlcm-head": summaries(good), "mlp": summaries(bad)}
+    whole = stats.task_statistics(runs, refs, "eval/team_return", [], 1, 500, 0.05,
+                                  planned={"vlcm-head": 5, "mlp": 5})
+    assert whole["verdict"]["winner"] == "vlcm-head"
+    partial = stats.task_statistics({**runs, "mlp": summaries(bad[:3])}, refs, "eval/team_return", [], 1, 500, 0.05,
+                                    planned={"vlcm-head": 5, "mlp": 5, "mlp-obs": 5})
+    assert partial["verdict"]["kind"] == "seeds" and "mlp 3 of 5" in partial["verdict"]["text"]
+    assert "mlp-obs 0 of 5" in partial["verdict"]["text"]

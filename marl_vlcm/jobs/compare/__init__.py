@@ -120,7 +120,8 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                                  root / "references.json")
         entry = {"split": task.split, "env": task.env, "overrides": task.overrides,
                  **stats.task_statistics(by_task[task.name], refs, cfg.metric, list(VALUE_KEYS), cfg.final_points,
-                                         cfg.bootstrap_reps, cfg.learn_margin, SAMPLED)}
+                                         cfg.bootstrap_reps, cfg.learn_margin, SAMPLED,
+                                         planned={c: len(task_seeds(cfg, task)) for c in task_critics(cfg, task)})}
         results["tasks"][task.name] = entry
         panels = [(label, {c: tuple(np.asarray(entry["curves"][c][key][f]) for f in ("frames", "mean", "low", "high"))
                            + (entry["curves"][c][key]["n"],) for c in entry["curves"]})
