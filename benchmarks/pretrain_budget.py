@@ -9,10 +9,15 @@ clips. Then, per budget and world: Spearman, MSE, bias and PICP of the seed mean
 steps, which a paused or shared stretch of a run does not inflate; the data-loader worker adds 10-20% of a
 core), and a plot of Spearman against steps and core-hours.
 
-The chosen budget: the smallest budget whose doubling raises the OOD Spearman of no OOD world with a paired
-95% CI above zero (``benchmarks/protocol_variants.py``: the same clips, episode bootstrap over both budgets'
-seeds). When the largest budget still improves on the one before, it is chosen and the report says the
-curve had not levelled off.
+The chosen budget: the smallest budget that no larger budget beats on the OOD mean Spearman (the mean over
+the OOD worlds of the seed-mean Spearman), a larger one beating it when their paired difference has a 95%
+CI above zero (a bootstrap of each world's test episodes, one draw shared by both budgets and all their
+seeds: the same clips). One figure over the OOD worlds rather than one test per world: per world, one
+world's rise and another's fall (the MLP control's noisy RWARE curve) would each count, and four tests at
+95% flag a rise by chance far more often than one. When the largest budget is chosen (it beats every
+smaller one), the report says the curve had not levelled off. Per world, the paired Spearman difference of
+each step to the next budget is listed too, with the budget the per-world rule would choose (the smallest
+whose next budget raises no OOD world with a CI above zero).
 
 ``--critic mlp`` draws the same curve for the observation-MLP control (``marl-vlcm pretrain-mlp`` on the same
 training episodes and target, budgets 750 to 12,000 steps of 256 states; it has no interval, so no PICP).
@@ -74,25 +79,63 @@ def budget_results(args: argparse.Namespace, budget: int, tag: str) -> dict[str,
     return entry
 
 
+def ood_spearman_replicates(per_seed: list[dict], resamples: int, seed: int = 0) -> dict[tuple[str, str], np.ndarray]:
+    """Per OOD world, the seed-mean Spearman of a variant's per-seed predictions on all its test clips
+    (entry 0) and on each of ``resamples`` bootstrap draws of the world's test episodes (entries 1...; the
+    draws depend on the episodes and ``seed`` only, so variants on the same clips share them)."""
+    from marl_vlcm.metrics import spearman
+    from marl_vlcm.stats import cluster_resamples
+
+    worlds = sorted(k for k in per_seed[0] if k[0] == "ood")
+    if not worlds:
+        raise ValueError("no OOD world in the predictions: the budget rule needs the ood-test split")
+    out = {}
+    for i, world in enumerate(worlds):
+        rows = [slice(None), *cluster_resamples(per_seed[0][world]["episode"], resamples, seed + i)]
+        out[world] = np.array([np.mean([spearman(p[world]["pred"][r], p[world]["truth"][r]) for p in per_seed])
+                               for r in rows])
+    return out
+
+
+def mean_ood_spearman_difference(a: dict[tuple[str, str], np.ndarray],
+                                 b: dict[tuple[str, str], np.ndarray]) -> dict[str, Any]:
+    """``a - b`` of the OOD mean Spearman (:func:`ood_spearman_replicates` of two variants on the same
+    clips) with a 95% CI from the shared, world-stratified bootstrap draws."""
+    if a.keys() != b.keys():
+        raise ValueError(f"the variants' OOD worlds differ: {sorted(a)} against {sorted(b)}")
+    differences = np.nanmean(np.stack([a[w] - b[w] for w in a]), 0)
+    low, high = (float(q) for q in np.nanquantile(differences[1:], [0.025, 0.975]))
+    return {"difference": float(differences[0]), "ci": [low, high], "beats": low > 0}
+
+
 def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[str, Any]:
-    """The chosen budget by the module docstring's rule, with the paired OOD Spearman difference of each
-    doubling (or step to the next finished budget) per OOD world."""
+    """The chosen budget by the module docstring's rule: every larger budget against every smaller one on
+    the OOD mean Spearman, and per OOD world the paired Spearman difference of each step to the next budget
+    with the per-world rule's choice."""
     runs = args.root / critic_protocol.runs_dir_name(args.critic, args.clips_kind)
     budgets = sorted(finished)
+    predictions = {b: protocol_variants.variant_predictions(runs, finished[b], args.recipe, args.hint, args.seeds)
+                   for b in budgets}
+    replicates = {b: ood_spearman_replicates(predictions[b], args.resamples) for b in budgets}
+    pairs = [{"from": low, "to": high, **mean_ood_spearman_difference(replicates[high], replicates[low])}
+             for i, low in enumerate(budgets) for high in budgets[i + 1:]]
+    unbeaten = [b for b in budgets if not any(p["beats"] for p in pairs if p["from"] == b)]
+    chosen = unbeaten[0] if len(budgets) > 1 else None
     steps_up = []
     for low, high in zip(budgets, budgets[1:]):
-        a = protocol_variants.variant_predictions(runs, finished[high], args.recipe, args.hint, args.seeds)
-        b = protocol_variants.variant_predictions(runs, finished[low], args.recipe, args.hint, args.seeds)
-        diff = protocol_variants.paired_differences(a, b, args.resamples)
+        ood_only = [[{k: v for k, v in seed.items() if k[0] == "ood"} for seed in predictions[x]] for x in (high, low)]
+        diff = protocol_variants.paired_differences(*ood_only, args.resamples)
         ood = {k: {"difference": v["difference"]["spearman"], "ci": v["ci"]["spearman"],
                    "verdict": v["verdict"]["spearman"]} for k, v in diff.items() if k.startswith("ood/")}
         steps_up.append({"from": low, "to": high, "ood_spearman": ood,
                          "improves": any(v["verdict"] == "better" for v in ood.values())})
-    chosen = next((s["from"] for s in steps_up if not s["improves"]), budgets[-1] if len(budgets) > 1 else None)
-    levelled = any(not s["improves"] for s in steps_up)
-    return {"chosen": chosen, "levelled_off": levelled, "steps_up": steps_up,
-            "rule": "the smallest budget whose next budget raises the OOD Spearman of no OOD world with a paired "
-                    "95% episode-bootstrap CI above zero"}
+    per_world = next((s["from"] for s in steps_up if not s["improves"]), budgets[-1] if len(budgets) > 1 else None)
+    return {"chosen": chosen, "levelled_off": chosen is not None and chosen != budgets[-1], "pairs": pairs,
+            "steps_up": steps_up, "per_world_choice": per_world,
+            "rule": "the smallest budget that no larger budget beats on the OOD mean Spearman (the mean over the OOD "
+                    "worlds of the seed-mean Spearman; beats: a paired 95% CI, stratified episode bootstrap, above 0)",
+            "per_world_rule": "the smallest budget whose next budget raises the Spearman of no OOD world with a "
+                              "paired 95% episode-bootstrap CI above zero"}
 
 
 def core_hours(entry: dict[str, Any]) -> float:
@@ -142,7 +185,11 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
             hours = core_hours(curve[b])
             lines.append(f"| {world} | {b} | {hours:.2f} | "
                          + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in shown) + " |")
-    lines += ["", f"Rule: {choice['rule']}.", ""]
+    lines += ["", f"Rule: {choice['rule']}.", "", "| larger - smaller budget | OOD mean Spearman difference [95% CI] "
+              "| beats |", "|---|---|---|"]
+    lines += [f"| {p['to']} - {p['from']} | {format_with_ci(p['difference'], p['ci'], '+.3f')} | "
+              f"{'yes' if p['beats'] else 'no'} |" for p in choice["pairs"]]
+    lines += ["", "Per OOD world, each step to the next budget (paired Spearman difference [95% CI]):", ""]
     for step in choice["steps_up"]:
         cells = ", ".join(f"{w} {format_with_ci(v['difference'], v['ci'], '+.3f')} ({v['verdict']})"
                           for w, v in step["ood_spearman"].items())
@@ -150,8 +197,9 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     if choice["chosen"] is None:
         lines += ["", "No budget chosen yet: the rule needs two finished budgets."]
     else:
-        tail = "" if choice["levelled_off"] else " (still improving at the largest finished budget)"
-        lines += ["", f"Chosen budget: {choice['chosen']} steps{tail}."]
+        tail = "" if choice["levelled_off"] else " (it beats every smaller budget: still improving at the largest)"
+        lines += ["", f"Chosen budget: {choice['chosen']} steps{tail}. The per-world rule ({choice['per_world_rule']}) "
+                  f"would choose {choice['per_world_choice']}."]
     return "\n".join(lines) + "\n"
 
 
