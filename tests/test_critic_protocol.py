@@ -170,6 +170,29 @@ def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
     assert payload["results"]["id/w"]["verdict"]["spearman"] == "better" and payload["t-td_steps"] == [10, 10]
 
 
+def test_budget_rule_reads_the_ood_mean_spearman_with_a_shared_bootstrap(protocol, tmp_path: Path) -> None:
+    """A variant with smaller errors on every OOD world beats the reference on the OOD mean; one that is
+    better on one world and as much worse on another does not; ID worlds do not count."""
+    spec = importlib.util.spec_from_file_location("pretrain_budget", ROOT / "benchmarks" / "pretrain_budget.py")
+    budget = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(budget)
+    rng = np.random.default_rng(3)
+    episode = np.repeat(np.arange(40), 4)
+    truth = {w: rng.normal(0, 1, 40)[episode] + rng.normal(0, 0.2, episode.size) for w in ("a", "b", "c")}
+
+    def variant(noise: dict[str, float]) -> list[dict]:
+        return [{("id" if w == "c" else "ood", w): {"truth": truth[w], "episode": episode,
+                                                   "pred": truth[w] + rng.normal(0, n, truth[w].size)}
+                 for w, n in noise.items()} for _ in range(3)]
+
+    reference = budget.ood_spearman_replicates(variant({"a": 0.8, "b": 0.8, "c": 0.8}), 300)
+    better = budget.ood_spearman_replicates(variant({"a": 0.3, "b": 0.3, "c": 5.0}), 300)
+    traded = budget.ood_spearman_replicates(variant({"a": 0.2, "b": 2.0, "c": 0.8}), 300)
+    assert set(reference) == {("ood", "a"), ("ood", "b")} and len(reference[("ood", "a")]) == 301
+    assert budget.mean_ood_spearman_difference(better, reference)["beats"]
+    assert not budget.mean_ood_spearman_difference(traded, reference)["beats"]
+
+
 @pytest.mark.slow
 def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     """``benchmarks/pretrain_budget.py --tiny``: two budgets of two seeds, their paired OOD comparison, the
