@@ -25,6 +25,9 @@ resolved config, data and checkpoint fingerprints) keeps it beside its outputs (
 A run without a record (``record=None``: e.g. the benchmark runs tracked by git, whose job checks its
 own saved config on resume) is reused when finished, resumed when its marker exists, else started.
 Report-only mode reuses by rules 1 and 3 only (rule 2 needs a replay): every other run is pending.
+
+Records are compared and written :func:`portable`: a path inside the checkout is named relative to it, so a
+clone elsewhere (a run folder copied from ``benchmarks/runs/``, say) reuses and resumes the same runs.
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ MODEL_CARDS = ("README.md",)
 REPORTING = ("grid.py", "jobs/compare/report.py", "jobs/compare/report.md.jinja", "jobs/compare/__init__.py",
              "jobs/compare/runs.py", "jobs/compare/references.py", "jobs/pipeline.py", "jobs/demo.py",
              "jobs/plot_sweep.py", "jobs/critic_grid.py", "report.py", "stats.py")
+# the checkout (the package's parent folder): record paths inside it are written relative to it
+CHECKOUT = Path(__file__).resolve().parents[1]
 # job -> the package modules of that job (the other jobs' modules are out of its runs' code scope)
 JOB_MODULES = {"train": ("jobs/__init__.py", "jobs/train.py", "jobs/train_config.py"),
                "pretrain": ("jobs/__init__.py", "jobs/pretrain.py", "jobs/train_config.py"),
@@ -391,11 +396,25 @@ def code_alone_differs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
     return strip(old) == strip(new) and old.get("code") != new.get("code")
 
 
+def portable(value: Any, checkout: Path | None = None) -> Any:
+    """``value`` (a record) with the absolute path of ``checkout`` (default :data:`CHECKOUT`) in every string
+    replaced by ``<checkout>``, so two clones at different paths write the same record."""
+    checkout = checkout or CHECKOUT
+    if isinstance(value, str):
+        return value.replace(f"{checkout}{os.sep}", f"<checkout>{os.sep}")
+    if isinstance(value, dict):
+        return {key: portable(item, checkout) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [portable(item, checkout) for item in value]
+    return value
+
+
 def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str], None]) -> str:
     """Apply the reuse rule (module docstring) to one run: ``reuse``, ``resume``, ``start`` or (report-only)
     ``pending``; moves a run that is rerun to its stale folder and writes the record of a run that runs."""
     finished, garbled = _finished(run, log)
-    if run.record is None:
+    record = portable(run.record)
+    if record is None:
         if finished:
             log(f"reuse {run.run_dir}: finished")
             return "reuse"
@@ -406,12 +425,12 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
             log(f"rerun {run.run_dir}: nothing to resume from (the old run moved to {move_to_stale(run.run_dir)})")
         run.run_dir.mkdir(parents=True, exist_ok=True)
         return "resume" if resumable else "start"
-    old = _saved_record(run, record_name, log)
-    reasons = record_differences(old, run.record, record_name) if run.run_dir.exists() else []
+    old = portable(_saved_record(run, record_name, log))
+    reasons = record_differences(old, record, record_name) if run.run_dir.exists() else []
     if finished and not reasons:
         log(f"reuse {run.run_dir}: finished, with the same record")
         return "reuse"
-    if finished and code_alone_differs(old, run.record):
+    if finished and code_alone_differs(old, record):
         if report_only:
             log(f"left out {run.run_dir}: made by other code; the grid without report-only mode replays it and "
                 "reuses it if this code reproduces it")
@@ -420,7 +439,7 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
         if not differences:
             log(f"reuse {run.run_dir}: made by other code ({old['code']}), which this code's replay reproduces")
             history = old.get("replayed", []) + [{"code": old["code"], "on": time.strftime("%Y-%m-%d")}]
-            write_json(run.run_dir / record_name, {**run.record, "replayed": history})
+            write_json(run.run_dir / record_name, {**record, "replayed": history})
             return "reuse"
         reasons = [f"code changed and its replay differs in {', '.join(differences[:6])}"]
     if report_only:
@@ -433,7 +452,7 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
     elif resumable:
         log(f"resume {run.run_dir}: not finished, with the same record")
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(run.run_dir / record_name, run.record)
+    write_json(run.run_dir / record_name, record)
     return "resume" if resumable else "start"
 
 

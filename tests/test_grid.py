@@ -59,6 +59,24 @@ def test_a_run_is_started_then_reused_then_rerun_into_numbered_stale_folders(job
     assert grid.is_stale(tmp_path / "seed0.stale2" / "summary.json") and not grid.is_stale(tmp_path / "seed0")
 
 
+def test_a_record_names_checkout_paths_relative_so_another_clone_reuses_the_run(jobs: FakeJobs, tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    first, second = tmp_path / "clone-a", tmp_path / "clone-b"
+    record = lambda checkout: {**RECORD, "args": [f"data.train=[{checkout}/runs/data/t0]"]}  # noqa: E731
+    monkeypatch.setattr(grid, "CHECKOUT", first)
+    grid.run_grid([one_run(first / "runs", record=record(first))], log=print)
+    saved = json.loads((first / "runs" / "seed0" / "grid_run.json").read_text())
+    assert saved["args"] == ["data.train=[<checkout>/runs/data/t0]"]
+    (first / "runs").rename(tmp_path / "moved")
+    (second).mkdir()
+    (tmp_path / "moved").rename(second / "runs")
+    monkeypatch.setattr(grid, "CHECKOUT", second)
+    logged: list[str] = []
+    grid.run_grid([one_run(second / "runs", record=record(second))], log=logged.append)
+    assert len(jobs.calls) == 1 and logged[-1].startswith("reuse")
+    assert grid.portable({"a": [f"{second}/x", f"{second}2/x"]}, second) == {"a": ["<checkout>/x", f"{second}2/x"]}
+
+
 def test_an_unfinished_run_resumes_from_its_checkpoint_and_report_only_runs_nothing(jobs: FakeJobs,
                                                                                     tmp_path: Path) -> None:
     run_dir = tmp_path / "seed0"

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
+
+from marl_vlcm import grid
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("keep_runs", ROOT / "tools" / "keep_runs.py")
@@ -16,7 +19,7 @@ spec.loader.exec_module(keep_runs)
 def make_run(run: Path, files: list[str]) -> None:
     for name in files:
         (run / name).parent.mkdir(parents=True, exist_ok=True)
-        (run / name).write_text(name)
+        (run / name).write_text(json.dumps({"data": f"{grid.CHECKOUT}/runs/data"}) if name == "protocol.json" else name)
 
 
 def test_finished_runs_keep_logs_and_unfinished_ones_their_resume_state(tmp_path: Path) -> None:
@@ -29,6 +32,7 @@ def test_finished_runs_keep_logs_and_unfinished_ones_their_resume_state(tmp_path
     kept = sorted(str(p.relative_to(dst)) for p in dst.rglob("*") if p.is_file())
     assert kept == ["a/seed0/checkpoint/model.safetensors", "a/seed0/csv/scalars/lr.csv", "a/seed0/protocol.json",
                     "a/seed0/run.log", "a/seed0/trainer_state.pt", "b/seed0/csv/x.csv", "b/seed0/summary.json"]
+    assert json.loads((dst / "a/seed0/protocol.json").read_text()) == {"data": "<checkout>/runs/data"}
     # the killed run finishes (its evaluation too): the next copy drops the resume state it kept before
     make_run(src / "a" / "seed0", ["summary.json", "evaluation/evaluation.json"])
     done = ["summary.json", "evaluation/evaluation.json"]

@@ -11,6 +11,8 @@ holding a ``summary.json``, ``trainer_state.pt`` or ``checkpoint.pt``, not insid
   about 2 MB);
 * an **unfinished** run keeps its latest resume state too, so the grid's command resumes it.
 
+Run records (``protocol.json``, ``compare_run.json``, ``grid_run.json``) are written with the checkout's paths
+as ``<checkout>/...`` (``marl_vlcm.grid.portable``), so a clone at another path reuses the finished runs.
 Stage checkpoints (``checkpoints/``) are never kept. A finished run's resume state left in ``DST`` by an
 earlier copy is removed. Files are written atomically. To continue from a fresh clone, copy ``DST`` back to
 ``SRC`` (``cp -r DST/. SRC/``) and run the grid's command.
@@ -23,12 +25,16 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import json
 import os
 import shutil
 import sys
 from pathlib import Path
 
+from marl_vlcm.grid import portable
+
 RESUME_STATE = ("checkpoint.pt", "trainer_state.pt")
+RECORDS = ("protocol.json", "compare_run.json", "grid_run.json")
 MODEL = "checkpoint"
 STAGES = "checkpoints"
 MARKERS = ("summary.json", *RESUME_STATE)
@@ -67,7 +73,10 @@ def keep(src: Path, dst: Path, done: list[str], models: list[str] | None) -> dic
             out = target / relative
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = out.with_name(f".{out.name}.tmp")
-            shutil.copy2(run / relative, tmp)
+            if relative.name in RECORDS and len(relative.parts) == 1:
+                tmp.write_text(json.dumps(portable(json.loads((run / relative).read_text())), indent=1))
+            else:
+                shutil.copy2(run / relative, tmp)
             os.replace(tmp, out)
         if finished:  # resume state an earlier copy kept while the run was unfinished
             for state in RESUME_STATE:
