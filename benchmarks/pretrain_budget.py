@@ -5,9 +5,12 @@ For each budget ``B`` of ``--budgets``, the critic protocol's plan (``--recipe``
 cosine decay) set to that length, under the tag ``<tag>-s<B>`` (``--reuse B=TAG``: a finished plan of that
 many steps under another tag), on the protocol's data, and evaluates it on the ``id-test`` and ``ood-test``
 clips. Then, per budget and world: Spearman, MSE, bias and PICP of the seed mean with episode-bootstrap CIs
-(the protocol's), the core-hours of a run (its median step's wall-clock with one torch thread times its
-steps, which a paused or shared stretch of a run does not inflate; the data-loader worker adds 10-20% of a
-core), and a plot of Spearman against steps and core-hours.
+(the protocol's), the core-hours of a run, and a plot of Spearman against steps and core-hours. A step's
+work does not depend on the budget (the same model, batch and data), and sharing the cores only slows it,
+so a run's core-hours are its steps times the step cost: the smallest, over the budgets, of the seed mean
+of each run's median step's wall-clock with one torch thread (the least-shared measurement; each budget's
+own is listed too, since runs beside others measure their sharing). The data-loader worker adds 10-20% of
+a core.
 
 The chosen budget: the smallest budget that no larger budget beats on the OOD mean Spearman (the mean over
 the OOD worlds of the seed-mean Spearman), a larger one beating it when their paired difference has a 95%
@@ -138,9 +141,19 @@ def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[st
                               "paired 95% episode-bootstrap CI above zero"}
 
 
-def core_hours(entry: dict[str, Any]) -> float:
-    """A run's core-hours at its median step (the seed mean): steps x the median step's seconds."""
-    return float(np.mean([s * n for s, n in zip(entry["s_per_step"], entry["steps"])])) / 3600
+def measured_step_seconds(entry: dict[str, Any]) -> float:
+    """A budget's seed mean of its runs' median step (wall-clock seconds, one torch thread)."""
+    return float(np.mean(entry["s_per_step"]))
+
+
+def step_cost(curve: dict[int, dict[str, Any]]) -> float:
+    """The seconds of one step: the least-shared budget's :func:`measured_step_seconds` (module docstring)."""
+    return min(measured_step_seconds(entry) for entry in curve.values())
+
+
+def core_hours(entry: dict[str, Any], seconds_per_step: float) -> float:
+    """A run's core-hours: its steps (the seed mean) x the step cost."""
+    return float(np.mean(entry["steps"])) * seconds_per_step / 3600
 
 
 def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
@@ -153,7 +166,7 @@ def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
 
     budgets = sorted(curve)
     worlds = sorted({w for b in budgets for w in curve[b]["worlds"]})
-    hours = [core_hours(curve[b]) for b in budgets]
+    hours = [core_hours(curve[b], step_cost(curve)) for b in budgets]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
     for row, split in enumerate(("id", "ood")):
         for col, (xs, label) in enumerate(((budgets, "pretraining steps"), (hours, "core-hours per run"))):
@@ -178,11 +191,13 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     shown = SHOWN if meta["critic"] == "vlcm" else tuple(k for k in SHOWN if k != "picp")  # the MLP has no interval
     lines = [f"# Pretraining budget curve: {meta['tag']} ({meta['critic']})", "", f"`{meta['command']}`", "",
              f"{meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}; one thread per run.", "",
+             f"Step cost {step_cost(curve):.3f} s (the least-shared budget's median step); measured per budget: "
+             + ", ".join(f"{b} steps {measured_step_seconds(curve[b]):.3f} s" for b in budgets) + ".", "",
              "| world | steps | core-hours/run | " + " | ".join(shown) + " |", "|---|---|---|" + "---|" * len(shown)]
     for world in sorted({w for b in budgets for w in curve[b]["worlds"]}):
         for b in budgets:
             m = curve[b]["worlds"][world]["mean"]
-            hours = core_hours(curve[b])
+            hours = core_hours(curve[b], step_cost(curve))
             lines.append(f"| {world} | {b} | {hours:.2f} | "
                          + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in shown) + " |")
     lines += ["", f"Rule: {choice['rule']}.", "", "| larger - smaller budget | OOD mean Spearman difference [95% CI] "
@@ -239,7 +254,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "unfinished_budgets": [b for b in args.budgets if b not in curve]}
     out = args.out or ROOT / "benchmarks" / "results" / f"pretrain_budget_{args.tag}"
     out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {**meta, "choice": choice, "curve": {str(b): curve[b] for b in sorted(curve)}}
+    cost = {"step_cost_s": step_cost(curve), "core_hours_per_run": {str(b): core_hours(curve[b], step_cost(curve))
+                                                                      for b in sorted(curve)}}
+    payload = {**meta, **cost, "choice": choice, "curve": {str(b): curve[b] for b in sorted(curve)}}
     for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(curve, choice, meta))):
         path = out.with_suffix(suffix)
         tmp = path.with_name(path.name + ".tmp")

@@ -192,6 +192,12 @@ def test_budget_rule_reads_the_ood_mean_spearman_with_a_shared_bootstrap(protoco
     assert budget.mean_ood_spearman_difference(better, reference)["beats"]
     assert not budget.mean_ood_spearman_difference(traded, reference)["beats"]
 
+    # core-hours: steps x the least-shared budget's step (a budget that ran beside others is slower per step)
+    curve = {300: {"s_per_step": [0.6, 0.7], "steps": [300, 300]},
+             4800: {"s_per_step": [1.3, 1.1], "steps": [4800, 4800]}}
+    assert budget.step_cost(curve) == pytest.approx(0.65)
+    assert budget.core_hours(curve[4800], budget.step_cost(curve)) == pytest.approx(4800 * 0.65 / 3600)
+
 
 @pytest.mark.slow
 def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
