@@ -14,11 +14,14 @@
 # minibatches of 256 states for the MLPs (each its budget from benchmarks/pretrain_budget.py).
 #
 #   ROOT=runs/language PY=.venv/bin/python bash benchmarks/language_ablations.sh
+# (its table: benchmarks/results/language_ablations.{json,md}, by benchmarks/language_report.py; REPORT_OUT=<prefix>
+# writes it elsewhere)
 #
 # A minutes-long smoke of the whole script (not for results):
 #   ROOT=/tmp/language-smoke SEEDS=0 STEPS=4 MLP_STEPS=4 TRAIN_EPISODES=9 CALIB_EPISODES=9 TEST_EPISODES=9 CLIPS=6 \
 #   COLLECT_EXTRA="max_steps=10 pilot_episodes=0" PRETRAIN_EXTRA="model.gat_hidden=32 model.gat_heads=2 \
-#   batch_size=4 micro_batch=2 data.workers=0 stats_clips=8 warmup_steps=1" bash benchmarks/language_ablations.sh
+#   batch_size=4 micro_batch=2 data.workers=0 stats_clips=8 warmup_steps=1" REPORT_OUT=/tmp/language-smoke/report \
+#   bash benchmarks/language_ablations.sh
 #
 # Finished steps are skipped on a rerun (collect and pretrain resume; an existing evaluation.json is kept).
 set -euo pipefail
@@ -76,3 +79,6 @@ for critic in vlcm constant mlp-code mlp; do
   done
 done
 echo "prompt-swap tables: $ROOT/*/seed*/evaluation/table.md (figures in evaluation.json, rows in prompt_swap.csv)"
+
+# 4. the table over seeds, each ablation paired with the vlcm on one bootstrap of the test episodes
+"$PY" benchmarks/language_report.py --root "$ROOT" --seeds $SEEDS ${REPORT_OUT:+--out "$REPORT_OUT"}

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 EMPTY = ""  # the label (and the text) of the emptied prompt
+CSV_EMPTY = "empty"  # its label in ``prompt_swap.csv``
 METRICS = ("swap_spearman", "swap_mse", "sign_agreement", "empty_shift")
 RETURN_TIE = 1e-6  # returns closer than this count as equal (the constraint did not bite on that clip)
 ROW_FIELDS = ("clip", "episode", "constraint", "true_constraint", "value", "truth")

@@ -272,3 +272,41 @@ def test_mlp_control_with_and_without_the_constraint_code(lang_data: Path, tmp_p
     for row in _swap_rows(tmp_path / "eval"):
         by_clip.setdefault((row["split"], row["world"], row["clip"]), set()).add(row["value"])
     assert all((len(values) > 1) == code for values in by_clip.values())
+
+
+def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> None:
+    """``benchmarks/language_report.py``: a critic whose value follows the counterfactual return under every
+    prompt beats one that ignores the prompt on sign agreement; the seed mean pairs rows of the same clips."""
+    import importlib.util
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "language_report.py"
+    spec = importlib.util.spec_from_file_location("language_report", script)
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    rng = np.random.default_rng(0)
+    prompts = ("none", "avoid_rough", "keep_out_north", "")
+    clips = [(w, c, c // 2, rng.normal(0, 1), rng.normal(0, 1, 3)) for w in ("t7", "t7-avoid-rough") for c in range(40)]
+
+    def write(critic: str, seed: int, follows: bool) -> None:
+        lines = ["split,world,clip,episode,constraint,true_constraint,value,truth"]
+        for world, clip, episode, base, penalties in clips:
+            true = "avoid_rough" if world.endswith("rough") else "none"
+            for k, prompt in enumerate(prompts):
+                truth = base + (penalties[k] if prompt and k else 0.0) if prompt else float("nan")
+                value = (truth if follows and prompt else base + 0.1 * rng.normal()) + 0.05 * rng.normal()
+                lines.append(f"ood,{world},{clip},{episode},{prompt or 'empty'},{true},{value:.6g},{truth:.6g}")
+        out = tmp_path / critic / f"seed{seed}" / "evaluation"
+        out.mkdir(parents=True)
+        (out / "prompt_swap.csv").write_text("\n".join(lines) + "\n")
+
+    for seed in (0, 1):
+        write("vlcm", seed, follows=True)
+        write("constant", seed, follows=False)
+    payload = report.main(["--root", str(tmp_path), "--seeds", "0", "1", "--critics", "vlcm", "constant",
+                           "--resamples", "200", "--out", str(tmp_path / "report")])
+    groups = payload["splits"]["ood"]
+    assert set(groups) == {"avoid_rough", "none", "all"} and groups["all"]["clips"] == 80
+    difference = groups["all"]["differences"]["vlcm-constant"]
+    assert difference["sign_agreement"]["verdict"] == "better" and difference["swap_mse"]["verdict"] == "better"
+    assert groups["all"]["critics"]["vlcm"]["sign_agreement"]["value"] > 0.9
+    assert (tmp_path / "report.md").read_text().startswith("# Language ablations")

@@ -30,7 +30,7 @@ import torch
 from omegaconf import MISSING
 
 from marl_vlcm.io import atomic_path, read_json
-from marl_vlcm.prompt_swap import prompt_swap_results, prompt_swap_table
+from marl_vlcm.prompt_swap import CSV_EMPTY, prompt_swap_results, prompt_swap_table
 
 METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 
@@ -473,7 +473,7 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     if swap_rows:  # one row per (test clip, prompt) of the prompt swap
         with atomic_path(out / "prompt_swap.csv") as tmp:
             tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(
-                f"{s},{w},{c},{e},{k or 'empty'},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
+                f"{s},{w},{c},{e},{k or CSV_EMPTY},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
                 for c, e, k, t, v, y in zip(*(r[f] for f in ("clip", "episode", "constraint", "true_constraint",
                                                               "value", "truth")))))
     table = table_ii(results)

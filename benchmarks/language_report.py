@@ -1,0 +1,216 @@
+"""The language ablations' table: does the MA-VLCM's value follow the prompt, against critics that know the
+constraint without words and critics that do not know it?
+
+Reads the runs of ``benchmarks/language_ablations.sh`` (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``,
+one row per test clip and prompt of its family: its true prompt, every other constraint of the family and the
+empty prompt, with the exact counterfactual return). Every critic is scored on the same clips, so per split
+(``id``, ``ood``, ``heldout``) and group (each constraint kind of the clips' true constraints, and all clips):
+
+* the **seed mean** of each row's value over the critic's seeds, then the figures of
+  :mod:`marl_vlcm.prompt_swap` (swapped Spearman and MSE against the counterfactual returns, sign agreement,
+  empty-prompt shift) and the true prompt's Spearman;
+* 95% CIs from a bootstrap of the test episodes (``world/episode`` clusters), **one draw shared by every
+  critic**, so the differences ``vlcm - <ablation>`` pair clip by clip; a difference is ``better`` or
+  ``worse`` when its CI excludes 0 (for the MSE lower is better; the empty-prompt shift, which has no better
+direction, is ``higher`` or ``lower``), else ``inside`` the noise.
+
+A critic whose value ignores the prompt (``mlp``: it reads no constraint) never moves its value when the prompt
+is swapped: its sign agreement is 0 (a tie never has the return difference's sign) and its swapped Spearman is
+the true-prompt one's share of the counterfactual spread. What the words add over knowing the constraint is
+``vlcm - mlp-code``; over not knowing it, ``vlcm - constant`` and ``vlcm - mlp``.
+
+Run (after the ablations): ``.venv/bin/python benchmarks/language_report.py --root runs/language`` (writes
+``benchmarks/results/language_ablations.{json,md}``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from common import machine  # noqa: E402
+
+CRITICS = ("vlcm", "constant", "mlp-code", "mlp")
+REFERENCE = "vlcm"
+FIGURES = ("true_spearman", "swap_spearman", "swap_mse", "sign_agreement", "empty_shift")
+LOWER_IS_BETTER = ("swap_mse",)
+UNORDERED = ("empty_shift",)  # no direction is better: its difference is "higher" or "lower"
+ALL = "all"
+
+
+def read_rows(path: Path) -> dict[str, np.ndarray]:
+    """A ``prompt_swap.csv`` as columns (``value`` and ``truth`` as floats, the emptied prompt as ``EMPTY``)."""
+    from marl_vlcm.prompt_swap import CSV_EMPTY, EMPTY
+
+    with open(path, newline="") as f:
+        records = list(csv.DictReader(f))
+    if not records:
+        raise ValueError(f"{path} has no rows")
+    columns = {k: np.array([r[k] for r in records]) for k in records[0]}
+    for key in ("value", "truth"):
+        columns[key] = columns[key].astype(float)
+    columns["constraint"] = np.where(columns["constraint"] == CSV_EMPTY, EMPTY, columns["constraint"])
+    return columns
+
+
+def seed_mean_rows(paths: list[Path]) -> dict[str, np.ndarray]:
+    """The rows of one critic with each row's value averaged over its seeds' files (the same clips and prompts
+    in the same order, checked)."""
+    tables = [read_rows(p) for p in paths]
+    first = tables[0]
+    for path, table in zip(paths[1:], tables[1:]):
+        for key in ("split", "world", "clip", "constraint"):
+            if not np.array_equal(table[key], first[key]):
+                raise ValueError(f"{path} holds other clips or prompts than {paths[0]} (column {key})")
+    return {**first, "value": np.mean([t["value"] for t in tables], axis=0)}
+
+
+def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str]) -> dict[str, np.ndarray]:
+    """The rows of ``split`` for each constraint kind of the clips' true constraints and for ``all``, each
+    with a clip id unique across worlds and its ``world/episode`` cluster, in prompt-swap form."""
+    from marl_vlcm.prompt_swap import with_true_columns
+
+    in_split = rows["split"] == split
+    world_clip = np.char.add(np.char.add(rows["world"], "/"), rows["clip"])
+    _, clip_ids = np.unique(world_clip, return_inverse=True)
+    base = {"clip": clip_ids, "episode": np.char.add(np.char.add(rows["world"], "/"), rows["episode"]),
+            "constraint": rows["constraint"], "true_constraint": rows["true_constraint"],
+            "value": rows["value"], "truth": rows["truth"]}
+    kinds = np.array([kind_of.get(c, c) for c in rows["true_constraint"]])
+    out = {}
+    for group in (*sorted(set(kinds[in_split])), ALL):
+        pick = in_split & ((kinds == group) if group != ALL else True)
+        if pick.any():
+            out[group] = with_true_columns({k: v[pick] for k, v in base.items()})
+    return out
+
+
+def figures(rows: dict[str, np.ndarray], index: np.ndarray | slice) -> dict[str, float]:
+    """The prompt-swap figures and the true prompt's Spearman on rows ``index``."""
+    from marl_vlcm.metrics import spearman
+    from marl_vlcm.prompt_swap import swap_figures
+
+    picked = {k: v[index] for k, v in rows.items()}
+    true = picked["constraint"] == picked["true_constraint"]
+    return {**swap_figures(picked), "true_spearman": float(spearman(picked["value"][true], picked["truth"][true]))}
+
+
+def group_report(per_critic: dict[str, dict[str, np.ndarray]], resamples: int, seed: int) -> dict[str, Any]:
+    """Each critic's figures with CIs and each ablation's paired difference from :data:`REFERENCE`, on one
+    episode bootstrap shared by all critics."""
+    from marl_vlcm.stats import cluster_resamples
+
+    reference = per_critic[REFERENCE]
+    for name, rows in per_critic.items():
+        if not (np.array_equal(rows["clip"], reference["clip"]) and np.array_equal(rows["constraint"],
+                                                                                  reference["constraint"])):
+            raise ValueError(f"critic {name} was scored on other clips or prompts than {REFERENCE}")
+    draws = cluster_resamples(reference["episode"], resamples, seed)
+    replicates = {name: [figures(rows, slice(None))] + [figures(rows, d) for d in draws]
+                  for name, rows in per_critic.items()}
+
+    def summary(values: np.ndarray) -> dict[str, Any]:
+        finite = values[1:][np.isfinite(values[1:])]
+        ci = [float(q) for q in np.quantile(finite, [0.025, 0.975])] if len(finite) else [np.nan, np.nan]
+        return {"value": float(values[0]), "ci": ci}
+
+    out: dict[str, Any] = {"clips": int(len(np.unique(reference["clip"]))),
+                           "episodes": int(len(np.unique(reference["episode"]))), "critics": {}, "differences": {}}
+    for name, reps in replicates.items():
+        out["critics"][name] = {f: summary(np.array([r[f] for r in reps])) for f in FIGURES}
+    for name in per_critic:
+        if name == REFERENCE:
+            continue
+        entry = {}
+        for f in FIGURES:
+            diff = summary(np.array([a[f] - b[f] for a, b in zip(replicates[REFERENCE], replicates[name])]))
+            low, high = diff["ci"]
+            if not (low > 0 or high < 0):
+                verdict = "inside"
+            elif f in UNORDERED:
+                verdict = "higher" if low > 0 else "lower"
+            else:
+                verdict = "better" if (high < 0 if f in LOWER_IS_BETTER else low > 0) else "worse"
+            entry[f] = {**diff, "verdict": verdict}
+        out["differences"][f"{REFERENCE}-{name}"] = entry
+    return out
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    from marl_vlcm.stats import format_with_ci
+
+    names = {"true_spearman": "true-prompt Spearman", "swap_spearman": "swapped Spearman", "swap_mse": "swapped MSE",
+             "sign_agreement": "sign agreement", "empty_shift": "empty-prompt shift"}
+    lines = ["# Language ablations: the prompt swap", "", f"`{payload['command']}`", "",
+             f"Seeds {payload['seeds']} per critic (row values averaged over seeds); 95% CIs from one bootstrap of "
+             "the test episodes shared by every critic.", ""]
+    for split, groups in payload["splits"].items():
+        lines += [f"## {split}", "", "| group | critic | " + " | ".join(names[f] for f in FIGURES) + " |",
+                  "|---|---|" + "---|" * len(FIGURES)]
+        for group, entry in groups.items():
+            for critic, figs in entry["critics"].items():
+                spec = lambda f: "+.3f" if f == "empty_shift" else ".3f"  # noqa: E731
+                lines.append(f"| {group} | {critic} | " + " | ".join(
+                    format_with_ci(figs[f]["value"], figs[f]["ci"], spec(f)) for f in FIGURES) + " |")
+        lines += ["", "| group | difference | " + " | ".join(names[f] for f in FIGURES) + " |",
+                  "|---|---|" + "---|" * len(FIGURES)]
+        for group, entry in groups.items():
+            for pair, figs in entry["differences"].items():
+                lines.append(f"| {group} | {pair} | " + " | ".join(
+                    f"{format_with_ci(figs[f]['value'], figs[f]['ci'], '+.3f')} ({figs[f]['verdict']})"
+                    for f in FIGURES) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from marl_vlcm.jobs.evaluate_critic import constraint_kinds
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "language")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--critics", nargs="+", default=list(CRITICS), choices=list(CRITICS))
+    parser.add_argument("--resamples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "language_ablations")
+    args = parser.parse_args(argv)
+    if REFERENCE not in args.critics:
+        raise SystemExit(f"--critics {args.critics} lacks {REFERENCE}, the critic the others are compared with")
+    paths = {c: [args.root / c / f"seed{s}" / "evaluation" / "prompt_swap.csv" for s in args.seeds]
+             for c in args.critics}
+    missing = [str(p) for ps in paths.values() for p in ps if not p.is_file()]
+    if missing:
+        raise SystemExit(f"{len(missing)} evaluations are not there yet (run benchmarks/language_ablations.sh): "
+                         + ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else ""))
+    rows = {c: seed_mean_rows(ps) for c, ps in paths.items()}
+    kinds = constraint_kinds()
+    splits: dict[str, Any] = {}
+    for split in dict.fromkeys(rows[REFERENCE]["split"].tolist()):
+        grouped = {c: group_rows(r, split, kinds) for c, r in rows.items()}
+        splits[split] = {g: group_report({c: grouped[c][g] for c in args.critics}, args.resamples, args.seed)
+                         for g in grouped[REFERENCE]}
+    command = "python benchmarks/language_report.py " + " ".join(argv or sys.argv[1:])
+    payload = {"machine": machine(), "command": command,
+               "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(payload))):
+        path = args.out.with_suffix(suffix)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    print(markdown(payload))
+    return payload
+
+
+if __name__ == "__main__":
+    main()
