@@ -403,7 +403,7 @@ def portable(value: Any, checkout: Path | None = None) -> Any:
     if isinstance(value, str):
         return value.replace(f"{checkout}{os.sep}", f"<checkout>{os.sep}")
     if isinstance(value, dict):
-        return {key: portable(item, checkout) for key, item in value.items()}
+        return {portable(key, checkout): portable(item, checkout) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
         return [portable(item, checkout) for item in value]
     return value

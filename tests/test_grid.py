@@ -74,7 +74,8 @@ def test_a_record_names_checkout_paths_relative_so_another_clone_reuses_the_run(
     logged: list[str] = []
     grid.run_grid([one_run(second / "runs", record=record(second))], log=logged.append)
     assert len(jobs.calls) == 1 and logged[-1].startswith("reuse")
-    assert grid.portable({"a": [f"{second}/x", f"{second}2/x"]}, second) == {"a": ["<checkout>/x", f"{second}2/x"]}
+    assert grid.portable({"a": [f"{second}/x", f"{second}2/x"], f"{second}/c": 1}, second) == {
+        "a": ["<checkout>/x", f"{second}2/x"], "<checkout>/c": 1}
 
 
 def test_an_unfinished_run_resumes_from_its_checkpoint_and_report_only_runs_nothing(jobs: FakeJobs,
