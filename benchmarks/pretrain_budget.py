@@ -10,7 +10,7 @@ work does not depend on the budget (the same model, batch and data), and sharing
 so a run's core-hours are its steps times the step cost: the smallest, over the budgets, of the seed mean
 of each run's median step's wall-clock with one torch thread (the least-shared measurement; each budget's
 own is listed too, since runs beside others measure their sharing). The data-loader worker adds 10-20% of
-a core.
+a core. The MLP control's runs (seconds long) are timed whole, start-up included, and keep their own.
 
 The chosen budget: the smallest budget that no larger budget beats on the OOD mean Spearman (the mean over
 the OOD worlds of the seed-mean Spearman), a larger one beating it when their paired difference has a 95%
@@ -146,17 +146,22 @@ def measured_step_seconds(entry: dict[str, Any]) -> float:
     return float(np.mean(entry["s_per_step"]))
 
 
-def step_cost(curve: dict[int, dict[str, Any]]) -> float:
-    """The seconds of one step: the least-shared budget's :func:`measured_step_seconds` (module docstring)."""
+def step_cost(curve: dict[int, dict[str, Any]], critic: str = "vlcm") -> float | None:
+    """The seconds of one step: the least-shared budget's :func:`measured_step_seconds` (module docstring);
+    ``None`` for the MLP, whose runs are timed whole (start-up included), so each keeps its own."""
+    if critic != "vlcm":
+        return None
     return min(measured_step_seconds(entry) for entry in curve.values())
 
 
-def core_hours(entry: dict[str, Any], seconds_per_step: float) -> float:
-    """A run's core-hours: its steps (the seed mean) x the step cost."""
+def core_hours(entry: dict[str, Any], seconds_per_step: float | None) -> float:
+    """A run's core-hours: its steps (the seed mean) x the step cost (``None``: its own measured seconds)."""
+    if seconds_per_step is None:
+        return float(np.mean([s * n for s, n in zip(entry["s_per_step"], entry["steps"])])) / 3600
     return float(np.mean(entry["steps"])) * seconds_per_step / 3600
 
 
-def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
+def plot(curve: dict[int, dict[str, Any]], path: Path, critic: str) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,7 +171,7 @@ def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
 
     budgets = sorted(curve)
     worlds = sorted({w for b in budgets for w in curve[b]["worlds"]})
-    hours = [core_hours(curve[b], step_cost(curve)) for b in budgets]
+    hours = [core_hours(curve[b], step_cost(curve, critic)) for b in budgets]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
     for row, split in enumerate(("id", "ood")):
         for col, (xs, label) in enumerate(((budgets, "pretraining steps"), (hours, "core-hours per run"))):
@@ -184,6 +189,16 @@ def plot(curve: dict[int, dict[str, Any]], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def cost_line(curve: dict[int, dict[str, Any]], critic: str) -> str:
+    """How the core-minutes of the table were obtained, with each budget's measured step."""
+    measured = ", ".join(f"{b} steps {measured_step_seconds(curve[b]):.3f} s" for b in sorted(curve))
+    cost = step_cost(curve, critic)
+    if cost is None:
+        return f"Core-minutes: each run's wall-clock with one thread, start-up included (per step: {measured})."
+    return (f"Core-minutes: steps x the step cost {cost:.3f} s, the least-shared budget's median step (measured "
+            f"per budget: {measured}).")
+
+
 def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dict[str, Any]) -> str:
     from marl_vlcm.stats import format_with_ci
 
@@ -191,14 +206,13 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     shown = SHOWN if meta["critic"] == "vlcm" else tuple(k for k in SHOWN if k != "picp")  # the MLP has no interval
     lines = [f"# Pretraining budget curve: {meta['tag']} ({meta['critic']})", "", f"`{meta['command']}`", "",
              f"{meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}; one thread per run.", "",
-             f"Step cost {step_cost(curve):.3f} s (the least-shared budget's median step); measured per budget: "
-             + ", ".join(f"{b} steps {measured_step_seconds(curve[b]):.3f} s" for b in budgets) + ".", "",
-             "| world | steps | core-hours/run | " + " | ".join(shown) + " |", "|---|---|---|" + "---|" * len(shown)]
+             cost_line(curve, meta["critic"]), "",
+             "| world | steps | core-min/run | " + " | ".join(shown) + " |", "|---|---|---|" + "---|" * len(shown)]
     for world in sorted({w for b in budgets for w in curve[b]["worlds"]}):
         for b in budgets:
             m = curve[b]["worlds"][world]["mean"]
-            hours = core_hours(curve[b], step_cost(curve))
-            lines.append(f"| {world} | {b} | {hours:.2f} | "
+            minutes = 60 * core_hours(curve[b], step_cost(curve, meta["critic"]))
+            lines.append(f"| {world} | {b} | {minutes:.1f} | "
                          + " | ".join(format_with_ci(m[k], m["ci"].get(k), ".3f") for k in shown) + " |")
     lines += ["", f"Rule: {choice['rule']}.", "", "| larger - smaller budget | OOD mean Spearman difference [95% CI] "
               "| beats |", "|---|---|---|"]
@@ -254,15 +268,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "unfinished_budgets": [b for b in args.budgets if b not in curve]}
     out = args.out or ROOT / "benchmarks" / "results" / f"pretrain_budget_{args.tag}"
     out.parent.mkdir(parents=True, exist_ok=True)
-    cost = {"step_cost_s": step_cost(curve), "core_hours_per_run": {str(b): core_hours(curve[b], step_cost(curve))
-                                                                      for b in sorted(curve)}}
+    cost = step_cost(curve, args.critic)
+    cost = {"step_cost_s": cost, "core_hours_per_run": {str(b): core_hours(curve[b], cost) for b in sorted(curve)}}
     payload = {**meta, **cost, "choice": choice, "curve": {str(b): curve[b] for b in sorted(curve)}}
     for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(curve, choice, meta))):
         path = out.with_suffix(suffix)
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(text)
         os.replace(tmp, path)
-    plot(curve, out.with_suffix(".png"))
+    plot(curve, out.with_suffix(".png"), args.critic)
     print(markdown(curve, choice, meta))
     return payload
 

@@ -197,6 +197,8 @@ def test_budget_rule_reads_the_ood_mean_spearman_with_a_shared_bootstrap(protoco
              4800: {"s_per_step": [1.3, 1.1], "steps": [4800, 4800]}}
     assert budget.step_cost(curve) == pytest.approx(0.65)
     assert budget.core_hours(curve[4800], budget.step_cost(curve)) == pytest.approx(4800 * 0.65 / 3600)
+    assert budget.step_cost(curve, "mlp") is None  # the MLP's runs are timed whole: each keeps its own
+    assert budget.core_hours(curve[4800], None) == pytest.approx(4800 * 1.2 / 3600)
 
 
 @pytest.mark.slow
