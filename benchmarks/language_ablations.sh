@@ -28,8 +28,8 @@ set -euo pipefail
 ROOT=${ROOT:-runs/language}
 PY=${PY:-.venv/bin/python}
 SEEDS=${SEEDS:-"0 1 2"}
-STEPS=${STEPS:-300}
-MLP_STEPS=${MLP_STEPS:-3000}
+STEPS=${STEPS:-2400}
+MLP_STEPS=${MLP_STEPS:-750}
 BACKBONE=${BACKBONE:-tiny-4tok}
 CONSTANT_PROMPT=${CONSTANT_PROMPT:-"Jackal robots drive across offroad terrain."}
 TRAIN_EPISODES=${TRAIN_EPISODES:-100}

@@ -67,7 +67,7 @@ class MlpPretrainConfig:
     ema: float = 0.99
     critic: MlpCriticConfig = field(default_factory=lambda: MlpCriticConfig(inputs="observations", hidden=[128, 128]))
     constraint_code: bool = False
-    steps: int = 3000
+    steps: int = 750  # the budget benchmarks/pretrain_budget.py --critic mlp chooses
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0
