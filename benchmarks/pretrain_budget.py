@@ -50,8 +50,8 @@ import protocol_variants  # noqa: E402
 from common import machine  # noqa: E402
 
 SHOWN = ("spearman", "mse", "bias", "picp")
-# doublings from the MA-VLCM's 300 steps of 4 clips; the MLP control's around its 3,000 steps of 256 states
-BUDGETS = {"vlcm": [300, 600, 1200, 2400], "mlp": [750, 1500, 3000, 6000, 12000]}
+# doublings from 300 steps of 32 clips (the MA-VLCM) and from 750 steps of 256 states (the MLP control)
+BUDGETS = {"vlcm": [300, 600, 1200, 2400, 4800], "mlp": [750, 1500, 3000, 6000, 12000]}
 
 
 def budget_tags(args: argparse.Namespace) -> dict[int, str]:
