@@ -6,8 +6,8 @@
 2. Streams H=32 clips (with their bootstrap clips) from both worlds through ``clip_loader`` with 2
    workers, frames resized in the workers to the tiny backbone's 64 px, and measures clips/s.
 3. Measures the consumption rate of the tiny MA-VLCM trainer's step (``VlcmTrainer.loss`` with its EMA
-   bootstrap forward, backward, AdamW) on the same clips, and prints the loader / consumer ratio (target
-   >= 3). Measured one after the other, not concurrently (2 cores).
+   bootstrap forward, backward, AdamW) on the same clips, and prints the loader / consumer ratio. Measured
+   one after the other, not concurrently (2 cores).
 
 Run: ``.venv/bin/python benchmarks/bench_data.py [--episodes 20]`` (writes ``benchmarks/results/data.json``).
 """
@@ -119,7 +119,7 @@ def main() -> None:
                                                 "consumer_clips_per_s": consumer, "ratio": loader / consumer}
         print(f"{resolution}px frames: loader {loader:.1f} clips/s (2 workers, resized to the tiny backbone's 64 px; "
               f"{unresized:.1f} clips/s at {resolution} px), tiny MA-VLCM trainer {consumer:.1f} clips/s, "
-              f"ratio {loader / consumer:.1f}x (target >= 3)")
+              f"ratio {loader / consumer:.1f}x")
     plot_return_spectrum(spectra, ROOT / "benchmarks" / "results" / "data_return_spectrum.png")
     print("\n| world | px | level | return | episodes/s | bytes/frame |\n|---|---|---|---|---|---|")
     for key, entry in results["collection"].items():

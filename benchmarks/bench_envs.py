@@ -105,12 +105,12 @@ def render_rate(world: str, resolution: int, frames: int = 2000) -> float:
 
 
 def main() -> None:
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core, as the targets say
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core
     results: dict = {"rware": {}, "offroad": {}, "render_fps": {}}
     for world in ("rware-tiny-2ag", "rware-tiny-4ag", "rware-small-4ag"):
         results["rware"][world] = r = rware_raw_vs_wrapper(world, world + "-v2")
         print(f"{world}: raw {r['raw_steps_per_s']:.0f} steps/s, wrapper {r['wrapper_steps_per_s']:.0f} "
-              f"steps/s, overhead {100 * r['wrapper_overhead']:+.1f}% (target <= 15%)")
+              f"steps/s, overhead {100 * r['wrapper_overhead']:+.1f}%")
     results["offroad"] = r = offroad_throughput(64)
     print(f"offroad-3ag: single {r['single_agent_steps_per_s']:.0f} agent-steps/s, 64 batched "
           f"{r['batched64_agent_steps_per_s']:.0f} agent-steps/s ({r['batched_speedup']:.1f}x)")
@@ -119,7 +119,7 @@ def main() -> None:
         for resolution in (64, 128, 384):
             fps = render_rate(world, resolution)
             results["render_fps"][world][resolution] = fps
-            print(f"render {world} @ {resolution}px: {fps:.0f} frames/s (target >= 2000 at 128 px)")
+            print(f"render {world} @ {resolution}px: {fps:.0f} frames/s")
     print("wrote", write_results("envs", results))
 
 

@@ -79,7 +79,7 @@ def main() -> None:
         s = success[world]
         print(f"{world} expert, {s['episodes']} seeded episodes: all goals {100 * s['all_goals_rate']:.0f}%, "
               f"collision-free {100 * s['collision_free_rate']:.0f}%, both "
-              f"{100 * s['success_without_collision_rate']:.0f}% (target >= 95% on offroad-3ag)")
+              f"{100 * s['success_without_collision_rate']:.0f}%")
     print("wrote", write_results("experts", {"episodes": args.episodes, "spread": spread, "offroad_success": success}))
 
 

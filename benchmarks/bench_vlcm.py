@@ -4,7 +4,7 @@ Data (collected when missing, ``marl-vlcm collect``, default five levels, 64 px)
 (train, 200 episodes per world), ``split=id seed=1`` (ID test), ``split=id seed=3`` (conformal calibration),
 ``split=ood seed=2`` (OOD test), 20 episodes per world each. Then ``marl-vlcm pretrain`` (tiny backbone,
 causal clips, H=32, effective batch 32) for at most ``--minutes`` and ``marl-vlcm evaluate-critic`` on 100
-clips per world. Targets: Spearman >= 0.90 ID and >= 0.80 OOD on both worlds; PICP in [0.85, 0.95].
+clips per world: Spearman, MSE and PICP (against the nominal 90%) per world.
 
 Run: ``.venv/bin/python benchmarks/bench_vlcm.py [--mode frozen|lora] [--steps 600] [--minutes 30]``; the README
 figures: ``--mode lora --steps 2400 --minutes 28 --tag mc-lr1e-3-norm --extra data.clip.clips_per_episode=32

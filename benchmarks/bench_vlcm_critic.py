@@ -3,11 +3,11 @@
 1. Throughput at H=32 on one ``offroad-3ag`` rollout (8 envs x 64 steps, BEV 64 px): states valued per
    second by ``VlcmCritic.estimate_values`` (each frame through the vision tower once, one causal forward
    per window of 32 states) against the naive way (``naive_values``: one forward per state on its own
-   window, frames through the vision tower every time), in one run; target ratio >= 10x.
+   window, frames through the vision tower every time), in one run.
 2. Overhead: ``marl-vlcm train`` iterations on ``offroad-3ag`` with ``critic=mlp`` and with
    ``critic=vlcm critic.mode=frozen`` (tiny backbone) at equal frames, alternating run by run, with the time
-   split into collection (of which rendering, measured on a separate rollout), critic and actor update;
-   target: the VLCM iteration at most 2x the MLP one. ``--before SRC`` adds VLCM runs of another checkout
+   split into collection (of which rendering, measured on a separate rollout), critic and actor update.
+   ``--before SRC`` adds VLCM runs of another checkout
    of the package (``SRC`` holds its ``marl_vlcm``) to the same alternation, for a before/after in one run.
    ``--preset offroad`` measures at the ``preset=offroad`` settings (128 envs, 19,200 frames per iteration,
    5 x 8 minibatches) that the critic grid uses, instead of 16 envs and 3,200 frames.
@@ -451,7 +451,7 @@ def main() -> None:
         extra = f" (rendering ~{s['rendering_s']:.2f})" if s["rendering_s"] else ""
         print(f"{name}: iteration {s['iteration_s']:.2f} s = collection {s['collection_s']:.2f}{extra} + critic "
               f"{s['critic_s']:.2f} + actor/critic update {s['training_s']:.2f}")
-    print(f"overhead: VLCM iteration / MLP iteration = {results['overhead_ratio']:.2f}x (target <= 2; pairs "
+    print(f"overhead: VLCM iteration / MLP iteration = {results['overhead_ratio']:.2f}x (pairs "
           f"{[round(x, 2) for x in pairs['vlcm']]})")
     if "vlcm_before" in split:
         print(f"before: {results['overhead_ratio_before']:.2f}x (pairs {[round(x, 2) for x in pairs['vlcm_before']]})")
