@@ -171,6 +171,18 @@ def digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def test_one_wide_level_does_not_collapse_the_others() -> None:
+    """A random level's wide pilot spread (keep_out_south on terrain 0) leaves the levels separated."""
+    pilot = {"random": (-73.51, 49.2), "epsilon-0.7": (-32.1, 18.95), "epsilon-0.3": (16.39, 2.94),
+             "expert": (22.68, 0.71)}
+    levels = [collect.LevelConfig(name=name) for name in pilot]
+    stats = [{"mean": mean, "sem": sem} for mean, sem in pilot.values()]
+    assert collect.check_levels(levels, stats, "offroad-3ag") == []
+    tied = [{"mean": 1.0, "sem": 2.0}, {"mean": 4.0, "sem": 2.0}]  # 3 apart, 2 x 2.83 of noise
+    with pytest.raises(ValueError, match="collapse to one return"):
+        collect.check_levels(levels[:2], tied, "offroad-3ag")
+
+
 def test_bad_level_lists_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="collapse to one return"):
         run_collect(tmp_path, env="rware-tiny-2ag", overrides={"max_steps": 12},

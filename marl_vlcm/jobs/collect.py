@@ -226,13 +226,16 @@ def level_stats(returns: list[float]) -> dict[str, float]:
 
 
 def check_levels(levels: list[LevelConfig], stats: list[dict[str, float]], world: str) -> list[str]:
-    """Raise when the levels collapse to one return; return warnings for levels out of order: a mean
-    below the previous level's by more than the noise, two standard errors or a quarter of the spread of
-    the level means, whichever is larger (a few pilot episodes give poor standard errors)."""
+    """Raise when the levels collapse to one return: no two levels' means differ by more than twice the
+    standard error of their difference (one wide level, such as a random policy's, does not hide the others'
+    spread). Return warnings for levels out of order: a mean below the previous level's by more than the
+    noise, two standard errors or a quarter of the spread of the level means, whichever is larger (a few
+    pilot episodes give poor standard errors)."""
     means = [s["mean"] for s in stats]
     table = ", ".join(f"{lv.name}={s['mean']:.3f}±{s['sem']:.3f}" for lv, s in zip(levels, stats))
-    noise = max(s["sem"] for s in stats)
-    if len(levels) < 2 or max(means) - min(means) <= max(1e-6, 2 * noise):
+    separated = any(abs(a["mean"] - b["mean"]) > max(1e-6, 2 * np.hypot(a["sem"], b["sem"]))
+                    for i, a in enumerate(stats) for b in stats[i + 1:])
+    if len(levels) < 2 or not separated:
         raise ValueError(f"{world}: the levels collapse to one return ({table}); a critic dataset needs "
                          "levels from near-random to near-optimal: add better or worse levels")
     return [f"{world}: level {b.name!r} (mean {sb['mean']:.3f}) is below level {a.name!r} "
