@@ -1,0 +1,17 @@
+- data.train=[/work/main/runs/critic_protocol/data/hint-on/train/rware-tiny-2ag,/work/main/runs/critic_protocol/data/hint-on/train/rware-small-4ag,/work/main/runs/critic_protocol/data/hint-off/train/offroad-3ag-t0,/work/main/runs/critic_protocol/data/hint-off/train/offroad-3ag-t1]
+- data.calibration=[/work/main/runs/critic_protocol/data/hint-on/calib/rware-tiny-2ag,/work/main/runs/critic_protocol/data/hint-on/calib/rware-small-4ag,/work/main/runs/critic_protocol/data/hint-off/calib/offroad-3ag-t0,/work/main/runs/critic_protocol/data/hint-off/calib/offroad-3ag-t1]
+- model.mode=lora
+- steps=2400
+- checkpoint_every=600
+- seed=2
+- threads=1
+- data.clip.convention=causal
+- data.clip.actions=previous
+- data.clip.clips_per_episode=32
+- lr=1e-3
+- logger.wandb=false
+- target=td
+- ema=0.99
+- data.clip.bootstrap=true
+- model.backbone=tiny-4tok
+- run_dir=/work/main/runs/critic_protocol/runs-causal/tiny4tok-s2400-td-hint-off-seed2
