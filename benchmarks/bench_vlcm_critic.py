@@ -7,8 +7,8 @@
 2. Overhead: ``marl-vlcm train`` iterations on ``offroad-3ag`` with ``critic=mlp`` and with
    ``critic=vlcm critic.mode=frozen`` (tiny backbone) at equal frames, alternating run by run, with the time
    split into collection (of which rendering, measured on a separate rollout), critic and actor update.
-   ``--before SRC`` adds VLCM runs of another checkout
-   of the package (``SRC`` holds its ``marl_vlcm``) to the same alternation, for a before/after in one run.
+   ``--before SRC`` adds VLCM runs of another checkout of the package (``SRC`` holds its ``marl_vlcm``) to
+   the same alternation, for a before/after in one run.
    ``--preset offroad`` measures at the ``preset=offroad`` settings (128 envs, 19,200 frames per iteration,
    5 x 8 minibatches) that the critic grid uses, instead of 16 envs and 3,200 frames.
    Every figure records the load average (``os.getloadavg``) before and after it.

@@ -172,7 +172,7 @@ def digest(path: Path) -> str:
 
 
 def test_one_wide_level_does_not_collapse_the_others() -> None:
-    """A random level's wide pilot spread (keep_out_south on terrain 0) leaves the levels separated."""
+    """A random level's wide pilot spread (keep_out_north on terrain 0) leaves the levels separated."""
     pilot = {"random": (-73.51, 49.2), "epsilon-0.7": (-32.1, 18.95), "epsilon-0.3": (16.39, 2.94),
              "expert": (22.68, 0.71)}
     levels = [collect.LevelConfig(name=name) for name in pilot]
