@@ -6,11 +6,11 @@ one row per test clip and prompt of its family: its true prompt, every other con
 empty prompt, with the exact counterfactual return). Every critic is scored on the same clips, so per split
 (``id``, ``ood``, ``heldout``) and group (each constraint kind of the clips' true constraints, and all clips):
 
-* the **seed mean** of each row's value over the critic's seeds, then the figures of
-  :mod:`marl_vlcm.prompt_swap` (swapped Spearman and MSE against the counterfactual returns, sign agreement,
-  empty-prompt shift) and the true prompt's Spearman;
+* the figures of :mod:`marl_vlcm.prompt_swap` (swapped Spearman and MSE against the counterfactual returns,
+  sign agreement, empty-prompt shift) and the true prompt's Spearman, of each seed's critic alone, then their
+  **mean over seeds** (what one pretraining run gives, not an ensemble of the seeds);
 * 95% CIs from a bootstrap of the test episodes (``world/episode`` clusters), **one draw shared by every
-  critic**, so the differences ``vlcm - <ablation>`` pair clip by clip; a difference is ``better`` or
+  critic and seed**, so the differences ``vlcm - <ablation>`` pair clip by clip; a difference is ``better`` or
   ``worse`` when its CI excludes 0 (for the MSE lower is better; the empty-prompt shift, which has no better
 direction, is ``higher`` or ``lower``), else ``inside`` the noise.
 
@@ -63,16 +63,15 @@ def read_rows(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def seed_mean_rows(paths: list[Path]) -> dict[str, np.ndarray]:
-    """The rows of one critic with each row's value averaged over its seeds' files (the same clips and prompts
-    in the same order, checked)."""
+def seed_rows(paths: list[Path]) -> list[dict[str, np.ndarray]]:
+    """The rows of one critic, one table per seed (the same clips and prompts in the same order, checked)."""
     tables = [read_rows(p) for p in paths]
     first = tables[0]
     for path, table in zip(paths[1:], tables[1:]):
         for key in ("split", "world", "clip", "constraint"):
             if not np.array_equal(table[key], first[key]):
                 raise ValueError(f"{path} holds other clips or prompts than {paths[0]} (column {key})")
-    return {**first, "value": np.mean([t["value"] for t in tables], axis=0)}
+    return tables
 
 
 def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str]) -> dict[str, np.ndarray]:
@@ -95,26 +94,32 @@ def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str])
     return out
 
 
-def figures(rows: dict[str, np.ndarray], index: np.ndarray | slice) -> dict[str, float]:
-    """The prompt-swap figures and the true prompt's Spearman on rows ``index``."""
+def figures(seeds: list[dict[str, np.ndarray]], index: np.ndarray | slice) -> dict[str, float]:
+    """The prompt-swap figures and the true prompt's Spearman on rows ``index``, of each seed's table, averaged
+    over the seeds."""
     from marl_vlcm.metrics import spearman
     from marl_vlcm.prompt_swap import swap_figures
 
-    picked = {k: v[index] for k, v in rows.items()}
-    true = picked["constraint"] == picked["true_constraint"]
-    return {**swap_figures(picked), "true_spearman": float(spearman(picked["value"][true], picked["truth"][true]))}
+    per_seed = []
+    for rows in seeds:
+        picked = {k: v[index] for k, v in rows.items()}
+        true = picked["constraint"] == picked["true_constraint"]
+        per_seed.append({**swap_figures(picked),
+                         "true_spearman": float(spearman(picked["value"][true], picked["truth"][true]))})
+    return {f: float(np.mean([s[f] for s in per_seed])) for f in FIGURES}
 
 
-def group_report(per_critic: dict[str, dict[str, np.ndarray]], resamples: int, seed: int) -> dict[str, Any]:
-    """Each critic's figures with CIs and each ablation's paired difference from :data:`REFERENCE`, on one
-    episode bootstrap shared by all critics."""
+def group_report(per_critic: dict[str, list[dict[str, np.ndarray]]], resamples: int, seed: int) -> dict[str, Any]:
+    """Each critic's seed-mean figures with CIs and each ablation's paired difference from :data:`REFERENCE`,
+    on one episode bootstrap shared by all critics and seeds (``per_critic``: one row table per seed)."""
     from marl_vlcm.stats import cluster_resamples
 
-    reference = per_critic[REFERENCE]
-    for name, rows in per_critic.items():
-        if not (np.array_equal(rows["clip"], reference["clip"]) and np.array_equal(rows["constraint"],
-                                                                                  reference["constraint"])):
-            raise ValueError(f"critic {name} was scored on other clips or prompts than {REFERENCE}")
+    reference = per_critic[REFERENCE][0]
+    for name, seeds in per_critic.items():
+        for rows in seeds:
+            if not (np.array_equal(rows["clip"], reference["clip"])
+                    and np.array_equal(rows["constraint"], reference["constraint"])):
+                raise ValueError(f"critic {name} was scored on other clips or prompts than {REFERENCE}")
     draws = cluster_resamples(reference["episode"], resamples, seed)
     replicates = {name: [figures(rows, slice(None))] + [figures(rows, d) for d in draws]
                   for name, rows in per_critic.items()}
@@ -128,6 +133,7 @@ def group_report(per_critic: dict[str, dict[str, np.ndarray]], resamples: int, s
                            "episodes": int(len(np.unique(reference["episode"]))), "critics": {}, "differences": {}}
     for name, reps in replicates.items():
         out["critics"][name] = {f: summary(np.array([r[f] for r in reps])) for f in FIGURES}
+        out["critics"][name]["per_seed"] = [figures([rows], slice(None)) for rows in per_critic[name]]
     for name in per_critic:
         if name == REFERENCE:
             continue
@@ -152,8 +158,8 @@ def markdown(payload: dict[str, Any]) -> str:
     names = {"true_spearman": "true-prompt Spearman", "swap_spearman": "swapped Spearman", "swap_mse": "swapped MSE",
              "sign_agreement": "sign agreement", "empty_shift": "empty-prompt shift"}
     lines = ["# Language ablations: the prompt swap", "", f"`{payload['command']}`", "",
-             f"Seeds {payload['seeds']} per critic (row values averaged over seeds); 95% CIs from one bootstrap of "
-             "the test episodes shared by every critic.", ""]
+             f"Seeds {payload['seeds']} per critic: each seed's critic scored alone, the figures averaged over seeds; "
+             "95% CIs from one bootstrap of the test episodes shared by every critic and seed.", ""]
     for split, groups in payload["splits"].items():
         lines += [f"## {split}", "", "| group | critic | " + " | ".join(names[f] for f in FIGURES) + " |",
                   "|---|---|" + "---|" * len(FIGURES)]
@@ -192,13 +198,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if missing:
         raise SystemExit(f"{len(missing)} evaluations are not there yet (run benchmarks/language_ablations.sh): "
                          + ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else ""))
-    rows = {c: seed_mean_rows(ps) for c, ps in paths.items()}
+    rows = {c: seed_rows(ps) for c, ps in paths.items()}
     kinds = constraint_kinds()
     splits: dict[str, Any] = {}
-    for split in dict.fromkeys(rows[REFERENCE]["split"].tolist()):
-        grouped = {c: group_rows(r, split, kinds) for c, r in rows.items()}
-        splits[split] = {g: group_report({c: grouped[c][g] for c in args.critics}, args.resamples, args.seed)
-                         for g in grouped[REFERENCE]}
+    for split in dict.fromkeys(rows[REFERENCE][0]["split"].tolist()):
+        grouped = {c: [group_rows(r, split, kinds) for r in seeds] for c, seeds in rows.items()}
+        splits[split] = {g: group_report({c: [s[g] for s in grouped[c]] for c in args.critics}, args.resamples,
+                                         args.seed)
+                         for g in grouped[REFERENCE][0]}
     command = "python benchmarks/language_report.py " + " ".join(argv or sys.argv[1:])
     payload = {"machine": machine(), "command": command,
                "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits}

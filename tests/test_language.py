@@ -276,7 +276,8 @@ def test_mlp_control_with_and_without_the_constraint_code(lang_data: Path, tmp_p
 
 def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> None:
     """``benchmarks/language_report.py``: a critic whose value follows the counterfactual return under every
-    prompt beats one that ignores the prompt on sign agreement; the seed mean pairs rows of the same clips."""
+    prompt beats one that ignores the prompt on sign agreement; each seed is scored alone and the figures
+    averaged over seeds."""
     import importlib.util
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "language_report.py"
@@ -308,5 +309,7 @@ def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> N
     assert set(groups) == {"avoid_rough", "none", "all"} and groups["all"]["clips"] == 80
     difference = groups["all"]["differences"]["vlcm-constant"]
     assert difference["sign_agreement"]["verdict"] == "better" and difference["swap_mse"]["verdict"] == "better"
-    assert groups["all"]["critics"]["vlcm"]["sign_agreement"]["value"] > 0.9
+    vlcm = groups["all"]["critics"]["vlcm"]
+    assert vlcm["sign_agreement"]["value"] > 0.9 and len(vlcm["per_seed"]) == 2
+    assert vlcm["swap_mse"]["value"] == pytest.approx(np.mean([s["swap_mse"] for s in vlcm["per_seed"]]))
     assert (tmp_path / "report.md").read_text().startswith("# Language ablations")
