@@ -14,7 +14,7 @@
 # minibatches of 256 states for the MLPs (each its budget from benchmarks/pretrain_budget.py).
 #
 #   ROOT=runs/language PY=.venv/bin/python bash benchmarks/language_ablations.sh
-# (its table: benchmarks/results/language_ablations.{json,md}, by benchmarks/language_report.py; REPORT_OUT=<prefix>
+# (its table: benchmarks/results/language_ablations.{json,md,png}, by benchmarks/language_report.py; REPORT_OUT=<prefix>
 # writes it elsewhere)
 #
 # A minutes-long smoke of the whole script (not for results):

@@ -20,7 +20,7 @@ the true-prompt one's share of the counterfactual spread. What the words add ove
 ``vlcm - mlp-code``; over not knowing it, ``vlcm - constant`` and ``vlcm - mlp``.
 
 Run (after the ablations): ``.venv/bin/python benchmarks/language_report.py --root runs/language`` (writes
-``benchmarks/results/language_ablations.{json,md}``).
+``benchmarks/results/language_ablations.{json,md,png}``).
 """
 
 from __future__ import annotations
@@ -179,6 +179,31 @@ def markdown(payload: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def plot(payload: dict[str, Any], path: Path) -> Path:
+    """Bars of each critic's figures over all clips of each split, with their 95% CIs: sign agreement, swapped
+    and true-prompt Spearman."""
+    from marl_vlcm.plots import plt, save_figure
+
+    shown = ("sign_agreement", "swap_spearman", "true_spearman")
+    splits = list(payload["splits"])
+    critics = payload["critics"]
+    width = 0.8 / len(critics)
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.6 * len(shown), 3.6), squeeze=False)
+    for ax, figure in zip(axes[0], shown):
+        for k, critic in enumerate(critics):
+            cells = [payload["splits"][s][ALL]["critics"][critic][figure] for s in splits]
+            values = np.array([c["value"] for c in cells])
+            errors = np.abs(np.array([c["ci"] for c in cells]).T - values)
+            ax.bar(np.arange(len(splits)) + (k - (len(critics) - 1) / 2) * width, values, width, yerr=errors,
+                   capsize=2, label=critic)
+        ax.set_xticks(np.arange(len(splits)), splits)
+        ax.set_title(figure.replace("_", " "))
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"Prompt swap, all clips per split (seeds {payload['seeds']}, 95% episode CIs)")
+    return save_figure(fig, path)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from marl_vlcm.jobs.evaluate_critic import constraint_kinds
 
@@ -215,6 +240,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(text)
         os.replace(tmp, path)
+    plot(payload, args.out.with_suffix(".png"))
     print(markdown(payload))
     return payload
 

@@ -313,3 +313,4 @@ def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> N
     assert vlcm["sign_agreement"]["value"] > 0.9 and len(vlcm["per_seed"]) == 2
     assert vlcm["swap_mse"]["value"] == pytest.approx(np.mean([s["swap_mse"] for s in vlcm["per_seed"]]))
     assert (tmp_path / "report.md").read_text().startswith("# Language ablations")
+    assert (tmp_path / "report.png").stat().st_size > 0
