@@ -77,13 +77,18 @@ def seed_rows(paths: list[Path]) -> list[dict[str, np.ndarray]]:
 def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str]) -> dict[str, np.ndarray]:
     """The rows of ``split`` for each constraint kind of the clips' true constraints and for ``all``, each
     with a clip id unique across worlds and its ``world/episode`` cluster, in prompt-swap form."""
-    from marl_vlcm.prompt_swap import with_true_columns
+    from marl_vlcm.prompt_swap import EMPTY, with_true_columns
 
     in_split = rows["split"] == split
     world_clip = np.char.add(np.char.add(rows["world"], "/"), rows["clip"])
     _, clip_ids = np.unique(world_clip, return_inverse=True)
+    # one-letter codes for the constraint names (the emptied prompt stays EMPTY): the bootstrap compares them
+    # thousands of times, and short strings compare several times faster
+    names = sorted((set(rows["constraint"]) | set(rows["true_constraint"])) - {EMPTY})
+    code = {**{name: chr(ord("A") + i) for i, name in enumerate(names)}, EMPTY: EMPTY}
     base = {"clip": clip_ids, "episode": np.char.add(np.char.add(rows["world"], "/"), rows["episode"]),
-            "constraint": rows["constraint"], "true_constraint": rows["true_constraint"],
+            "constraint": np.array([code[c] for c in rows["constraint"]]),
+            "true_constraint": np.array([code[c] for c in rows["true_constraint"]]),
             "value": rows["value"], "truth": rows["truth"]}
     kinds = np.array([kind_of.get(c, c) for c in rows["true_constraint"]])
     out = {}
@@ -102,7 +107,7 @@ def figures(seeds: list[dict[str, np.ndarray]], index: np.ndarray | slice) -> di
 
     per_seed = []
     for rows in seeds:
-        picked = {k: v[index] for k, v in rows.items()}
+        picked = {k: v[index] for k, v in rows.items() if k != "episode"}  # the clusters are not a figure's input
         true = picked["constraint"] == picked["true_constraint"]
         per_seed.append({**swap_figures(picked),
                          "true_spearman": float(spearman(picked["value"][true], picked["truth"][true]))})
