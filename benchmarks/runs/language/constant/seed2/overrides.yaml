@@ -1,0 +1,17 @@
+- data.train=[runs/language/data/train]
+- data.calibration=[runs/language/data/calib]
+- model.mode=lora
+- model.backbone=tiny-4tok
+- steps=2400
+- checkpoint_every=600
+- data.clip.convention=causal
+- data.clip.actions=previous
+- data.clip.clips_per_episode=32
+- lr=1e-3
+- target=mc
+- data.clip.bootstrap=false
+- logger.wandb=false
+- seed=2
+- run_dir=runs/language/constant/seed2
+- resume=false
+- data.clip.constant_prompt='Jackal robots drive across offroad terrain.'

@@ -1,0 +1,16 @@
+- data.train=[runs/language/data/train]
+- data.calibration=[runs/language/data/calib]
+- model.mode=lora
+- model.backbone=tiny-4tok
+- steps=2400
+- checkpoint_every=600
+- data.clip.convention=causal
+- data.clip.actions=previous
+- data.clip.clips_per_episode=32
+- lr=1e-3
+- target=mc
+- data.clip.bootstrap=false
+- logger.wandb=false
+- seed=0
+- run_dir=runs/language/vlcm/seed0
+- resume=false
