@@ -26,12 +26,18 @@ A run without a record (``record=None``: e.g. the benchmark runs tracked by git,
 own saved config on resume) is reused when finished, resumed when its marker exists, else started.
 Report-only mode reuses by rules 1 and 3 only (rule 2 needs a replay): every other run is pending.
 
+A run that runs holds its lock (:func:`run_lock`, a ``flock`` on ``.<folder name>.lock`` beside its folder,
+inherited by its job's process) from the decision until its job exits, so a second grid on the same runs
+stops with an error naming the run instead of moving, resuming or rerunning it beside the first.
+
 Records are compared and written :func:`portable`: a path inside the checkout is named relative to it, so a
 clone elsewhere (a run folder copied from ``benchmarks/runs/``, say) reuses and resumes the same runs.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -39,7 +45,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,19 +243,22 @@ def child_env(threads: int | None) -> dict[str, str]:
     return env
 
 
-def run_job(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+def run_job(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False, *,
+            keep_fds: Sequence[int] = ()) -> None:
     """``marl-vlcm <job> <args>`` in a subprocess (its memory is freed after it), its output appended to
-    ``log`` and, with ``echo``, shown too; a failure raises ``RuntimeError`` naming the log."""
+    ``log`` and, with ``echo``, shown too; a failure raises ``RuntimeError`` naming the log. The child
+    inherits ``keep_fds`` (a run's lock, so it stays held while the child lives)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "marl_vlcm.cli", job, *args]
     with open(log, "ab") as handle:
         handle.write(f"\n$ marl-vlcm {job} {' '.join(args)}\n".encode())
         handle.flush()
         if not echo:
-            code = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=child_env(threads)).returncode
+            code = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=child_env(threads),
+                                  pass_fds=tuple(keep_fds)).returncode
         else:
             process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                       env=child_env(threads))
+                                       env=child_env(threads), pass_fds=tuple(keep_fds))
             while chunk := process.stdout.read1(4096) if process.stdout else b"":
                 handle.write(chunk)
                 sys.stderr.buffer.write(chunk)
@@ -456,6 +465,37 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
     return "resume" if resumable else "start"
 
 
+class RunLockedError(RuntimeError):
+    """A run's lock is held: another grid (or its job, still running) is running it."""
+
+
+def lock_path(run_dir: Path) -> Path:
+    """The lock file of a run folder: hidden, beside it (so moving the folder to its stale one keeps it)."""
+    return run_dir.with_name(f".{run_dir.name}.lock")
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: Path) -> Iterator[int]:
+    """Hold the lock of ``run_dir`` (a non-blocking ``flock``; its file holds the holder's pid) and yield its
+    file descriptor; a held lock raises :class:`RunLockedError` naming the run and the holder."""
+    path = lock_path(run_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise RunLockedError(
+                f"{run_dir} is being run by another process (pid {holder}; lock {path}): wait until that grid "
+                "and its `marl_vlcm.cli` children exit, or stop them all, then run this grid again") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield fd
+    finally:
+        os.close(fd)
+
+
 def _step_done(step: Step) -> bool:
     try:
         read_json(step.done)
@@ -464,14 +504,15 @@ def _step_done(step: Step) -> bool:
         return False
 
 
-def execute(run: GridRun, threads: int | None = None, echo: bool = False) -> None:
-    """Run the unfinished steps of ``run`` in order, each with ``resume=true`` when its marker exists."""
+def execute(run: GridRun, threads: int | None = None, echo: bool = False, keep_fds: Sequence[int] = ()) -> None:
+    """Run the unfinished steps of ``run`` in order, each with ``resume=true`` when its marker exists (each
+    child inherits ``keep_fds``)."""
     for step in run.steps:
         if _step_done(step):
             continue
         resume = step.resume_marker is not None and step.resume_marker.exists()
         args = [a for a in step.args if not a.startswith("resume=")] + (["resume=true"] if resume else [])
-        run_job(step.job, args, step.log, threads, echo)
+        run_job(step.job, args, step.log, threads, echo, keep_fds=keep_fds)
 
 
 def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None = None, report_only: bool = False,
@@ -479,7 +520,8 @@ def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None 
              echo: bool = False) -> dict[str, bool]:
     """Reuse, resume or run every run of a grid (the reuse rule: module docstring), ``parallel`` at a time,
     each child with ``threads`` OpenMP threads; a failed run starts no other (the running ones finish) and
-    its error is raised. ``report_only``: run nothing. Returns ``{name: finished}``."""
+    its error is raised, as is a run another process holds (:func:`run_lock`). ``report_only``: run nothing
+    and take no lock. Returns ``{name: finished}``."""
     from tqdm import tqdm
 
     if parallel < 1:
@@ -493,10 +535,13 @@ def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None 
         if failed.is_set():
             return False
         try:
-            kind = decide(run, record_name, report_only, log)
-            if kind in ("start", "resume"):
-                execute(run, threads, echo and parallel == 1)
-            return kind != "pending"
+            if report_only:
+                return decide(run, record_name, report_only, log) != "pending"
+            with run_lock(run.run_dir) as lock:
+                kind = decide(run, record_name, report_only, log)
+                if kind in ("start", "resume"):
+                    execute(run, threads, echo and parallel == 1, keep_fds=(lock,))
+            return True
         except BaseException:
             failed.set()
             raise

@@ -63,7 +63,8 @@ def test_bad_settings_are_refused_before_any_run() -> None:
         compare.validate(CompareConfig(critics=["mlp"], eval_episodes=0))
 
 
-def in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+def in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False,
+               **_: object) -> None:
     """``grid.run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
     cli.main([job, *args])
 
@@ -216,7 +217,7 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
 def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
     started = []
 
-    def failing(job, args, log, threads=None, echo=False):
+    def failing(job, args, log, threads=None, echo=False, **_):
         started.append(args)
         raise RuntimeError("marl-vlcm train failed")
 

@@ -643,7 +643,8 @@ def test_pretrain_nan_at_any_step_keeps_the_last_good_checkpoint(dataset: Path, 
 GRID_TRAIN = ["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"]
 
 
-def grid_in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+def grid_in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False,
+                    **_: object) -> None:
     """``grid.run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
     cli.main([job, *args])
 

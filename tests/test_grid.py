@@ -4,6 +4,9 @@ a code edit does to a run's code scope, and the thread count of its children."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -18,7 +21,8 @@ class FakeJobs:
         self.calls: list[list[str]] = []
         self.fail = fail
 
-    def __call__(self, job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False) -> None:
+    def __call__(self, job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False,
+                 **_: object) -> None:
         self.calls.append(args)
         run_dir = Path(next(a for a in args if a.startswith("run_dir=")).split("=", 1)[1])
         if run_dir.name in self.fail:
@@ -139,6 +143,38 @@ def test_a_failed_run_starts_no_other_and_the_grid_checks_its_runs(monkeypatch: 
         grid.run_grid([runs[1], runs[1]], log=print)
     with pytest.raises(ValueError, match="parallel=0 is invalid"):
         grid.run_grid(runs, parallel=0, log=print)
+
+
+def test_a_run_held_by_another_grid_is_refused_and_its_job_keeps_the_lock(monkeypatch: pytest.MonkeyPatch,
+                                                                         tmp_path: Path) -> None:
+    run = one_run(tmp_path, record=RECORD)
+    with grid.run_lock(run.run_dir):  # another grid, deciding or running this run
+        with pytest.raises(grid.RunLockedError, match=rf"seed0 is being run by another process \(pid {os.getpid()};"):
+            grid.run_grid([run], log=print)
+        assert not run.run_dir.exists()  # nothing decided, written or moved
+        assert grid.run_grid([run], report_only=True, log=print) == {"seed0": False}  # reading takes no lock
+    children = []
+
+    def fake_run(command: list[str], pass_fds: tuple[int, ...] = (), **_: object) -> subprocess.CompletedProcess:
+        with pytest.raises(grid.RunLockedError):  # the grid holds it while its job runs ...
+            with grid.run_lock(run.run_dir):
+                pass
+        # ... and hands it to the job: a child that outlives the grid keeps it
+        children.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], pass_fds=pass_fds))
+        (run.run_dir / "summary.json").write_text("{}")
+        return subprocess.CompletedProcess(command, 0)
+
+    monkeypatch.setattr(grid.subprocess, "run", fake_run)
+    assert grid.run_grid([run], log=print) == {"seed0": True}
+    try:
+        with pytest.raises(grid.RunLockedError):
+            with grid.run_lock(run.run_dir):
+                pass
+    finally:
+        children[0].kill()
+        children[0].wait()
+    with grid.run_lock(run.run_dir):  # free once the job is gone
+        pass
 
 
 def test_a_code_edit_changes_the_scope_of_the_runs_it_can_affect_only(tmp_path: Path) -> None:
