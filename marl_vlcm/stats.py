@@ -482,7 +482,8 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             why = f"levelling off not tested ({reference}'s curve has fewer than {MIN_LEVEL_POINTS} points)"
         else:
             gain = Contrast(**entry["critics"][reference]["last_quarter_gain"])
-            why = f"{reference} has levelled off (last quarter minus the one before: {gain.text()})"
+            why = (f"{reference} shows no rise at the budget (last quarter minus the one before: {gain.text()}, "
+                   "a CI not above 0)")
         entry["basis"] = {"measure": "final", "reference": reference, "text": f"on the final return: {why}"}
         entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
     missing = {c: (len(runs.get(c, [])), n) for c, n in (planned or {}).items() if len(runs.get(c, [])) < n}

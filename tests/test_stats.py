@@ -153,7 +153,7 @@ def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbin
     assert climbing["verdict"]["winner"] == "vlcm-head"
     levelled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(early[::-1])}, refs,
                                      "eval/team_return", [], 1, 500, 0.05)
-    assert levelled["basis"]["measure"] == "final" and "levelled off" in levelled["basis"]["text"]
+    assert levelled["basis"]["measure"] == "final" and "shows no rise" in levelled["basis"]["text"]
 
 
 def test_no_verdict_while_a_planned_critic_lacks_seeds() -> None:
