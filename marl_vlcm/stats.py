@@ -198,16 +198,18 @@ def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, st
     difference ``a - b`` of the final return and of the AUC over the seeds both critics ran
     (:func:`paired_contrast`). A contrast whose critics do not both have all ``planned_seeds`` seeds is
     listed as waiting, with no figure (no verdict on part of a pairing). Either side may be ``"best"``: the
-    critic other than the other side with the highest mean final return on this task (chosen after the
-    fact, which the report says)."""
+    critic other than the other side with the highest mean on the task's verdict basis (``entry["basis"]``:
+    the final return, or the AUC where the from-scratch critic has not levelled off), chosen after the fact,
+    which the report says."""
     out: dict[str, Any] = {}
     critics = entry["critics"]
+    basis = entry.get("basis", {}).get("measure", "final")
 
     def resolve(critic: str, other: str) -> str | None:
         if critic != "best":
             return critic
         others = [c for c in critics if c != other and len(critics[c]["seeds"]) >= planned_seeds]
-        return max(others, key=lambda c: float(np.mean(critics[c]["final"])), default=None)
+        return max(others, key=lambda c: float(np.mean(critics[c][basis])), default=None)
 
     for name, a, b in contrasts:
         a, b = resolve(a, b), resolve(b, a)
@@ -396,6 +398,9 @@ def threshold_90(expert: float | None, random: float | None) -> float | None:
 # the from-scratch critics whose curve decides whether a task's budget let MAPPO level off, first present first
 LEVEL_CRITICS = ("mlp-obs", "mlp")
 MIN_LEVEL_POINTS = 8
+# a curve has levelled off when the upper end of its last-quarter gain's CI lies below this share of the
+# expert's margin over the random policy (a CI merely touching 0 shows no levelling off, only noise)
+LEVEL_TOLERANCE = 0.05
 
 
 def still_climbing(values: np.ndarray, reps: int = 10000, seed: int = 0) -> Contrast | None:
@@ -427,13 +432,17 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
     AUC, frames to 90% of the expert and the value quality
     (``value_keys`` averaged over training), each with a 95% CI over seeds; each curve's last-quarter gain
     (:func:`still_climbing`); the curves with bands; the :func:`verdict` (a critic learned above the random
-    return + ``learn_margin`` x the expert's margin). The verdict reads the final return, or the AUC (sample
-    efficiency) where the first critic of ``LEVEL_CRITICS`` the task ran is still climbing at the budget:
-    there the final return would rank critics by a race that had not ended (``basis`` says which). With
+    return + ``learn_margin`` x the expert's margin). The verdict reads the final return only where the first
+    critic of ``LEVEL_CRITICS`` the task ran has levelled off at the budget (its gain's CI below
+    ``LEVEL_TOLERANCE`` x the expert's margin); where it is still climbing, or its curve is too noisy to tell,
+    the AUC (sample efficiency): the final return would rank a race that may not have ended (``basis`` says
+    which and why). Without references (no margin) a curve counts as levelled off unless it climbs. With
     ``planned`` (critic -> its planned seeds), a task where some planned critic has fewer finished seeds
     gets no verdict yet: a ranking of the critics that happen to be finished says nothing of the others."""
     expert, random = references["expert"], references["random"]
     threshold = threshold_90(expert, random)
+    has_margin = expert is not None and random is not None and expert > random
+    tolerance = LEVEL_TOLERANCE * (expert - random) if has_margin else 0.0
     entry: dict[str, Any] = {"references": references, "threshold_90": threshold, "critics": {}, "curves": {}}
     finals: dict[str, list[float]] = {}
     aucs: dict[str, list[float]] = {}
@@ -465,15 +474,20 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             "frames_to_90": reach, "frames_to_90_censored": censored_frames_to(reach, budget),
             "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries],
             "last_quarter_gain": asdict(climbing) if climbing is not None else None,
-            "climbing": climbing is not None and climbing.low > 0}
+            "climbing": climbing is not None and climbing.low > 0,
+            "levelled": climbing is not None and (climbing.high < tolerance if has_margin else climbing.low <= 0)}
         entry["curves"][critic] = {key: band(curves, key, reps) for key in (metric, *value_keys)}
-    margin = learn_margin * (expert - random) if expert is not None and random is not None and expert > random else 0.0
+    margin = learn_margin * (expert - random) if has_margin else 0.0
     reference = next((c for c in LEVEL_CRITICS if c in runs), None)
-    if reference is not None and entry["critics"][reference]["climbing"]:
-        gain = Contrast(**entry["critics"][reference]["last_quarter_gain"])
+    ref = entry["critics"][reference] if reference is not None else None
+    if ref is not None and ref["last_quarter_gain"] is not None and (ref["climbing"] or not ref["levelled"]):
+        gain = Contrast(**ref["last_quarter_gain"])
+        state = ("is still climbing at the budget" if ref["climbing"] else
+                 f"is not shown to have levelled off at the budget (its CI reaches {tolerance:.2f}, "
+                 f"{LEVEL_TOLERANCE:.0%} of the expert's margin over random)")
         entry["basis"] = {"measure": "auc", "reference": reference,
-                          "text": f"on AUC: {reference} is still climbing at the budget (last quarter minus the one "
-                                  f"before: {gain.text()}), so the final return would rank an unfinished race"}
+                          "text": f"on AUC: {reference} {state} (last quarter minus the one before: {gain.text()}), "
+                                  "so the final return could rank an unfinished race"}
         entry["verdict"] = asdict(verdict(aucs, chance=random, margin=margin, reps=reps))
     else:
         if reference is None:
@@ -482,8 +496,9 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
             why = f"levelling off not tested ({reference}'s curve has fewer than {MIN_LEVEL_POINTS} points)"
         else:
             gain = Contrast(**entry["critics"][reference]["last_quarter_gain"])
-            why = (f"{reference} shows no rise at the budget (last quarter minus the one before: {gain.text()}, "
-                   "a CI not above 0)")
+            why = f"{reference} has levelled off (last quarter minus the one before: {gain.text()}, " + (
+                f"a CI below {tolerance:.2f}, {LEVEL_TOLERANCE:.0%} of the expert's margin over random)" if has_margin
+                else "not climbing; no references to size a tolerance)")
         entry["basis"] = {"measure": "final", "reference": reference, "text": f"on the final return: {why}"}
         entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
     missing = {c: (len(runs.get(c, [])), n) for c, n in (planned or {}).items() if len(runs.get(c, [])) < n}

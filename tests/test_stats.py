@@ -88,6 +88,18 @@ def test_paired_contrast_is_bca_and_pairs_the_seeds() -> None:
         stats.paired_contrast([1.0, 2.0], [1.0])
 
 
+def test_best_is_chosen_on_the_verdict_basis() -> None:
+    """``best`` is the critic (other than the other side) with the highest mean on the task's basis: the
+    final return, or the AUC where the from-scratch critic has not levelled off."""
+    critics = {"mlp": {"seeds": [0, 1, 2], "final": [1.0, 1.0, 1.0], "auc": [0.0, 0.0, 0.0]},
+               "fast": {"seeds": [0, 1, 2], "final": [2.0, 2.0, 2.1], "auc": [5.0, 5.0, 5.1]},
+               "late": {"seeds": [0, 1, 2], "final": [3.0, 3.0, 3.1], "auc": [1.0, 1.0, 1.1]}}
+    contrast = [("best against mlp", "best", "mlp")]
+    for measure, best in (("final", "late"), ("auc", "fast")):
+        rows = stats.task_contrasts({"critics": critics, "basis": {"measure": measure}}, contrast, 3, reps=200)
+        assert rows["best against mlp"]["a"] == best
+
+
 def test_holm_adjusts_step_down() -> None:
     """Holm's adjusted p-values on a textbook family: sorted p (0.01, 0.04, 0.03, 0.20) -> 0.04, 0.09, 0.09, 0.20."""
     family = {name: stats.Contrast(0.0, 0.0, 0.0, p, 5) for name, p in
@@ -139,8 +151,9 @@ def test_still_climbing_compares_the_last_quarter_with_the_one_before() -> None:
 
 
 def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbing() -> None:
-    """mlp-obs still rising at the budget: the verdict ranks by AUC (here a tie on the final return would
-    become a win for the critic that got there first); levelled off: by the final return."""
+    """mlp-obs still rising at the budget, or too noisy to show it has levelled off: the verdict ranks by AUC
+    (here a tie on the final return would become a win for the critic that got there first); levelled off
+    (its gain's CI below 5% of the expert's margin): by the final return."""
     rng = np.random.default_rng(1)
     x = np.linspace(0, 1, 16)
     early = 10 * np.minimum(x / 0.3, 1.0) + rng.normal(0, 0.2, (5, 16))  # reaches 10 early, stays
@@ -153,7 +166,13 @@ def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbin
     assert climbing["verdict"]["winner"] == "vlcm-head"
     levelled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(early[::-1])}, refs,
                                      "eval/team_return", [], 1, 500, 0.05)
-    assert levelled["basis"]["measure"] == "final" and "shows no rise" in levelled["basis"]["text"]
+    assert levelled["basis"]["measure"] == "final" and "levelled off" in levelled["basis"]["text"]
+    noisy = early + rng.normal(0, 6, (5, 16))  # no rise shown, but too noisy to show it has levelled off
+    unsettled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(noisy)}, refs,
+                                      "eval/team_return", [], 1, 500, 0.05)
+    gain = unsettled["critics"]["mlp-obs"]["last_quarter_gain"]
+    assert gain["low"] <= 0 < stats.LEVEL_TOLERANCE * 12 < gain["high"]
+    assert unsettled["basis"]["measure"] == "auc" and "not shown to have levelled off" in unsettled["basis"]["text"]
 
 
 def test_no_verdict_while_a_planned_critic_lacks_seeds() -> None:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from marl_vlcm.jobs.compare.config import VALUE_KEYS, CompareConfig, CompareTask, frames, task_critics, task_seeds
-from marl_vlcm.stats import Interval, improvement_text
+from marl_vlcm.stats import LEVEL_TOLERANCE, Interval, improvement_text
 
 REPORT = Template("""# Critic comparison
 
@@ -18,12 +18,12 @@ ${partial}MAPPO with each critic on each task, the same frames and hyperparamete
 own (every critic but mlp runs without value normalisation: pretrained critics predict returns on their own scale). \
 Scores read `${metric}`${metric_note}; final return: the mean of each run's last ${final_points} point(s). \
 Last-quarter gain: the mean of a curve's last quarter of points minus the quarter before, paired over seeds (BCa 95% \
-CI; "climbing" where it lies above 0). Brackets: 95% bootstrap CIs over seeds. AUC: the mean return over training \
-(area under the curve / frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as \
-censored data: the median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than \
-half reach it), and how many reach it. Value quality: the critic's explained variance and Spearman against the \
-discounted returns MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), \
-averaged over training.
+CI; "climbing" where it lies above 0, "level" where it lies below ${tolerance} of the expert's margin over the \
+random policy). Brackets: 95% bootstrap CIs over seeds. AUC: the mean return over training (area under the curve / \
+frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as censored data: the \
+median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than half reach it), \
+and how many reach it. Value quality: the critic's explained variance and Spearman against the discounted returns \
+MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), averaged over training.
 
 ${tasks}
 
@@ -36,16 +36,17 @@ ${results}
 Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with a BCa \
 bootstrap 95% CI, and its p-value Holm-corrected over all ${family} figures of this table; **declared** where the \
 corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
-with the highest mean final return on the task other than mlp, chosen after the runs.
+other than mlp with the highest mean on the task's verdict basis ("Who won": final return or AUC), chosen after the \
+runs.
 
 ${contrasts}
 
 ## Who won
 
-Per task, on the final return, or on the AUC where the from-scratch critic (mlp-obs, else mlp) is still climbing \
-at the budget (the mean of its curve's last quarter above the quarter before, paired over seeds, BCa 95% CI above \
-0): a winner only where the 95% CI of its lead over the runner-up excludes 0; nobody where no critic's CI lies \
-above the random policy's return + ${margin} of the expert's margin over it.
+Per task, on the final return where the from-scratch critic (mlp-obs, else mlp) has levelled off at the budget \
+("level" above), else on the AUC (still climbing, or too noisy to tell): a winner only where the 95% CI of its lead \
+over the runner-up excludes 0; nobody where no critic's CI lies above the random policy's return + ${margin} of the \
+expert's margin over it.
 
 ${verdicts}
 
@@ -173,8 +174,9 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
                        for key in VALUE_KEYS)
             sampled = ci_text(Interval(**c["final_sampled_ci"])) if "final_sampled_ci" in c else "n/a"
             gain = c.get("last_quarter_gain")
-            gain_text = "n/a" if gain is None else (f"{gain['value']:+.2f} [{gain['low']:+.2f}, {gain['high']:+.2f}]"
-                                                    + (" climbing" if c["climbing"] else ""))
+            state = " climbing" if c["climbing"] else " level" if c.get("levelled") else ""
+            gain_text = "n/a" if gain is None else \
+                f"{gain['value']:+.2f} [{gain['low']:+.2f}, {gain['high']:+.2f}]{state}"
             result_rows.append([task.name, critic, len(c["seeds"]), ci_text(Interval(**c["final_ci"])), sampled,
                                 ci_text(Interval(**c["auc_ci"])), gain_text, c["frames_to_90_censored"]["median_text"],
                                 ci_text(ev), ci_text(rho),
@@ -189,7 +191,7 @@ def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any]
         results=markdown_table(["task", "critic", "seeds", "final return", "final return (sampled policy)", "AUC",
                                 "last-quarter gain", "frames to 90% of expert", "EV (MC)", "Spearman (MC)",
                                 "wall-clock (s)"], result_rows),
-        margin=f"{cfg.learn_margin:.0%}", family=contrast_family,
+        margin=f"{cfg.learn_margin:.0%}", tolerance=f"{LEVEL_TOLERANCE:.0%}", family=contrast_family,
         contrasts=markdown_table(["task", "contrast", "a - b", "seeds", "final return", "AUC"],
                                  _contrast_rows(tasks, results)),
         verdicts="\n".join(f"- **{t.name}** ({t.split.upper()}), {results[t.name]['basis']['text']}: "
