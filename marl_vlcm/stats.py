@@ -482,12 +482,12 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
     ref = entry["critics"][reference] if reference is not None else None
     if ref is not None and ref["last_quarter_gain"] is not None and (ref["climbing"] or not ref["levelled"]):
         gain = Contrast(**ref["last_quarter_gain"])
-        state = ("is still climbing at the budget" if ref["climbing"] else
-                 f"is not shown to have levelled off at the budget (its CI reaches {tolerance:.2f}, "
-                 f"{LEVEL_TOLERANCE:.0%} of the expert's margin over random)")
+        state, why = ("is still climbing", "") if ref["climbing"] else (
+            "is not shown to have levelled off", f"; level needs the CI below {tolerance:.2f}, "
+                                                 f"{LEVEL_TOLERANCE:.0%} of the expert's margin over random")
         entry["basis"] = {"measure": "auc", "reference": reference,
-                          "text": f"on AUC: {reference} {state} (last quarter minus the one before: {gain.text()}), "
-                                  "so the final return could rank an unfinished race"}
+                          "text": f"on AUC: {reference} {state} at the budget (last quarter minus the one before: "
+                                  f"{gain.text()}{why}), so the final return could rank an unfinished race"}
         entry["verdict"] = asdict(verdict(aucs, chance=random, margin=margin, reps=reps))
     else:
         if reference is None:
