@@ -514,8 +514,11 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
     """Per world family (``families``: family -> task names; ``results``: task -> :func:`task_statistics`):
     rliable IQM, mean and optimality gap of the normalised final return and AUC, probability of improvement
     over ``baseline`` and a performance-profile plot ``profiles_<family>.png`` in ``plot_dir``. Tasks without
-    an expert better than the random policy are left out; so are the critics with fewer than ``min_runs``
-    runs on some task (a bootstrap over fewer seeds gives intervals that mean nothing)."""
+    an expert better than the random policy are left out. On a partial grid the aggregates cover the tasks
+    where every critic with runs in the family has ``min_runs`` (``tasks_waiting``: the others) when there is
+    such a task, so one task that has just begun does not push every critic out; the critics with fewer than
+    ``min_runs`` runs on one of those tasks are left out (a bootstrap over fewer seeds gives intervals that
+    mean nothing)."""
     from pathlib import Path
 
     out: dict[str, Any] = {}
@@ -526,13 +529,19 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
         if not usable:
             out[family] = {"note": "no task with an expert better than the random policy: nothing to normalise"}
             continue
-        ready = [c for c in critics if all(len(results[t]["critics"].get(c, {}).get("final", [])) >= min_runs
-                                           for t in usable)]
+        def count(task: str, critic: str) -> int:
+            return len(results[task]["critics"].get(critic, {}).get("final", []))
+
+        with_runs = [c for c in critics if any(count(t, c) for t in usable)]
+        complete = [t for t in usable if all(count(t, c) >= min_runs for c in with_runs)]
+        waiting = [t for t in usable if complete and t not in complete]
+        usable = complete or usable
+        ready = [c for c in critics if all(count(t, c) >= min_runs for t in usable)]
         if not ready:
             out[family] = {"note": f"no critic has {min_runs} runs on every task of this family yet"}
             continue
-        runs = min(len(results[t]["critics"][c]["final"]) for t in usable for c in ready)
-        entry: dict[str, Any] = {"tasks": list(usable), "critics": ready, "runs": runs}
+        runs = min(count(t, c) for t in usable for c in ready)
+        entry: dict[str, Any] = {"tasks": list(usable), "tasks_waiting": waiting, "critics": ready, "runs": runs}
         for measure in ("final", "auc"):
             scores = {c: np.stack([normalise(np.asarray(results[t]["critics"][c][measure][:runs]),
                                              results[t]["references"]["random"], results[t]["references"]["expert"])

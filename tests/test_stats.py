@@ -122,6 +122,23 @@ def test_censored_frames_to_keeps_the_seeds_that_never_reach() -> None:
     assert stats.censored_frames_to([], budget)["median"] is None
 
 
+def test_a_task_that_has_just_begun_waits_outside_the_aggregates(tmp_path) -> None:
+    """On a partial grid the aggregates cover the tasks where every critic has its runs, not the critics that
+    have runs on every task: one task with a single critic under way must not push the others out."""
+    rng = np.random.default_rng(0)
+    refs = {"random": 0.0, "expert": 1.0}
+    critic = lambda n: {"final": rng.normal(0.5, 0.1, n).tolist(), "auc": rng.normal(0.4, 0.1, n).tolist()}  # noqa: E731
+    results = {"done": {"references": refs, "critics": {"mlp": critic(5), "vlcm-head": critic(5)}},
+               "begun": {"references": refs, "critics": {"mlp": critic(2)}}}
+    out = stats.family_aggregates({"offroad": ["done", "begun"]}, results, ["mlp", "vlcm-head"], "mlp", 100, 3,
+                                  tmp_path)["offroad"]
+    assert out["tasks"] == ["done"] and out["tasks_waiting"] == ["begun"] and out["critics"] == ["mlp", "vlcm-head"]
+    results["begun"]["critics"] = {"mlp": critic(5), "vlcm-head": critic(5)}
+    out = stats.family_aggregates({"offroad": ["done", "begun"]}, results, ["mlp", "vlcm-head"], "mlp", 100, 3,
+                                  tmp_path)["offroad"]
+    assert out["tasks"] == ["done", "begun"] and out["tasks_waiting"] == [] and out["runs"] == 5
+
+
 def test_aggregate_scores_iqm_mean_and_optimality_gap() -> None:
     """rliable's IQM, mean and optimality gap with CIs; an expert-level critic has a gap near 0."""
     rng = np.random.default_rng(0)

@@ -75,7 +75,9 @@ FAMILY = Template("""### ${family}
 ${body}
 
 """)
-FAMILY_RUNS = Template("Tasks: ${tasks}; the first ${runs} runs per task of each critic.${waiting}")
+FAMILY_RUNS = Template("Tasks: ${tasks}; the first ${runs} runs per task of each critic.${tasks_waiting}${waiting}")
+TASKS_WAITING = Template(" Tasks not yet here (a critic with runs in the family has fewer than ${min_runs} on them): "
+                         "${tasks}.")
 WAITING = Template(" Not yet here (${min_runs} runs on every task needed): ${critics}.")
 
 
@@ -115,7 +117,10 @@ def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: in
     if "note" in entry:
         return FAMILY.substitute(family=family, body=entry["note"])
     waiting = [c for c in cfg.critics if c not in entry["critics"]]
+    later = entry.get("tasks_waiting") or []
     parts = [FAMILY_RUNS.substitute(tasks=", ".join(entry["tasks"]), runs=entry["runs"],
+                                    tasks_waiting=TASKS_WAITING.substitute(min_runs=min_runs, tasks=", ".join(later))
+                                    if later else "",
                                     waiting=WAITING.substitute(min_runs=min_runs, critics=", ".join(waiting))
                                     if waiting else "")]
     rows = []
