@@ -514,12 +514,14 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
     """Per world family (``families``: family -> task names; ``results``: task -> :func:`task_statistics`):
     rliable IQM, mean and optimality gap of the normalised final return and AUC, probability of improvement
     over ``baseline`` and a performance-profile plot ``profiles_<family>.png`` in ``plot_dir``. Tasks without
-    an expert better than the random policy are left out. On a partial grid the aggregates cover the tasks
-    where every critic with runs in the family has ``min_runs`` (``tasks_waiting``: the others) when there is
-    such a task, so one task that has just begun does not push every critic out; the critics with fewer than
-    ``min_runs`` runs on one of those tasks are left out (a bootstrap over fewer seeds gives intervals that
-    mean nothing)."""
+    an expert better than the random policy are left out. On a partial grid only the tasks where every critic
+    with runs in the family has ``min_runs`` count, when there are any (``tasks_waiting``: the rest), so a task
+    that has just begun does not push every critic out; a critic with fewer than ``min_runs`` runs on a
+    counted task is left out (a bootstrap over fewer seeds gives intervals that mean nothing)."""
     from pathlib import Path
+
+    def count(task: str, critic: str) -> int:
+        return len(results[task]["critics"].get(critic, {}).get("final", []))
 
     out: dict[str, Any] = {}
     for family, members in families.items():
@@ -529,9 +531,6 @@ def family_aggregates(families: dict[str, list[str]], results: dict[str, Any], c
         if not usable:
             out[family] = {"note": "no task with an expert better than the random policy: nothing to normalise"}
             continue
-        def count(task: str, critic: str) -> int:
-            return len(results[task]["critics"].get(critic, {}).get("final", []))
-
         with_runs = [c for c in critics if any(count(t, c) for t in usable)]
         complete = [t for t in usable if all(count(t, c) >= min_runs for c in with_runs)]
         waiting = [t for t in usable if complete and t not in complete]

@@ -145,6 +145,15 @@ def test_a_failed_run_starts_no_other_and_the_grid_checks_its_runs(monkeypatch: 
         grid.run_grid(runs, parallel=0, log=print)
 
 
+def lock_is_held(run_dir: Path) -> bool:
+    """Whether another open file holds ``run_dir``'s lock (a probe that takes and drops it when free)."""
+    try:
+        with grid.run_lock(run_dir):
+            return False
+    except grid.RunLockedError:
+        return True
+
+
 def test_a_run_held_by_another_grid_is_refused_and_its_job_keeps_the_lock(monkeypatch: pytest.MonkeyPatch,
                                                                          tmp_path: Path) -> None:
     run = one_run(tmp_path, record=RECORD)
@@ -156,9 +165,7 @@ def test_a_run_held_by_another_grid_is_refused_and_its_job_keeps_the_lock(monkey
     children = []
 
     def fake_run(command: list[str], pass_fds: tuple[int, ...] = (), **_: object) -> subprocess.CompletedProcess:
-        with pytest.raises(grid.RunLockedError):  # the grid holds it while its job runs ...
-            with grid.run_lock(run.run_dir):
-                pass
+        assert lock_is_held(run.run_dir)  # the grid holds it while its job runs ...
         # ... and hands it to the job: a child that outlives the grid keeps it
         children.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], pass_fds=pass_fds))
         (run.run_dir / "summary.json").write_text("{}")
@@ -167,14 +174,11 @@ def test_a_run_held_by_another_grid_is_refused_and_its_job_keeps_the_lock(monkey
     monkeypatch.setattr(grid.subprocess, "run", fake_run)
     assert grid.run_grid([run], log=print) == {"seed0": True}
     try:
-        with pytest.raises(grid.RunLockedError):
-            with grid.run_lock(run.run_dir):
-                pass
+        assert lock_is_held(run.run_dir)
     finally:
         children[0].kill()
         children[0].wait()
-    with grid.run_lock(run.run_dir):  # free once the job is gone
-        pass
+    assert not lock_is_held(run.run_dir)  # free once the job is gone
 
 
 def test_a_code_edit_changes_the_scope_of_the_runs_it_can_affect_only(tmp_path: Path) -> None:

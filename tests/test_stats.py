@@ -127,7 +127,10 @@ def test_a_task_that_has_just_begun_waits_outside_the_aggregates(tmp_path) -> No
     have runs on every task: one task with a single critic under way must not push the others out."""
     rng = np.random.default_rng(0)
     refs = {"random": 0.0, "expert": 1.0}
-    critic = lambda n: {"final": rng.normal(0.5, 0.1, n).tolist(), "auc": rng.normal(0.4, 0.1, n).tolist()}  # noqa: E731
+
+    def critic(n: int) -> dict[str, list[float]]:
+        return {"final": rng.normal(0.5, 0.1, n).tolist(), "auc": rng.normal(0.4, 0.1, n).tolist()}
+
     results = {"done": {"references": refs, "critics": {"mlp": critic(5), "vlcm-head": critic(5)}},
                "begun": {"references": refs, "critics": {"mlp": critic(2)}}}
     out = stats.family_aggregates({"offroad": ["done", "begun"]}, results, ["mlp", "vlcm-head"], "mlp", 100, 3,
