@@ -342,3 +342,27 @@ def test_a_task_loads_its_own_pretrained_critics(tmp_path: Path) -> None:
     cfg.mlp_checkpoint = None
     with pytest.raises(ValueError, match=f"task {cfg.tasks[0].name} has neither"):
         compare.validate(cfg)
+
+
+def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
+    """``benchmarks/compare_tables.py`` on the committed partial report: a table per task with all its runs, a
+    row per critic, and a contrast bolded exactly where the report declares it."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("compare_tables", root / "benchmarks" / "compare_tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    report = json.loads((root / "benchmarks/results/compare-paper/results.json").read_text())
+    seeds = {t["name"]: len(t["seeds"]) for t in report["config"]["tasks"]}
+    done = {n: t for n, t in report["tasks"].items() if tables.finished(t, seeds[n])}
+    waiting = set(report["tasks"]) - set(done)
+    assert done and waiting
+    text = "\n".join(tables.contrast_table(done))
+    for name, task in done.items():
+        rows = tables.critic_table(name, task, seeds[name], 1)
+        assert [r.split("`")[1] for r in rows if r.startswith("| `")] == list(task["critics"])
+        for contrast in task["contrasts"].values():
+            ci = contrast[task["basis"]["measure"]]
+            assert (f"{tables.interval(ci, True)}**" in text) == ci["declared"]
+    assert not any(f"`{name}` (" in text for name in waiting)
