@@ -26,3 +26,4 @@
 - +env.overrides.terrain_seed=7
 - +env.overrides.planner_hint=false
 - threads=1
+- resume=true
