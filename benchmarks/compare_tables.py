@@ -22,9 +22,9 @@ def interval(ci: dict[str, float], signed: bool = False) -> str:
     return f"{fmt.format(ci['value'])} [{fmt.format(ci['low'])}, {fmt.format(ci['high'])}]"
 
 
-def finished(task: dict[str, Any], planned: int) -> bool:
-    """Whether every critic of the task has its planned seeds."""
-    return bool(task["critics"]) and all(len(c["seeds"]) >= planned for c in task["critics"].values())
+def finished(task: dict[str, Any]) -> bool:
+    """Whether the report gave the task a verdict, i.e. every critic has its planned seeds."""
+    return task["verdict"]["kind"] != "seeds"
 
 
 def critic_table(name: str, task: dict[str, Any], seeds: int, frames: int) -> list[str]:
@@ -110,7 +110,7 @@ def main() -> None:
     configs = {t["name"]: t for t in report["config"]["tasks"]}
     budgets = report["config"]["budgets"]
     seeds = {n: len(c["seeds"] or report["config"]["seeds"]) for n, c in configs.items()}
-    done = {n: t for n, t in report["tasks"].items() if finished(t, seeds[n])}
+    done = {n: t for n, t in report["tasks"].items() if finished(t)}
     lines: list[str] = []
     for name, task in done.items():
         frames = configs[name]["total_frames"] or budgets[configs[name]["env"].split("-")[0]]

@@ -355,7 +355,7 @@ def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
     spec.loader.exec_module(tables)
     report = json.loads((root / "benchmarks/results/compare-paper/results.json").read_text())
     seeds = {t["name"]: len(t["seeds"]) for t in report["config"]["tasks"]}
-    done = {n: t for n, t in report["tasks"].items() if tables.finished(t, seeds[n])}
+    done = {n: t for n, t in report["tasks"].items() if tables.finished(t)}
     waiting = set(report["tasks"]) - set(done)
     assert done and waiting
     text = "\n".join(tables.contrast_table(done))
