@@ -27,3 +27,4 @@
 - +env.overrides.planner_hint=false
 - +env.overrides.constraint=keep_out_north
 - threads=1
+- resume=true
