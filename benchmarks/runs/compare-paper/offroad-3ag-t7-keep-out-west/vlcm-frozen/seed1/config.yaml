@@ -96,5 +96,5 @@ threads: 1
 precision: auto
 checkpoint_every: 5
 keep_checkpoints: false
-resume: false
+resume: true
 overwrite: false

@@ -26,3 +26,4 @@
 - +env.overrides.planner_hint=false
 - +env.overrides.constraint=keep_out_west
 - threads=1
+- resume=true
