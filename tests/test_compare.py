@@ -345,8 +345,9 @@ def test_a_task_loads_its_own_pretrained_critics(tmp_path: Path) -> None:
 
 
 def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
-    """``benchmarks/compare_tables.py`` on the committed partial report: a table per task with all its runs, a
-    row per critic, and a contrast bolded exactly where the report declares it."""
+    """``benchmarks/compare_tables.py`` on the committed report, one task marked as still waiting for seeds: a
+    table per task with all its runs, a row per critic, and a contrast bolded exactly where the report
+    declares it."""
     import importlib.util
 
     root = Path(__file__).resolve().parents[1]
@@ -355,6 +356,8 @@ def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
     spec.loader.exec_module(tables)
     report = json.loads((root / "benchmarks/results/compare-paper/results.json").read_text())
     seeds = {t["name"]: len(t["seeds"]) for t in report["config"]["tasks"]}
+    last = list(report["tasks"])[-1]
+    report["tasks"][last]["verdict"]["kind"] = "seeds"  # as a partial grid's report marks a task
     done = {n: t for n, t in report["tasks"].items() if tables.finished(t)}
     waiting = set(report["tasks"]) - set(done)
     assert done and waiting
