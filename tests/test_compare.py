@@ -150,6 +150,12 @@ def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None
                                 tasks=one["tasks"], critics=["mlp", "mlp-pretrained"]))
         assert both["aggregate"]["offroad"]["critics"] == ["mlp"]
         assert "Not yet here (3 runs on every task needed): mlp-pretrained." in (run / "report.md").read_text()
+        # a task that leaves a critic out of its own grid neither waits for it nor states a contrast over it
+        task = CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24}, critics=["mlp", "mlp-obs"])
+        own = compare.run(tiny(run, checkpoint, seeds=[0, 1, 2], report_only=True, tasks=[task]))
+        assert set(own["tasks"]["offroad-2ag"]["contrasts"]) == {"best against mlp"}
+        assert own["aggregate"]["offroad"]["critics"] == ["mlp", "mlp-obs"]
+        assert "Not yet here" not in (run / "report.md").read_text()
         with pytest.raises(SystemExit, match="no run of this grid is finished"):
             compare.run(tiny(run, checkpoint, seeds=[7], report_only=True, **one))
 

@@ -127,9 +127,10 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                            + (entry["curves"][c][key]["n"],) for c in entry["curves"]})
                   for key, label in ((cfg.metric, cfg.metric.replace("/", " ")), *VALUE_KEYS.items())]
         plot_bands(panels, root / f"{task.name}.png", f"{task.name} ({task.split.upper()})", refs)
-    # the paired contrasts whose critics this grid has, Holm-corrected together across tasks
-    contrasts = [c for c in CONTRASTS if all(x == "best" or x in cfg.critics for x in c[1:])]
+    # the paired contrasts whose critics the task runs, Holm-corrected together across tasks
     for task in tasks:
+        ran = task_critics(cfg, task)
+        contrasts = [c for c in CONTRASTS if all(x == "best" or x in ran for x in c[1:])]
         results["tasks"][task.name]["contrasts"] = stats.task_contrasts(
             results["tasks"][task.name], contrasts, len(task_seeds(cfg, task)), cfg.bootstrap_reps)
     results["contrast_family"] = stats.correct_contrasts({t.name: results["tasks"][t.name]["contrasts"]

@@ -116,8 +116,10 @@ def _contrast_rows(tasks: list[CompareTask], results: dict[str, Any]) -> list[li
 def _family(cfg: CompareConfig, family: str, entry: dict[str, Any], min_runs: int) -> str:
     if "note" in entry:
         return FAMILY.substitute(family=family, body=entry["note"])
-    waiting = [c for c in cfg.critics if c not in entry["critics"]]
     later = entry.get("tasks_waiting") or []
+    # the critics the family's tasks run that are not aggregated yet (a task's own `critics` leaves out the rest)
+    planned = {c for t in cfg.tasks if t.name in {*entry["tasks"], *later} for c in task_critics(cfg, t)}
+    waiting = [c for c in cfg.critics if c in planned and c not in entry["critics"]]
     parts = [FAMILY_RUNS.substitute(tasks=", ".join(entry["tasks"]), runs=entry["runs"],
                                     tasks_waiting=TASKS_WAITING.substitute(min_runs=min_runs, tasks=", ".join(later))
                                     if later else "",
