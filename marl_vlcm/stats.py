@@ -430,7 +430,9 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
     """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
     the last ``final_points`` points of ``metric``; with ``sampled_metric``, that of the sampled policy too),
     AUC, frames to 90% of the expert and the value quality
-    (``value_keys`` averaged over training), each with a 95% CI over seeds; each curve's last-quarter gain
+    (each of ``value_keys``: its median over the run's iterations, since a batch whose realised returns
+    barely vary, as under RWARE's sparse rewards, gives an explained variance far below 0 that would
+    dominate a mean), each with a 95% CI over seeds; each curve's last-quarter gain
     (:func:`still_climbing`); the curves with bands; the :func:`verdict` (a critic learned above the random
     return + ``learn_margin`` x the expert's margin). The verdict reads the final return only where the first
     critic of ``LEVEL_CRITICS`` the task ran has levelled off at the budget (its gain's CI below
@@ -455,7 +457,7 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
         budget = float(x[-1]) if len(x) else float("nan")
         quality = {}
         for key in value_keys:
-            per_seed = [np.nanmean([p[key] for p in c if key in p and np.isfinite(p[key])] or [np.nan]) for c in curves]
+            per_seed = [np.median([p[key] for p in c if key in p and np.isfinite(p[key])] or [np.nan]) for c in curves]
             quality[key] = {"per_seed": [float(v) for v in per_seed],
                             **asdict(bootstrap_mean(np.asarray(per_seed), reps))}
         finals[critic] = [float(v) for v in final]

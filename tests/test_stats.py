@@ -207,3 +207,16 @@ def test_no_verdict_while_a_planned_critic_lacks_seeds() -> None:
                                     planned={"vlcm-head": 5, "mlp": 5, "mlp-obs": 5})
     assert partial["verdict"]["kind"] == "seeds" and "mlp 3 of 5" in partial["verdict"]["text"]
     assert "mlp-obs 0 of 5" in partial["verdict"]["text"]
+
+
+def test_value_quality_is_each_runs_median_over_its_iterations() -> None:
+    """One iteration whose realised returns barely vary gives an explained variance far below 0 (RWARE's
+    sparse rewards); the run's value quality is its median, which that iteration does not move."""
+    runs = summaries(np.ones((3, 8)))
+    for run in runs:
+        for j, point in enumerate(run["curve"]):
+            point["train/value_ev_mc"] = -500.0 if j == 0 else 0.6
+        run["curve"][1]["train/value_ev_mc"] = float("nan")  # no episode ended in that batch
+    out = stats.task_statistics({"mlp": runs}, {"random": 0.0, "expert": 2.0}, "eval/team_return",
+                                ["train/value_ev_mc"], 1, 200, 0.05)
+    assert out["critics"]["mlp"]["value_quality"]["train/value_ev_mc"]["per_seed"] == [0.6, 0.6, 0.6]

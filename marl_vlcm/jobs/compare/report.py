@@ -23,7 +23,8 @@ random policy). Brackets: 95% bootstrap CIs over seeds. AUC: the mean return ove
 frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as censored data: the \
 median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than half reach it), \
 and how many reach it. Value quality: the critic's explained variance and Spearman against the discounted returns \
-MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), averaged over training.
+MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), the median over a run's \
+iterations.
 
 ${tasks}
 
