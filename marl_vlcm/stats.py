@@ -1,6 +1,7 @@
 """Statistics of the critic results.
 
-- Critic comparison (``compare``): per-task bootstrap CIs over seeds, and across tasks the ``rliable``
+- Critic comparison (``compare``): per task, Student-t CIs over seeds and paired t-tests between critics
+  (Holm-corrected; a bootstrap cannot hold its level over 3 to 5 seeds), and across tasks the ``rliable``
   aggregates (Agarwal et al., 2021): interquartile mean with stratified-bootstrap 95% CIs, probability of
   improvement, performance profiles. Scores are normalised per task as ``(score - random) / (expert -
   random)``: 0 is the random policy's return, 1 the zero-noise scripted expert's.
@@ -14,6 +15,7 @@
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -49,15 +51,13 @@ def bootstrap_mean(samples: np.ndarray, reps: int = 2000, seed: int = 0) -> Inte
     return Interval(mean, np.nanquantile(means, alpha, 0), np.nanquantile(means, 1 - alpha, 0))
 
 
-def bootstrap_difference(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0) -> Interval:
-    """``mean(a) - mean(b)`` with a percentile-bootstrap 95% CI, resampling the seeds of each side apart."""
+def welch_difference(a: Sequence[float], b: Sequence[float]) -> Interval:
+    """``mean(a) - mean(b)`` of unpaired scores with Welch's 95% t-interval (unequal variances)."""
+    from scipy.stats import ttest_ind
+
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    rng = np.random.default_rng(seed)
-    da = a[rng.integers(0, len(a), size=(reps, len(a)))].mean(1)
-    db = b[rng.integers(0, len(b), size=(reps, len(b)))].mean(1)
-    alpha = (1 - CONFIDENCE) / 2
-    diff = da - db
-    return Interval(float(a.mean() - b.mean()), float(np.quantile(diff, alpha)), float(np.quantile(diff, 1 - alpha)))
+    ci = ttest_ind(a, b, equal_var=False).confidence_interval(CONFIDENCE)
+    return Interval(float(a.mean() - b.mean()), float(ci.low), float(ci.high))
 
 
 def curve_matrix(curves: list[list[dict]], key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -97,12 +97,12 @@ def normalise(scores: np.ndarray, random: float, expert: float) -> np.ndarray:
     return (np.asarray(scores, np.float64) - random) / span
 
 
-# -- paired contrasts: BCa bootstrap, Holm, censored thresholds ------------------------------------------
+# -- paired contrasts: Student's t, Holm, censored thresholds ---------------------------------------------
 
 @dataclass
 class Contrast:
-    """A paired difference ``mean(a - b)`` over the seeds both sides share, its BCa 95% CI, the BCa
-    bootstrap p-value of no difference, and (after :func:`holm`) that p-value Holm-adjusted."""
+    """A paired difference ``mean(a - b)`` over the seeds both sides share, its 95% t-interval, the paired
+    t-test's p-value of no difference, and (after :func:`holm`) that p-value Holm-adjusted."""
 
     value: float
     low: float
@@ -117,24 +117,33 @@ class Contrast:
                 f"({self.seeds} paired seeds{holm})")
 
 
-def _normal_cdf(x: np.ndarray | float) -> np.ndarray:
-    from scipy.special import ndtr
+def t_interval(samples: np.ndarray) -> Interval:
+    """Mean over axis 0 (seeds) of ``samples`` ``[n]`` or ``[n, k]`` with its Student-t 95% CI
+    (``mean +- t_{n-1} sd / sqrt(n)``, NaNs left out per column). Over 3 to 5 seeds a percentile bootstrap
+    of the mean under-covers (its resamples never spread wider than the seeds); the t-interval holds its
+    level when the seeds' scores are near normal. With one seed the interval is the point itself."""
+    from scipy.stats import t as student
 
-    return ndtr(x)
+    samples = np.asarray(samples, np.float64)
+    n = np.sum(np.isfinite(samples), 0)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column: NaN, said by the value
+        mean = np.nanmean(samples, 0)
+        half = student.ppf(0.5 + CONFIDENCE / 2, np.maximum(n - 1, 1)) * np.nanstd(samples, 0, ddof=1) / np.sqrt(n)
+    half = np.where(n >= 2, half, 0.0)
+    return Interval(mean, mean - half, mean + half)
 
 
-def _normal_ppf(q: np.ndarray | float) -> np.ndarray:
-    from scipy.special import ndtri
+def paired_contrast(a: Sequence[float], b: Sequence[float]) -> Contrast:
+    """``mean(a - b)`` of paired per-seed scores (``a[i]``, ``b[i]`` from seed ``i``) with its 95%
+    t-interval and the two-sided paired t-test of ``mean = 0`` (the CI excludes 0 exactly when p < 0.05).
+    A bootstrap cannot test at 3 to 5 seeds: every resample of differences that share a sign keeps that
+    sign, so its p-value sits at its floor under no effect for 2 of the 2^n sign patterns (1 in 4 at 3
+    seeds); the t-test holds its level there (``benchmarks/contrast_level.py``). Pairs with a NaN side are
+    dropped; with fewer than 2 pairs, or differences all equal, the interval is the point and the p-value 1
+    (0 where they are all equal and not 0)."""
+    from scipy.stats import ttest_1samp
 
-    return ndtri(q)
-
-
-def paired_contrast(a: Sequence[float], b: Sequence[float], reps: int = 10000, seed: int = 0) -> Contrast:
-    """``mean(a - b)`` of paired per-seed scores (``a[i]``, ``b[i]`` from seed ``i``) with a BCa bootstrap
-    95% CI (Efron and Tibshirani, 1993, 14.3: bias-corrected and accelerated, which fixes the percentile
-    interval's under-coverage of skewed means over few seeds) and the BCa achieved significance level of
-    ``mean = 0`` (ibid. 15.4), two-sided. Pairs with a NaN side are dropped; with fewer than 2 pairs, or
-    differences all equal, the interval is the point and the p-value 1 (0 where they are all equal and not 0)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"paired scores need two 1-d arrays of one length, got shapes {a.shape} and {b.shape}")
@@ -144,24 +153,8 @@ def paired_contrast(a: Sequence[float], b: Sequence[float], reps: int = 10000, s
     if n < 2 or np.ptp(d) == 0:
         p = 1.0 if n < 2 or point == 0 else 0.0
         return Contrast(point, point, point, p, n)
-    rng = np.random.default_rng(seed)
-    boot = d[rng.integers(0, n, size=(reps, n))].mean(1)
-    # bias correction (ties count half) and acceleration from the jackknife means
-    z0 = _normal_ppf((np.sum(boot < point) + 0.5 * np.sum(boot == point)) / reps)
-    jack = (d.sum() - d) / (n - 1)
-    spread = jack.mean() - jack
-    accel = float(np.sum(spread ** 3) / (6.0 * np.sum(spread ** 2) ** 1.5)) if np.any(spread) else 0.0
-
-    def bound(alpha: float) -> float:
-        z = z0 + _normal_ppf(alpha)
-        return float(np.quantile(boot, float(_normal_cdf(z0 + z / (1 - accel * z)))))
-
-    tail = (1 - CONFIDENCE) / 2
-    # the ASL: the BCa level at which a bound reaches 0
-    below = np.clip(np.mean(boot <= 0.0), 0.5 / reps, 1 - 0.5 / reps)
-    w = _normal_ppf(below) - z0
-    level = float(_normal_cdf(w / (1 + accel * w) - z0))
-    return Contrast(point, bound(tail), bound(1 - tail), float(min(1.0, 2 * min(level, 1 - level))), n)
+    interval = t_interval(d)
+    return Contrast(point, float(interval.low), float(interval.high), float(ttest_1samp(d, 0.0).pvalue), n)
 
 
 def holm(contrasts: dict[str, Contrast], alpha: float = 1 - CONFIDENCE) -> dict[str, bool]:
@@ -192,8 +185,8 @@ def censored_frames_to(reached: Sequence[float | None], budget: float) -> dict[s
             "median_text": f"{text} ({len(times)}/{n} reach it)"}
 
 
-def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, str]], planned_seeds: int,
-                   reps: int = 10000) -> dict[str, Any]:
+def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, str]],
+                   planned_seeds: int) -> dict[str, Any]:
     """The paired contrasts of one task (``entry``: :func:`task_statistics`): for each ``(name, a, b)``, the
     difference ``a - b`` of the final return and of the AUC over the seeds both critics ran
     (:func:`paired_contrast`). A contrast whose critics do not both have all ``planned_seeds`` seeds is
@@ -221,7 +214,7 @@ def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, st
         row: dict[str, Any] = {"a": a, "b": b, "waiting": False, "seeds": seeds}
         for measure in ("final", "auc"):
             by_seed = [dict(zip(critics[c]["seeds"], critics[c][measure])) for c in (a, b)]
-            row[measure] = paired_contrast([by_seed[0][k] for k in seeds], [by_seed[1][k] for k in seeds], reps)
+            row[measure] = paired_contrast([by_seed[0][k] for k in seeds], [by_seed[1][k] for k in seeds])
         out[name] = row
     return out
 
@@ -327,7 +320,7 @@ def plot_performance_profiles(scores: dict[str, np.ndarray], path, reps: int = 1
 
 # -- who won ----------------------------------------------------------------------------------------------
 
-MIN_SEEDS = 3  # fewest seeds per critic for a verdict: a bootstrap over 2 seeds has 3 distinct means
+MIN_SEEDS = 3  # fewest seeds per critic for a verdict: a t-interval over 2 seeds spans 12.7 standard errors
 
 
 @dataclass
@@ -340,15 +333,15 @@ class Verdict:
     text: str
 
 
-def verdict(scores: dict[str, list[float]], chance: float | None = None, margin: float = 0.0, reps: int = 2000,
-            seed: int = 0) -> Verdict:
+def verdict(scores: dict[str, list[float]], chance: float | None = None, margin: float = 0.0) -> Verdict:
     """Who won a task on per-seed ``scores`` of each critic.
 
-    A critic *learned* when the lower end of the 95% bootstrap CI of its mean score lies above
+    A critic *learned* when the lower end of the 95% t-interval of its mean score lies above
     ``chance + margin`` (``chance``: the random policy's return, else 0). No critic learned (also said
     with fewer seeds, when no run scores above that bar): nobody is named; fewer than ``MIN_SEEDS`` seeds
     of any critic otherwise: no verdict. Otherwise the best mean wins only when the 95% CI of its
-    difference to the runner-up excludes 0 (paired over seeds, BCa, when both ran the same seeds); else it
+    difference to the runner-up excludes 0 (paired t over seeds when both ran the same seeds, else Welch's);
+    else it
     is a tie between them.
     """
     chance_text = "zero" if chance is None else f"the random policy's {chance:.2f}"
@@ -364,7 +357,7 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
         return Verdict("seeds", None, f"no verdict: a verdict needs {MIN_SEEDS} seeds of every critic ({seeds}; "
                                       f"best mean {best}, {means[best]:.2f}; "
                                       f"{chance_text} + margin {margin:.2f} is the bar for learning)")
-    intervals = {c: bootstrap_mean(np.asarray(v), reps, seed) for c, v in scores.items()}
+    intervals = {c: t_interval(np.asarray(v)) for c, v in scores.items()}
     learned = [c for c in ranked if intervals[c].low > floor]
     if not learned:
         spread = ", ".join(f"{c} {intervals[c].text()}" for c in ranked)
@@ -374,10 +367,10 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
     if len(ranked) < 2:
         return Verdict("winner", best, f"{best} (the only critic): {intervals[best].text()}")
     second = ranked[1]
-    if len(scores[best]) == len(scores[second]):  # the same seeds, in order: a paired BCa difference
-        diff = paired_contrast(scores[best], scores[second], reps, seed)
+    if len(scores[best]) == len(scores[second]):  # the same seeds, in order: a paired difference
+        diff = paired_contrast(scores[best], scores[second])
     else:
-        diff = bootstrap_difference(np.asarray(scores[best]), np.asarray(scores[second]), reps, seed)
+        diff = welch_difference(scores[best], scores[second])
     if diff.low > 0:
         return Verdict("winner", best, f"{best} wins: {diff.value:+.2f} over {second}, 95% CI [{diff.low:+.2f}, "
                                        f"{diff.high:+.2f}] excludes a tie")
@@ -403,29 +396,29 @@ MIN_LEVEL_POINTS = 8
 LEVEL_TOLERANCE = 0.05
 
 
-def still_climbing(values: np.ndarray, reps: int = 10000, seed: int = 0) -> Contrast | None:
+def still_climbing(values: np.ndarray) -> Contrast | None:
     """Whether curves ``[seeds, points]`` still rise at the budget: the paired difference over seeds of the
-    mean of the last quarter of the points minus that of the quarter before, with its BCa 95% CI (climbing:
+    mean of the last quarter of the points minus that of the quarter before, with its 95% t-interval (climbing:
     the CI lies above 0). ``None`` with fewer than ``MIN_LEVEL_POINTS`` points."""
     points = values.shape[1] if values.ndim == 2 else 0
     if points < MIN_LEVEL_POINTS:
         return None
     quarter = points // 4
     last, before = values[:, -quarter:].mean(1), values[:, -2 * quarter:-quarter].mean(1)
-    return paired_contrast(last, before, reps, seed)
+    return paired_contrast(last, before)
 
 
-def band(curves: list[list[dict]], key: str, reps: int) -> dict[str, Any]:
-    """The mean curve of ``key`` over seeds with its 95% bootstrap band, on the points every curve has."""
+def band(curves: list[list[dict]], key: str) -> dict[str, Any]:
+    """The mean curve of ``key`` over seeds with its 95% t-band, on the points every curve has."""
     fx, fv = curve_matrix(curves, key)
-    interval = bootstrap_mean(fv, reps) if fv.shape[1] else None
+    interval = t_interval(fv) if fv.shape[1] else None
     return {"frames": fx.tolist(), "mean": np.atleast_1d(interval.value).tolist() if interval else [],
             "low": np.atleast_1d(interval.low).tolist() if interval else [],
             "high": np.atleast_1d(interval.high).tolist() if interval else [], "n": len(curves)}
 
 
 def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | None], metric: str,
-                    value_keys: Sequence[str], final_points: int, reps: int, learn_margin: float,
+                    value_keys: Sequence[str], final_points: int, learn_margin: float,
                     sampled_metric: str | None = None, planned: dict[str, int] | None = None) -> dict[str, Any]:
     """Per critic (``runs``: critic -> the ``summary.json`` of each seed): the final return (the mean of
     the last ``final_points`` points of ``metric``; with ``sampled_metric``, that of the sampled policy too),
@@ -459,10 +452,10 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
         for key in value_keys:
             per_seed = [np.median([p[key] for p in c if key in p and np.isfinite(p[key])] or [np.nan]) for c in curves]
             quality[key] = {"per_seed": [float(v) for v in per_seed],
-                            **asdict(bootstrap_mean(np.asarray(per_seed), reps))}
+                            **asdict(t_interval(np.asarray(per_seed)))}
         finals[critic] = [float(v) for v in final]
         aucs[critic] = [float(v) for v in auc]
-        climbing = still_climbing(values, reps) if values.shape[1] else None
+        climbing = still_climbing(values) if values.shape[1] else None
         sampled = np.full(len(curves), np.nan)
         if sampled_metric is not None:  # the sampled policy's final return, beside the deterministic one
             _, sampled_values = curve_matrix(curves, sampled_metric)
@@ -470,15 +463,15 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
                 sampled = np.nanmean(sampled_values[:, -final_points:], 1)
         entry["critics"][critic] = {
             "seeds": [s["seed"] for s in summaries], "final": finals[critic],
-            "final_ci": asdict(bootstrap_mean(final, reps)),
-            "final_sampled": [float(v) for v in sampled], "final_sampled_ci": asdict(bootstrap_mean(sampled, reps)),
-            "auc": [float(v) for v in auc], "auc_ci": asdict(bootstrap_mean(auc, reps)),
+            "final_ci": asdict(t_interval(final)),
+            "final_sampled": [float(v) for v in sampled], "final_sampled_ci": asdict(t_interval(sampled)),
+            "auc": [float(v) for v in auc], "auc_ci": asdict(t_interval(auc)),
             "frames_to_90": reach, "frames_to_90_censored": censored_frames_to(reach, budget),
             "value_quality": quality, "wall_s": [s["wall_s"] for s in summaries],
             "last_quarter_gain": asdict(climbing) if climbing is not None else None,
             "climbing": climbing is not None and climbing.low > 0,
             "levelled": climbing is not None and (climbing.high < tolerance if has_margin else climbing.low <= 0)}
-        entry["curves"][critic] = {key: band(curves, key, reps) for key in (metric, *value_keys)}
+        entry["curves"][critic] = {key: band(curves, key) for key in (metric, *value_keys)}
     margin = learn_margin * (expert - random) if has_margin else 0.0
     reference = next((c for c in LEVEL_CRITICS if c in runs), None)
     ref = entry["critics"][reference] if reference is not None else None
@@ -490,7 +483,7 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
         entry["basis"] = {"measure": "auc", "reference": reference,
                           "text": f"on AUC: {reference} {state} at the budget (last quarter minus the one before: "
                                   f"{gain.text()}{why}), so the final return could rank an unfinished race"}
-        entry["verdict"] = asdict(verdict(aucs, chance=random, margin=margin, reps=reps))
+        entry["verdict"] = asdict(verdict(aucs, chance=random, margin=margin))
     else:
         if reference is None:
             why = f"no from-scratch critic ({', '.join(LEVEL_CRITICS)}) to tell whether the budget levels off"
@@ -502,7 +495,7 @@ def task_statistics(runs: dict[str, list[dict]], references: dict[str, float | N
                 f"a CI below {tolerance:.2f}, {LEVEL_TOLERANCE:.0%} of the expert's margin over random)" if has_margin
                 else "not climbing; no references to size a tolerance)")
         entry["basis"] = {"measure": "final", "reference": reference, "text": f"on the final return: {why}"}
-        entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin, reps=reps))
+        entry["verdict"] = asdict(verdict(finals, chance=random, margin=margin))
     missing = {c: (len(runs.get(c, [])), n) for c, n in (planned or {}).items() if len(runs.get(c, [])) < n}
     if missing:
         seeds = ", ".join(f"{c} {done} of {n}" for c, (done, n) in missing.items())

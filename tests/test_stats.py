@@ -1,5 +1,5 @@
 """Statistics of the critic comparison on synthetic scores: who won (winner / tie / nobody learned),
-bootstrap CIs, curve summaries and the rliable aggregates."""
+t-intervals and paired t-tests, curve summaries and the rliable aggregates."""
 
 from __future__ import annotations
 
@@ -25,17 +25,36 @@ def test_verdict_says_nobody_learned_when_every_critic_is_within_noise_of_random
     assert stats.verdict(scores).kind == "nobody"  # no random-policy return known: zero is the bar
     assert stats.verdict({"mlp": [5.0], "vlcm-frozen": [1.0]}).kind == "seeds"  # one seed: no CI, no winner
     two = stats.verdict({"mlp": [5.0, 5.1, 4.9], "vlcm-frozen": [1.0, 1.1]})
-    assert two.kind == "seeds" and "vlcm-frozen 2" in two.text  # 2 seeds: too few for a bootstrap CI
+    assert two.kind == "seeds" and "vlcm-frozen 2" in two.text  # 2 seeds: too few for a CI
 
 
-def test_bootstrap_ci_covers_the_mean_and_shrinks_with_seeds() -> None:
+def test_t_interval_covers_the_mean_and_shrinks_with_seeds() -> None:
+    from scipy.stats import t as student
+
     rng = np.random.default_rng(0)
     few, many = rng.normal(size=5), rng.normal(size=500)
-    a, b = stats.bootstrap_mean(few), stats.bootstrap_mean(many)
+    a, b = stats.t_interval(few), stats.t_interval(many)
     assert a.low <= a.value <= a.high and b.low <= b.value <= b.high
     assert b.high - b.low < a.high - a.low
-    curve = stats.bootstrap_mean(rng.normal(size=(6, 4)))  # a band: one interval per curve point
+    assert a.high - a.value == pytest.approx(student.ppf(0.975, 4) * few.std(ddof=1) / np.sqrt(5))
+    curve = stats.t_interval(rng.normal(size=(6, 4)))  # a band: one interval per curve point
     assert np.shape(curve.low) == (4,)
+    one = stats.t_interval(np.array([2.0]))
+    assert (one.low, one.high) == (2.0, 2.0)  # one seed: the point
+    gaps = stats.t_interval(np.array([[1.0, np.nan], [3.0, np.nan], [np.nan, 4.0]]))
+    assert gaps.value.tolist() == [2.0, 4.0] and gaps.low[1] == 4.0  # NaNs left out per column
+
+
+def test_t_interval_holds_its_level_where_the_percentile_bootstrap_does_not() -> None:
+    """Over 3 and 5 seeds of normal scores the t-interval covers the mean 95% of the time; the percentile
+    bootstrap (whose resamples never spread wider than the seeds) far less."""
+    rng = np.random.default_rng(0)
+    for n, bootstrap_most in ((3, 0.85), (5, 0.92)):
+        samples = rng.normal(size=(400, n))
+        t_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.t_interval(x)) for x in samples])
+        boot_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.bootstrap_mean(x, 500, k))
+                              for k, x in enumerate(samples[:200])])
+        assert 0.92 <= t_cover <= 0.98 and boot_cover < bootstrap_most, (n, t_cover, boot_cover)
 
 
 def test_curve_summaries() -> None:
@@ -64,28 +83,42 @@ def test_rliable_aggregates(tmp_path) -> None:
     assert path.stat().st_size > 1000
 
 
-def test_paired_contrast_is_bca_and_pairs_the_seeds() -> None:
-    """The BCa interval matches scipy's BCa on the paired differences; pairing removes a shared seed effect
-    that an unpaired comparison cannot see through; degenerate inputs give the point."""
-    from scipy.stats import bootstrap
+def test_paired_contrast_is_the_paired_t_test_and_pairs_the_seeds() -> None:
+    """The interval and p-value are scipy's paired t-test on the differences; pairing removes a shared seed
+    effect that an unpaired comparison cannot see through; degenerate inputs give the point."""
+    from scipy.stats import ttest_rel
 
     rng = np.random.default_rng(1)
     seed_effect = rng.normal(0, 5, 8)  # seeds differ a lot, both critics alike
     a, b = seed_effect + 1.0 + rng.normal(0, 0.3, 8), seed_effect + rng.normal(0, 0.3, 8)
-    contrast = stats.paired_contrast(a, b, reps=20000)
-    reference = bootstrap(((a - b),), np.mean, method="BCa", n_resamples=20000, random_state=0).confidence_interval
+    contrast, reference = stats.paired_contrast(a, b), ttest_rel(a, b)
+    interval = reference.confidence_interval(0.95)
     assert contrast.value == pytest.approx(float(np.mean(a - b)))
-    assert contrast.low == pytest.approx(reference.low, abs=0.05) and contrast.high == pytest.approx(reference.high,
-                                                                                                      abs=0.05)
+    assert (contrast.low, contrast.high) == pytest.approx((interval.low, interval.high))
+    assert contrast.p_value == pytest.approx(reference.pvalue)
     assert contrast.low > 0 and contrast.p_value < 0.01 and contrast.seeds == 8
-    assert stats.bootstrap_difference(a, b).low < 0  # unpaired: the seed effect swamps the difference
-    null = stats.paired_contrast(seed_effect + rng.normal(0, 1, 8), seed_effect + rng.normal(0, 1, 8), reps=5000)
+    assert stats.welch_difference(a, b).low < 0  # unpaired: the seed effect swamps the difference
+    null = stats.paired_contrast(seed_effect + rng.normal(0, 1, 8), seed_effect + rng.normal(0, 1, 8))
     assert null.low < 0 < null.high and null.p_value > 0.05
     assert stats.paired_contrast([1.0, np.nan, 3.0], [0.0, 1.0, 2.0]).seeds == 2  # a NaN drops its pair
     same = stats.paired_contrast([2.0, 3.0, 4.0], [1.0, 2.0, 3.0])
     assert (same.low, same.high, same.p_value) == (1.0, 1.0, 0.0)
     with pytest.raises(ValueError, match="one length"):
         stats.paired_contrast([1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize("seeds", [3, 5])
+def test_paired_contrast_holds_its_level_under_no_difference(seeds: int) -> None:
+    """Differences with no effect (normal, and heavy-tailed: Laplace) give p < 0.05 about 5% of the time,
+    and the CI excludes 0 exactly when they do. A bootstrap p-value of 3 or 5 differences fails this: it
+    sits at its floor whenever they share a sign (1 in 4 at 3 seeds). (Strongly skewed differences push
+    the t-test above its level: benchmarks/contrast_level.py measures it.)"""
+    rng = np.random.default_rng(seeds)
+    for draw in (lambda size: rng.normal(size=size), lambda size: rng.laplace(size=size)):
+        contrasts = [stats.paired_contrast(d, np.zeros(seeds)) for d in draw((400, seeds))]
+        rejected = np.array([c.p_value < 0.05 for c in contrasts])
+        assert rejected.mean() <= 0.09, (seeds, rejected.mean())
+        assert (rejected == np.array([c.low > 0 or c.high < 0 for c in contrasts])).all()
 
 
 def test_best_is_chosen_on_the_verdict_basis() -> None:
@@ -96,7 +129,7 @@ def test_best_is_chosen_on_the_verdict_basis() -> None:
                "late": {"seeds": [0, 1, 2], "final": [3.0, 3.0, 3.1], "auc": [1.0, 1.0, 1.1]}}
     contrast = [("best against mlp", "best", "mlp")]
     for measure, best in (("final", "late"), ("auc", "fast")):
-        rows = stats.task_contrasts({"critics": critics, "basis": {"measure": measure}}, contrast, 3, reps=200)
+        rows = stats.task_contrasts({"critics": critics, "basis": {"measure": measure}}, contrast, 3)
         assert rows["best against mlp"]["a"] == best
 
 
@@ -180,16 +213,16 @@ def test_the_verdict_rests_on_auc_where_the_from_scratch_critic_is_still_climbin
     slow = 10 * x + rng.normal(0, 0.2, (5, 16))  # reaches 10 at the budget, still rising
     refs = {"random": 0.0, "expert": 12.0}
     climbing = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(slow)}, refs,
-                                     "eval/team_return", [], 1, 500, 0.05)
+                                     "eval/team_return", [], 1, 0.05)
     assert climbing["critics"]["mlp-obs"]["climbing"] and not climbing["critics"]["vlcm-head"]["climbing"]
     assert climbing["basis"]["measure"] == "auc" and "still climbing" in climbing["basis"]["text"]
     assert climbing["verdict"]["winner"] == "vlcm-head"
     levelled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(early[::-1])}, refs,
-                                     "eval/team_return", [], 1, 500, 0.05)
+                                     "eval/team_return", [], 1, 0.05)
     assert levelled["basis"]["measure"] == "final" and "levelled off" in levelled["basis"]["text"]
     noisy = early + rng.normal(0, 6, (5, 16))  # no rise shown, but too noisy to show it has levelled off
     unsettled = stats.task_statistics({"vlcm-head": summaries(early), "mlp-obs": summaries(noisy)}, refs,
-                                      "eval/team_return", [], 1, 500, 0.05)
+                                      "eval/team_return", [], 1, 0.05)
     gain = unsettled["critics"]["mlp-obs"]["last_quarter_gain"]
     assert gain["low"] <= 0 < stats.LEVEL_TOLERANCE * 12 < gain["high"]
     assert unsettled["basis"]["measure"] == "auc" and "not shown to have levelled off" in unsettled["basis"]["text"]
@@ -200,10 +233,10 @@ def test_no_verdict_while_a_planned_critic_lacks_seeds() -> None:
     good, bad = 10 + rng.normal(0, 0.2, (5, 8)), 1 + rng.normal(0, 0.2, (5, 8))
     refs = {"random": 0.0, "expert": 12.0}
     runs = {"vlcm-head": summaries(good), "mlp": summaries(bad)}
-    whole = stats.task_statistics(runs, refs, "eval/team_return", [], 1, 500, 0.05,
+    whole = stats.task_statistics(runs, refs, "eval/team_return", [], 1, 0.05,
                                   planned={"vlcm-head": 5, "mlp": 5})
     assert whole["verdict"]["winner"] == "vlcm-head"
-    partial = stats.task_statistics({**runs, "mlp": summaries(bad[:3])}, refs, "eval/team_return", [], 1, 500, 0.05,
+    partial = stats.task_statistics({**runs, "mlp": summaries(bad[:3])}, refs, "eval/team_return", [], 1, 0.05,
                                     planned={"vlcm-head": 5, "mlp": 5, "mlp-obs": 5})
     assert partial["verdict"]["kind"] == "seeds" and "mlp 3 of 5" in partial["verdict"]["text"]
     assert "mlp-obs 0 of 5" in partial["verdict"]["text"]
@@ -218,5 +251,5 @@ def test_value_quality_is_each_runs_median_over_its_iterations() -> None:
             point["train/value_ev_mc"] = -500.0 if j == 0 else 0.6
         run["curve"][1]["train/value_ev_mc"] = float("nan")  # no episode ended in that batch
     out = stats.task_statistics({"mlp": runs}, {"random": 0.0, "expert": 2.0}, "eval/team_return",
-                                ["train/value_ev_mc"], 1, 200, 0.05)
+                                ["train/value_ev_mc"], 1, 0.05)
     assert out["critics"]["mlp"]["value_quality"]["train/value_ev_mc"]["per_seed"] == [0.6, 0.6, 0.6]

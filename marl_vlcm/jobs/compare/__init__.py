@@ -8,7 +8,7 @@ in the prompt only, ``keep_out_north`` seen in pretraining and ``keep_out_west``
 frames, 3 seeds, with ``mlp``, ``mlp-pretrained`` and ``vlcm-head``. Critics (:data:`CRITICS`): ``mlp`` (MAPPO's
 own), ``mlp-obs``, ``mlp-pretrained``, ``mlp-pretrained-frozen``, ``vlcm-frozen``, ``vlcm-head`` and ``vlcm-lora``
 (top layer); every one but ``mlp`` without value normalisation, so each contrast of :data:`CONTRASTS` (a paired
-difference over seeds, BCa CI, Holm-corrected over the report) differs in one thing. ``checkpoints`` /
+difference over seeds, paired t-test, Holm-corrected over the report) differs in one thing. ``checkpoints`` /
 ``mlp_checkpoints`` give MAPPO seed k the pretraining seed k mod their length.
 
 Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, run by the grid
@@ -20,7 +20,7 @@ its first evaluation (:func:`runs.replay_differences`). ``compare.log`` says wha
 The job's modules: :mod:`.config` (tasks, critics, train arguments, validation), :mod:`.runs` (the grid),
 :mod:`.references` (expert and random returns), :mod:`marl_vlcm.stats` (every statistic) and
 :mod:`.report` (``report.md``). Outputs (``run_dir``): ``results.json``; per task a plot of the return (95%
-bootstrap bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
+t-bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
 Spearman; the paired contrasts; per world family rliable aggregates (IQM, mean and optimality gap with
 stratified-bootstrap CIs, probability of improvement over ``mlp``, performance profiles); ``report.md`` and a
 self-contained ``report.html``.
@@ -120,7 +120,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
                                  root / "references.json")
         entry = {"split": task.split, "env": task.env, "overrides": task.overrides,
                  **stats.task_statistics(by_task[task.name], refs, cfg.metric, list(VALUE_KEYS), cfg.final_points,
-                                         cfg.bootstrap_reps, cfg.learn_margin, SAMPLED,
+                                         cfg.learn_margin, SAMPLED,
                                          planned={c: len(task_seeds(cfg, task)) for c in task_critics(cfg, task)})}
         results["tasks"][task.name] = entry
         panels = [(label, {c: tuple(np.asarray(entry["curves"][c][key][f]) for f in ("frames", "mean", "low", "high"))
@@ -132,7 +132,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
         ran = task_critics(cfg, task)
         contrasts = [c for c in CONTRASTS if all(x == "best" or x in ran for x in c[1:])]
         results["tasks"][task.name]["contrasts"] = stats.task_contrasts(
-            results["tasks"][task.name], contrasts, len(task_seeds(cfg, task)), cfg.bootstrap_reps)
+            results["tasks"][task.name], contrasts, len(task_seeds(cfg, task)))
     results["contrast_family"] = stats.correct_contrasts({t.name: results["tasks"][t.name]["contrasts"]
                                                           for t in tasks})
     families: dict[str, list[str]] = {}

@@ -17,9 +17,9 @@ REPORT = Template("""# Critic comparison
 ${partial}MAPPO with each critic on each task, the same frames and hyperparameters for every critic but the critic's \
 own (every critic but mlp runs without value normalisation: pretrained critics predict returns on their own scale). \
 Scores read `${metric}`${metric_note}; final return: the mean of each run's last ${final_points} point(s). \
-Last-quarter gain: the mean of a curve's last quarter of points minus the quarter before, paired over seeds (BCa 95% \
-CI; "climbing" where it lies above 0, "level" where it lies below ${tolerance} of the expert's margin over the \
-random policy). Brackets: 95% bootstrap CIs over seeds. AUC: the mean return over training (area under the curve / \
+Last-quarter gain: the mean of a curve's last quarter of points minus the quarter before, paired over seeds (95% \
+t-interval; "climbing" where it lies above 0, "level" where it lies below ${tolerance} of the expert's margin over the \
+random policy). Brackets: 95% t-intervals over seeds (mean +- t sd / sqrt(seeds)). AUC: the mean return over training (area under the curve / \
 frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as censored data: the \
 median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than half reach it), \
 and how many reach it. Value quality: the critic's explained variance and Spearman against the discounted returns \
@@ -34,8 +34,8 @@ ${results}
 
 ## Contrasts (paired over seeds)
 
-Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with a BCa \
-bootstrap 95% CI, and its p-value Holm-corrected over all ${family} figures of this table; **declared** where the \
+Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with its 95% \
+t-interval and the paired t-test's p-value Holm-corrected over all ${family} figures of this table; **declared** where the \
 corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
 other than mlp with the highest mean on the task's verdict basis ("Who won": final return or AUC), chosen after the \
 runs.

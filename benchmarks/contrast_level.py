@@ -1,0 +1,72 @@
+"""How often each CI method of the critic comparison claims a difference that is not there, over 3 and 5 seeds.
+
+Simulates paired per-seed differences with no effect (normal; heavy-tailed: Laplace; skewed: a centred
+exponential) and counts how often the 95% interval excludes 0: the paired t-test of ``stats.paired_contrast``
+(what ``compare`` reports), the BCa bootstrap and the percentile bootstrap (``scipy.stats.bootstrap``); a method
+that holds its level does so 5% of the time. Then the coverage of one critic's mean (``stats.t_interval``
+against ``stats.bootstrap_mean``), and the t-test's power at a true difference of 1 and 2 standard deviations.
+
+Run: ``.venv/bin/python benchmarks/contrast_level.py`` (about a minute; writes results/contrast_level.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import numpy as np
+from common import machine, write_results
+from scipy.stats import bootstrap
+
+from marl_vlcm import stats
+
+DRAWS = {"normal": lambda rng, size: rng.normal(size=size),
+         "laplace": lambda rng, size: rng.laplace(size=size),
+         "exponential-1": lambda rng, size: rng.exponential(size=size) - 1.0}
+
+
+def bootstrap_excludes_zero(d: np.ndarray, method: str, resamples: int, seed: int) -> np.ndarray:
+    """Per row of ``d`` ``[sims, n]``: whether scipy's 95% bootstrap CI of the mean (``method``) excludes 0."""
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")  # degenerate resamples of 3 differences
+        ci = bootstrap((d,), np.mean, axis=-1, vectorized=True, method=method, n_resamples=resamples,
+                       random_state=seed).confidence_interval
+    return (ci.low > 0) | (ci.high < 0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sims", type=int, default=4000, help="simulated contrasts per condition")
+    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples per contrast")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    out: dict = {"machine": machine(), "sims": args.sims, "resamples": args.resamples, "false_positive": {},
+                 "coverage_of_a_mean": {}, "t_test_power": {}}
+    for seeds in (3, 5):
+        for name, draw in DRAWS.items():
+            d = draw(rng, (args.sims, seeds))
+            t_claims = np.array([stats.paired_contrast(row, np.zeros(seeds)).p_value < 0.05 for row in d])
+            rates = {"paired t-test": float(t_claims.mean())}
+            for method in ("BCa", "percentile"):
+                rates[f"{method} bootstrap"] = float(bootstrap_excludes_zero(d, method, args.resamples, 0).mean())
+            out["false_positive"][f"{seeds} seeds, {name}"] = rates
+            print(f"{seeds} seeds, {name:14s} claims a difference that is not there: "
+                  + ", ".join(f"{k} {v:.1%}" for k, v in rates.items()))
+        scores = rng.normal(size=(args.sims, seeds))
+        t_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.t_interval(x)) for x in scores])
+        boot_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.bootstrap_mean(x, args.resamples, k))
+                              for k, x in enumerate(scores)])
+        out["coverage_of_a_mean"][f"{seeds} seeds"] = {"t-interval": float(t_cover),
+                                                       "percentile bootstrap": float(boot_cover)}
+        print(f"{seeds} seeds: a 95% CI of one critic's mean covers it: t-interval {t_cover:.1%}, "
+              f"percentile bootstrap {boot_cover:.1%}")
+        for effect in (1.0, 2.0):
+            d = rng.normal(effect, 1.0, (args.sims, seeds))
+            power = float(np.mean([stats.paired_contrast(row, np.zeros(seeds)).p_value < 0.05 for row in d]))
+            out["t_test_power"][f"{seeds} seeds, {effect:g} sd"] = power
+            print(f"{seeds} seeds: the t-test finds a difference of {effect:g} sd {power:.1%} of the time")
+    print(f"wrote {write_results('contrast_level', out)}")
+
+
+if __name__ == "__main__":
+    main()
