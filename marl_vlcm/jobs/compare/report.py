@@ -19,12 +19,12 @@ own (every critic but mlp runs without value normalisation: pretrained critics p
 Scores read `${metric}`${metric_note}; final return: the mean of each run's last ${final_points} point(s). \
 Last-quarter gain: the mean of a curve's last quarter of points minus the quarter before, paired over seeds (95% \
 t-interval; "climbing" where it lies above 0, "level" where it lies below ${tolerance} of the expert's margin over the \
-random policy). Brackets: 95% t-intervals over seeds (mean +- t sd / sqrt(seeds)). AUC: the mean return over training (area under the curve / \
-frames). Frames to 90%: the first point at or above 90% of the zero-noise expert's return, as censored data: the \
-median over all seeds with the unreached ones counted past the budget ("> budget" when fewer than half reach it), \
-and how many reach it. Value quality: the critic's explained variance and Spearman against the discounted returns \
-MAPPO's own rollouts realised (episodes ending within a batch; unfinished tails excluded), the median over a run's \
-iterations.
+random policy). Brackets: 95% Student-t intervals over seeds (a bootstrap under-covers over 3 to 5 seeds). AUC: the \
+mean return over training (area under the curve / frames). Frames to 90%: the first point at or above 90% of the \
+zero-noise expert's return, as censored data: the median over all seeds with the unreached ones counted past the \
+budget ("> budget" when fewer than half reach it), and how many reach it. Value quality: the critic's explained \
+variance and Spearman against the discounted returns MAPPO's own rollouts realised (episodes ending within a batch; \
+unfinished tails excluded), the median over a run's iterations.
 
 ${tasks}
 
@@ -35,8 +35,8 @@ ${results}
 ## Contrasts (paired over seeds)
 
 Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with its 95% \
-t-interval and the paired t-test's p-value Holm-corrected over all ${family} figures of this table; **declared** where the \
-corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
+t-interval and the paired t-test's p-value Holm-corrected over all ${family} figures of this table; **declared** where \
+the corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
 other than mlp with the highest mean on the task's verdict basis ("Who won": final return or AUC), chosen after the \
 runs.
 
