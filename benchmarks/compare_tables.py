@@ -116,7 +116,7 @@ def main() -> None:
         frames = configs[name]["total_frames"] or budgets[configs[name]["env"].split("-")[0]]
         lines += critic_table(name, task, seeds[name], frames)
     if done:
-        lines += [f"Paired contrasts (BCa 95% CI; Holm over {report['contrast_family']} figures):", ""]
+        lines += [f"Paired contrasts (95% t-interval; Holm over {report['contrast_family']} figures):", ""]
         lines += contrast_table(done) + [""]
     lines += aggregate_table(report["aggregate"])
     print("\n".join(lines))

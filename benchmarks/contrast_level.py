@@ -15,10 +15,11 @@ import argparse
 import warnings
 
 import numpy as np
-from common import machine, write_results
 from scipy.stats import bootstrap
 
 from marl_vlcm import stats
+
+from common import machine, write_results
 
 DRAWS = {"normal": lambda rng, size: rng.normal(size=size),
          "laplace": lambda rng, size: rng.laplace(size=size),

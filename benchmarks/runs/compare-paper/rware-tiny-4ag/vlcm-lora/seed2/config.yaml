@@ -93,5 +93,5 @@ threads: 1
 precision: auto
 checkpoint_every: 10
 keep_checkpoints: false
-resume: false
+resume: true
 overwrite: false

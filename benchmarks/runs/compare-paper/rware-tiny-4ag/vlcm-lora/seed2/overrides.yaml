@@ -30,3 +30,4 @@
 - logger.wandb_mode=offline
 - logger.project=marl-vlcm
 - threads=1
+- resume=true
