@@ -73,7 +73,8 @@ def contrast_table(tasks: dict[str, dict[str, Any]]) -> list[str]:
                 cells.append("-")
                 continue
             ci = row[measure]
-            text = interval(ci, True) if ":" in header else f"`{row['a']}` - `{row['b']}`: {interval(ci, True)}"
+            figure = f"{interval(ci, True)} {{{ci['family_low']:+.2f}, {ci['family_high']:+.2f}}}"
+            text = figure if ":" in header else f"`{row['a']}` - `{row['b']}`: {figure}"
             cells.append(f"**{text}**" if ci["declared"] else f"{text} (p {ci['p_holm']:.3f})")
         lines.append(f"| `{task_name}` ({measure}) | " + " | ".join(cells) + " |")
     return lines
@@ -116,7 +117,8 @@ def main() -> None:
         frames = configs[name]["total_frames"] or budgets[configs[name]["env"].split("-")[0]]
         lines += critic_table(name, task, seeds[name], frames)
     if done:
-        lines += [f"Paired contrasts (95% t-interval; Holm over {report['contrast_family']} figures):", ""]
+        lines += [f"Paired contrasts (95% t-interval [brackets], family-wise interval {{braces}}; "
+                  f"Holm over {report['contrast_family']} figures):", ""]
         lines += contrast_table(done) + [""]
     lines += aggregate_table(report["aggregate"])
     print("\n".join(lines))

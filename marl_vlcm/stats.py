@@ -102,14 +102,18 @@ def normalise(scores: np.ndarray, random: float, expert: float) -> np.ndarray:
 @dataclass
 class Contrast:
     """A paired difference ``mean(a - b)`` over the seeds both sides share, its 95% t-interval, the paired
-    t-test's p-value of no difference, and (after :func:`holm`) that p-value Holm-adjusted."""
+    t-test's p-value of no difference, the standard error of the mean difference, and (after
+    :func:`correct_contrasts`) that p-value Holm-adjusted and the family-wise interval."""
 
     value: float
     low: float
     high: float
     p_value: float
     seeds: int
+    se: float = 0.0
     p_holm: float | None = None
+    family_low: float | None = None
+    family_high: float | None = None
 
     def text(self, digits: int = 2) -> str:
         holm = "" if self.p_holm is None else f", Holm p {self.p_holm:.3f}"
@@ -154,7 +158,21 @@ def paired_contrast(a: Sequence[float], b: Sequence[float]) -> Contrast:
         p = 1.0 if n < 2 or point == 0 else 0.0
         return Contrast(point, point, point, p, n)
     interval = t_interval(d)
-    return Contrast(point, float(interval.low), float(interval.high), float(ttest_1samp(d, 0.0).pvalue), n)
+    return Contrast(point, float(interval.low), float(interval.high), float(ttest_1samp(d, 0.0).pvalue), n,
+                    float(d.std(ddof=1) / np.sqrt(n)))
+
+
+def family_interval(contrast: Contrast, family: int, alpha: float = 1 - CONFIDENCE) -> tuple[float, float]:
+    """The Bonferroni t-interval of ``contrast`` at level ``1 - alpha / family``: the intervals of a family
+    of ``family`` contrasts all cover their true differences together with probability ``1 - alpha``. It
+    excludes 0 exactly when ``family`` x the p-value is below ``alpha``; Holm, which steps down, declares
+    every such contrast and may declare more."""
+    from scipy.stats import t as student
+
+    if contrast.seeds < 2:
+        return contrast.value, contrast.value
+    half = float(student.ppf(1 - alpha / (2 * family), contrast.seeds - 1)) * contrast.se
+    return contrast.value - half, contrast.value + half
 
 
 def holm(contrasts: dict[str, Contrast], alpha: float = 1 - CONFIDENCE) -> dict[str, bool]:
@@ -221,12 +239,13 @@ def task_contrasts(entry: dict[str, Any], contrasts: Sequence[tuple[str, str, st
 
 def correct_contrasts(tasks: dict[str, dict[str, Any]]) -> int:
     """Holm over every figure of every task's :func:`task_contrasts` (the report's family of claims): sets
-    each one's ``p_holm`` and ``declared``, and turns the :class:`Contrast` objects into dicts; returns the
-    size of the family."""
+    each one's ``p_holm``, ``declared`` and family-wise interval (:func:`family_interval`), and turns the
+    :class:`Contrast` objects into dicts; returns the size of the family."""
     family = {(t, name, m): row[m] for t, rows in tasks.items() for name, row in rows.items()
               if not row["waiting"] for m in ("final", "auc")}
     declared = holm(family)
     for (t, name, m), contrast in family.items():
+        contrast.family_low, contrast.family_high = family_interval(contrast, len(family))
         tasks[t][name][m] = {**asdict(contrast), "declared": declared[(t, name, m)]}
     return len(family)
 

@@ -143,6 +143,30 @@ def test_holm_adjusts_step_down() -> None:
     assert "Holm p 0.040" in family["a"].text()
 
 
+def test_correct_contrasts_adds_holm_and_the_family_wise_interval() -> None:
+    """Over a family of m figures the family-wise interval is the t-interval at level 1 - 0.05 / m, and it
+    excludes 0 exactly when m x p < 0.05 (Bonferroni), which Holm then declares too."""
+    from scipy.stats import t as student
+
+    rng = np.random.default_rng(3)
+    rows = {f"c{k}": {"waiting": False, "final": stats.paired_contrast(rng.normal(shift, 1, 5), np.zeros(5)),
+                      "auc": stats.paired_contrast(rng.normal(0, 1, 5), np.zeros(5))}
+            for k, shift in enumerate((0.0, 1.0, 6.0))}
+    rows["later"] = {"waiting": True}
+    tasks = {"task": rows}
+    assert stats.correct_contrasts(tasks) == 6
+    for name in ("c0", "c1", "c2"):
+        for measure in ("final", "auc"):
+            c = tasks["task"][name][measure]
+            half = student.ppf(1 - 0.05 / 12, 4) * c["se"]
+            assert (c["family_low"], c["family_high"]) == pytest.approx((c["value"] - half, c["value"] + half))
+            assert c["family_low"] <= c["low"] and c["high"] <= c["family_high"]
+            excludes = c["family_low"] > 0 or c["family_high"] < 0
+            assert excludes == (6 * c["p_value"] < 0.05)
+            assert c["declared"] or not excludes
+    assert tasks["task"]["c2"]["final"]["declared"] and not tasks["task"]["c0"]["final"]["declared"]
+
+
 def test_censored_frames_to_keeps_the_seeds_that_never_reach() -> None:
     """One seed of five reaching it has no median (it lies past the budget), not that seed's frames."""
     budget = 614_400

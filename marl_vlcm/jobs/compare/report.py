@@ -35,10 +35,11 @@ ${results}
 ## Contrasts (paired over seeds)
 
 Each row: the difference a - b of the final return and of the AUC over the seeds both critics ran, with its 95% \
-t-interval and the paired t-test's p-value Holm-corrected over all ${family} figures of this table; **declared** where \
-the corrected p is below 0.05. A contrast is given only where both critics have all their seeds. "best" is the critic \
-other than mlp with the highest mean on the task's verdict basis ("Who won": final return or AUC), chosen after the \
-runs.
+t-interval [in brackets], its family-wise interval {in braces: Bonferroni over the ${family} figures of this table, \
+whose intervals all cover their true differences together with 95% probability} and the paired t-test's p-value \
+Holm-corrected over the ${family} figures; **declared** where the corrected p is below 0.05. A contrast is given only \
+where both critics have all their seeds. "best" is the critic other than mlp with the highest mean on the task's \
+verdict basis ("Who won": final return or AUC), chosen after the runs.
 
 ${contrasts}
 
@@ -108,7 +109,8 @@ def _contrast_rows(tasks: list[CompareTask], results: dict[str, Any]) -> list[li
             cells = []
             for measure in ("final", "auc"):
                 c = row[measure]
-                cells.append(f"{c['value']:+.2f} [{c['low']:+.2f}, {c['high']:+.2f}], Holm p {c['p_holm']:.3f}"
+                cells.append(f"{c['value']:+.2f} [{c['low']:+.2f}, {c['high']:+.2f}] "
+                             f"{{{c['family_low']:+.2f}, {c['family_high']:+.2f}}}, Holm p {c['p_holm']:.3f}"
                              + (" **declared**" if c["declared"] else ""))
             rows.append([task.name, name, pair, len(row["seeds"]), *cells])
     return rows
