@@ -2,7 +2,8 @@
 
 Simulates paired per-seed differences with no effect (normal; heavy-tailed: Laplace; skewed: a centred
 exponential) and counts how often the 95% interval excludes 0: the paired t-test of ``stats.paired_contrast``
-(what ``compare`` reports), the BCa bootstrap and the percentile bootstrap (``scipy.stats.bootstrap``); a method
+(what ``compare`` reports), the BCa and the percentile bootstrap (``scipy.stats.bootstrap``) and the
+studentised bootstrap (bootstrap-t, with how often its interval is unbounded); a method
 that holds its level does so 5% of the time. Then the coverage of one critic's mean (``stats.t_interval``
 against ``stats.bootstrap_mean``), and the t-test's power at a true difference of 1 and 2 standard deviations.
 
@@ -35,6 +36,21 @@ def bootstrap_excludes_zero(d: np.ndarray, method: str, resamples: int, seed: in
     return (ci.low > 0) | (ci.high < 0)
 
 
+def studentised_bootstrap(d: np.ndarray, resamples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``d`` ``[sims, n]``: whether the 95% studentised (bootstrap-t) interval of the mean excludes
+    0, and whether it is unbounded. A resample of one repeated difference has no spread, so its t is infinite;
+    over 3 seeds such resamples exceed 2.5% and the interval has no upper or lower end."""
+    n = d.shape[1]
+    x = d[:, np.random.default_rng(seed).integers(0, n, size=(resamples, n))]  # [sims, resamples, n]
+    mean, se = d.mean(1), d.std(1, ddof=1) / np.sqrt(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_star = (x.mean(2) - mean[:, None]) / (x.std(2, ddof=1) / np.sqrt(n))
+        t_star = np.nan_to_num(t_star, nan=0.0, posinf=np.inf, neginf=-np.inf)  # 0/0: the resample is the sample
+        low = mean - np.quantile(t_star, 0.975, axis=1) * se  # quantiles between infinite t's are NaN: unbounded
+        high = mean - np.quantile(t_star, 0.025, axis=1) * se
+    return (low > 0) | (high < 0), ~(np.isfinite(low) & np.isfinite(high))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sims", type=int, default=4000, help="simulated contrasts per condition")
@@ -42,7 +58,8 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     out: dict = {"machine": machine(), "sims": args.sims, "resamples": args.resamples, "false_positive": {},
-                 "coverage_of_a_mean": {}, "t_test_power": {}}
+                 "coverage_of_a_mean": {}, "t_test_power": {},
+                 "studentised_bootstrap_power": {}}
     for seeds in (3, 5):
         for name, draw in DRAWS.items():
             d = draw(rng, (args.sims, seeds))
@@ -50,6 +67,9 @@ def main() -> None:
             rates = {"paired t-test": float(t_claims.mean())}
             for method in ("BCa", "percentile"):
                 rates[f"{method} bootstrap"] = float(bootstrap_excludes_zero(d, method, args.resamples, 0).mean())
+            excludes, unbounded = studentised_bootstrap(d, args.resamples, 0)
+            rates["studentised bootstrap"] = float(excludes.mean())
+            rates["studentised bootstrap unbounded"] = float(unbounded.mean())
             out["false_positive"][f"{seeds} seeds, {name}"] = rates
             print(f"{seeds} seeds, {name:14s} claims a difference that is not there: "
                   + ", ".join(f"{k} {v:.1%}" for k, v in rates.items()))
@@ -64,8 +84,11 @@ def main() -> None:
         for effect in (1.0, 2.0):
             d = rng.normal(effect, 1.0, (args.sims, seeds))
             power = float(np.mean([stats.paired_contrast(row, np.zeros(seeds)).p_value < 0.05 for row in d]))
+            boot_t = float(studentised_bootstrap(d, args.resamples, 0)[0].mean())
             out["t_test_power"][f"{seeds} seeds, {effect:g} sd"] = power
-            print(f"{seeds} seeds: the t-test finds a difference of {effect:g} sd {power:.1%} of the time")
+            out["studentised_bootstrap_power"][f"{seeds} seeds, {effect:g} sd"] = boot_t
+            print(f"{seeds} seeds: a difference of {effect:g} sd is found {power:.1%} of the time by the t-test, "
+                  f"{boot_t:.1%} by the studentised bootstrap")
     print(f"wrote {write_results('contrast_level', out)}")
 
 
