@@ -339,7 +339,7 @@ def plot_performance_profiles(scores: dict[str, np.ndarray], path, reps: int = 1
 
 # -- who won ----------------------------------------------------------------------------------------------
 
-MIN_SEEDS = 3  # fewest seeds per critic for a verdict: a t-interval over 2 seeds spans 12.7 standard errors
+MIN_SEEDS = 3  # fewest seeds per critic for a verdict: a t-interval over 2 seeds reaches 12.7 standard errors
 
 
 @dataclass
@@ -360,8 +360,7 @@ def verdict(scores: dict[str, list[float]], chance: float | None = None, margin:
     with fewer seeds, when no run scores above that bar): nobody is named; fewer than ``MIN_SEEDS`` seeds
     of any critic otherwise: no verdict. Otherwise the best mean wins only when the 95% CI of its
     difference to the runner-up excludes 0 (paired t over seeds when both ran the same seeds, else Welch's);
-    else it
-    is a tie between them.
+    else it is a tie between them.
     """
     chance_text = "zero" if chance is None else f"the random policy's {chance:.2f}"
     floor = (0.0 if chance is None else chance) + margin
