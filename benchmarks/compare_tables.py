@@ -22,6 +22,11 @@ def interval(ci: dict[str, float], signed: bool = False) -> str:
     return f"{fmt.format(ci['value'])} [{fmt.format(ci['low'])}, {fmt.format(ci['high'])}]"
 
 
+def contrast_figure(ci: dict[str, float]) -> str:
+    """A contrast's ``value [95% t-interval] {family-wise interval}``."""
+    return f"{interval(ci, True)} {{{ci['family_low']:+.2f}, {ci['family_high']:+.2f}}}"
+
+
 def finished(task: dict[str, Any]) -> bool:
     """Whether the report gave the task a verdict, i.e. every critic has its planned seeds."""
     return task["verdict"]["kind"] != "seeds"
@@ -73,7 +78,7 @@ def contrast_table(tasks: dict[str, dict[str, Any]]) -> list[str]:
                 cells.append("-")
                 continue
             ci = row[measure]
-            figure = f"{interval(ci, True)} {{{ci['family_low']:+.2f}, {ci['family_high']:+.2f}}}"
+            figure = contrast_figure(ci)
             text = figure if ":" in header else f"`{row['a']}` - `{row['b']}`: {figure}"
             cells.append(f"**{text}**" if ci["declared"] else f"{text} (p {ci['p_holm']:.3f})")
         lines.append(f"| `{task_name}` ({measure}) | " + " | ".join(cells) + " |")

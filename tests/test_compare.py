@@ -373,5 +373,5 @@ def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
         assert [r.split("`")[1] for r in rows if r.startswith("| `")] == list(task["critics"])
         for contrast in task["contrasts"].values():
             ci = contrast[task["basis"]["measure"]]
-            assert (f"{tables.interval(ci, True)}**" in text) == ci["declared"]
+            assert (f"{tables.contrast_figure(ci)}**" in text) == ci["declared"]
     assert not any(f"`{name}` (" in text for name in waiting)
