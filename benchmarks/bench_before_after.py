@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import subprocess
@@ -45,8 +44,8 @@ def run_train(source: Path, overrides: list[str], seed: int, run_dir: Path, thre
 
 
 def returns_test(runs: dict[str, list[dict]]) -> dict | None:
-    """Welch's test on the last iteration's return; ``None`` when a run ended no episode (its return is NaN)."""
-    if any(math.isnan(r["final_team_return"]) for rs in runs.values() for r in rs):
+    """Welch's test on the last iteration's return; ``None`` when a run ended no episode (its return is null)."""
+    if any(r["final_team_return"] is None for rs in runs.values() for r in rs):
         return None
     return return_test(runs["baseline"], runs["ours"])
 
@@ -74,11 +73,11 @@ def main() -> None:
             r = run_train(source, overrides, seed, runs_dir / f"{name}_seed{seed}", args.threads)
             runs[name].append(r)
             print(f"[{name}] seed {seed}: {r['train_fps']:.0f} frames/s, per iteration "
-                  f"{[round(f) for f in r['iteration_fps']]}, return {r['final_team_return']:.3f}", flush=True)
+                  f"{[round(f) for f in r['iteration_fps']]}, return {r['final_team_return']}", flush=True)
     summary = {name: {"train_fps": mean_std([r["train_fps"] for r in rs]),
                       "iteration_fps_median": statistics.median(f for r in rs for f in r["iteration_fps"]),
                       "final_team_return": mean_std([r["final_team_return"] for r in rs
-                                                     if not math.isnan(r["final_team_return"])])}
+                                                     if r["final_team_return"] is not None])}
                for name, rs in runs.items()}
     per_seed = [o["train_fps"] / b["train_fps"] for b, o in zip(runs["baseline"], runs["ours"])]
     results = {"command": "python benchmarks/bench_before_after.py " + " ".join(sys.argv[1:]),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -98,3 +98,22 @@ def default_values(config: Any) -> dict[str, Any]:
         out[field.name] = default_values(value) if dataclasses.is_dataclass(value) else \
             dataclasses.asdict(fresh)[field.name]
     return out
+
+
+def wrapped_layout_keys(state: dict[str, Any], expected: Iterable[str]) -> dict[str, Any]:
+    """``state`` (a learner state dict) with its keys in the layout of ``expected``.
+
+    bf16 train checkpoints of marl-vlcm 0.1.0 wrapped the critic (``critic.critic.*``) and the actor's
+    network (an extra ``module.`` segment) in autocast modules. Each such key maps to the one key of
+    ``expected`` that drops the wrapper; keys already in ``expected`` stay. A key that maps to none is left
+    as it is, for ``load_state_dict`` to report."""
+    expected = set(expected)
+    renamed = {}
+    for key, value in state.items():
+        if key not in expected:
+            parts = key.split(".")
+            candidates = [".".join(parts[:i] + parts[i + 1:]) for i, part in enumerate(parts)
+                          if part in ("critic", "module") and i + 1 < len(parts)]
+            key = next((c for c in candidates if c in expected), key)
+        renamed[key] = value
+    return renamed

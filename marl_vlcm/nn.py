@@ -50,23 +50,15 @@ def autocast_dtype(precision: str):
     return None if PRECISIONS[precision] is None else getattr(torch, PRECISIONS[precision])
 
 
-class Autocast(nn.Module):
-    """Run ``module`` under autocast (matmuls in ``dtype``, weights and gradients stay fp32) and return
-    fp32 outputs, so that distributions, losses and values downstream are computed in full precision.
+def fp32_outputs(module: nn.Module, args, output):
+    """Forward hook: ``module``'s tensor outputs (a tensor or a tuple of them) cast to fp32.
 
-    Only passes that track gradients (the training minibatches) are autocast: rollouts and evaluation
-    run the network on a few rows, where autocast's casts cost more than they save."""
-
-    def __init__(self, module: nn.Module, dtype, device_type: str = "cpu") -> None:
-        super().__init__()
-        self.module, self.dtype, self.device_type = module, dtype, device_type
-
-    def forward(self, *args):
-        import torch
-
-        with torch.autocast(self.device_type, dtype=self.dtype, enabled=torch.is_grad_enabled()):
-            out = self.module(*args)
-        return tuple(o.float() for o in out) if isinstance(out, tuple) else out.float()
+    Registered on the actor's network, so that under the learner's bf16 autocast the distribution is still
+    computed from fp32 parameters; a no-op in fp32 (``.float()`` of an fp32 tensor is the tensor itself).
+    A hook rather than a wrapper module, so that the network's state keys do not depend on the precision."""
+    if isinstance(output, tuple):
+        return tuple(o.float() for o in output)
+    return output.float()
 
 
 def check_device(device: str, key: str = "device") -> None:

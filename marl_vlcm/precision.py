@@ -1,9 +1,11 @@
 """Which floating-point precision a job runs its networks in, and whether bf16 pays on this machine.
 
-bf16 autocast is faster than fp32 only where the hardware runs bf16 matmuls natively: a GPU with bf16, or
-a CPU with AVX512-BF16 or AMX. Elsewhere torch emulates bf16 and MAPPO runs several times slower than in
-fp32. ``precision=auto`` (the default) therefore picks bf16 only where it is native; ``precision=bf16`` is
-honoured everywhere, with one warning that states the measured slowdown where it is emulated.
+Every job runs in fp32 unless asked: fp32 gives the same figures on every CPU, while bf16 kernels round
+differently on CPUs with and without native bf16. bf16 autocast is faster than fp32 only where the hardware
+runs bf16 matmuls natively: a GPU with bf16, or a CPU with AVX512-BF16 or AMX. Elsewhere torch emulates bf16
+and MAPPO runs several times slower than in fp32. The opt-in ``precision=auto`` therefore picks bf16 only
+where it is native; ``precision=bf16`` is honoured everywhere, with one warning that states the measured
+slowdown where it is emulated.
 
 The decision reads the kernels torch reports (``torch.backends.cpu.get_cpu_capability()`` and the
 AVX512-BF16/AMX flags). Where those do not settle it (an AVX-512 CPU without the flags exposed, an ARM CPU),

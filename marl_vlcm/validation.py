@@ -33,3 +33,14 @@ def check_interval(key: str, value: Any, low: float, high: float, *, low_open: b
     if not ok:
         interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
         raise ValueError(f"{key}={value!r} is invalid: expected a number in {interval}")
+
+
+def check_multiple(key: str, value: int, unit_key: str, unit: int) -> None:
+    """``value`` a positive multiple of ``unit``: a budget that is not one would be cut or rounded without a
+    word, so the error names the two nearest valid values instead."""
+    if unit <= 0 or value % unit == 0 and value > 0:
+        return
+    below, above = value // unit * unit, (value // unit + 1) * unit
+    nearest = f"{below} or {above}" if below > 0 else f"{above}"
+    raise ValueError(f"{key}={value} is invalid: it must be a multiple of {unit_key} = {unit} (nothing is cut or "
+                     f"rounded); nearest valid: {nearest}")

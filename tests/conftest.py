@@ -17,6 +17,39 @@ TINY_TRAIN = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.
               "eval.episodes=2"]
 # the two ends of the level spectrum, the cheapest collection that still has returns to rank
 TWO_LEVELS = "levels=[{name: random, kind: random}, {name: expert}]"
+# with ``tiny_dataset()``: a split of two worlds (``<dir>/offroad-2ag``, ``<dir>/offroad-3ag``) instead of one
+TINY_SPLIT = ["max_steps=10", "worlds=[{env: offroad-2ag, overrides: {map_size: 24}}, "
+              "{env: offroad-3ag, overrides: {map_size: 24}}]"]
+
+
+@pytest.fixture
+def simulated_cpu(monkeypatch: pytest.MonkeyPatch) -> Callable[..., list[float]]:
+    """``simulated_cpu(capability, avx512_bf16=False, amx=False, ratio=9.0)``: make torch report that CPU
+    capability and bf16 flags and the bf16 matmul probe measure ``ratio``, so that ``precision=auto``'s
+    choice is tested on any machine; returns the list of probe results (one entry per probe run)."""
+    import torch
+
+    from marl_vlcm import precision
+
+    probes: list[float] = []
+
+    def configure(capability: str, avx512_bf16: bool = False, amx: bool = False, ratio: float = 9.0) -> list[float]:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+        monkeypatch.setattr(precision, "_cpu_flags", lambda: (avx512_bf16, amx))
+        monkeypatch.setattr(precision, "probe_bf16_ratio", lambda *a, **k: probes.append(ratio) or ratio)
+        precision.cpu_bf16_support.cache_clear()
+        precision._warn_emulated.cache_clear()
+        return probes
+
+    yield configure
+    precision.cpu_bf16_support.cache_clear()
+    precision._warn_emulated.cache_clear()
+
+
+@pytest.fixture
+def bf16_native_cpu(simulated_cpu) -> None:
+    """A CPU with native bf16 (AVX512 with AVX512-BF16, as Zen 4 and Sapphire Rapids), on any machine."""
+    simulated_cpu("AVX512", avx512_bf16=True, ratio=0.6)
 
 
 @pytest.fixture

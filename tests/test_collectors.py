@@ -25,7 +25,7 @@ TINY = ["env=offroad-3ag", "critic=mlp", *(a for a in TINY_TRAIN if not a.starts
     (CollectorConfig(backend="slurm"), r"collector.backend='slurm' is invalid; valid backends: local, ray"),
     (CollectorConfig(backend="ray", nodes=0), r"collector.nodes=0 is invalid"),
     (CollectorConfig(backend="ray", nodes=2, workers=2), r"collector.workers=2 is invalid with collector.backend=ray"),
-    (CollectorConfig(backend="ray", nodes=3), r"divisible by env.num_envs \* collector.nodes = 6"),
+    (CollectorConfig(backend="ray", nodes=3), r"a multiple of env.num_envs \* collector.nodes = 6"),
 ])
 def test_bad_collector_config_names_the_key(collector: CollectorConfig, match: str) -> None:
     cfg = TrainConfig(env=EnvConfig(name="offroad-3ag", num_envs=2), critic=MlpCriticConfig(), collector=collector,

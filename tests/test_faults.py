@@ -812,12 +812,15 @@ def test_plot_sweep_leaves_out_stale_runs_and_splits_settings(tmp_path: Path, ca
 
 @pytest.mark.parametrize("bad, message", [
     (["frames_per_batch=-40"], r"frames_per_batch=-40 is invalid; valid: a positive integer"),
-    (["num_envs=3"], r"frames_per_batch=40 is invalid: it must be divisible by env.num_envs \* collector.workers = 3"),
+    (["num_envs=3"], r"frames_per_batch=40 is invalid: it must be a multiple of env.num_envs \* collector.workers = 3"),
     (["tasks=[{name: x, env: offroad-3agg, split: id}]"], r"offroad-3agg.*(valid|[Aa]vailable)"),
     (["seeds=[-1]"], r"seeds=\[-1\] is invalid; valid: one or more integers >= 0"),
     (["total_frames=10"], r"total_frames=10 is invalid: less than one batch"),
+    (["total_frames=100"], r"total_frames=100 is invalid: it must be a multiple of frames_per_batch = 40 .*"
+                           r"nearest valid: 80 or 120"),
     (["tasks=[{name: x, env: offroad-2ag, split: idd}]"], r"split='idd' is invalid; valid: id, ood"),
-], ids=["negative-batch", "indivisible-envs", "unknown-env", "negative-seed", "under-one-batch", "misspelt-split"])
+], ids=["negative-batch", "indivisible-envs", "unknown-env", "negative-seed", "under-one-batch", "cut-budget",
+        "misspelt-split"])
 def test_compare_validates_every_argument_and_its_runs_before_the_first_run(tmp_path: Path, bad: list[str],
                                                                             message: str, capsys: pytest.CaptureFixture,
                                                                             monkeypatch: pytest.MonkeyPatch) -> None:

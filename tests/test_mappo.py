@@ -46,11 +46,12 @@ def synthetic_batch(actor, seed: int = 0) -> TensorDict:
     return td
 
 
-def make_learner(discrete: bool = False, **overrides) -> Mappo:
+def make_learner(discrete: bool = False, autocast: torch.dtype | None = None, **overrides) -> Mappo:
     torch.manual_seed(0)
     actor = make_actor(ActorConfig(hidden=[16]), FakeEnv(discrete))
     critic = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM))
-    return Mappo(MappoConfig(**{"epochs": 2, "minibatches": 2, **overrides}), actor, critic, 1e-3, 1e-3)
+    return Mappo(MappoConfig(**{"epochs": 2, "minibatches": 2, **overrides}), actor, critic, 1e-3, 1e-3,
+                 autocast=autocast)
 
 
 def reference_gae(reward, value, next_value, done, terminated, gamma, lmbda):
@@ -132,24 +133,27 @@ def test_actor_outputs_match_action_spec() -> None:
             assert td[ACTION].abs().max() <= 1.0
 
 
-def test_mixed_precision_critic_and_actor_write_fp32() -> None:
-    from marl_vlcm.critics.base import AutocastCritic
-
-    torch.manual_seed(0)
-    actor = make_actor(ActorConfig(hidden=[16]), FakeEnv(False), autocast=torch.bfloat16)
-    critic = AutocastCritic(make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM)),
-                            torch.bfloat16)
-    td = synthetic_batch(actor)
+def test_bf16_learner_keeps_the_state_layout_and_writes_fp32() -> None:
+    fp32, bf16 = make_learner(), make_learner(autocast=torch.bfloat16)
+    assert list(bf16.state_dict()) == list(fp32.state_dict())  # one checkpoint layout in every precision
+    td = synthetic_batch(bf16.actor)
     assert td[(AGENTS, "loc")].dtype == torch.float32
-    critic.estimate_values(td)
-    assert td[STATE_VALUE].dtype == td["next", *STATE_VALUE].dtype == torch.float32
-    exact = make_critic(MlpCriticConfig(hidden=[16]), WorldInfo("fake", N, OBS, STATE_DIM))
-    exact.load_state_dict(critic.critic.state_dict())
-    mixed = critic(td.clone())[STATE_VALUE]  # with gradient: the autocast (training) path
-    assert mixed.dtype == torch.float32 and mixed.requires_grad
-    torch.testing.assert_close(mixed, exact(td.clone())[STATE_VALUE], atol=0.05, rtol=0.05)
-    with torch.no_grad():  # rollouts and valuation: plain fp32, bit-identical to the unwrapped critic
-        torch.testing.assert_close(critic(td.clone())[STATE_VALUE], exact(td.clone())[STATE_VALUE], rtol=0, atol=0)
+    for learner in (fp32, bf16):
+        learner.advantages(td)
+    with bf16.mixed_precision():  # the PPO steps' context: bf16 matmuls, fp32 outputs
+        assert torch.is_autocast_enabled("cpu")
+        mixed = bf16.critic(td.clone())[STATE_VALUE]
+        dist = bf16.actor.get_dist(td.clone())
+    assert mixed.dtype == torch.float32 and mixed.requires_grad and dist.loc.dtype == torch.float32
+    exact = fp32.critic(td.clone())[STATE_VALUE]
+    assert not torch.equal(mixed, exact)  # autocast ran: the values carry bf16 rounding
+    torch.testing.assert_close(mixed, exact, atol=0.05, rtol=0.05)
+    # outside the context (rollouts, valuation) the bf16 learner's networks are plain fp32
+    torch.testing.assert_close(bf16.critic(td.clone())[STATE_VALUE], exact, rtol=0, atol=0)
+    bf16.update(td, torch.Generator().manual_seed(0))
+    assert all(p.dtype == torch.float32 for p in bf16.parameters())  # master weights stay fp32
+    assert all(s.dtype == torch.float32 for state in bf16.optimizer.state.values() for s in state.values()
+               if torch.is_tensor(s) and s.is_floating_point())
 
 
 def test_minibatches_partition_states_and_keep_critic_groups_whole() -> None:

@@ -59,13 +59,15 @@ def test_train_runs_with_the_pretrained_critic(pretrained: Path, tmp_path: Path)
     assert {"train/value_ev_mc", "train/value_spearman_mc", "train/value_mc_fraction"} <= set(curve[0])
 
 
-def test_frozen_pretrained_critic_trains_nothing(pretrained: Path, tmp_path: Path) -> None:
-    """``critic.frozen=true``: MAPPO keeps the checkpoint's weights bit for bit (the frozen control of a
-    frozen MA-VLCM); it needs a checkpoint and unnormalised values."""
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_frozen_pretrained_critic_trains_nothing(pretrained: Path, tmp_path: Path, precision: str) -> None:
+    """``critic.frozen=true``: MAPPO keeps the checkpoint's weights bit for bit in either precision (the
+    frozen control of a frozen MA-VLCM); it needs a checkpoint and unnormalised values."""
     run = tmp_path / "train"
     args = ["train", "env=offroad-2ag", "critic=mlp", f"critic.checkpoint={pretrained / 'checkpoint'}",
-            "critic.frozen=true", "total_frames=40", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10",
-            "+env.overrides.map_size=24", "logger.wandb=false", "eval.episodes=0", "algorithm.minibatches=2"]
+            "critic.frozen=true", f"precision={precision}", "total_frames=40", "frames_per_batch=40", "env.num_envs=2",
+            "env.max_steps=10", "+env.overrides.map_size=24", "logger.wandb=false", "eval.episodes=0",
+            "algorithm.minibatches=2"]
     cli.main([*args, "algorithm.value_norm=false", f"run_dir={run}"])
     learner = torch.load(run / "checkpoint.pt", weights_only=True)["learner"]
     _, weights = load_pretrained(pretrained / "checkpoint")
@@ -101,3 +103,41 @@ def test_pretrain_mlp_needs_data_and_observation_inputs() -> None:
         resolve(MlpPretrainConfig())
     with pytest.raises(ValueError, match="critic.inputs='state' is invalid for pretrain-mlp"):
         MlpPretrainConfig(critic=MlpCriticConfig(inputs="state"))
+
+
+def vlcm_card(path: Path, data: Path) -> Path:
+    """A folder with an MA-VLCM card (all that ``like=`` reads): trained on ``data``, gamma 0.9, 4 steps, mc."""
+    from marl_vlcm.hub import FORMAT, FORMAT_VERSION
+
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION, "gamma": 0.9,
+                                                  "horizon": 4, "target": "mc", "data": {"train": [str(data)]}}))
+    return path
+
+
+def test_like_copies_the_card_and_the_command_s_own_values_win(tiny_dataset, tmp_path: Path) -> None:
+    """``like=`` fills data, gamma, horizon and target from the card; each one the command sets is the run's,
+    and summary.json, the checkpoint's training record and config.yaml say what ran."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    data = tiny_dataset("offroad-2ag")
+    card = vlcm_card(tmp_path / "vlcm", data)
+    other = Path(shutil.copytree(data, tmp_path / "other-data"))  # the same episodes at another path
+    tiny = ["steps=4", "batch_size=8", "critic.hidden=[8]"]
+    cli.main(["pretrain-mlp", f"like={card}", *tiny, f"run_dir={tmp_path / 'inherited'}"])
+    inherited = json.loads((tmp_path / "inherited" / "summary.json").read_text())
+    assert (inherited["gamma"], inherited["horizon"], inherited["target"]) == (0.9, 4, "mc")
+    assert inherited["data"] == [str(data)]
+    cli.main(["pretrain-mlp", f"like={card}", f"data=[{other}]", "gamma=0.5", "horizon=2", "target=td", *tiny,
+              f"run_dir={tmp_path / 'given'}"])
+    given = json.loads((tmp_path / "given" / "summary.json").read_text())
+    assert (given["gamma"], given["horizon"], given["target"], given["data"]) == (0.5, 2, "td", [str(other)])
+    assert set(given["set_by"].values()) == {"command"} and set(inherited["set_by"].values()) == {"like"}
+    assert given["differs_from_like"]["gamma"] == {"like": 0.9, "command": 0.5}
+    assert given["history"] != inherited["history"]  # another target: other losses
+    training = load_pretrained(tmp_path / "given" / "checkpoint")[0]["training"]
+    assert (training["gamma"], training["horizon"], training["target"]) == (0.5, 2, "td")
+    saved = OmegaConf.load(tmp_path / "given" / "config.yaml")
+    assert (saved.gamma, saved.horizon, saved.target) == (0.5, 2, "td")

@@ -11,21 +11,9 @@ from marl_vlcm import precision
 
 
 @pytest.fixture
-def cpu(monkeypatch):
-    """Set what torch reports about the CPU and what the matmul probe measures; count the probes."""
-    probes = []
-
-    def configure(capability: str, avx512_bf16: bool = False, amx: bool = False, ratio: float = 9.0):
-        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
-        monkeypatch.setattr(precision, "_cpu_flags", lambda: (avx512_bf16, amx))
-        monkeypatch.setattr(precision, "probe_bf16_ratio", lambda *a, **k: probes.append(ratio) or ratio)
-        precision.cpu_bf16_support.cache_clear()
-        precision._warn_emulated.cache_clear()
-        return probes
-
-    yield configure
-    precision.cpu_bf16_support.cache_clear()
-    precision._warn_emulated.cache_clear()
+def cpu(simulated_cpu):
+    """The shared ``simulated_cpu`` fixture (``tests/conftest.py``) under a short name."""
+    return simulated_cpu
 
 
 def test_avx2_cpu_auto_is_fp32_without_probe(cpu, caplog) -> None:
@@ -80,9 +68,94 @@ def test_train_auto_runs_and_records_the_resolved_precision(cpu, tmp_path, nativ
 
     cpu("AVX512", avx512_bf16=native, ratio=9.0)
     run_dir = tmp_path / "run"
-    cli.main(["train", "env=rware-tiny-2ag", "critic=mlp", f"run_dir={run_dir}", "total_frames=80",
+    cli.main(["train", "env=rware-tiny-2ag", "critic=mlp", f"run_dir={run_dir}", "precision=auto", "total_frames=80",
               "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "algorithm.epochs=1",
               "algorithm.minibatches=1", "actor.hidden=[8]", "critic.hidden=[8]", "eval.episodes=0",
               "logger.wandb=false"])
     state = load_checkpoint(run_dir / "checkpoint.pt")
     assert state["config"]["precision"] == "auto" and state["precision"] == expected
+
+
+def test_every_default_is_fp32_whatever_the_cpu(bf16_native_cpu, capsys) -> None:
+    """On a bf16-native CPU the defaults stay fp32: ``auto`` and ``bf16`` are opt-ins."""
+    from marl_vlcm import cli
+    from marl_vlcm.jobs.train_config import TrainConfig
+
+    assert precision.resolve_precision("auto", "cpu") == "bf16"  # the simulated CPU is bf16-native
+    assert TrainConfig.precision == "fp32"
+    for preset in ("offroad", "rware", "benchmarl", "vlcm"):
+        cli.main(["train", f"preset={preset}", "--cfg", "job"])
+        assert "\nprecision: fp32\n" in capsys.readouterr().out, preset
+    cli.main(["train", "--cfg", "job"])
+    assert "\nprecision: fp32\n" in capsys.readouterr().out
+
+
+def test_train_on_a_bf16_native_cpu_runs_fp32_by_default(bf16_native_cpu, tmp_path) -> None:
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+
+    run_dir = tmp_path / "run"
+    cli.main(["train", "env=rware-tiny-2ag", "critic=mlp", f"run_dir={run_dir}", "total_frames=40",
+              "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "algorithm.epochs=1",
+              "algorithm.minibatches=1", "actor.hidden=[8]", "critic.hidden=[8]", "eval.episodes=0",
+              "logger.wandb=false"])
+    assert load_checkpoint(run_dir / "checkpoint.pt")["precision"] == "fp32"
+
+
+TINY = ["critic=mlp", "seed=0", "total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10",
+        "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
+        "eval.episodes=2", "eval.video=false", "logger.wandb=false"]  # as tools/reference_results.py
+# bf16 train checkpoints in the wrapped layout (``critic.critic.*``, the actor's network under ``module.``),
+# written by marl-vlcm 0.1.0 with TINY on env=offroad-3ag, and on env=offroad-2ag with a GRU actor
+WRAPPED = {"offroad-3ag": ("wrapped-bf16-offroad-3ag.pt", []),
+           "offroad-2ag": ("wrapped-bf16-offroad-2ag-rnn.pt", ["actor.rnn=true", "algorithm.chunk_length=5"])}
+
+
+def _data(name: str):
+    from pathlib import Path
+
+    return Path(__file__).resolve().parent / "data" / name
+
+
+@pytest.mark.parametrize("env", list(WRAPPED))
+def test_a_wrapped_layout_bf16_checkpoint_evaluates_and_resumes(env, tmp_path, capsys) -> None:
+    import shutil
+
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+    from marl_vlcm.jobs.actors import load_actor
+
+    name, extra = WRAPPED[env]
+    state = load_checkpoint(_data(name))
+    assert state["precision"] == "bf16" and any(k.startswith("critic.critic.") for k in state["learner"])
+    actor, _ = load_actor(str(_data(name)))  # evaluation: fp32, the wrapper segments mapped away
+    old = [v for k, v in state["learner"].items() if k.startswith("actor.")]
+    assert [torch.equal(a, b) for a, b in zip(actor.state_dict().values(), old)] == [True] * len(old)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    shutil.copy(_data(name), run_dir / "checkpoint.pt")
+    with pytest.raises(SystemExit):  # refused before anything is written
+        cli.main(["train", f"env={env}", f"run_dir={run_dir}", *TINY, *extra, "precision=fp32",
+                  "total_frames=240", "resume=true"])
+    assert "was trained in bf16, but precision=fp32 runs in fp32" in capsys.readouterr().err
+    assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"]
+    cli.main(["train", f"env={env}", f"run_dir={run_dir}", *TINY, *extra, "precision=bf16", "total_frames=240",
+              "resume=true"])
+    resumed = load_checkpoint(run_dir / "checkpoint.pt")
+    assert resumed["iteration"] == 3 and not any(k.startswith("critic.critic.") for k in resumed["learner"])
+
+
+def test_checkpoints_have_one_layout_and_evaluate_in_fp32(tmp_path) -> None:
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+    from marl_vlcm.jobs.actors import load_actor
+
+    keys = {}
+    for name in ("fp32", "bf16"):
+        run_dir = tmp_path / name
+        cli.main(["train", "env=offroad-3ag", f"run_dir={run_dir}", *TINY, f"precision={name}", "total_frames=80",
+                  "eval.episodes=0"])
+        keys[name] = list(load_checkpoint(run_dir / "checkpoint.pt")["learner"])
+        actor, _ = load_actor(str(run_dir / "checkpoint.pt"))
+        assert all(p.dtype == torch.float32 for p in actor.parameters())
+    assert keys["fp32"] == keys["bf16"]

@@ -1,7 +1,12 @@
 """Fixed seeds keep giving the same figures: tiny MAPPO runs on both worlds, a tiny collection and a tiny
-MA-VLCM pretraining, against ``tests/data/reference_results.json`` (written by
-``python tools/reference_results.py tests/data/reference_results.json``; rewrite it only for a change that is
-meant to change results, and say so in the commit)."""
+MA-VLCM pretraining in fp32, against ``tests/data/reference_results.json`` (written by
+``python tools/reference_results.py tests/data/reference_results.json``), and the MAPPO runs in bf16 against
+``tests/data/reference_results_bf16.json`` (``... reference_results_bf16.json --bf16``). Rewrite them only for a
+change that is meant to change results, and say so in the commit.
+
+fp32 figures agree to 1e-5 on every CPU. bf16 ones agree to 1e-3: bf16 matmuls round in another order where
+the CPU runs them natively (AVX512-BF16) than where torch emulates them (AVX2), which moves the losses by
+up to ~1e-4 relative over these two iterations."""
 
 from __future__ import annotations
 
@@ -16,15 +21,16 @@ reference_results = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(reference_results)
 
 
-def differences(expected, got, path: str = "") -> list[str]:
-    """Where ``got`` differs from ``expected`` (numbers to a relative 1e-5), as readable paths."""
+def differences(expected, got, path: str = "", rel: float = 1e-5, abs_: float = 1e-7) -> list[str]:
+    """Where ``got`` differs from ``expected`` (numbers to a relative ``rel``), as readable paths."""
     if isinstance(expected, dict) and isinstance(got, dict):
         keys = sorted(set(expected) | set(got))
-        return [d for k in keys for d in differences(expected.get(k), got.get(k), f"{path}/{k}")]
+        return [d for k in keys for d in differences(expected.get(k), got.get(k), f"{path}/{k}", rel, abs_)]
     if isinstance(expected, list) and isinstance(got, list) and len(expected) == len(got):
-        return [d for i, (a, b) in enumerate(zip(expected, got)) for d in differences(a, b, f"{path}[{i}]")]
+        return [d for i, (a, b) in enumerate(zip(expected, got))
+                for d in differences(a, b, f"{path}[{i}]", rel, abs_)]
     if isinstance(expected, (int, float)) and isinstance(got, (int, float)):
-        return [] if math.isclose(expected, got, rel_tol=1e-5, abs_tol=1e-7) else [f"{path}: {expected} -> {got}"]
+        return [] if math.isclose(expected, got, rel_tol=rel, abs_tol=abs_) else [f"{path}: {expected} -> {got}"]
     return [] if expected == got else [f"{path}: {expected!r} -> {got!r}"]
 
 
@@ -32,3 +38,12 @@ def test_fixed_seeds_give_the_recorded_figures(tmp_path: Path) -> None:
     expected = json.loads((ROOT / "tests" / "data" / "reference_results.json").read_text())
     got = json.loads(json.dumps(reference_results.measure(tmp_path)))
     assert not differences(expected, got), "\n".join(differences(expected, got))
+
+
+def test_fixed_seeds_give_the_recorded_figures_in_bf16(tmp_path: Path) -> None:
+    expected = json.loads((ROOT / "tests" / "data" / "reference_results_bf16.json").read_text())
+    got = json.loads(json.dumps(reference_results.measure_train(tmp_path, "bf16")))
+    found = differences(expected, got, rel=1e-3, abs_=1e-6)
+    assert not found, "\n".join(found)
+    fp32 = json.loads((ROOT / "tests" / "data" / "reference_results.json").read_text())
+    assert differences({k: fp32[k] for k in got}, got), "the bf16 runs gave the fp32 figures: autocast did not run"

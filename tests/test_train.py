@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 from dataclasses import asdict
 from pathlib import Path
 
@@ -86,9 +87,9 @@ def test_recurrent_actor_trains_records_and_evaluates(tmp_path: Path) -> None:
     assert "eval/team_return" in json.loads((out / "evaluation.json").read_text())
 
 
-@pytest.mark.parametrize("rnn", [False, True])
-def test_resume_ends_with_the_same_parameters(tmp_path: Path, rnn: bool) -> None:
-    actor = {"actor": {"rnn": rnn}, "algorithm": {"chunk_length": 5}}
+@pytest.mark.parametrize(("rnn", "precision"), [(False, "fp32"), (True, "fp32"), (False, "bf16")])
+def test_resume_ends_with_the_same_parameters(tmp_path: Path, rnn: bool, precision: str) -> None:
+    actor = {"actor": {"rnn": rnn}, "algorithm": {"chunk_length": 5}, "precision": precision}
     uninterrupted = Trainer(tiny_config(tmp_path / "a", **actor))
     uninterrupted.train()
     killed = Trainer(tiny_config(tmp_path / "b", **actor))
@@ -118,8 +119,17 @@ def test_resume_ends_with_the_same_parameters(tmp_path: Path, rnn: bool) -> None
     ({"env": {"name": "rware-huge"}}, "env='rware-huge' is invalid; valid envs:"),
     ({"critic": {"name": "vlm"}}, "critic='vlm' is invalid; valid critics: mlp"),
     ({"total_frames": -5}, "total_frames=-5 is invalid"),
-    ({"frames_per_batch": 81}, "frames_per_batch=81 is invalid: it must be divisible by env.num_envs"),
-    ({"frames_per_batch": 84, "algorithm": {"minibatches": 8}}, "divisible by algorithm.minibatches=8"),
+    ({"frames_per_batch": 81}, "frames_per_batch=81 is invalid: it must be a multiple of env.num_envs * "
+                               "collector.workers = 4 (nothing is cut or rounded); nearest valid: 80 or 84"),
+    ({"frames_per_batch": 84, "algorithm": {"minibatches": 8}},
+     "a multiple of algorithm.minibatches = 8 (nothing is cut or rounded); nearest valid: 80 or 88"),
+    ({"total_frames": 51_200, "frames_per_batch": 19_200},
+     "total_frames=51200 is invalid: it must be a multiple of frames_per_batch = 19200 (nothing is cut or "
+     "rounded); nearest valid: 38400 or 57600"),
+    ({"eval": {"every_frames": 100}}, "eval.every_frames=100 is invalid: it must be a multiple of frames_per_batch "
+                                      "= 80 (nothing is cut or rounded); nearest valid: 80 or 160"),
+    ({"env": {"overrides": {"max_steps": 20}}},
+     "env.max_steps=10 and env.overrides.max_steps=20 disagree; valid: set the episode limit once, as env.max_steps"),
     ({"actor": {"rnn": True, "share_params": False}}, "actor.rnn=true needs actor.share_params=true"),
     ({"actor": {"rnn": True}, "algorithm": {"chunk_length": 7}},
      "algorithm.chunk_length=7 is invalid with actor.rnn=true: it must divide the 20 steps per env"),
@@ -129,7 +139,7 @@ def test_resume_ends_with_the_same_parameters(tmp_path: Path, rnn: bool) -> None
 def test_invalid_config_fails_before_work(tmp_path: Path, overrides: dict, message: str) -> None:
     cfg = tiny_config(tmp_path / "bad")
     merged = OmegaConf.merge(OmegaConf.structured(cfg), overrides)
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace("[", r"\[")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         validate(OmegaConf.to_object(merged))
     assert not (tmp_path / "bad").exists()
 
@@ -160,3 +170,13 @@ def test_resume_accepts_a_field_added_since_at_its_default_only(tmp_path: Path) 
     assert config_differences(saved, asdict(cfg), (), default_values(cfg)) == [
         "algorithm.clip_epsilon: '<absent>' -> 0.3"]
     assert config_differences(saved, asdict(cfg), ()) != []  # without defaults, every absent field differs
+
+
+def test_summary_is_strict_json_and_states_the_frames_run(tmp_path: Path) -> None:
+    """No evaluation (``eval.episodes=0``) and no episode ended: the final returns are null, not NaN."""
+    run_dir = tmp_path / "run"
+    cli.main(["train", "env=offroad-3ag", f"run_dir={run_dir}", *TINY, "eval.episodes=0", "env.max_steps=100"])
+    text = (run_dir / "summary.json").read_text()
+    summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"summary.json holds {name}"))
+    assert summary["final_eval_return"] is None and summary["final_team_return"] is None
+    assert (summary["frames"], summary["iterations"], summary["frames_per_batch"]) == (160, 2, 80)

@@ -147,10 +147,11 @@ def test_values_depend_on_the_past_only() -> None:
     torch.testing.assert_close(changed["vlcm", "value"][:, :6], before[:, :6])
 
 
-def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_path: Path, precision: str) -> None:
     run_dir = tmp_path / "frozen"
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", f"run_dir={run_dir}",
-              *TINY_TRAIN])
+              f"precision={precision}", *TINY_TRAIN])
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] == 160 and "train/loss_critic" in summary["curve"][-1]
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
@@ -159,7 +160,7 @@ def test_train_with_frozen_vlcm_keeps_it_bit_identical(pretrained: Path, tmp_pat
         assert torch.equal(learner[f"critic.model.{key}"], value), key
     assert not any(".backbone." in key for key in learner)  # frozen backbone weights are not saved
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", f"run_dir={run_dir}",
-              *TINY_TRAIN, "total_frames=240", "resume=true"])  # and a resumed run loads without them
+              f"precision={precision}", *TINY_TRAIN, "total_frames=240", "resume=true"])  # loads without them
     assert json.loads((run_dir / "summary.json").read_text())["frames"] == 240
 
 
@@ -172,7 +173,7 @@ def test_train_with_lora_vlcm_tunes_adapters_and_heads(pretrained: Path, tmp_pat
               f"run_dir={run_dir}", f"precision={precision}", *TINY_TRAIN, *actor])
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     saved = load_trainable_state(pretrained)
-    head = next(k for k in learner if k.endswith("model.value_head.weight"))  # bf16 wraps it in AutocastCritic
+    head = next(k for k in learner if k.endswith("model.value_head.weight"))
     assert not torch.equal(learner[head], saved["value_head.weight"])
     adapters = [k for k in learner if "lora_B" in k]
     assert adapters and any(learner[k].abs().sum() > 0 for k in adapters)  # B starts at zero
@@ -249,10 +250,11 @@ def test_head_mode_trains_the_heads_on_kept_features(pretrained: Path) -> None:
     assert critic.model.interval_head.weight.grad.abs().sum() > 0 and critic.model.value_head.weight.grad is None
 
 
-def test_train_with_head_mode_tunes_the_heads_only(pretrained: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_train_with_head_mode_tunes_the_heads_only(pretrained: Path, tmp_path: Path, precision: str) -> None:
     run_dir = tmp_path / "head"
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
-              f"run_dir={run_dir}", *TINY_TRAIN])
+              f"run_dir={run_dir}", f"precision={precision}", *TINY_TRAIN])
     learner = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     saved = load_trainable_state(pretrained)
     for key in ("value_head.weight", "interval_head.weight"):  # tuned
@@ -262,7 +264,7 @@ def test_train_with_head_mode_tunes_the_heads_only(pretrained: Path, tmp_path: P
     assert not any(".backbone." in key for key in learner)  # frozen backbone weights are not saved
     assert "train/loss_critic_auxiliary" in json.loads((run_dir / "summary.json").read_text())["curve"][-1]
     cli.main(["train", "env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={pretrained}", "critic.mode=head",
-              f"run_dir={run_dir}", *TINY_TRAIN, "total_frames=240", "resume=true"])
+              f"run_dir={run_dir}", f"precision={precision}", *TINY_TRAIN, "total_frames=240", "resume=true"])
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=True)["learner"]
     assert json.loads((run_dir / "summary.json").read_text())["frames"] == 240
     assert not torch.equal(resumed["critic.model.value_head.weight"], learner["critic.model.value_head.weight"])

@@ -1,8 +1,10 @@
 """Figures that fixed seeds must keep giving: tiny MAPPO runs on both worlds, a tiny collection and a tiny
-MA-VLCM pretraining. ``tests/test_same_results.py`` runs the same jobs and compares with the recorded file.
+MA-VLCM pretraining, all in fp32; and the same MAPPO runs in bf16. ``tests/test_same_results.py`` runs the
+same jobs and compares with the recorded files.
 
-Run: ``python tools/reference_results.py [OUT.json]`` (default: print). Run it on a git ref to record that
-ref's figures: ``git worktree add /tmp/ref REF && (cd /tmp/ref && python tools/reference_results.py)``.
+Run: ``python tools/reference_results.py [OUT.json] [--bf16]`` (default: print the fp32 figures). Run it on a
+git ref to record that ref's figures: ``git worktree add /tmp/ref REF && (cd /tmp/ref && PYTHONPATH=. python
+tools/reference_results.py)``.
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-TRAIN = ["critic=mlp", "seed=0", "total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10",
-         "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
+TRAIN = ["critic=mlp", "seed=0", "precision=fp32", "total_frames=160", "frames_per_batch=80", "env.num_envs=4",
+         "env.max_steps=10", "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
          "eval.episodes=2", "eval.video=false", "logger.wandb=false"]
 COLLECT = ["env=offroad-2ag", "+overrides.map_size=24", "+overrides.max_steps=12", "episodes=4",
            "episodes_per_shard=2", "pilot_episodes=1", "seed=0",
@@ -27,16 +29,24 @@ TRAIN_KEYS = ("train/loss_critic", "train/loss_objective", "train/entropy", "tra
               "eval/team_return")
 
 
-def measure(root: Path) -> dict[str, Any]:
-    """Run the jobs under ``root`` and return their figures."""
+def measure_train(root: Path, precision: str = "fp32") -> dict[str, Any]:
+    """Run the tiny MAPPO runs under ``root`` in ``precision`` and return their curves' figures."""
     from marl_vlcm import cli
 
     figures: dict[str, Any] = {}
     for world in WORLDS:
         run_dir = root / "train" / world
-        cli.main(["train", f"env={world}", f"run_dir={run_dir}", *TRAIN])
+        cli.main(["train", f"env={world}", f"run_dir={run_dir}", *TRAIN, f"precision={precision}"])
         curve = json.loads((run_dir / "summary.json").read_text())["curve"]
         figures[f"train/{world}"] = [{k: point[k] for k in TRAIN_KEYS if k in point} for point in curve]
+    return figures
+
+
+def measure(root: Path) -> dict[str, Any]:
+    """Run the jobs under ``root`` (all in fp32) and return their figures."""
+    from marl_vlcm import cli
+
+    figures = measure_train(root)
     data = root / "data"
     cli.main(["collect", f"out_dir={data}", *COLLECT])
     manifest = json.loads((data / "manifest.json").read_text())
@@ -50,9 +60,11 @@ def measure(root: Path) -> dict[str, Any]:
 
 
 def main() -> None:
-    out = Path(sys.argv[1]).resolve() if len(sys.argv) > 1 else None  # cli.main rewrites sys.argv
+    args = [a for a in sys.argv[1:] if a != "--bf16"]
+    bf16 = "--bf16" in sys.argv[1:]
+    out = Path(args[0]).resolve() if args else None  # cli.main rewrites sys.argv
     with tempfile.TemporaryDirectory() as tmp:
-        figures = measure(Path(tmp))
+        figures = measure_train(Path(tmp), "bf16") if bf16 else measure(Path(tmp))
     text = json.dumps(figures, indent=1, sort_keys=True)
     if out is not None:
         out.write_text(text + "\n")

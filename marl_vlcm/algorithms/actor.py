@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal, recurrent_mode
 
 from marl_vlcm.keys import ACTION, AGENTS, IS_INIT, OBSERVATION, RNN_STATE
-from marl_vlcm.nn import Autocast, activation_class
+from marl_vlcm.nn import activation_class, fp32_outputs
 
 
 @dataclass
@@ -151,10 +151,9 @@ class RecurrentActorModule(TensorDictModuleBase):
     """Reads ``OBSERVATION``, ``RNN_STATE`` and ``IS_INIT`` (a missing state is zero, a missing ``is_init``
     false) and writes ``out_key`` and ``("next", *RNN_STATE)``, the state the next step reads."""
 
-    def __init__(self, layers: nn.Module, net: RecurrentAgentNet, out_key, autocast=None) -> None:
+    def __init__(self, layers: nn.Module, net: RecurrentAgentNet, out_key) -> None:
         super().__init__()
-        self.layers, self.hidden_size = layers, net.hidden_size
-        self.net = net if autocast is None else Autocast(net, autocast)
+        self.layers, self.hidden_size, self.net = layers, net.hidden_size, net
         self.in_keys, self.out_keys = [OBSERVATION, RNN_STATE, IS_INIT], [out_key, ("next", *RNN_STATE)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -190,23 +189,25 @@ def add_actor_inputs(env: TransformedEnv, actor: nn.Module) -> TransformedEnv:
     return env
 
 
-def make_actor(cfg: ActorConfig, env: EnvBase, autocast=None) -> ProbabilisticActor:
+def make_actor(cfg: ActorConfig, env: EnvBase) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` writing ``("agents", "action")``: ``Categorical`` for discrete action
-    specs, a ``TanhNormal`` squashed into the action bounds for continuous ones. ``autocast`` (a dtype)
-    runs the MLP in mixed precision; the distribution is always computed in fp32."""
+    specs, a ``TanhNormal`` squashed into the action bounds for continuous ones. The network's outputs are
+    cast to fp32 (:func:`marl_vlcm.nn.fp32_outputs`), so that under the learner's bf16 autocast the
+    distribution is still computed in fp32."""
     obs_spec, action_spec = env.observation_spec[OBSERVATION], env.full_action_spec[ACTION]
     n_agents, obs_dim = obs_spec.shape[-2], obs_spec.shape[-1]
     discrete = isinstance(action_spec, (Categorical, OneHot))
     n_out = action_spec.space.n if discrete else 2 * action_spec.shape[-1]
     if cfg.rnn:
-        return _recurrent_actor(cfg, n_agents, obs_dim, n_out, action_spec, discrete, autocast)
+        return _recurrent_actor(cfg, n_agents, obs_dim, n_out, action_spec, discrete)
     net = SharedMultiAgentMLP(n_agent_inputs=obs_dim + (n_agents if cfg.agent_id else 0), n_agent_outputs=n_out,
                               n_agents=n_agents, centralized=False, share_params=cfg.share_params,
                               num_cells=list(cfg.hidden), activation_class=activation_class(cfg.activation))
     if cfg.orthogonal_init:
         init_multi_agent_mlp(net, math.sqrt(2), 0.01)  # near-uniform initial policy, as in MAPPO
     layers: list[nn.Module] = [AgentIdObservation(n_agents)] if cfg.agent_id else []
-    layers.append(net if autocast is None else Autocast(net, autocast))
+    net.register_forward_hook(fp32_outputs)
+    layers.append(net)
     if discrete:
         module = TensorDictModule(nn.Sequential(*layers), in_keys=[OBSERVATION], out_keys=[(AGENTS, "logits")])
         return ProbabilisticActor(module, spec=action_spec, in_keys=[(AGENTS, "logits")], out_keys=[ACTION],
@@ -220,8 +221,8 @@ def make_actor(cfg: ActorConfig, env: EnvBase, autocast=None) -> ProbabilisticAc
                               return_log_prob=True)
 
 
-def _recurrent_actor(cfg: ActorConfig, n_agents: int, obs_dim: int, n_out: int, action_spec, discrete: bool,
-                     autocast) -> ProbabilisticActor:
+def _recurrent_actor(cfg: ActorConfig, n_agents: int, obs_dim: int, n_out: int, action_spec,
+                     discrete: bool) -> ProbabilisticActor:
     """``make_actor`` for ``cfg.rnn``: a :class:`RecurrentActorModule` before the same distributions."""
     if not cfg.share_params:
         raise ValueError("actor.rnn=true needs actor.share_params=true: the GRU actor is one network for all agents")
@@ -236,7 +237,8 @@ def _recurrent_actor(cfg: ActorConfig, n_agents: int, obs_dim: int, n_out: int, 
                 nn.init.orthogonal_(param, gain)
     layers = AgentIdObservation(n_agents) if cfg.agent_id else nn.Identity()
     out_key = (AGENTS, "logits") if discrete else (AGENTS, "params")
-    module = RecurrentActorModule(layers, net, out_key, autocast)
+    net.register_forward_hook(fp32_outputs)
+    module = RecurrentActorModule(layers, net, out_key)
     if discrete:
         return ProbabilisticActor(module, spec=action_spec, in_keys=[out_key], out_keys=[ACTION],
                                   distribution_class=CategoricalDist, return_log_prob=True)

@@ -5,14 +5,23 @@ GAE come from one ``critic.estimate_values`` call per batch, without gradient; t
 recomputes values with gradient only on the minibatches it trains on. A critic that computes groups
 of states together (``critic.minibatch_groups``) gets minibatches made of whole groups; a recurrent
 actor gets minibatches of rollout chunks, run as sequences (TorchRL's ``set_recurrent_mode``).
+
+Mixed precision is a context of the learner, not a property of the networks: with ``autocast`` set, each
+PPO step runs under ``torch.autocast`` (matmuls in bf16; master weights, gradients and Adam state fp32);
+the actor's network returns fp32 (:func:`marl_vlcm.nn.fp32_outputs`) and a forward hook casts the critic's
+values to fp32, so that distributions, values and losses are computed in full precision. No module is
+wrapped, so the learner's state keys are the same in every precision. Rollouts, evaluation and the critic's
+batch valuation run outside the context, in fp32.
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import PopArtValueNorm, ProbabilisticActor, set_recurrent_mode
 from torchrl.objectives.multiagent import MAPPOLoss
 from torchrl.objectives.value import MultiAgentGAE
@@ -90,12 +99,17 @@ class Mappo(torch.nn.Module):
         actor: decentralized policy writing ``("agents", "action")`` and its log-probability.
         critic: centralized critic writing ``("agents", "state_value")``.
         actor_lr, critic_lr: learning rates of the two parameter groups.
+        autocast: ``torch.bfloat16`` to run the PPO steps in mixed precision (``None``: fp32).
+        device_type: ``cpu`` or ``cuda``, for ``torch.autocast``.
     """
 
     def __init__(self, cfg: MappoConfig, actor: ProbabilisticActor, critic: Critic, actor_lr: float,
-                 critic_lr: float) -> None:
+                 critic_lr: float, autocast: torch.dtype | None = None, device_type: str = "cpu") -> None:
         super().__init__()
         self.cfg, self.actor, self.critic = cfg, actor, critic
+        self.autocast, self.device_type = autocast, device_type
+        if autocast is not None:  # a hook, not a wrapper: the critic and its state keys stay as they are
+            critic.register_forward_hook(_values_to_fp32)
         self.sequences = recurrent_net(actor) is not None  # minibatches of rollout chunks
         critic.set_sequence_chunks(cfg.chunk_length if self.sequences else None)
         self.value_norm = PopArtValueNorm(shape=1) if cfg.value_norm else None
@@ -175,12 +189,19 @@ class Mappo(torch.nn.Module):
         parts = minibatch_indices(flat.shape[0], self.cfg.minibatches, generator, groups)
         return list(flat[torch.cat(parts)].split([len(part) for part in parts]))
 
+    def mixed_precision(self) -> contextlib.AbstractContextManager:
+        """The context the PPO steps' forward passes run in: bf16 autocast, or nothing in fp32."""
+        if self.autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device_type, dtype=self.autocast)
+
     def _step(self, minibatch: TensorDictBase) -> torch.Tensor:
         """One PPO step on ``minibatch``; its metrics as one tensor (read once per update, not per step)."""
-        out = self.loss(minibatch)
-        auxiliary = self.critic.auxiliary_loss(minibatch)
+        with self.mixed_precision():
+            out = self.loss(minibatch)
+            auxiliary = self.critic.auxiliary_loss(minibatch)
         if auxiliary is not None:
-            out.set("loss_critic_auxiliary", auxiliary)
+            out.set("loss_critic_auxiliary", auxiliary.float())
         total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -205,3 +226,9 @@ class Mappo(torch.nn.Module):
         keys = list(stats[0])
         means = torch.stack([torch.stack([step[key] for key in keys]) for step in stats]).double().mean(0)
         return dict(zip(keys, means.tolist()))
+
+
+def _values_to_fp32(critic: TensorDictModuleBase, args, output: TensorDictBase) -> TensorDictBase:
+    """Forward hook: the values a critic wrote under autocast cast to fp32, for the value loss."""
+    output.set(STATE_VALUE, output.get(STATE_VALUE).float())
+    return output

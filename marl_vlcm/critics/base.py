@@ -56,38 +56,3 @@ class Critic(TensorDictModuleBase):
         batch.set(STATE_VALUE, values[0])
         batch.set(("next", *STATE_VALUE), values[1])
         return batch
-
-
-class AutocastCritic(Critic):
-    """Any critic in mixed precision: its forward with gradient (the training minibatches) runs under
-    autocast and the values it writes are cast back to fp32; batch valuation for GAE (once per batch, no
-    gradient) stays fp32. A wrapper, so no critic needs to know about precision."""
-
-    def __init__(self, critic: Critic, dtype, device_type: str = "cpu") -> None:
-        super().__init__()
-        self.critic, self.dtype, self.device_type = critic, dtype, device_type
-        self.in_keys = critic.in_keys
-
-    def _cast(self, tensordict: TensorDictBase, key) -> TensorDictBase:
-        tensordict.set(key, tensordict.get(key).float())
-        return tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with torch.autocast(self.device_type, dtype=self.dtype, enabled=torch.is_grad_enabled()):
-            tensordict = self.critic(tensordict)
-        return self._cast(tensordict, STATE_VALUE)
-
-    @torch.no_grad()
-    def estimate_values(self, batch: TensorDictBase) -> TensorDictBase:
-        return self.critic.estimate_values(batch)
-
-    def minibatch_groups(self, batch: TensorDictBase) -> torch.Tensor | None:
-        return self.critic.minibatch_groups(batch)
-
-    def set_sequence_chunks(self, length: int | None) -> None:
-        self.critic.set_sequence_chunks(length)
-
-    def auxiliary_loss(self, minibatch: TensorDictBase) -> torch.Tensor | None:
-        with torch.autocast(self.device_type, dtype=self.dtype):
-            loss = self.critic.auxiliary_loss(minibatch)
-        return None if loss is None else loss.float()

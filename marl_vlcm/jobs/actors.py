@@ -8,10 +8,9 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from marl_vlcm.algorithms.actor import ActorConfig, make_actor
-from marl_vlcm.checkpoint import load_checkpoint, non_finite_tensors
+from marl_vlcm.checkpoint import load_checkpoint, non_finite_tensors, wrapped_layout_keys
 from marl_vlcm.envs.torchrl_env import make_train_env
 from marl_vlcm.jobs.train_config import EnvConfig
-from marl_vlcm.nn import autocast_dtype
 
 
 def read_train_checkpoint(checkpoint: str) -> dict[str, Any]:
@@ -39,7 +38,8 @@ def load_actor(checkpoint: str) -> tuple[Any, EnvConfig]:
     actor_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(ActorConfig), train_cfg["actor"]))
     env_kwargs = {"team_reward": env_cfg.team_reward, "backend": getattr(env_cfg, "backend", "batched"),
                   **env_cfg.world_overrides()}
-    actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs),
-                       autocast=autocast_dtype(state.get("precision", train_cfg.get("precision", "fp32"))))
-    actor.load_state_dict({k[len("actor."):]: v for k, v in state["learner"].items() if k.startswith("actor.")})
+    # evaluation runs in fp32 whatever precision trained the actor: its state keys are the same in each
+    actor = make_actor(actor_cfg, make_train_env(env_cfg.name, 1, **env_kwargs))
+    learner = wrapped_layout_keys(state["learner"], [f"actor.{k}" for k in actor.state_dict()])
+    actor.load_state_dict({k[len("actor."):]: v for k, v in learner.items() if k.startswith("actor.")})
     return actor, env_cfg

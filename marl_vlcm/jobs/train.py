@@ -33,9 +33,9 @@ from marl_vlcm.checkpoint import (
     load_checkpoint,
     non_finite_tensors,
     save_checkpoint,
+    wrapped_layout_keys,
 )
 from marl_vlcm.critics import critic_names, make_critic
-from marl_vlcm.critics.base import AutocastCritic
 from marl_vlcm.critics.registry import critic_env_kwargs
 from marl_vlcm.envs.torchrl_env import BACKENDS, episode_limit, make_train_env, train_env_names, world_info
 from marl_vlcm.io import atomic_path, remove_stale_temps
@@ -46,11 +46,11 @@ from marl_vlcm.nn import autocast_dtype, check_device
 from marl_vlcm.plots import plot_run
 from marl_vlcm.precision import check_precision, resolve_precision
 from marl_vlcm.run_dir import check_run_dir, clear_for_overwrite
-from marl_vlcm.validation import check_interval, check_non_negative, check_positive, check_seed
+from marl_vlcm.validation import check_interval, check_multiple, check_non_negative, check_positive, check_seed
 
 CHECKPOINT = "checkpoint.pt"
 # Config fields a resumed run may change (a longer run, other logging or evaluation, another device or
-# directory; ``precision`` only to the one the checkpoint was trained in, see ``Trainer._load``); every other
+# directory; ``precision`` only to one that runs in the checkpoint's, see ``check_resume``); every other
 # field must equal the checkpoint's, or the resumed run is not the one it continues.
 RESUME_MAY_CHANGE = ("total_frames", "run_dir", "resume", "overwrite", "logger", "eval", "checkpoint_every",
                      "keep_checkpoints", "threads", "device", "precision", "collector.threads", "defaults")
@@ -63,8 +63,13 @@ def check_resume(cfg: TrainConfig) -> None:
     if not path.is_file():
         raise ValueError(f"resume=true but {path} does not exist: nothing to resume (drop resume=true to start "
                          "a new run)")
-    differences = config_differences(load_checkpoint(path)["config"], asdict(cfg), RESUME_MAY_CHANGE,
-                                     default_values(cfg))
+    state = load_checkpoint(path)
+    trained_in, runs_in = state.get("precision", state["config"].get("precision")), resolve_precision(
+        cfg.precision, cfg.device)
+    if trained_in != runs_in:  # bf16 and fp32 runs part after one step: the resumed run would be neither
+        raise ValueError(f"{path} was trained in {trained_in}, but precision={cfg.precision} runs in {runs_in} on "
+                         f"device={cfg.device} here; resume with precision={trained_in}")
+    differences = config_differences(state["config"], asdict(cfg), RESUME_MAY_CHANGE, default_values(cfg))
     if differences:
         raise ValueError(f"resume=true: the config differs from the one {path} was trained with in "
                          f"{len(differences)} field(s) that must match: " + "; ".join(differences)
@@ -91,13 +96,9 @@ def validate(cfg: TrainConfig) -> None:
     check_ranges(cfg)
     check_collector(cfg.collector)
     envs = collector_envs(cfg.collector, cfg.env.num_envs)
-    if cfg.frames_per_batch % envs:
-        per = "collector.nodes" if cfg.collector.backend == "ray" else "collector.workers"
-        raise ValueError(f"frames_per_batch={cfg.frames_per_batch} is invalid: it must be divisible by "
-                         f"env.num_envs * {per} = {envs}")
-    if cfg.frames_per_batch % cfg.algorithm.minibatches:
-        raise ValueError(f"frames_per_batch={cfg.frames_per_batch} is invalid: it must be divisible by "
-                         f"algorithm.minibatches={cfg.algorithm.minibatches}")
+    per = "collector.nodes" if cfg.collector.backend == "ray" else "collector.workers"
+    check_multiple("frames_per_batch", cfg.frames_per_batch, f"env.num_envs * {per}", envs)
+    check_multiple("frames_per_batch", cfg.frames_per_batch, "algorithm.minibatches", cfg.algorithm.minibatches)
     if cfg.actor.rnn and not cfg.actor.share_params:
         raise ValueError("actor.rnn=true needs actor.share_params=true: the GRU actor is one network for all agents")
     steps = cfg.frames_per_batch // envs
@@ -111,6 +112,13 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.total_frames < cfg.frames_per_batch:
         raise ValueError(f"total_frames={cfg.total_frames} is invalid: less than one batch "
                          f"(frames_per_batch={cfg.frames_per_batch})")
+    check_multiple("total_frames", cfg.total_frames, "frames_per_batch", cfg.frames_per_batch)
+    if cfg.eval.every_frames:  # evaluations fall on batch ends: another value would be moved to one
+        check_multiple("eval.every_frames", cfg.eval.every_frames, "frames_per_batch", cfg.frames_per_batch)
+    both = cfg.env.overrides.get("max_steps")
+    if cfg.env.max_steps is not None and both is not None and both != cfg.env.max_steps:
+        raise ValueError(f"env.max_steps={cfg.env.max_steps} and env.overrides.max_steps={both} disagree; valid: "
+                         "set the episode limit once, as env.max_steps")
     check_collector_installed(cfg.collector)
     check_device(cfg.device)
     check_critic = getattr(cfg.critic, "check", None)  # the critic's own values and checkpoint kind
@@ -179,13 +187,12 @@ class Trainer:
         # what the networks run in here: auto is bf16 only where bf16 is native; bf16 warns where emulated
         self.precision = resolve_precision(cfg.precision, cfg.device)
         dtype = autocast_dtype(self.precision)
-        self.actor = make_actor(cfg.actor, env, autocast=dtype)
+        self.actor = make_actor(cfg.actor, env)
         add_actor_inputs(env, self.actor)
         self.critic = make_critic(cfg.critic, world_info(env, cfg.env.name, cfg.env.world_overrides()))
         self.critic.check_algorithm(cfg.algorithm)
-        if dtype is not None:
-            self.critic = AutocastCritic(self.critic, dtype)
-        self.learner = Mappo(cfg.algorithm, self.actor, self.critic, cfg.actor.lr, cfg.critic.lr).to(cfg.device)
+        self.learner = Mappo(cfg.algorithm, self.actor, self.critic, cfg.actor.lr, cfg.critic.lr, autocast=dtype,
+                             device_type=torch.device(cfg.device).type).to(cfg.device)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.n_iters = cfg.total_frames // cfg.frames_per_batch
         self.iteration, self.history = 0, []
@@ -311,12 +318,7 @@ class Trainer:
         if bad:
             raise ValueError(f"{self.run_dir / CHECKPOINT} holds non-finite tensors ({', '.join(bad[:4])}); "
                              "refusing to resume from it")
-        trained_in = state.get("precision", state["config"].get("precision"))
-        if trained_in != self.precision:
-            raise ValueError(f"{self.run_dir / CHECKPOINT} was trained in {trained_in}, but precision="
-                             f"{self.cfg.precision} runs in {self.precision} on device={self.cfg.device} here; "
-                             f"resume with precision={trained_in}")
-        self.learner.load_state_dict(state["learner"])
+        self.learner.load_state_dict(wrapped_layout_keys(state["learner"], self.learner.state_dict()))
         self.learner.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
@@ -328,19 +330,28 @@ class Trainer:
         busy = sum(h["time/collection_s"] + h["time/critic_s"] + h["time/training_s"] for h in history)
         wall = sum(h["time/iteration_s"] for h in history)
         summary = {"label": f"{cfg.env.name} critic={cfg.critic.name}", "env": cfg.env.name,
-                   "critic": cfg.critic.name, "seed": cfg.seed, "frames": frames, "wall_s": wall,
+                   "critic": cfg.critic.name, "seed": cfg.seed, "frames": frames, "iterations": len(history),
+                   "frames_per_batch": cfg.frames_per_batch, "wall_s": wall,
                    "train_fps": frames / busy, "fps": frames / wall,
-                   "final_team_return": history[-1].get("train/team_return", float("nan")),
-                   "final_eval_return": history[-1].get("eval/team_return", float("nan")),
-                   "curve": [{k: v for k, v in h.items() if not k.startswith("time/") or k == "time/fps"}
-                             for h in history]}
+                   # null where nothing was measured (no episode ended, eval.episodes=0): NaN is not JSON
+                   "final_team_return": finite_or_none(history[-1].get("train/team_return")),
+                   "final_eval_return": finite_or_none(history[-1].get("eval/team_return")),
+                   # a point leaves out what is undefined in its iteration (explained variance of constant
+                   # targets), as it leaves out what was not measured
+                   "curve": [{k: v for k, v in h.items() if (not k.startswith("time/") or k == "time/fps")
+                              and finite_or_none(v) is not None} for h in history]}
         with atomic_path(self.run_dir / "summary.json") as tmp:
-            tmp.write_text(json.dumps(summary, indent=1))
+            tmp.write_text(json.dumps(summary, indent=1, allow_nan=False))
         plot_run(history, self.run_dir / "curve.png", summary["label"])
         self.logger.log_artifact(self.run_dir / "eval.gif", "video")
         self.logger.log_artifact(self.run_dir / CHECKPOINT, "model")
         self.logger.close()
         return summary
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """``value``, or ``None`` where it is missing or not finite (for strict JSON)."""
+    return value if value is not None and np.isfinite(value) else None
 
 
 @contextlib.contextmanager

@@ -92,10 +92,12 @@ class TrainConfig:
         run_dir: where logs, checkpoints, plots and the resolved config go.
         device: torch device of the learner.
         threads: torch intra-op threads on CPU (``None``: torch's default).
-        precision: ``auto`` (bf16 where the device runs it natively: a GPU with bf16, a CPU with AVX512-BF16
-            or AMX; fp32 elsewhere), ``fp32``, or ``bf16`` for mixed-precision actor and critic networks
-            (weights, gradients, distributions and losses stay fp32). On a CPU that emulates bf16, ``bf16``
-            runs several times slower than fp32 and logs a warning with the measured ratio.
+        precision: ``fp32`` (the default: the same figures on every CPU), or the opt-ins ``bf16`` (the PPO
+            steps under bf16 autocast; weights, gradients, distributions and losses stay fp32; its figures
+            differ slightly between CPUs) and ``auto`` (bf16 where the device runs it natively: a GPU with
+            bf16, a CPU with AVX512-BF16 or AMX; fp32 elsewhere). On a CPU that emulates bf16, ``bf16`` runs
+            several times slower than fp32 and logs a warning with the measured ratio. Checkpoints have the
+            same layout in every precision.
         checkpoint_every: iterations between checkpoints (a final one is always written).
         keep_checkpoints: also keep every checkpoint as ``checkpoints/frames_<frames>.pt`` (policies at
             several stages of training, for the dataset's levels).
@@ -119,7 +121,7 @@ class TrainConfig:
     run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
     device: str = "cpu"
     threads: int | None = None
-    precision: str = "auto"
+    precision: str = "fp32"
     checkpoint_every: int = 5
     keep_checkpoints: bool = False
     resume: bool = False
