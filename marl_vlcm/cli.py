@@ -10,12 +10,14 @@ its resolved config to ``<run_dir>/config.yaml`` and its command-line overrides 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import sys
 from pathlib import Path
 
 # job name -> module with ``register_configs()`` (stores a config named after the job), ``run(cfg)`` and
-# optionally ``validate(cfg)`` (called before the resolved config is written).
+# optionally ``validate(cfg)`` (called before the resolved config is written) and ``hold(cfg)`` (a context
+# manager held from before the resolved config is written until ``run`` returns: ``collect``'s lock on its folder).
 JOBS: dict[str, str] = {
     "demo": "marl_vlcm.jobs.demo",
     "train": "marl_vlcm.jobs.train",
@@ -114,17 +116,21 @@ def main(argv: list[str] | None = None) -> None:
         if job in OWNING_JOBS:  # another job's outputs, or a run that neither resume nor overwrite asks for
             check_run_dir(job, cfg.run_dir, resume=bool(getattr(job_cfg, "resume", False)),
                           overwrite=bool(getattr(job_cfg, "overwrite", False)))
-        name = config_name(job, cfg.run_dir)  # another job's config.yaml stays as it is
-        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-        with atomic_path(Path(cfg.run_dir) / name) as tmp:
-            tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
-        overrides_name = name.replace("config.yaml", "overrides.yaml")
-        with atomic_path(Path(cfg.run_dir) / overrides_name) as tmp:  # Hydra's own, as given on the command line
-            tmp.write_text(OmegaConf.to_yaml(list(HydraConfig.get().overrides.task)))
-        module.run(job_cfg)
+        # a job's hold on its folders (a second collect into one is refused), taken before anything is written
+        with module.hold(job_cfg) if hasattr(module, "hold") else contextlib.nullcontext():
+            name = config_name(job, cfg.run_dir)  # another job's config.yaml stays as it is
+            Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+            with atomic_path(Path(cfg.run_dir) / name) as tmp:
+                tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            overrides_name = name.replace("config.yaml", "overrides.yaml")
+            with atomic_path(Path(cfg.run_dir) / overrides_name) as tmp:  # Hydra's own, as on the command line
+                tmp.write_text(OmegaConf.to_yaml(list(HydraConfig.get().overrides.task)))
+            module.run(job_cfg)
 
     flags, overrides = _split_flags(overrides)
-    sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=${run_dir}",
+    # Hydra's run dir is the working directory (which Hydra creates nothing in): the job's run_dir is made
+    # by _entry once the job's checks pass, so a rejected command leaves no folder behind
+    sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=.",
                 "hydra.sweep.dir=runs/sweeps/${now:%Y%m%d-%H%M%S}",
                 "hydra.output_subdir=null", "hydra/job_logging=none", "hydra/hydra_logging=none",
                 *overrides]

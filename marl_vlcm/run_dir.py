@@ -1,22 +1,29 @@
-"""What a run directory holds, and the guard a job runs before it writes there.
+"""What a run directory holds, the guard a job runs before it writes there, and the lock a job holds on it.
 
 Two rules, checked before anything is written (the CLI's ``config.yaml`` included):
 
 - no job writes into another job's outputs: ``train``, ``pretrain``, ``collect`` and ``compare`` refuse a
-  ``run_dir`` that holds what another job wrote (``train`` pointed at a dataset folder), naming the job and
-  the files; any other job writes its ``config.yaml`` there as ``<job>.config.yaml``, leaving the owner's alone;
+  ``run_dir`` that holds what another job wrote (``train`` pointed at a dataset folder, a split's included,
+  whose files lie in its world folders; or at an ``evaluate-critic`` run), naming the job and the files; any
+  other job writes its ``config.yaml`` there as ``<job>.config.yaml``, leaving the owner's alone;
 - a finished or checkpointed ``train`` or ``pretrain`` run is continued only with ``resume=true`` and
   replaced only with ``overwrite=true`` (which removes that run's outputs first); a ``pretrain-mlp`` run
   is replaced only with ``overwrite=true``.
 
 ``collect`` and ``compare`` have no ``resume`` flag: a rerun with the same config continues them (their own
 checks refuse another config), so a run of theirs is never replaced by a rerun.
+
+:func:`hold_run_dir` is an exclusive lock on a folder (``collect`` holds its ``out_dir`` with it): a second
+job of the same kind is refused while the first runs, naming the holder's pid.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 # job -> what identifies its outputs at the top of its run_dir (files the job alone writes), and of those
@@ -24,7 +31,7 @@ from pathlib import Path
 _MARKERS: dict[str, tuple[str, ...]] = {
     "train": ("checkpoint.pt",),
     "pretrain": ("trainer_state.pt",),
-    "collect": ("collect.json", "manifest.json"),
+    "collect": ("collect.json", "manifest.json", "split.json"),
     "compare": ("compare.log", "references.json"),
 }
 # jobs that own their run_dir: they refuse another job's outputs there
@@ -55,9 +62,36 @@ def _pretrain_mlp(directory: Path) -> list[str]:
     return ["checkpoint/"] if isinstance(text, dict) and "training" in text and "format" not in text else []
 
 
+# what an ``evaluate-critic`` run writes; ``predictions.csv`` is its alone (``evaluate-policy`` writes an
+# ``evaluation.json`` too)
+_EVALUATE_CRITIC = ("evaluation.json", "predictions.csv", "prompt_swap.csv", "table.md", "values.png")
+
+
+def _evaluate_critic(directory: Path) -> list[str]:
+    """The files of an ``evaluate-critic`` run in ``directory`` (one is there when its ``predictions.csv`` is)."""
+    if not (directory / "predictions.csv").is_file():
+        return []
+    return [name for name in _EVALUATE_CRITIC if (directory / name).exists()]
+
+
+def _collection(directory: Path) -> list[str]:
+    """A collection's files at the top of ``directory`` (a one-world dataset, or a split's ``split.json``)."""
+    files = [name for name in _MARKERS["collect"] if (directory / name).exists()]
+    return files + (["shard-*.tar"] if any(directory.glob("shard-*.tar")) else [])
+
+
+def _split(directory: Path) -> list[str]:
+    """The collection files in the world folders of a split dataset (``<world>/manifest.json``, ...), finished
+    worlds or not."""
+    return [f"{world.name}/{name}" for world in sorted(p for p in directory.iterdir() if p.is_dir())
+            for name in _collection(world)]
+
+
 _DETECTORS: dict[str, Callable[[Path], list[str]]] = {
     **{job: (lambda d, names=names: [n for n in names if (d / n).exists()]) for job, names in _MARKERS.items()},
+    "collect": lambda d: _collection(d) + _split(d),
     "pretrain-mlp": _pretrain_mlp,
+    "evaluate-critic": _evaluate_critic,  # detected, not owning: it writes into other jobs' folders as a guest
 }
 
 
@@ -67,8 +101,6 @@ def outputs_in(run_dir: str | Path) -> dict[str, list[str]]:
     if not directory.is_dir():
         return {}
     found = {job: detect(directory) for job, detect in _DETECTORS.items()}
-    if any(directory.glob("shard-*.tar")):
-        found["collect"] = [*found["collect"], "shard-*.tar"]
     return {job: files for job, files in found.items() if files}
 
 
@@ -130,3 +162,67 @@ def config_name(job: str, run_dir: str | Path) -> str:
     if job in OWNING_JOBS or not foreign_outputs(job, run_dir):
         return "config.yaml"
     return f"{job}.config.yaml"
+
+
+class FolderInUse(RuntimeError):
+    """Another process holds the folder's lock (:func:`hold_run_dir`); the message names it and its pid."""
+
+
+_HELD: dict[Path, list[int]] = {}  # lock file -> [fd, depth] of the locks this process holds
+
+
+def lock_file(job: str, directory: str | Path) -> Path:
+    """The file ``job``'s lock on ``directory`` lives in: ``<directory>/.<job>.lock``."""
+    return Path(directory).resolve() / f".{job}.lock"
+
+
+def holds(job: str, directory: str | Path) -> bool:
+    """Whether this process holds ``job``'s lock on ``directory``."""
+    return lock_file(job, directory) in _HELD
+
+
+def _lock(path: Path, job: str, directory: Path, key: str) -> int:
+    """An open descriptor of ``path`` holding an exclusive ``flock`` on it, with this pid written in it."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "not yet written"
+            os.close(fd)
+            raise FolderInUse(f"{key}={directory} is in use by another `marl-vlcm {job}` (pid {holder}, lock "
+                              f"{path}): wait for it to end, or choose another {key}") from None
+        try:
+            now = os.stat(path)
+        except FileNotFoundError:
+            now = None
+        mine = os.fstat(fd)
+        if now is not None and (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            return fd
+        os.close(fd)  # its holder removed it between our open and our lock: lock the file now at ``path``
+
+
+@contextlib.contextmanager
+def hold_run_dir(job: str, directory: str | Path, *, key: str = "run_dir") -> Iterator[Path]:
+    """Hold ``job``'s exclusive lock on ``directory`` (created if need be) for the block; yields the lock file.
+
+    The lock is a ``flock`` on ``<directory>/.<job>.lock``, which names the holder's pid: another process
+    asking for it is refused at once with :class:`FolderInUse` naming ``key``, the folder and that pid. The
+    kernel drops the lock when its process ends, a kill included, so a lock file a dead process left is stale
+    and does not block. Re-entrant within a process (the CLI takes it, then the job's ``run``); the lock file is
+    removed when the outermost hold ends."""
+    path = lock_file(job, directory)
+    if path not in _HELD:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _HELD[path] = [_lock(path, job, Path(directory), key), 0]
+    _HELD[path][1] += 1
+    try:
+        yield path
+    finally:
+        _HELD[path][1] -= 1
+        if _HELD[path][1] == 0:
+            fd = _HELD.pop(path)[0]
+            path.unlink(missing_ok=True)  # before the unlock: a process waiting on this file then retries
+            os.close(fd)

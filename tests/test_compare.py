@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from marl_vlcm import cli, grid
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
 from marl_vlcm.jobs import compare
 from marl_vlcm.jobs.compare import CompareConfig, CompareTask, runs
+from marl_vlcm.jobs.compare import config as compare_config
 
 
 def test_defaults_are_the_protocol() -> None:
@@ -30,7 +32,7 @@ def test_defaults_are_the_protocol() -> None:
     assert compare.task_seeds(cfg, tasks["offroad-3ag-t0"]) == [0, 1, 2, 3, 4]
     assert compare.task_seeds(cfg, tasks["rware-tiny-4ag"]) == [0, 1, 2]
     assert compare.frames(cfg, tasks["offroad-3ag-t7"]) >= 1_200_000
-    assert compare.frames(cfg, tasks["rware-tiny-2ag"]) == 5_000_000
+    assert compare.frames(cfg, tasks["rware-tiny-2ag"]) == 4_992_000  # 312 batches of 16,000
     assert cfg.critics == list(compare.CRITICS)
     assert compare.task_critics(cfg, tasks["rware-tiny-4ag"]) == ["mlp", "mlp-pretrained", "vlcm-head"]
     mlp = compare.train_args(cfg, tasks["offroad-3ag-t0"], "mlp", 0, Path("r"))
@@ -41,7 +43,7 @@ def test_defaults_are_the_protocol() -> None:
     assert shared(mlp) == shared(vlcm)  # the same frames and hyperparameters but the critic's own
     assert {"env.num_envs=128", "total_frames=1228800", "eval.every_frames=76800"} <= set(mlp)
     pretrained = compare.train_args(cfg, tasks["rware-tiny-2ag"], "mlp-pretrained", 1, Path("r"))
-    assert {"critic.checkpoint=mlp", "total_frames=5000000", "env.num_envs=32"} <= set(pretrained)
+    assert {"critic.checkpoint=mlp", "total_frames=4992000", "env.num_envs=32"} <= set(pretrained)
 
 
 @pytest.mark.parametrize("critic", list(compare.CRITICS))
@@ -375,3 +377,40 @@ def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
             ci = contrast[task["basis"]["measure"]]
             assert (f"{tables.contrast_figure(ci)}**" in text) == ci["declared"]
     assert not any(f"`{name}` (" in text for name in waiting)
+
+
+def test_swapped_checkpoints_are_named_by_compare_s_own_keys(tmp_path: Path) -> None:
+    """An MLP checkpoint given as ``checkpoint=`` and an MA-VLCM one as ``mlp_checkpoint=``: the error names
+    compare's settings, not the ``critic.checkpoint`` of a train run."""
+    from marl_vlcm.hub import FORMAT, FORMAT_VERSION
+
+    mlp = mlp_checkpoint(tmp_path / "mlp", 0)
+    vlcm = tmp_path / "vlcm"
+    vlcm.mkdir()
+    (vlcm / "config.json").write_text(json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION}))
+    task = CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})
+    small = dict(tasks=[task], seeds=[0], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10,
+                 eval_episodes=2, run_dir=str(tmp_path / "run"))
+    with pytest.raises(ValueError, match=rf"checkpoint={mlp} is a `marl-vlcm pretrain-mlp` checkpoint, but "
+                                         r"checkpoint takes a `marl-vlcm pretrain` one: give it as mlp_checkpoint="):
+        compare.validate(CompareConfig(checkpoint=str(mlp), mlp_checkpoint=str(vlcm),
+                                       critics=["mlp-pretrained", "vlcm-frozen"], **small))
+    with pytest.raises(ValueError, match=rf"mlp_checkpoint={vlcm} is a `marl-vlcm pretrain` checkpoint, but "
+                                         r"mlp_checkpoint takes a `marl-vlcm pretrain-mlp` one"):
+        compare.validate(CompareConfig(mlp_checkpoint=str(vlcm), critics=["mlp-pretrained"], **small))
+    with pytest.raises(ValueError, match=r"task offroad-2ag: checkpoints\[0\]=.* is a `marl-vlcm pretrain-mlp`"):
+        compare.validate(CompareConfig(critics=["vlcm-frozen"], **{**small, "tasks": [
+            CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24}, checkpoints=[str(mlp)])]}))
+
+
+def test_eval_points_that_batch_ends_cannot_hold_are_refused() -> None:
+    """Evaluations fall on batch ends: 64 batches hold 16 evaluations (every 4) but not 7."""
+    assert compare_config.eval_every_frames("t", 1_228_800, 19_200, 16) == 76_800
+    assert compare_config.eval_every_frames("t", 4_992_000, 16_000, 16) == 320_000  # 15 + the final one
+    with pytest.raises(ValueError, match=r"eval_points=7 is invalid for task t: its 64 batches .*"
+                                         r"nearest valid: 6 or 8"):
+        compare_config.eval_every_frames("t", 1_228_800, 19_200, 7)
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(compare.CompareConfig),
+                                              {"eval_points": 7, "critics": ["mlp"]}))
+    with pytest.raises(ValueError, match="eval_points=7 is invalid for task offroad-3ag-t0"):
+        compare.validate(cfg)

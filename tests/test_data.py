@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+import shutil
 import tarfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,7 @@ from marl_vlcm.data import (
     Episode,
     clip_loader,
     collate_clips,
+    dataset_dirs,
     discounted_returns,
     encode_png,
     episode_clips,
@@ -27,6 +31,8 @@ from marl_vlcm.data import (
 )
 from marl_vlcm.jobs import collect
 from marl_vlcm.jobs.check_data import check_dataset
+
+from conftest import TINY_SPLIT
 
 TINY = ["episodes=6", "+overrides.max_steps=12", "episodes_per_shard=2", "pilot_episodes=1"]
 LEVELS = ["levels=[{name: random, kind: random}, {name: expert}]"]
@@ -323,6 +329,20 @@ def test_skipped_samples_reach_the_training_metrics(dataset: Path, tmp_path: Pat
               "model.gat_hidden=32", "model.gat_heads=2", "logger.wandb=false", "warmup_steps=1"])
     history = json.loads((run_dir / "summary.json").read_text())["history"]
     assert max(h["data/skipped_samples"] for h in history) >= 1
+
+
+def test_pretrain_refuses_a_split_with_an_unfinished_world(tiny_dataset: Callable[..., Path], tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture) -> None:
+    """A split stopped during a later world (shards, no manifest) is not read as the worlds before it."""
+    split = Path(shutil.copytree(tiny_dataset("offroad-2ag", *TINY_SPLIT), tmp_path / "split"))
+    (split / "offroad-3ag" / "manifest.json").unlink()
+    with pytest.raises(DataError, match=r"offroad-3ag.*unfinished"):
+        dataset_dirs([str(split)])
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as info:
+        cli.main(["pretrain", f"data.train=[{split}]", f"run_dir={run_dir}", "steps=1", "logger.wandb=false"])
+    assert info.value.code != 0 and re.search(r"offroad-3ag.*unfinished", capsys.readouterr().err)
+    assert not run_dir.exists() or not any(run_dir.iterdir())  # refused before the card or config were written
 
 
 def test_family_weights_scale_clips_per_episode() -> None:

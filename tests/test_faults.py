@@ -830,7 +830,7 @@ def test_compare_validates_every_argument_and_its_runs_before_the_first_run(tmp_
 
     monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
     tiny = ["critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40", "num_envs=2", "max_steps=10",
-            "eval_episodes=2", "tasks=[{name: t, env: offroad-2ag, split: id}]"]
+            "eval_episodes=2", "eval_points=2", "tasks=[{name: t, env: offroad-2ag, split: id}]"]
     args = [a for a in tiny if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
     fails(["compare", f"run_dir={tmp_path / 'run'}", *args], capsys, message)
     assert not any((tmp_path / "run").rglob("*"))  # refused before anything was written (Hydra made the folder)
@@ -952,7 +952,7 @@ def test_jobs_refuse_another_jobs_outputs(dataset: Path, trained: Path, tmp_path
     fails([*COLLECT, f"out_dir={run}", "pilot_episodes=0", *LEVELS], capsys,
           r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
     fails(["compare", f"run_dir={data}", "critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40",
-           "num_envs=2", "max_steps=10"], capsys,
+           "num_envs=2", "max_steps=10", "eval_points=2"], capsys,
           r"holds the outputs of a `marl-vlcm collect` run")
     assert tree(data) == data_before and tree(run) == run_before
     # a job that does not own its folder (evaluation, plots) leaves the owner's config.yaml alone

@@ -69,3 +69,33 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
     assert (image[..., :3] < 200).any(axis=-1).mean() > 0.02  # text, tables and plots, not a blank page
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     shutil.copy(shot, results / "report_screenshot.png")
+
+
+def test_report_has_the_stage_timings_and_a_stage_alone_keeps_the_others(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The report stage reads the timings of the stages before it; ``stages=[report]`` later replaces the
+    report's own row of ``timings.json`` and keeps the others'."""
+    from marl_vlcm.jobs import pipeline
+
+    ran: list[str] = []
+    monkeypatch.setattr(pipeline, "marl_vlcm", lambda log, job, *args: ran.append(job))  # no subprocesses
+    root = tmp_path / "pipeline"
+    root.mkdir()  # as the CLI makes it
+    pipeline.run(pipeline.PipelineConfig(run_dir=str(root), stages=["collect", "evaluate", "report"]))
+    assert ran == ["collect"] * 4 + ["evaluate-critic"]
+    report = (root / "report.md").read_text()
+    assert "## Stage timings" in report and "| collect |" in report and "| evaluate |" in report, report
+    first = json.loads((root / "timings.json").read_text())
+    assert list(first) == ["collect", "evaluate", "report"]
+    pipeline.run(pipeline.PipelineConfig(run_dir=str(root), stages=["report"]))
+    again = json.loads((root / "timings.json").read_text())
+    assert list(again) == ["collect", "evaluate", "report"]
+    assert {k: again[k] for k in ("collect", "evaluate")} == {k: first[k] for k in ("collect", "evaluate")}
+    assert "| collect |" in (root / "report.md").read_text()
+
+
+def test_a_mappo_budget_that_would_be_cut_is_refused_before_any_stage(tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["pipeline", f"run_dir={tmp_path / 'p'}", "mappo_frames=100", "frames_per_batch=40", "num_envs=2"])
+    assert "mappo_frames=100 is invalid: it must be a multiple of frames_per_batch = 40" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()

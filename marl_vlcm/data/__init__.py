@@ -1,7 +1,9 @@
 """The dataset layer: the episode shard format and its reader and writer (:mod:`marl_vlcm.data.episodes`:
 numpy, PIL and webdataset only) and the clip loader with its TD and Monte-Carlo targets
-(:mod:`marl_vlcm.data.clips`: torch). ``collect`` writes the shards, ``check-data`` verifies them, and both
-critics' pretraining and ``evaluate-critic`` read them; nothing here knows a critic."""
+(:mod:`marl_vlcm.data.clips`: torch), and how a dataset folder lies on disk, with the check that a split's
+worlds are all there and finished (:mod:`marl_vlcm.data.layout`: standard library). ``collect`` writes the
+shards, ``check-data`` verifies them, and both critics' pretraining and ``evaluate-critic`` read them; nothing
+here knows a critic."""
 
 from marl_vlcm.data.clips import (
     ClipConfig,

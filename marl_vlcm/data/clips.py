@@ -58,6 +58,7 @@ from marl_vlcm.data.episodes import (
     read_samples,
     verify_shard,
 )
+from marl_vlcm.data.layout import split_datasets
 from marl_vlcm.envs.info import ObservationLayout, world_family
 from marl_vlcm.envs.registry import observation_layout
 
@@ -153,14 +154,16 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 def dataset_dirs(sources: list[str]) -> list[str]:
     """Dataset directories: each source is one (it has a ``manifest.json``) or a split directory whose
-    sub-directories are (``marl-vlcm collect split=...``)."""
+    sub-directories are (``marl-vlcm collect split=...``). A split is taken whole or not at all: a world
+    unfinished, missing or not of the split raises :class:`DataError` naming it
+    (:func:`marl_vlcm.data.layout.split_datasets`), so that no job reads part of a split as if it were all."""
     dirs = []
     for source in sources:
         path = Path(source)
         if (path / "manifest.json").is_file():
             dirs.append(str(path))
             continue
-        found = sorted(str(p.parent) for p in path.glob("*/manifest.json"))
+        found = [str(p) for p in split_datasets(path)]
         if not found:
             raise FileNotFoundError(f"{source}: no manifest.json in it or its sub-directories (collect data first)")
         dirs += found

@@ -8,15 +8,20 @@ and ends with the same files. Before collecting, ``pilot_episodes`` per level ch
 not collapse to one return and order them worst to best; the order is saved in ``collect.json``, and a
 restart reuses it instead of running the pilot again, so a level index means the same level in every
 shard (whatever ``pilot_episodes`` the restart is given). ``worlds=[...]`` (the split presets under
-``marl_vlcm/conf/split``) collects several
-worlds, each into ``out_dir/<name>``.
+``marl_vlcm/conf/split``) collects several worlds, each into ``out_dir/<name>``, after writing every world's
+config to ``out_dir/split.json``, so that a reader sees which worlds are missing or unfinished
+(:mod:`marl_vlcm.data.layout`). One dataset folder holds one collection: another split, a one-world collection
+over a split or a split over a one-world dataset is refused, naming the differing keys; and one ``collect``
+at a time: the job holds a lock on ``out_dir`` from before it writes anything (:func:`hold`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +43,7 @@ from marl_vlcm.data import (
     sha256,
     write_shard,
 )
+from marl_vlcm.data.layout import SPLIT, collection_files, comparable, read_split, world_dirs
 from marl_vlcm.envs import ExpertKnobs, make, make_expert, names
 from marl_vlcm.io import atomic_path, read_json, remove_stale_temps
 
@@ -441,9 +447,61 @@ def _worlds(cfg: CollectConfig) -> list[tuple[str, str, dict[str, Any], int, Pat
              out / (entry.name or entry.env) if cfg.worlds else out) for entry in entries]
 
 
+def world_configs(cfg: CollectConfig) -> dict[str, dict[str, Any]]:
+    """``{world name: fingerprint}`` of every world the config collects (its levels in the given order)."""
+    configs = {}
+    for name, env, overrides, episodes, _ in _worlds(cfg):
+        if cfg.max_steps is not None:
+            overrides = {**overrides, "max_steps": cfg.max_steps}
+        configs[name] = fingerprint(cfg, env, overrides, episodes, list(cfg.levels))
+    return configs
+
+
+def check_out_dir(cfg: CollectConfig) -> None:
+    """Raise a ``ValueError`` when ``out_dir`` holds another collection than this one, judged for the dataset
+    as a whole (each world's ``collect.json`` is checked by :func:`check_stamp`): a split over a one-world
+    dataset, a one-world collection over a split, or a split that leaves out a world ``split.json`` records
+    (or, without one, a world folder there) or collects one of them with another config. A split that adds
+    worlds to those recorded is accepted: the folder then holds that split, as its ``split.json`` says.
+    The error names the differing keys."""
+    out = Path(cfg.out_dir)
+    record, worlds = read_split(out), [p.name for p in world_dirs(out)]
+    hint = "use another out_dir, or the same arguments to resume it"
+    if not cfg.worlds:
+        if record is not None or worlds:
+            held = sorted(record["worlds"]) if record is not None else worlds
+            raise ValueError(f"out_dir={out} holds a split collection (worlds {', '.join(held)}); a one-world "
+                             f"collection of {cfg.env} goes to a folder of its own: {hint}")
+        return
+    top = collection_files(out)
+    if top:
+        stamp = out / FINGERPRINT
+        env = read_json(stamp).get("env", "?") if stamp.is_file() else "?"
+        raise ValueError(f"out_dir={out} holds a one-world collection of {env} ({', '.join(top)}); a split "
+                         f"(worlds=[...]) goes to a folder of its own: {hint}")
+    expected = world_configs(cfg)
+    if record is not None:
+        saved, source = dict(record["worlds"]), out / SPLIT
+    else:  # a split collected without split.json: its world folders must be worlds of this split
+        saved = {name: read_json(out / name / FINGERPRINT) for name in worlds if (out / name / FINGERPRINT).is_file()}
+        saved.update({name: None for name in worlds if name not in saved})
+        source = out
+    differences = []
+    left_out = sorted(set(saved) - set(expected))
+    if left_out:
+        differences.append(f"worlds: {sorted(saved)} -> {sorted(expected)} ({', '.join(left_out)} not in this "
+                           "collection)")
+    common = sorted(name for name in set(saved) & set(expected) if saved[name] is not None)
+    differences += config_differences({"worlds": {name: comparable(saved[name]) for name in common}},
+                                      {"worlds": {name: comparable(expected[name]) for name in common}}, ())
+    if differences:
+        raise ValueError(f"out_dir={out} holds a collection with another config ({source}): "
+                         + "; ".join(differences) + f"; {hint}")
+
+
 def validate(cfg: CollectConfig) -> None:
     """Fail before any work (and before the CLI writes ``config.yaml``) on an unknown world, too few
-    episodes, or an ``out_dir`` that holds a collection with another config."""
+    episodes, or an ``out_dir`` that holds a collection with another config (:func:`check_out_dir`)."""
     from marl_vlcm.envs.base import check_resolution
     from marl_vlcm.jobs.actors import read_train_checkpoint
     from marl_vlcm.validation import check_non_negative, check_positive, check_seed
@@ -464,25 +522,49 @@ def validate(cfg: CollectConfig) -> None:
     for level in cfg.levels:
         if level.kind == "policy":
             read_train_checkpoint(level.checkpoint)
-    for _, env, overrides, episodes, out in _worlds(cfg):
+    for _, env, _, episodes, _ in _worlds(cfg):
         if env not in names():
             raise ValueError(f"unknown env {env!r}; collectable worlds: {', '.join(names())}")
         if episodes < len(cfg.levels):
             raise ValueError(f"episodes={episodes} is invalid: expected at least one per level ({len(cfg.levels)})")
-        if cfg.max_steps is not None:
-            overrides = {**overrides, "max_steps": cfg.max_steps}
-        check_stamp(out / FINGERPRINT, fingerprint(cfg, env, overrides, episodes, list(cfg.levels)))
+    check_out_dir(cfg)  # the dataset as a whole, then each world's folder
+    configs = world_configs(cfg)
+    for name, *_, out in _worlds(cfg):
+        check_stamp(out / FINGERPRINT, configs[name])
+
+
+@contextlib.contextmanager
+def hold(cfg: CollectConfig) -> Iterator[None]:
+    """Hold ``out_dir`` (and ``run_dir``, where it differs) for this collection, from before anything is
+    written (the CLI takes it before writing ``config.yaml``) to the end of :func:`run`: a second ``collect``
+    into the same folder is refused while this one runs, naming its pid (:func:`marl_vlcm.run_dir.hold_run_dir`).
+    The checks of :func:`validate` and the run-directory guard run again under the lock, so that a collection
+    another process finished in the meantime is seen."""
+    from marl_vlcm.run_dir import check_run_dir, hold_run_dir, holds
+
+    folders = {Path(cfg.out_dir).resolve(): ("out_dir", cfg.out_dir)}
+    folders.setdefault(Path(cfg.run_dir).resolve(), ("run_dir", cfg.run_dir))
+    taken = not all(holds("collect", folder) for folder in folders)
+    with contextlib.ExitStack() as stack:
+        for _, (key, folder) in sorted(folders.items()):
+            stack.enter_context(hold_run_dir("collect", folder, key=key))
+        if taken:
+            validate(cfg)
+            for directory in {cfg.run_dir, *(out for *_, out in _worlds(cfg))}:  # no other job's outputs there
+                check_run_dir("collect", directory)
+        yield
 
 
 def run(cfg: CollectConfig) -> dict[str, dict[str, Any]]:
-    """Collect every world of the config; returns each world's manifest."""
-    from marl_vlcm.run_dir import check_run_dir
-
-    validate(cfg)
-    for directory in {cfg.run_dir, *(out for *_, out in _worlds(cfg))}:  # no other job's outputs there
-        check_run_dir("collect", directory)
-    return {name: WorldCollector(cfg, env, overrides, episodes, out).run()
-            for name, env, overrides, episodes, out in _worlds(cfg)}
+    """Collect every world of the config (a split: after recording its worlds in ``split.json``); returns
+    each world's manifest."""
+    with hold(cfg):
+        if cfg.worlds:
+            with atomic_path(Path(cfg.out_dir) / SPLIT) as tmp:
+                tmp.write_text(json.dumps({"schema_version": SCHEMA_VERSION, "worlds": world_configs(cfg)},
+                                          indent=1, sort_keys=True))
+        return {name: WorldCollector(cfg, env, overrides, episodes, out).run()
+                for name, env, overrides, episodes, out in _worlds(cfg)}
 
 
 def register_configs() -> None:

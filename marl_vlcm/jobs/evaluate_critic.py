@@ -11,7 +11,9 @@ a critic is deployed to a new task), measured on the world's later episodes.
 ``prompt_swap=true`` also values every test clip of a world with task constraints under every other prompt
 of its family and under an empty prompt, against its exact counterfactual returns (:mod:`marl_vlcm.prompt_swap`).
 ``checkpoint`` may also be a ``marl-vlcm pretrain-mlp`` checkpoint (the observation-MLP controls, with or
-without the one-hot constraint code), valued on the same clips with no interval.
+without the one-hot constraint code), valued on the same clips with no interval: its PICP and MPIW are
+``NaN`` in ``evaluation.json`` (``"interval": false``) and ``n/a`` in the table, which is titled by the
+critic's kind, not as an MA-VLCM.
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 class EvaluateCriticConfig:
     """Attributes:
         checkpoint: a pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``).
-        splits: split name -> dataset (or split) directories, e.g. ``{id: [...], ood: [...]}``.
+        splits: split name -> dataset (or split) directories, e.g. ``{id: [...], ood: [...]}``; a split given
+            ``[]`` is left out (``splits.ood=[]``: no OOD split). ``splits={id: [...]}`` on the command line
+            merges with the default splits (its ``ood`` stays), so drop one with ``splits.ood=[]``.
         clips: test clips per world, spread evenly over its episodes (anchors seeded per episode).
         batch_size: clips per forward (one "iteration" of the s/iteration column).
         backbone: load the backbone from here instead of the checkpoint's (e.g. a local copy).
@@ -369,12 +373,22 @@ def validate(cfg: EvaluateCriticConfig) -> None:
     if Path(cfg.checkpoint).is_dir() and not is_mlp_checkpoint(cfg.checkpoint):  # a hub id: checked in run
         check_card(cfg.checkpoint, read_card(cfg.checkpoint))
         check_finite_weights(cfg.checkpoint)
-    if not cfg.splits:
-        raise ValueError("splits={} is invalid: expected at least one split, e.g. {id: [DIR]}")
-    for split, dirs in cfg.splits.items():
-        if not dirs:
-            raise ValueError(f"splits.{split}=[] is invalid: expected at least one dataset directory")
-        dataset_dirs(list(dirs))
+    splits = given_splits(cfg)
+    if not splits:
+        raise ValueError(f"splits={dict(cfg.splits)} is invalid: expected at least one split with a dataset "
+                         "directory, e.g. {id: [DIR]} (a split given [] is left out)")
+    defaults = EvaluateCriticConfig.__dataclass_fields__["splits"].default_factory()
+    for split, dirs in splits.items():
+        if dirs == defaults.get(split) and not any(Path(d).exists() for d in dirs):
+            raise FileNotFoundError(f"splits.{split}={dirs} does not exist: splits.{split} is the default (a "
+                                    f"splits={{...}} override merges with the default splits); give "
+                                    f"splits.{split}=[DIR, ...], or splits.{split}=[] to leave the split out")
+        dataset_dirs(dirs)
+
+
+def given_splits(cfg: EvaluateCriticConfig) -> dict[str, list[str]]:
+    """The splits to evaluate: ``cfg.splits`` less those given no directory (``splits.ood=[]``)."""
+    return {split: list(dirs) for split, dirs in cfg.splits.items() if dirs}
 
 
 def constraint_kinds() -> dict[str, str]:
@@ -394,7 +408,7 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     from marl_vlcm.plots import plot_value_scatter
 
     validate(cfg)
-    sources = {split: dataset_dirs(list(dirs)) for split, dirs in cfg.splits.items()}
+    sources = {split: dataset_dirs(dirs) for split, dirs in given_splits(cfg).items()}
     ks = sorted(cfg.adapt_episodes)
     warnings, too_small = [], set()
     for dirs in sources.values():  # a world too small for the adaptation gets none (said so), the rest do
@@ -421,10 +435,12 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
                              "refusing to evaluate it")
         model.eval()
     coverage = float(card.get("coverage", 0.9))
+    interval = not mlp  # a pretrain-mlp critic gives a value only (lower = upper): no PICP, no MPIW
+    figures = (lambda m: m) if interval else without_interval
     boot = {"resamples": cfg.bootstrap_resamples, "confidence": cfg.confidence, "seed": cfg.seed}
     results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "backbone": card["model"]["backbone"],
                                "mode": card["model"]["mode"], "convention": card["convention"],
-                               "target": card.get("target"), "coverage": coverage,
+                               "target": card.get("target"), "coverage": coverage, "interval": interval,
                                "bootstrap": {"unit": "episode", "resamples": cfg.bootstrap_resamples,
                                              "confidence": cfg.confidence, "seed": cfg.seed},
                                "adapt_episodes": ks, "warnings": warnings, "splits": {}}
@@ -439,16 +455,19 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
             test = store["test"]
             rows += [(split, name, *values) for values in zip(*(test[k] for k in ("truth", "pred", "lower", "upper",
                                                                                     "episode")))]
-            worlds[name] = metrics_with_ci(*(test[k] for k in columns), test["episode"], **boot)
+            worlds[name] = figures(metrics_with_ci(*(test[k] for k in columns), test["episode"], **boot))
             if ks and store["directory"] not in too_small:
                 adaptive[name] = adaptive_coverage(store, ks, coverage, **boot)
+                if not interval:  # k = 0 keeps the critic's own interval, which it has not
+                    adaptive[name] = [without_interval(r) if r["k"] == 0 else r for r in adaptive[name]]
             fam = families.setdefault(world_family(store["family"]), {k: [] for k in (*columns, "cluster")})
             for k in columns:
                 fam[k] += test[k].tolist()
             fam["cluster"] += [f"{name}/{e}" for e in test["episode"]]
         results["splits"][split] = {
             "s_per_iteration": predictions["s_per_iteration"], "s_per_clip": predictions["s_per_clip"],
-            "families": {f: metrics_with_ci(*(np.asarray(v[k]) for k in columns), np.asarray(v["cluster"]), **boot)
+            "families": {f: figures(metrics_with_ci(*(np.asarray(v[k]) for k in columns), np.asarray(v["cluster"]),
+                                                    **boot))
                          for f, v in families.items()},
             "worlds": worlds, "adaptive": adaptive}
         for f, v in families.items():
@@ -492,11 +511,33 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     return results
 
 
-def with_ci(m: dict[str, Any], key: str, sign: str = "") -> str:
-    """``value [lo, hi]`` of one figure of a metrics dict (the value alone when there is no interval)."""
+INTERVAL_METRICS = ("mpiw", "picp")
+
+
+def without_interval(m: dict[str, Any]) -> dict[str, Any]:
+    """A metrics dict of a critic with no interval: MPIW and PICP (and their CIs) ``NaN``, not the width 0 and
+    the share of exact hits that ``lower = upper`` gives."""
+    ci = {k: ([float("nan")] * 2 if k in INTERVAL_METRICS else v) for k, v in m.get("ci", {}).items()}
+    return {**m, **{k: float("nan") for k in INTERVAL_METRICS if k in m}, "ci": ci}
+
+
+def with_ci(m: dict[str, Any], key: str, sign: str = "", interval: bool = True) -> str:
+    """``value [lo, hi]`` of one figure of a metrics dict (the value alone when there is no interval; ``n/a``
+    for MPIW and PICP of a critic without an interval)."""
     from marl_vlcm.stats import format_with_ci
 
+    if not interval and key in INTERVAL_METRICS:
+        return "n/a"
     return format_with_ci(m[key], m.get("ci", {}).get(key), f"{sign}.3f")
+
+
+def table_title(results: dict[str, Any]) -> str:
+    """The table's title: ``MA-VLCM <backbone>`` for an MA-VLCM, the critic's kind (``mlp-observations``)
+    with ``no interval`` for a critic without one."""
+    clips = f"{results['convention']} clips"
+    if results.get("interval", True):
+        return f"MA-VLCM {results['backbone']} ({results['mode']}, {clips})"
+    return f"{results['backbone']} critic ({results['mode']}, {clips}; no interval: PICP and MPIW n/a)"
 
 
 def table_ii(results: dict[str, Any]) -> str:
@@ -506,13 +547,13 @@ def table_ii(results: dict[str, Any]) -> str:
     level = int(round(100 * results.get("bootstrap", {}).get("confidence", 0.95)))
     header = ["| split | {} | Spearman | MSE | MAE | bias | MPIW | PICP | clips | episodes | s/iteration |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
-    lines = [f"MA-VLCM {results['backbone']} ({results['mode']}, {results['convention']} clips); "
-             f"value [{level}% CI, bootstrap over episodes]", ""]
+    interval = results.get("interval", True)
+    lines = [f"{table_title(results)}; value [{level}% CI, bootstrap over episodes]", ""]
     for group in ("families", "worlds"):
         lines += [header[0].format("world" if group == "families" else "world (each)"), header[1]]
         for split, entry in results["splits"].items():
             for name, m in entry[group].items():
-                cells = [with_ci(m, k, "+" if k == "bias" else "") for k in METRICS]
+                cells = [with_ci(m, k, "+" if k == "bias" else "", interval) for k in METRICS]
                 lines.append(f"| {split.upper()} | {name} | " + " | ".join(cells)
                              + f" | {m['clips']} | {m.get('episodes', '')} | {entry['s_per_iteration']:.3f} |")
         lines.append("")
@@ -525,8 +566,10 @@ def table_ii(results: dict[str, Any]) -> str:
         for split, entry in results["splits"].items():
             for name, table in entry.get("adaptive", {}).items():
                 for r in table:
+                    own = interval or r["k"] > 0  # k = 0: the critic's own interval
                     lines.append(f"| {split.upper()} | {name} | {r['k']} | {r['calibration_clips']} | "
-                                 f"{r['margin_shift']:+.3f} | {with_ci(r, 'picp')} | {with_ci(r, 'mpiw')} | "
+                                 f"{r['margin_shift']:+.3f} | {with_ci(r, 'picp', interval=own)} | "
+                                 f"{with_ci(r, 'mpiw', interval=own)} | "
                                  f"{r['clips']} | {r['episodes']} |")
         lines.append("")
     return "\n".join(lines[:-1])

@@ -7,11 +7,13 @@ Stages, each a ``marl-vlcm`` job of its own (run one alone with the command the 
 2. ``pretrain``: the tiny MA-VLCM on the ID training data (causal clips, previous actions);
 3. ``evaluate-critic``: value estimation ID and OOD, in the paper's Table II layout;
 4. ``compare``: MAPPO with the learned critic and with the frozen VLCM critic;
-5. ``report.md`` and ``report.html`` (plots embedded): everything above, in ``run_dir``.
+5. ``report.md`` and ``report.html`` (plots embedded): everything above, in ``run_dir``, with the stage
+   timings of ``timings.json``.
 
 Finished stages are skipped on a rerun (each stage resumes or reuses its outputs: ``compare`` by the grid
 runner's reuse rule, :mod:`marl_vlcm.grid`). Every stage is a subprocess run by :func:`marl_vlcm.grid.run_job`;
-its output shows and goes to ``<run_dir>/pipeline.log``.
+its output shows and goes to ``<run_dir>/pipeline.log``. ``timings.json`` holds the seconds of each stage's last
+run: a run of some stages (``stages=[report]``) replaces their rows and keeps the others'.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from marl_vlcm import grid
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
+from marl_vlcm.validation import check_multiple
 
 STAGES = ("collect", "pretrain", "evaluate", "compare", "report")
 
@@ -79,14 +82,22 @@ def marl_vlcm(log: Path, job: str, *args: str) -> None:
         raise RuntimeError(f"stage failed: {error}") from error
 
 
-def run(cfg: PipelineConfig) -> dict[str, Any]:
+def validate(cfg: PipelineConfig) -> None:
+    """Fail before any stage on an unknown stage or a MAPPO budget that the compare stage's runs would cut."""
     unknown = [s for s in cfg.stages if s not in STAGES]
     if unknown:
         raise ValueError(f"stages {unknown} are invalid; valid: {', '.join(STAGES)}")
+    check_multiple("frames_per_batch", cfg.frames_per_batch, "num_envs", cfg.num_envs)
+    check_multiple("mappo_frames", cfg.mappo_frames, "frames_per_batch", cfg.frames_per_batch)
+
+
+def run(cfg: PipelineConfig) -> dict[str, Any]:
+    validate(cfg)
     root = Path(cfg.run_dir).resolve()
+    root.mkdir(parents=True, exist_ok=True)
     data, checkpoint = root / "data", root / "pretrain" / "checkpoint"
     log = root / "pipeline.log"
-    timings: dict[str, float] = {}
+    timings = read_timings(root)
     for stage in cfg.stages:
         start = time.perf_counter()
         print(f"\n=== stage {STAGES.index(stage) + 1}/{len(STAGES)}: {stage} ===", flush=True)
@@ -117,12 +128,32 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
                       "metric=train/team_return", "eval_episodes=0", "final_points=3",
                       f"reference_episodes={cfg.test_episodes}", *logger_args(cfg.logger))
         elif stage == "report":
-            write_report(root)
+            write_report(root)  # reads the timings.json written after each stage before it
         timings[stage] = time.perf_counter() - start
+        write_timings(root, timings)
         print(f"=== {stage} done in {timings[stage]:.0f} s ===", flush=True)
-    with atomic_path(root / "timings.json") as tmp:
-        tmp.write_text(json.dumps(timings, indent=1))
     return timings
+
+
+def read_timings(root: Path) -> dict[str, float]:
+    """The stage timings of ``<root>/timings.json`` (``{}`` without one), which this run's stages update."""
+    from marl_vlcm.io import read_json
+
+    path = root / "timings.json"
+    if not path.is_file():
+        return {}
+    timings = read_json(path)
+    if not isinstance(timings, dict):
+        raise ValueError(f"{path} is not a {{stage: seconds}} object: the file was edited; remove it to start "
+                         "the timings afresh")
+    return timings
+
+
+def write_timings(root: Path, timings: dict[str, float]) -> None:
+    """``<root>/timings.json``, in the order of :data:`STAGES` (then any other row), written atomically."""
+    ordered = {s: timings[s] for s in STAGES if s in timings} | timings
+    with atomic_path(root / "timings.json") as tmp:
+        tmp.write_text(json.dumps(ordered, indent=1))
 
 
 def dataset_table(root: Path) -> list[str]:
@@ -166,7 +197,8 @@ def write_report(root: Path) -> Path:
         lines += ["(not run)"]
     timings = root / "timings.json"
     if timings.exists():
-        lines += ["", "## Stage timings", "", "| stage | seconds |", "|---|---|"]
+        lines += ["", "## Stage timings", "", "Seconds of each stage's last run, as `timings.json` held them when "
+                  "this report was written.", "", "| stage | seconds |", "|---|---|"]
         lines += [f"| {stage} | {seconds:.0f} |" for stage, seconds in json.loads(timings.read_text()).items()]
     path, page = write_reports(root, "\n".join(lines) + "\n", "marl-vlcm pipeline report")
     print(f"report: {path} and {page}")

@@ -1,5 +1,6 @@
 """``marl-vlcm pretrain-mlp like=<VLCM checkpoint>``: the pretrained-MLP control critic, trained on the same
-dataset and targets as the MA-VLCM (see :mod:`marl_vlcm.critics.mlp.pretrain`); MAPPO loads it with
+dataset and targets as the MA-VLCM (see :mod:`marl_vlcm.critics.mlp.pretrain`; ``data``, ``gamma``,
+``horizon`` or ``target`` set on the command line replace the checkpoint's); MAPPO loads it with
 ``critic=mlp critic.checkpoint=<run_dir>/checkpoint``."""
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ def validate(cfg: MlpPretrainConfig) -> None:
 
     check_seed("seed", cfg.seed)
     check_positive("lr", cfg.lr, "learning rate")
-    check_interval("gamma", cfg.gamma, 0.0, 1.0, low_open=True, high_open=False)
+    if cfg.gamma is not None:  # None: the like card's (checked when it was trained) or the default
+        check_interval("gamma", cfg.gamma, 0.0, 1.0, low_open=True, high_open=False)
     check_interval("ema", cfg.ema, 0.0, 1.0, low_open=False, high_open=True)
     resolve(cfg)
 

@@ -2,9 +2,9 @@
 
 The control that separates "pretrained" from "vision-language": the same episodes, team reward, discount
 and target as a VLCM (``like=<VLCM checkpoint>`` copies its card's data, ``gamma``, ``horizon`` and
-``target``), but a Deep Sets MLP on the agents' observations and the steps left (no frames, no prompt;
-``constraint_code=true`` adds the one-hot code of the world's task constraint, the structured alternative
-to stating it in the prompt).
+``target``, each unless the command sets it), but a Deep Sets MLP on the agents' observations and the
+steps left (no frames, no prompt; ``constraint_code=true`` adds the one-hot code of the world's task
+constraint, the structured alternative to stating it in the prompt).
 Every step of every episode is one sample (states only, held in memory):
 
 * ``mc``: the Monte-Carlo discounted return ``G_t`` of the recorded episode;
@@ -37,6 +37,8 @@ from marl_vlcm.io import atomic_path
 from marl_vlcm.metrics import explained_variance, spearman
 
 TARGETS = ("td", "mc")
+# gamma, horizon and target of a run without like= whose command leaves them unset
+DEFAULTS: dict[str, Any] = {"gamma": 0.99, "horizon": 32, "target": "td"}
 
 
 @dataclass
@@ -45,10 +47,13 @@ class MlpPretrainConfig:
 
     Attributes:
         like: a ``marl-vlcm pretrain`` (MA-VLCM) checkpoint whose card's training data, ``gamma``,
-            ``horizon`` and ``target`` this run copies (the control's "same dataset and targets").
-        data: dataset directories, or split directories holding several (used when ``like`` is unset,
-            and then ``gamma``, ``horizon`` and ``target`` are this config's).
+            ``horizon`` and ``target`` this run copies (the control's "same dataset and targets"), each one
+            the command leaves unset; one it sets (``like=... gamma=0.95``) is the run's.
+        data: dataset directories, or split directories holding several (``[]``: the ``like`` card's).
         target: ``td`` (EMA-bootstrapped ``horizon``-step return) or ``mc`` (Monte-Carlo return).
+        gamma / horizon / target: ``None`` (unset): the ``like`` card's, else 0.99 / 32 / ``td``
+            (:data:`DEFAULTS`). ``summary.json`` and the checkpoint's training record hold the values that
+            ran and ``set_by`` (``command``, ``like`` or ``default``) for each.
         ema: smoothing of the TD target network.
         critic: the architecture (``inputs=observations``; ``hidden`` as the MAPPO presets' critic).
         constraint_code: give the critic the one-hot code of each episode's task constraint (over every
@@ -61,9 +66,9 @@ class MlpPretrainConfig:
 
     like: str | None = None
     data: list[str] = field(default_factory=list)
-    target: str = "td"
-    gamma: float = 0.99
-    horizon: int = 32
+    target: str | None = None
+    gamma: float | None = None
+    horizon: int | None = None
     ema: float = 0.99
     critic: MlpCriticConfig = field(default_factory=lambda: MlpCriticConfig(inputs="observations", hidden=[128, 128]))
     constraint_code: bool = False
@@ -76,25 +81,40 @@ class MlpPretrainConfig:
     run_dir: str = "runs/pretrain-mlp/seed${seed}"
 
     def __post_init__(self) -> None:
-        if self.target not in TARGETS:
+        if self.target is not None and self.target not in TARGETS:
             raise ValueError(f"target={self.target!r} is invalid; valid: {', '.join(TARGETS)}")
         if self.critic.inputs != "observations":
             raise ValueError(f"critic.inputs={self.critic.inputs!r} is invalid for pretrain-mlp: the dataset holds "
                              "the agents' observations, not the env's state; use critic.inputs=observations")
         for key in ("steps", "batch_size", "horizon"):
-            if getattr(self, key) < 1:
+            if getattr(self, key) is not None and getattr(self, key) < 1:
                 raise ValueError(f"{key}={getattr(self, key)} is invalid: expected an integer >= 1")
 
 
 def resolve(cfg: MlpPretrainConfig) -> dict[str, Any]:
-    """Data directories, gamma, horizon and target of the run: the ``like`` card's, or the config's."""
-    if cfg.like is not None:
-        card = read_card(cfg.like)
-        return {"data": dataset_dirs(list(card["data"]["train"])), "gamma": float(card["gamma"]),
-                "horizon": int(card["horizon"]), "target": str(card.get("target", "td"))}
-    if not cfg.data:
+    """Data directories, gamma, horizon and target of the run, and ``set_by`` (key -> ``command``, ``like`` or
+    ``default``): a value the command sets wins, the ``like`` card's fills the others, else :data:`DEFAULTS`."""
+    card = read_card(cfg.like) if cfg.like is not None else None
+    if card is None and not cfg.data:
         raise ValueError("pretrain-mlp needs data=[DIR, ...] or like=<VLCM checkpoint> (whose data it copies)")
-    return {"data": dataset_dirs(list(cfg.data)), "gamma": cfg.gamma, "horizon": cfg.horizon, "target": cfg.target}
+    given = {"data": list(cfg.data) or None, "gamma": cfg.gamma, "horizon": cfg.horizon, "target": cfg.target}
+    liked = {} if card is None else {"data": list(card["data"]["train"]), "gamma": float(card["gamma"]),
+                                     "horizon": int(card["horizon"]), "target": str(card.get("target", "td"))}
+    setting: dict[str, Any] = {}
+    set_by: dict[str, str] = {}
+    for key, value in given.items():
+        if value is not None:
+            setting[key], set_by[key] = value, "command"
+        elif key in liked:
+            setting[key], set_by[key] = liked[key], "like"
+        else:
+            setting[key], set_by[key] = DEFAULTS[key], "default"
+    setting.update(data=dataset_dirs(list(setting["data"])), gamma=float(setting["gamma"]),
+                   horizon=int(setting["horizon"]), target=str(setting["target"]))
+    # the keys the command sets to another value than the like card's (the control then differs from the VLCM)
+    differ = {k: {"like": liked[k], "command": given[k]} for k in given
+              if set_by[k] == "command" and k in liked and liked[k] != given[k]}
+    return {**setting, "set_by": set_by, "differs_from_like": differ}
 
 
 @dataclass
@@ -166,6 +186,9 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
         from marl_vlcm.run_dir import clear_for_overwrite
 
         clear_for_overwrite("pretrain-mlp", cfg.run_dir)
+    for key, values in setting["differs_from_like"].items():
+        print(f"pretrain-mlp: {key}={values['command']} as the command sets it (the like checkpoint's: "
+              f"{values['like']})", flush=True)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
     critic = cfg.critic

@@ -147,8 +147,9 @@ class CompareConfig:
     tasks: list[CompareTask] = field(default_factory=default_tasks)
     critics: list[str] = field(default_factory=lambda: list(CRITICS))
     seeds: list[int] | None = None
-    # Offroad: 64 batches of 19,200 (hint off, MAPPO from scratch is still climbing at 614k frames); RWARE: 5M
-    budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 1_228_800, "rware": 5_000_000})
+    # Offroad: 64 batches of 19,200 (hint off, MAPPO from scratch is still climbing at 614k frames); RWARE: 312
+    # batches of 16,000 (preset=rware)
+    budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 1_228_800, "rware": 4_992_000})
     total_frames: int | None = None
     frames_per_batch: int | None = None
     num_envs: int | None = None
@@ -240,8 +241,8 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
         if value is not None:
             settings[key] = value
     if cfg.eval_episodes > 0:
-        batch = int(settings.get("frames_per_batch", 6_400))
-        settings["eval.every_frames"] = max(1, round(total / max(cfg.eval_points, 1) / batch)) * batch
+        batch = int(settings.get("frames_per_batch", TrainConfig.frames_per_batch))
+        settings["eval.every_frames"] = eval_every_frames(task.name, total, batch, cfg.eval_points)
         settings["eval.episodes"] = cfg.eval_episodes
         settings["eval.video"] = False
         settings["eval.sampled"] = True  # the sampled policy's return, reported beside the deterministic one
@@ -256,15 +257,85 @@ def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, ru
     return args + list(cfg.train_overrides)
 
 
+# compare's checkpoint settings -> the job that writes the checkpoint each takes
+MADE_BY = {"checkpoint": "pretrain", "mlp_checkpoint": "pretrain-mlp"}
+
+
+def checkpoint_kind(path: str) -> str | None:
+    """The job that wrote the checkpoint folder ``path``: ``pretrain`` (an MA-VLCM card) or ``pretrain-mlp``
+    (an MLP's architecture and training record); ``None`` for anything else (a hub id, a missing folder: the
+    train job's own checks name it)."""
+    from marl_vlcm.hub import FORMAT
+    from marl_vlcm.io import read_json
+
+    config = Path(path) / "config.json"
+    if not config.is_file():
+        return None
+    card = read_json(config)
+    if not isinstance(card, dict):
+        return None
+    if card.get("format") == FORMAT:
+        return "pretrain"
+    return "pretrain-mlp" if {"inputs", "hidden", "training"} <= set(card) else None
+
+
+def check_checkpoint_kinds(cfg: "CompareConfig") -> None:
+    """Each checkpoint given to ``checkpoint(s)`` is an MA-VLCM one and each given to ``mlp_checkpoint(s)`` a
+    pretrain-mlp one (the job's and every task's), so that two swapped settings are named as compare's own,
+    not as the ``critic.checkpoint`` of a train run."""
+    for setting, made_by in MADE_BY.items():
+        other = next(s for s in MADE_BY if s != setting)
+        given = [(setting, cfg.checkpoint if setting == "checkpoint" else cfg.mlp_checkpoint)]
+        given += [(f"{setting}s[{i}]", p) for i, p in enumerate(getattr(cfg, f"{setting}s"))]
+        given += [(f"task {t.name}: {setting}s[{i}]", p) for t in cfg.tasks
+                  for i, p in enumerate(getattr(t, f"{setting}s") or [])]
+        for key, path in given:
+            kind = checkpoint_kind(path) if path else None
+            if kind is not None and kind != made_by:
+                raise ValueError(f"{key}={path} is a `marl-vlcm {kind}` checkpoint, but {setting} takes a "
+                                 f"`marl-vlcm {made_by}` one: give it as {other}= (or {other}s=) and the "
+                                 f"`marl-vlcm {made_by}` checkpoint as {setting}= (checkpoint: the vlcm-* critics' "
+                                 "MA-VLCM; mlp_checkpoint: the mlp-pretrained critics' MLP)")
+
+
+def evaluations(total: int, batch: int, every_batches: int) -> int:
+    """How many evaluations a run of ``total`` frames makes, evaluating every ``every_batches`` batches of
+    ``batch`` frames and at its end (``marl-vlcm train``'s ``eval.every_frames``)."""
+    batches = total // batch
+    return batches // every_batches + (1 if batches % every_batches else 0)
+
+
+def eval_every_frames(task: str, total: int, batch: int, points: int) -> int:
+    """``eval.every_frames`` that gives a run of ``task`` exactly ``points`` evaluations; a ``ValueError``
+    names the nearest ``eval_points`` that can be met where ``points`` cannot (evaluations fall on batch
+    ends, so the report's "``points`` times per run" would otherwise not hold)."""
+    batches = total // batch
+    if batches < 1 or total % batch:  # a budget train refuses, naming the nearest valid ones
+        return batch
+
+    def every(p: int) -> int:
+        return max(1, round(batches / p))
+
+    if evaluations(total, batch, every(points)) == points:
+        return every(points) * batch
+    valid = {evaluations(total, batch, every(p)) for p in range(1, batches + 1)}
+    valid = {p for p in valid if evaluations(total, batch, every(p)) == p}
+    nearest = sorted(sorted(valid, key=lambda p: (abs(p - points), p))[:2])
+    raise ValueError(f"eval_points={points} is invalid for task {task}: its {batches} batches of {batch} frames "
+                     f"cannot hold {points} evaluations at batch ends (every {every(points)} batches gives "
+                     f"{evaluations(total, batch, every(points))}); nearest valid: {' or '.join(map(str, nearest))}")
+
+
 def _positive(name: str, value: int | None) -> None:
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):
         raise ValueError(f"{name}={value!r} is invalid; valid: a positive integer (or null for the task's own)")
 
 
 def validate(cfg: CompareConfig) -> None:
-    """Fail before any run on a bad critic, a missing checkpoint, a bad metric, split, seed or count, or a
-    task whose budget is unknown. The train arguments of every run are checked by the train job's own
-    validation too (:func:`marl_vlcm.grid.validate_children`, at the start of ``run``)."""
+    """Fail before any run on a bad critic, a missing checkpoint or one of the other kind (``checkpoint`` and
+    ``mlp_checkpoint`` swapped), a bad metric, split, seed or count, or a task whose budget is unknown. The
+    train arguments of every run are checked by the train job's own validation too
+    (:func:`marl_vlcm.grid.validate_children`, at the start of ``run``)."""
     bad = [c for c in cfg.critics if c not in CRITICS]
     if bad:
         raise ValueError(f"critics {bad} are invalid; valid: {', '.join(CRITICS)}")
@@ -274,6 +345,7 @@ def validate(cfg: CompareConfig) -> None:
             raise ValueError(f"task {task.name}: critics {bad} are invalid; valid: {', '.join(CRITICS)}")
     if not cfg.critics:
         raise ValueError(f"critics=[] is invalid; valid: one or more of {', '.join(CRITICS)}")
+    check_checkpoint_kinds(cfg)
     for critic in cfg.critics:
         setting = CHECKPOINT_OF.get(critic)
         if setting and getattr(cfg, setting) and getattr(cfg, f"{setting}s"):
@@ -315,6 +387,10 @@ def validate(cfg: CompareConfig) -> None:
         frames(cfg, task)
         if task.preset is not None and not preset_path(task.preset).is_file():
             raise ValueError(f"task {task.name}: preset={task.preset!r} is not a file of marl_vlcm/conf/preset")
+        batch = int(cfg.frames_per_batch or preset_settings(task.preset).get("frames_per_batch",
+                                                                                 TrainConfig.frames_per_batch))
+        if cfg.eval_episodes > 0:  # exactly eval_points evaluations per run
+            eval_every_frames(task.name, frames(cfg, task), batch, cfg.eval_points)
     names = [t.name for t in cfg.tasks]
     if len(set(names)) != len(names):
         raise ValueError(f"task names must be unique: {names}")

@@ -1,0 +1,73 @@
+"""``marl-vlcm evaluate-critic``: a critic without an interval (a pretrain-mlp checkpoint), and the splits it
+evaluates (``splits.ood=[]``: none out of distribution)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from marl_vlcm import cli
+from marl_vlcm.critics.mlp.config import MlpCriticConfig
+from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+
+QUICK = ["clips=4", "bootstrap_resamples=10"]
+
+
+def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
+    """``marl-vlcm <args>`` exits non-zero with an error matching ``pattern`` (Hydra prints it)."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        cli.main(args)
+    assert info.value.code != 0
+    err = capsys.readouterr().err
+    assert re.search(pattern, err, re.S), err[-3000:]
+
+
+@pytest.fixture(scope="module")
+def mlp_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An (untrained) pretrain-mlp checkpoint: a value per state, no interval."""
+    torch.manual_seed(0)
+    cfg = MlpCriticConfig(inputs="observations", hidden=[8])
+    return save_pretrained(tmp_path_factory.mktemp("mlp") / "checkpoint", ObservationValueNet(cfg), cfg,
+                           {"gamma": 0.99, "target": "mc"})
+
+
+def test_a_critic_without_an_interval_reports_no_picp_or_mpiw(mlp_checkpoint: Path, tiny_dataset,
+                                                              tmp_path: Path) -> None:
+    data, out = tiny_dataset("offroad-2ag"), tmp_path / "evaluation"
+    cli.main(["evaluate-critic", f"checkpoint={mlp_checkpoint}", "~splits", f"+splits={{id: [{data}]}}", *QUICK,
+              "adapt_episodes=[0, 1]", f"run_dir={out}"])
+    table = (out / "table.md").read_text()
+    title, rows = table.splitlines()[0], [line for line in table.splitlines() if line.startswith("| ID |")]
+    assert "MA-VLCM" not in title and title.startswith("mlp-observations critic"), title
+    family = rows[0].split(" | ")
+    assert family[6:8] == ["n/a", "n/a"], rows[0]  # MPIW, PICP
+    assert "0.000 [0.000, 0.000]" not in table
+    k0 = next(r for r in rows if r.split(" | ")[2] == "0")
+    assert k0.split(" | ")[5:7] == ["n/a", "n/a"], k0  # k = 0 is the critic's own interval
+    results = json.loads((out / "evaluation.json").read_text())
+    assert results["interval"] is False
+    m = results["splits"]["id"]["families"]["offroad"]
+    assert math.isnan(m["picp"]) and math.isnan(m["mpiw"]) and math.isfinite(m["mse"])
+
+
+def test_splits_ood_empty_means_no_ood_split(mlp_checkpoint: Path, tiny_dataset, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # no default split folder (runs/data/...) here
+    data, out = tiny_dataset("offroad-2ag"), tmp_path / "evaluation"
+    cli.main(["evaluate-critic", f"checkpoint={mlp_checkpoint}", f"splits.id=[{data}]", "splits.ood=[]", *QUICK,
+              "adapt_episodes=[]", f"run_dir={out}"])
+    assert list(json.loads((out / "evaluation.json").read_text())["splits"]) == ["id"]
+    # splits={id: [...]} merges with the default splits: the default OOD folder is missing, and the error says
+    # how to leave the split out
+    fails(["evaluate-critic", f"checkpoint={mlp_checkpoint}", f"splits={{id: [{data}]}}", *QUICK,
+           f"run_dir={tmp_path / 'merged'}"], capsys,
+          r"splits.ood is the default.*splits.ood=\[\] to leave the split out")
+    fails(["evaluate-critic", f"checkpoint={mlp_checkpoint}", "splits.id=[]", "splits.ood=[]", *QUICK,
+           f"run_dir={tmp_path / 'none'}"], capsys, r"expected at least one split with a dataset directory")
+    assert not (tmp_path / "merged").exists() and not (tmp_path / "none").exists()
