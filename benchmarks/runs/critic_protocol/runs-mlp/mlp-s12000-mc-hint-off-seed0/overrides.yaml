@@ -1,6 +1,0 @@
-- data=[/work/main/runs/critic_protocol/data/hint-on/train/rware-tiny-2ag,/work/main/runs/critic_protocol/data/hint-on/train/rware-small-4ag,/work/main/runs/critic_protocol/data/hint-off/train/offroad-3ag-t0,/work/main/runs/critic_protocol/data/hint-off/train/offroad-3ag-t1]
-- target=mc
-- steps=12000
-- seed=0
-- threads=1
-- run_dir=/work/main/runs/critic_protocol/runs-mlp/mlp-s12000-mc-hint-off-seed0

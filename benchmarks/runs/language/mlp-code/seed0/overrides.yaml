@@ -1,5 +1,0 @@
-- like=runs/language/vlcm/seed0/checkpoint
-- constraint_code=true
-- steps=750
-- seed=0
-- run_dir=runs/language/mlp-code/seed0

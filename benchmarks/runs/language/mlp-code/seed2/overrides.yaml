@@ -1,5 +1,0 @@
-- like=runs/language/vlcm/seed2/checkpoint
-- constraint_code=true
-- steps=750
-- seed=2
-- run_dir=runs/language/mlp-code/seed2

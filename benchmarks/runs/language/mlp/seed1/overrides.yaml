@@ -1,5 +1,0 @@
-- like=runs/language/vlcm/seed1/checkpoint
-- constraint_code=false
-- steps=750
-- seed=1
-- run_dir=runs/language/mlp/seed1

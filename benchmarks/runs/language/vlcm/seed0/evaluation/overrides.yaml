@@ -1,7 +1,0 @@
-- checkpoint=runs/language/vlcm/seed0/checkpoint
-- '+splits={id: [runs/language/data/id-test], ood: [runs/language/data/ood-test],
-  heldout: [runs/language/data/heldout-test]}'
-- prompt_swap=true
-- clips=200
-- bootstrap_resamples=2000
-- run_dir=runs/language/vlcm/seed0/evaluation

@@ -1,6 +1,0 @@
-- env=rware-tiny-2ag
-- preset=rware
-- actor.rnn=true
-- seed=1
-- run_dir=/work/main/benchmarks/runs/rware-curves-gru/rware-tiny-2ag/seed1
-- resume=true

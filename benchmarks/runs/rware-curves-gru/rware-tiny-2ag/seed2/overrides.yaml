@@ -1,5 +1,0 @@
-- env=rware-tiny-2ag
-- preset=rware
-- actor.rnn=true
-- seed=2
-- run_dir=/work/main/benchmarks/runs/rware-curves-gru/rware-tiny-2ag/seed2

@@ -1,5 +1,0 @@
-- env=rware-tiny-4ag
-- preset=rware
-- actor.rnn=true
-- seed=0
-- run_dir=/work/main/benchmarks/runs/rware-curves-gru/rware-tiny-4ag/seed0
