@@ -1,10 +1,10 @@
-# The two set-up-and-run commands of the README. Both create .venv on first use.
+# The README's commands (demo, test; test-fast, lint in its Contributing). Each creates .venv on first use.
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -13,11 +13,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e ".[test,vmas]"
 	touch $(STAMP)
 
+# the demo: each world's scripted expert (runs/demo), then the whole pipeline on small defaults (runs/pipeline)
 demo: $(STAMP)
+	$(BIN)/marl-vlcm demo
 	$(BIN)/marl-vlcm pipeline
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --durations=15
+
+# the suite without its end-to-end runs
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 -m "not slow and not e2e"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

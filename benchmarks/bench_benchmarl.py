@@ -310,6 +310,56 @@ def export_baseline(ref: str, into: Path) -> Path:
 
 # --------------------------------------------------------------------------------------------------------- main
 
+def run_seeds(args, results: dict, ours: dict[str, tuple[list[str], Path]], runs_dir: Path) -> None:
+    """Every seed's BenchMARL run and our runs, one after another, each into ``results``."""
+    for seed in args.seeds:
+        if not args.skip_benchmarl:
+            print(f"[benchmarl] seed {seed} ...", flush=True)
+            try:
+                r = run_benchmarl(seed, args.iters, runs_dir / f"benchmarl_seed{seed}", args.threads)
+                results["benchmarl"]["runs"].append(r)
+                results["benchmarl"].setdefault("config", benchmarl_config(Path(r["run_dir"])))
+                print(f"[benchmarl] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
+                      f"(collection+training), {r['fps']:.0f} frames/s wall ({r['wall_s']:.1f} s), "
+                      f"collection {[round(x, 2) for x in r['collection_s']]} s, "
+                      f"training {[round(x, 2) for x in r['training_s']]} s, "
+                      f"return {[round(c['team_return'], 3) for c in r['curve']]}", flush=True)
+            except RuntimeError as e:
+                results["benchmarl"]["errors"].append({"seed": seed, "error": str(e)})
+                print(f"[benchmarl] seed {seed} FAILED: {e}", flush=True)
+        for name, (extra, source) in ours.items():
+            print(f"[{name}] seed {seed} ...", flush=True)
+            try:
+                r = run_ours(seed, runs_dir / f"{name}_seed{seed}", extra, args.ours_timeout, source, args.threads)
+                results[name]["runs"].append(r)
+                print(f"[{name}] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
+                      f"(collection+training), {r['fps']:.0f} frames/s wall ({r['wall_s']:.1f} s), "
+                      f"per iteration {[round(f) for f in iteration_fps(r)]}, "
+                      f"return {[round(c['train/team_return'], 3) for c in r['curve']]}", flush=True)
+                if "benchmarl" in results and r["frames"] != args.iters * FRAMES_PER_ITER:
+                    print(f"[{name}] WARNING: {r['frames']} frames, BenchMARL ran "
+                          f"{args.iters * FRAMES_PER_ITER}", flush=True)
+            except RuntimeError as e:
+                results[name]["errors"].append({"seed": seed, "error": str(e)})
+                print(f"[{name}] seed {seed} FAILED: {e}", flush=True)
+
+
+def compare_systems(results: dict, ours: dict[str, tuple[list[str], Path]]) -> None:
+    """Summaries per system, and our runs' throughput ratios and return tests against BenchMARL and the baseline."""
+    for name in results["systems"]:
+        results[name]["summary"] = summarize(results[name]["runs"])
+    if results.get("benchmarl", {}).get("runs"):
+        results["ratio_over_benchmarl"] = {name: ratio_over(results["benchmarl"], results[name])
+                                           for name in ours if results[name]["runs"]}
+        results["return_vs_benchmarl"] = {name: return_test(results["benchmarl"]["runs"], results[name]["runs"])
+                                          for name in ours if results[name]["runs"]}
+    if results.get("baseline_fp32", {}).get("runs"):
+        others = [name for name in ours if name != "baseline_fp32" and results[name]["runs"]]
+        results["ratio_over_baseline"] = {name: ratio_over(results["baseline_fp32"], results[name]) for name in others}
+        results["return_vs_baseline"] = {name: return_test(results["baseline_fp32"]["runs"], results[name]["runs"])
+                                         for name in others}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -352,49 +402,8 @@ def main() -> None:
                                     f"seed=S run_dir=DIR preset=benchmarl {' '.join(extra)}".strip(),
                          "runs": [], "errors": []}
 
-    for seed in args.seeds:
-        if not args.skip_benchmarl:
-            print(f"[benchmarl] seed {seed} ...", flush=True)
-            try:
-                r = run_benchmarl(seed, args.iters, runs_dir / f"benchmarl_seed{seed}", args.threads)
-                results["benchmarl"]["runs"].append(r)
-                results["benchmarl"].setdefault("config", benchmarl_config(Path(r["run_dir"])))
-                print(f"[benchmarl] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
-                      f"(collection+training), {r['fps']:.0f} frames/s wall ({r['wall_s']:.1f} s), "
-                      f"collection {[round(x, 2) for x in r['collection_s']]} s, "
-                      f"training {[round(x, 2) for x in r['training_s']]} s, "
-                      f"return {[round(c['team_return'], 3) for c in r['curve']]}", flush=True)
-            except RuntimeError as e:
-                results["benchmarl"]["errors"].append({"seed": seed, "error": str(e)})
-                print(f"[benchmarl] seed {seed} FAILED: {e}", flush=True)
-        for name, (extra, source) in ours.items():
-            print(f"[{name}] seed {seed} ...", flush=True)
-            try:
-                r = run_ours(seed, runs_dir / f"{name}_seed{seed}", extra, args.ours_timeout, source, args.threads)
-                results[name]["runs"].append(r)
-                print(f"[{name}] seed {seed}: {r['frames']} frames, {r['train_fps']:.0f} frames/s "
-                      f"(collection+training), {r['fps']:.0f} frames/s wall ({r['wall_s']:.1f} s), "
-                      f"per iteration {[round(f) for f in iteration_fps(r)]}, "
-                      f"return {[round(c['train/team_return'], 3) for c in r['curve']]}", flush=True)
-                if "benchmarl" in results and r["frames"] != args.iters * FRAMES_PER_ITER:
-                    print(f"[{name}] WARNING: {r['frames']} frames, BenchMARL ran "
-                          f"{args.iters * FRAMES_PER_ITER}", flush=True)
-            except RuntimeError as e:
-                results[name]["errors"].append({"seed": seed, "error": str(e)})
-                print(f"[{name}] seed {seed} FAILED: {e}", flush=True)
-
-    for name in results["systems"]:
-        results[name]["summary"] = summarize(results[name]["runs"])
-    if results.get("benchmarl", {}).get("runs"):
-        results["ratio_over_benchmarl"] = {name: ratio_over(results["benchmarl"], results[name])
-                                           for name in ours if results[name]["runs"]}
-        results["return_vs_benchmarl"] = {name: return_test(results["benchmarl"]["runs"], results[name]["runs"])
-                                          for name in ours if results[name]["runs"]}
-    if results.get("baseline_fp32", {}).get("runs"):
-        others = [name for name in ours if name != "baseline_fp32" and results[name]["runs"]]
-        results["ratio_over_baseline"] = {name: ratio_over(results["baseline_fp32"], results[name]) for name in others}
-        results["return_vs_baseline"] = {name: return_test(results["baseline_fp32"]["runs"], results[name]["runs"])
-                                         for name in others}
+    run_seeds(args, results, ours, runs_dir)
+    compare_systems(results, ours)
 
     print()
     print(f"VMAS balance, MAPPO, {args.iters} x {FRAMES_PER_ITER} frames, seeds {args.seeds}, run alternately "

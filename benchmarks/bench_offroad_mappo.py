@@ -35,8 +35,8 @@ from marl_vlcm.algorithms.actor import ActorConfig, make_actor
 from marl_vlcm.checkpoint import load_checkpoint
 from marl_vlcm.envs import ExpertKnobs, make, make_expert
 from marl_vlcm.envs.torchrl_env import episode_limit, make_train_env
+from marl_vlcm.experiments.stats import frames_to
 from marl_vlcm.keys import DONE, EPISODE_RETURN
-from marl_vlcm.stats import frames_to
 
 from common import RESULTS, write_results
 

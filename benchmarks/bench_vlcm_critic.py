@@ -377,7 +377,7 @@ def main_modes(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", default=str(ROOT / "runs" / "vlcm" / "tiny-frozen" / "checkpoint"))
+    parser.add_argument("--checkpoint", default=str(ROOT / "runs" / "vlcm" / "tiny-none" / "checkpoint"))
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=None, help="torch threads of every run (train threads=)")

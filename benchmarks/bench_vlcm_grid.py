@@ -4,7 +4,7 @@ with the tiny backbone frozen, with LoRA, and with LoRA but no graph module, eac
 100 clips per world, ID and OOD.
 
 Run: ``.venv/bin/python benchmarks/bench_vlcm_grid.py [--reuse-lora runs/vlcm/tiny-lora-mc-lr1e-3-norm-seed0]``
-(``--reuse-lora``: a finished ``bench_vlcm.py --mode lora`` run of the same configuration stands in for the
+(``--reuse-lora``: a finished ``bench_vlcm.py --adapters lora`` run of the same configuration stands in for the
 ``tiny-lora`` variant, saving its 28 minutes; the grid resumes finished variants). Writes
 ``benchmarks/results/vlcm_grid_tiny.json``, ``vlcm_grid_tiny.md`` and ``vlcm_grid_tiny_boxplots.png``.
 """

@@ -7,14 +7,14 @@
 #   constant   the same, pretrained and evaluated with one constant prompt (the language removed);
 #   mlp-code   the observation MLP plus a one-hot code of the world's constraint (knowing it without words);
 #   mlp        the observation MLP alone (knowing nothing of the constraint).
-# The recipe is the one of the checkpoints `compare` serves (benchmarks/critic_protocol.py's `mc` cell with
+# The recipe is the one of the checkpoints `compare` serves (`marl-vlcm critic-protocol`'s `mc` cell with
 # causal clips): the tiny-4tok backbone, causal clips with the previous actions (what MAPPO's critic=vlcm
 # reads during a rollout, so the vlcm and mlp runs are also compare's critics for its language tasks),
 # Monte-Carlo targets, lr 1e-3, 32 clips per episode, STEPS optimizer steps for both VLCMs and MLP_STEPS
-# minibatches of 256 states for the MLPs (each its budget from benchmarks/pretrain_budget.py).
+# minibatches of 256 states for the MLPs (each its budget from `marl-vlcm pretrain-budget`).
 #
 #   ROOT=runs/language PY=.venv/bin/python bash benchmarks/language_ablations.sh
-# (its table: benchmarks/results/language_ablations.{json,md,png}, by benchmarks/language_report.py; REPORT_OUT=<prefix>
+# (its table: benchmarks/results/language_ablations.{json,md,png}, by `marl-vlcm language-report`; REPORT_OUT=<prefix>
 # writes it elsewhere)
 #
 # A minutes-long smoke of the whole script (not for results):
@@ -50,7 +50,7 @@ cli collect split=heldout-lang-test seed=2 "episodes=$TEST_EPISODES" "out_dir=$R
 for world in "$ROOT"/data/*/*/; do cli check-data "dir=$world"; done
 
 # 2. pretraining
-RECIPE=(model.mode=lora "model.backbone=$BACKBONE" "steps=$STEPS" "checkpoint_every=$(((STEPS + 3) / 4))"
+RECIPE=(model.adapters=lora "model.backbone=$BACKBONE" "steps=$STEPS" "checkpoint_every=$(((STEPS + 3) / 4))"
         data.clip.convention=causal data.clip.actions=previous data.clip.clips_per_episode=32 lr=1e-3 target=mc data.clip.bootstrap=false
         logger.wandb=false "${PRETRAIN_EXTRA[@]}")
 DATA=("data.train=[$ROOT/data/train]" "data.calibration=[$ROOT/data/calib]")
@@ -81,4 +81,4 @@ done
 echo "prompt-swap tables: $ROOT/*/seed*/evaluation/table.md (figures in evaluation.json, rows in prompt_swap.csv)"
 
 # 4. the table over seeds, each ablation paired with the vlcm on one bootstrap of the test episodes
-"$PY" benchmarks/language_report.py --root "$ROOT" --seeds $SEEDS ${REPORT_OUT:+--out "$REPORT_OUT"}
+cli language-report "root=$ROOT" "seeds=[$(echo $SEEDS | tr ' ' ',')]" ${REPORT_OUT:+"out=$REPORT_OUT"}

@@ -1,6 +1,7 @@
-"""Checkpoints that load without executing code (``torch.load(weights_only=True)``), written atomically;
-a full disk raises an ``OSError(ENOSPC)`` naming the checkpoint, and non-finite tensors can be found
-before a checkpoint is trusted."""
+"""Training checkpoints (``marl-vlcm train``'s ``checkpoint.pt``, ``pretrain``'s ``trainer_state.pt``) that load
+without executing code (``torch.load(weights_only=True)``), written atomically; a full disk raises an
+``OSError(ENOSPC)`` naming the checkpoint, and non-finite tensors can be found before a checkpoint is trusted.
+A pretrained critic's checkpoint folder (config.json + safetensors) is :mod:`marl_vlcm.critics.checkpoint`'s."""
 
 from __future__ import annotations
 

@@ -5,57 +5,30 @@ and splits are yaml files shipped in the package (``marl_vlcm/conf/{preset,split
 ``pkg://marl_vlcm.conf``); ``hydra.searchpath=[file://DIR]`` adds a folder of your own. Every run writes
 its resolved config to ``<run_dir>/config.yaml`` and its command-line overrides to ``<run_dir>/overrides.yaml``
 (``<job>.config.yaml`` / ``<job>.overrides.yaml`` in a folder holding another job's outputs, see
-:mod:`marl_vlcm.run_dir`), after the job's checks: a rejected command writes nothing.
+:mod:`marl_vlcm.run_dir`), after the job's checks: a rejected command writes nothing. That ``config.yaml``
+starts the same run again (``marl-vlcm <job> --config-dir <run_dir> --config-name config [resume=true]``,
+:mod:`marl_vlcm.configs`); a job started from its own run's file leaves it as it is.
 """
 
 from __future__ import annotations
 
 import contextlib
 import importlib
+import json
 import sys
 from pathlib import Path
 
-# job name -> module with ``register_configs()`` (stores a config named after the job), ``run(cfg)`` and
-# optionally ``validate(cfg)`` (called before the resolved config is written) and ``hold(cfg)`` (a context
-# manager held from before the resolved config is written until ``run`` returns: ``collect``'s lock on its folder).
-JOBS: dict[str, str] = {
-    "demo": "marl_vlcm.jobs.demo",
-    "train": "marl_vlcm.jobs.train",
-    "evaluate-policy": "marl_vlcm.jobs.evaluate_policy",
-    "plot-sweep": "marl_vlcm.jobs.plot_sweep",
-    "collect": "marl_vlcm.jobs.collect",
-    "check-data": "marl_vlcm.jobs.check_data",
-    "pretrain": "marl_vlcm.jobs.pretrain",
-    "pretrain-mlp": "marl_vlcm.jobs.pretrain_mlp",
-    "evaluate-critic": "marl_vlcm.jobs.evaluate_critic",
-    "compare": "marl_vlcm.jobs.compare",
-    "critic-grid": "marl_vlcm.jobs.critic_grid",
-    "pipeline": "marl_vlcm.jobs.pipeline",
-}
+from marl_vlcm.configs import JOBS, PRESETS
+from marl_vlcm.configs import register_job as _register
+
+# jobs whose runs a grid reuses: each writes ``code.json`` (:mod:`marl_vlcm.provenance`) when its run ends
+CODE_RECORDED = ("train", "pretrain", "pretrain-mlp", "evaluate-critic")
 # jobs whose first bare argument (no ``=``) sets a config key: ``marl-vlcm check-data DIR``.
-POSITIONAL: dict[str, str] = {"check-data": "dir"}
-PRESETS = "pkg://marl_vlcm.conf"
+POSITIONAL: dict[str, str] = {"check-data": "dir", "compare-tables": "results"}
 
 
 def _usage() -> str:
     return "usage: marl-vlcm <job> [key=value ...]\njobs: " + ", ".join(sorted(JOBS))
-
-
-_REGISTERED: set[str] = set()  # top-level ConfigStore entries the last job registered
-
-
-def _register(module) -> None:
-    """Register a job's configs after forgetting those of a job run earlier in this process, so that
-    one job's groups (``train``'s ``env``) do not capture another job's plain keys (``collect env=...``)."""
-    from hydra.core.config_store import ConfigStore
-
-    repo = ConfigStore.instance().repo
-    for key in _REGISTERED:
-        repo.pop(key, None)
-    before = set(repo)
-    module.register_configs()
-    _REGISTERED.clear()
-    _REGISTERED.update(set(repo) - before)
 
 
 # Hydra flags that take a value (``--cfg job``), so that the value travels with its flag.
@@ -81,6 +54,21 @@ def _split_flags(args: list[str]) -> tuple[list[str], list[str]]:
     return flags, overrides
 
 
+_CONFIG_FLAGS = {"--config-dir": "dir", "-cd": "dir", "--config-name": "name", "-cn": "name"}
+
+
+def _config_file(flags: list[str]) -> Path | None:
+    """The config file that Hydra's ``--config-dir DIR --config-name NAME`` flags start the job from."""
+    given = {}
+    for i, flag in enumerate(flags):
+        key, sep, value = flag.partition("=")
+        if key in _CONFIG_FLAGS:
+            given[_CONFIG_FLAGS[key]] = value if sep else (flags[i + 1] if i + 1 < len(flags) else "")
+    if not given.get("dir") or not given.get("name"):
+        return None
+    return (Path(given["dir"]) / f"{given['name'].removesuffix('.yaml')}.yaml").resolve()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Dispatch to a job; unknown jobs exit with the list of valid ones."""
     argv = sys.argv[1:] if argv is None else argv
@@ -96,6 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
+    from marl_vlcm import configs
     from marl_vlcm.io import atomic_path
     from marl_vlcm.plugins import load_plugins
     from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir, config_name
@@ -118,16 +107,26 @@ def main(argv: list[str] | None = None) -> None:
                           overwrite=bool(getattr(job_cfg, "overwrite", False)))
         # a job's hold on its folders (a second collect into one is refused), taken before anything is written
         with module.hold(job_cfg) if hasattr(module, "hold") else contextlib.nullcontext():
+            if "run_dir" not in cfg:  # a research job of the wing: its results record its settings (see JOBS)
+                module.run(job_cfg)
+                return
             name = config_name(job, cfg.run_dir)  # another job's config.yaml stays as it is
             Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-            with atomic_path(Path(cfg.run_dir) / name) as tmp:
-                tmp.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            if started_from is None or started_from != (Path(cfg.run_dir) / name).resolve():
+                configs.write(Path(cfg.run_dir) / name, job, cfg, HydraConfig.get().runtime.choices)
             overrides_name = name.replace("config.yaml", "overrides.yaml")
             with atomic_path(Path(cfg.run_dir) / overrides_name) as tmp:  # Hydra's own, as on the command line
                 tmp.write_text(OmegaConf.to_yaml(list(HydraConfig.get().overrides.task)))
             module.run(job_cfg)
+            if job in CODE_RECORDED:  # the modules this run imported, by which a grid decides its reuse
+                from marl_vlcm.provenance import code_record
+
+                with atomic_path(Path(cfg.run_dir) / name.replace("config.yaml", "code.json")) as tmp:
+                    tmp.write_text(json.dumps(code_record(), indent=1))
 
     flags, overrides = _split_flags(overrides)
+    # a child started from its run's config file (``-cd RUN_DIR -cn config``, :mod:`marl_vlcm.configs`) keeps it
+    started_from = _config_file(flags)
     # Hydra's run dir is the working directory (which Hydra creates nothing in): the job's run_dir is made
     # by _entry once the job's checks pass, so a rejected command leaves no folder behind
     sys.argv = [f"marl-vlcm {job}", *flags, "hydra.run.dir=.",

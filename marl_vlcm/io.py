@@ -118,3 +118,14 @@ def read_safetensors(path: str | os.PathLike) -> dict[str, Any]:
     except (SafetensorError, OSError, ValueError) as exc:
         raise ValueError(f"{path} is not a readable safetensors file ({exc}): the file is damaged or truncated; "
                          "restore it or write the checkpoint again") from exc
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """The text of ``path``, or of ``path.gz`` (gzip) where only that exists: kept run folders store their
+    large CSV tables compressed."""
+    import gzip
+
+    path = Path(path)
+    if not path.exists() and path.with_name(path.name + ".gz").exists():
+        return gzip.decompress(path.with_name(path.name + ".gz").read_bytes()).decode()
+    return path.read_text()

@@ -10,12 +10,20 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from torchrl.record.loggers import CSVLogger
-
 from marl_vlcm.io import atomic_path
+
+
+@dataclass
+class LoggerConfig:
+    """CSV always; wandb offline unless ``wandb_mode=online`` (the ``logger`` of ``train`` and ``pretrain``)."""
+
+    wandb: bool = True
+    wandb_mode: str = "offline"
+    project: str = "marl-vlcm"
 
 
 class MetricsLogger:
@@ -35,6 +43,8 @@ class MetricsLogger:
             resume_step: the checkpoint's step of a resumed run (``None``: a fresh run).
             job / name / group / tags: wandb's job type, run name (default: the folder's name), group and tags.
         """
+        from torchrl.record.loggers import CSVLogger
+
         trim_csv(Path(run_dir) / "csv", resume_step)
         self.csv = CSVLogger(exp_name="csv", log_dir=str(run_dir))
         self.csv.log_hparams(config)

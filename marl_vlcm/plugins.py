@@ -1,5 +1,6 @@
 """Your own critics and worlds on the command line: the modules that register them, imported before a job
-composes its config.
+composes its config (every job: ``train critic=<yours>``, ``pretrain critic=<yours>``, and ``evaluate-critic
+checkpoint=<dir>``, which finds the critic its checkpoint names in the registry).
 
 A module is named either in the ``MARL_VLCM_PLUGINS`` environment variable (comma-separated module names,
 e.g. ``MARL_VLCM_PLUGINS=my_project.critics marl-vlcm train critic=linear``) or as an entry point of the

@@ -7,8 +7,9 @@ Two rules, checked before anything is written (the CLI's ``config.yaml`` include
   whose files lie in its world folders; or at an ``evaluate-critic`` run), naming the job and the files; any
   other job writes its ``config.yaml`` there as ``<job>.config.yaml``, leaving the owner's alone;
 - a finished or checkpointed ``train`` or ``pretrain`` run is continued only with ``resume=true`` and
-  replaced only with ``overwrite=true`` (which removes that run's outputs first); a ``pretrain-mlp`` run
-  is replaced only with ``overwrite=true``.
+  replaced only with ``overwrite=true`` (which removes that run's outputs first); a pretraining without a
+  trainer state (``pretrain critic=mlp`` or a plugin critic's: a ``checkpoint/`` folder) is replaced only with
+  ``overwrite=true``. ``pretrain-mlp`` is ``pretrain critic=mlp`` under its older name: one job here.
 
 ``collect`` and ``compare`` have no ``resume`` flag: a rerun with the same config continues them (their own
 checks refuse another config), so a run of theirs is never replaced by a rerun.
@@ -36,12 +37,15 @@ _MARKERS: dict[str, tuple[str, ...]] = {
 }
 # jobs that own their run_dir: they refuse another job's outputs there
 OWNING_JOBS = (*_MARKERS, "pretrain-mlp")
-# job -> (the file its state lives in, the file written when it finished); a run holding the state is
-# continued only with resume=true (where the job has it) and replaced only with overwrite=true
-_STATE: dict[str, tuple[str, str]] = {"train": ("checkpoint.pt", "summary.json"),
-                                      "pretrain": ("trainer_state.pt", "summary.json"),
-                                      "pretrain-mlp": ("checkpoint", "summary.json")}
+# another name of a job: its outputs are that job's, not another job's
+SAME_JOB = {"pretrain-mlp": "pretrain"}
+# job -> (the files its state may live in, the file written when it finished); a run holding the state is
+# continued only with resume=true (where its state is a resumable one) and replaced only with overwrite=true
+_STATE: dict[str, tuple[tuple[str, ...], str]] = {"train": (("checkpoint.pt",), "summary.json"),
+                                                  "pretrain": (("trainer_state.pt", "checkpoint"), "summary.json")}
+_STATE["pretrain-mlp"] = _STATE["pretrain"]
 RESUMABLE = ("train", "pretrain")
+RESUMABLE_STATES = ("checkpoint.pt", "trainer_state.pt")  # a pretraining's bare checkpoint/ is not resumed
 # job -> what ``overwrite=true`` removes before the job starts again (its logs are restarted by the logger)
 _OUTPUTS: dict[str, tuple[str, ...]] = {
     "train": ("checkpoint.pt", "checkpoints", "summary.json", "curve.png", "eval.gif"),
@@ -50,8 +54,10 @@ _OUTPUTS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _pretrain_mlp(directory: Path) -> list[str]:
-    """``checkpoint/`` of a ``pretrain-mlp`` run (an MA-VLCM ``checkpoint/`` comes with ``trainer_state.pt``)."""
+def _pretrained_checkpoint(directory: Path) -> list[str]:
+    """``checkpoint/`` of a pretraining that keeps no trainer state (``pretrain critic=mlp``, ``pretrain-mlp``, a
+    plugin critic's): a plain checkpoint config, which records its training (an MA-VLCM ``checkpoint/`` comes
+    with ``trainer_state.pt``)."""
     config = directory / "checkpoint" / "config.json"
     if (directory / "trainer_state.pt").exists() or not config.is_file():
         return []
@@ -90,7 +96,7 @@ def _split(directory: Path) -> list[str]:
 _DETECTORS: dict[str, Callable[[Path], list[str]]] = {
     **{job: (lambda d, names=names: [n for n in names if (d / n).exists()]) for job, names in _MARKERS.items()},
     "collect": lambda d: _collection(d) + _split(d),
-    "pretrain-mlp": _pretrain_mlp,
+    "pretrain": lambda d: [n for n in _MARKERS["pretrain"] if (d / n).exists()] + _pretrained_checkpoint(d),
     "evaluate-critic": _evaluate_critic,  # detected, not owning: it writes into other jobs' folders as a guest
 }
 
@@ -105,7 +111,8 @@ def outputs_in(run_dir: str | Path) -> dict[str, list[str]]:
 
 
 def foreign_outputs(job: str, run_dir: str | Path) -> dict[str, list[str]]:
-    """The outputs of jobs other than ``job`` in ``run_dir``."""
+    """The outputs of jobs other than ``job`` (under any of its names) in ``run_dir``."""
+    job = SAME_JOB.get(job, job)
     return {other: files for other, files in outputs_in(run_dir).items() if other != job}
 
 
@@ -128,13 +135,24 @@ def check_run_dir(job: str, run_dir: str | Path, *, resume: bool = False, overwr
                          f"{directory}, overwrite replaces it; set one")
     if job not in _STATE or resume or overwrite:
         return
-    state, finished = (directory / name for name in _STATE[job])
-    if state.exists():
+    state, finished = _state_file(job, directory), directory / _STATE[job][1]
+    if state is not None:
         what = f"a finished `marl-vlcm {job}` run ({finished.name}, {state.name})" if finished.exists() else \
             f"an unfinished `marl-vlcm {job}` run ({state.name}, no {finished.name})"
-        resume_hint = "resume=true to continue it (a finished run: with a larger budget), " if job in RESUMABLE else ""
+        resumable = job in RESUMABLE and state.name in RESUMABLE_STATES
+        resume_hint = "resume=true to continue it (a finished run: with a larger budget), " if resumable else ""
         raise ValueError(f"run_dir={directory} holds {what}; rerun with {resume_hint}overwrite=true to replace it, "
                          "or choose another run_dir")
+
+
+def _state_file(job: str, directory: Path) -> Path | None:
+    """The file or folder ``job``'s run state lives in, in ``directory`` (``None``: no run): a pretraining's
+    ``checkpoint/`` counts where it keeps no trainer state (:func:`_pretrained_checkpoint`)."""
+    for name in _STATE[job][0]:
+        path = directory / name
+        if path.exists() and (name != "checkpoint" or _pretrained_checkpoint(directory)):
+            return path
+    return None
 
 
 def clear_for_overwrite(job: str, run_dir: str | Path) -> list[Path]:

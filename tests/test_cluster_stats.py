@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from marl_vlcm.experiments.stats import (
+    cluster_bootstrap,
+    cluster_indices,
+    cluster_resamples,
+    format_with_ci,
+    intervals_separate,
+)
 from marl_vlcm.jobs.evaluate_critic import adaptive_coverage, clip_allocation, metrics_with_ci
-from marl_vlcm.stats import cluster_bootstrap, cluster_indices, cluster_resamples, format_with_ci, intervals_separate
 
 
 def clustered_sample(clusters: int = 20, per_cluster: int = 10, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

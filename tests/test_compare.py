@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -12,12 +13,13 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from marl_vlcm import cli, grid
+from marl_vlcm import cli
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
-from marl_vlcm.jobs import compare
-from marl_vlcm.jobs.compare import CompareConfig, CompareTask, runs
-from marl_vlcm.jobs.compare import config as compare_config
+from marl_vlcm.experiments import compare, grid
+from marl_vlcm.experiments.compare import CompareConfig, CompareTask, runs
+from marl_vlcm.experiments.compare import config as compare_config
+from marl_vlcm.experiments.compare.config import CompareEnv
 
 
 def test_defaults_are_the_protocol() -> None:
@@ -35,25 +37,40 @@ def test_defaults_are_the_protocol() -> None:
     assert compare.frames(cfg, tasks["rware-tiny-2ag"]) == 4_992_000  # 312 batches of 16,000
     assert cfg.critics == list(compare.CRITICS)
     assert compare.task_critics(cfg, tasks["rware-tiny-4ag"]) == ["mlp", "mlp-pretrained", "vlcm-head"]
-    mlp = compare.train_args(cfg, tasks["offroad-3ag-t0"], "mlp", 0, Path("r"))
-    vlcm = compare.train_args(cfg, tasks["offroad-3ag-t0"], "vlcm-lora", 0, Path("r"))
-    assert "critic.hidden=[128, 128]" in mlp and not any(a.startswith("critic.hidden") for a in vlcm)
-    assert {"critic.checkpoint=vlcm", "algorithm.value_norm=false", "critic.mode=lora"} <= set(vlcm)
-    shared = lambda args: {a for a in args if not a.startswith(("critic", "algorithm.value_norm"))}  # noqa: E731
+    (mlp, choices), (vlcm, _) = (compare.train_config(cfg, tasks["offroad-3ag-t0"], c, 0, Path("r"))
+                                 for c in ("mlp", "vlcm-lora"))
+    assert choices == {"env": "offroad-3ag", "critic": "mlp"}
+    assert mlp.critic.hidden == [128, 128] and mlp.critic.lr == 1e-3  # the preset's critic keys: the MLP's only
+    assert (vlcm.critic.checkpoint, vlcm.critic.mode, vlcm.critic.lora_layers, vlcm.critic.lr) == ("vlcm", "lora", 1,
+                                                                                                  1e-4)
+    assert mlp.algorithm.value_norm and not vlcm.algorithm.value_norm
+    shared = lambda c: {k: v for k, v in asdict(c).items() if k not in ("critic", "algorithm")}  # noqa: E731
     assert shared(mlp) == shared(vlcm)  # the same frames and hyperparameters but the critic's own
-    assert {"env.num_envs=128", "total_frames=1228800", "eval.every_frames=76800"} <= set(mlp)
-    pretrained = compare.train_args(cfg, tasks["rware-tiny-2ag"], "mlp-pretrained", 1, Path("r"))
-    assert {"critic.checkpoint=mlp", "total_frames=4992000", "env.num_envs=32"} <= set(pretrained)
+    assert asdict(mlp.algorithm) == {**asdict(vlcm.algorithm), "value_norm": True}
+    assert (mlp.env.num_envs, mlp.total_frames, mlp.eval.every_frames) == (128, 1_228_800, 76_800)
+    assert mlp.env.overrides == {"terrain_seed": 0, "planner_hint": False}
+    pretrained, _ = compare.train_config(cfg, tasks["rware-tiny-2ag"], "mlp-pretrained", 1, Path("r"))
+    assert (pretrained.critic.checkpoint, pretrained.total_frames, pretrained.env.num_envs) == ("mlp", 4_992_000, 32)
 
 
 @pytest.mark.parametrize("critic", list(compare.CRITICS))
 @pytest.mark.parametrize("task", ["offroad-5ag-t7", "rware-tiny-4ag"])
-def test_every_protocol_run_composes_as_a_train_config(task: str, critic: str, capsys) -> None:
+def test_every_protocol_run_starts_train_from_its_config_file(task: str, critic: str, tmp_path: Path,
+                                                              capsys) -> None:
+    """Each run's config, written once as a file, is what ``marl-vlcm train`` reads back: the same config."""
+    from marl_vlcm import configs
+    from marl_vlcm.jobs import train
+
     cfg = CompareConfig(checkpoint="vlcm", mlp_checkpoint="mlp")
-    args = compare.train_args(cfg, next(t for t in cfg.tasks if t.name == task), critic, 0, Path("r"))
-    cli.main(["train", *args, "--cfg", "job"])  # Hydra composes it (a key a config lacks would fail)
-    printed = capsys.readouterr().out
-    assert "total_frames:" in printed and "checkpoint:" in printed
+    config, choices = compare.train_config(cfg, next(t for t in cfg.tasks if t.name == task), critic, 0,
+                                           tmp_path / "run")
+    path = configs.write(tmp_path / "run" / "config.yaml", "train", config, choices)
+    read = {}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(train, "validate", lambda c: read.setdefault("config", c))
+        patch.setattr(train, "run", lambda c: None)
+        cli.main(["train", *configs.start_flags(path)])
+    assert read["config"] == config and type(read["config"].critic) is type(config.critic)
 
 
 def test_bad_settings_are_refused_before_any_run() -> None:
@@ -82,7 +99,8 @@ def tiny(root: Path, checkpoint: Path, **kw) -> CompareConfig:
              CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "ood")]
     settings = dict(run_dir=str(root), mlp_checkpoint=str(checkpoint), tasks=tasks,
                     critics=["mlp", "mlp-obs", "mlp-pretrained"],
-                    seeds=[0, 1, 2], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
+                    seeds=[0, 1, 2], total_frames=80, frames_per_batch=40, env=CompareEnv(num_envs=2, max_steps=10),
+                    eval_episodes=2,
                     eval_points=2, reference_episodes=1, bootstrap_reps=100,
                     train_overrides=["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"])
     return CompareConfig(**{**settings, **kw})
@@ -98,6 +116,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory):
     return root, checkpoint, results
 
 
+@pytest.mark.e2e
 def test_smoke_writes_report_html_and_json(smoke) -> None:
     root, _, results = smoke
     run = root / "run"
@@ -119,7 +138,7 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert set(entry["value_quality"]) == {"train/value_ev_mc", "train/value_spearman_mc"}
     assert offroad["verdict"]["kind"] in ("winner", "tie", "nobody")
     saved = json.loads((run / "results.json").read_text())
-    assert saved["code"]["source_sha256"] and "offroad" in saved["aggregate"]
+    assert saved["code"]["source_sha256"] and saved["code"]["git"] and "offroad" in saved["aggregate"]
     assert saved["checkpoints"]["mlp_checkpoint"][0]["mappo_seeds"] == [0, 1, 2]
     report = (run / "report.md").read_text()
     for text in ("## Who won", "## Across tasks (rliable)", "## Contrasts (paired over seeds)", "reach it)",
@@ -134,6 +153,7 @@ def test_smoke_writes_report_html_and_json(smoke) -> None:
     assert (run / "offroad-2ag.png").is_file() and (run / "profiles_offroad.png").is_file()
 
 
+@pytest.mark.e2e
 def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None:
     root, checkpoint, _ = smoke
     run = root / "report-only"
@@ -162,6 +182,7 @@ def test_report_only_reports_the_finished_runs_and_lists_the_rest(smoke) -> None
             compare.run(tiny(run, checkpoint, seeds=[7], report_only=True, **one))
 
 
+@pytest.mark.e2e
 def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
     root, checkpoint, _ = smoke
     run = root / "run"
@@ -179,13 +200,14 @@ def test_finished_runs_are_reused_and_changed_ones_rerun(smoke) -> None:
                          **one))
         assert (summary.stat().st_mtime_ns != before
                 and (summary.parent.parent / "seed0.stale1" / "summary.json").is_file())
-        assert "arguments changed" in (run / "compare.log").read_text()
+        assert "config changed in algorithm.epochs (1 -> 2)" in (run / "compare.log").read_text()
         # the pretrained critic's checkpoint changes: its run is rerun, and the log says why
         mlp_checkpoint(checkpoint, 1)
         compare.run(tiny(run, checkpoint, critics=["mlp-pretrained"], **one))
         assert "checkpoints changed in mlp (" in (run / "compare.log").read_text()
 
 
+@pytest.mark.e2e
 def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(smoke) -> None:
     root, checkpoint, _ = smoke
     run = root / "replay"
@@ -194,22 +216,26 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
     run_dir = run / "offroad-2ag" / "mlp" / "seed1"
     saved, summary = run_dir / "compare_run.json", run_dir / "summary.json"
 
-    def made_by_other_code() -> None:
-        record = json.loads(saved.read_text())
-        saved.write_text(json.dumps({**record, "code": {"version": "0.0.9", "scoped_sha256": "other"}}))
+    code_json = run_dir / "code.json"
+
+    def made_by_other_code() -> None:  # the train module it ran is no module of this code
+        code = json.loads(code_json.read_text())
+        code_json.write_text(json.dumps({**code, "modules": {**code["modules"], "marl_vlcm.jobs.train": "0" * 64}}))
 
     made_by_other_code()
     before = summary.stat().st_mtime_ns
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(grid, "run_job", in_process)
-        with pytest.raises(SystemExit, match="no run of this grid is finished"):  # a report leaves it out, saying why
-            compare.run(tiny(run, checkpoint, report_only=True, replay=True, **one))
-        assert f"left out {run_dir}: made by other code" in (run / "compare.log").read_text()
+        # a report reports it as it is, saying that other code made it
+        results = compare.run(tiny(run, checkpoint, report_only=True, replay=True, **one))
+        assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["final"]
+        assert (f"report {run_dir}: finished with the same record, made by other code (train: marl_vlcm.jobs.train)"
+                in (run / "compare.log").read_text())
         compare.run(tiny(run, checkpoint, replay=True, **one))
         assert summary.stat().st_mtime_ns == before  # reused, not rerun
-        record = json.loads(saved.read_text())
-        assert record["code"] != {"version": "0.0.9", "scoped_sha256": "other"}
-        assert record["replayed"][0]["code"] == {"version": "0.0.9", "scoped_sha256": "other"}
+        code = json.loads(code_json.read_text())
+        assert grid.code_differences(grid_run_of(run_dir)) == [] and "replayed" not in json.loads(saved.read_text())
+        assert code["replayed"][0]["changed"] == {"marl_vlcm.jobs.train": "0" * 64}
         assert "which this code's replay reproduces" in (run / "compare.log").read_text()
         assert not list(run_dir.parent.glob("replay-*"))  # the replay's directory is gone
         # a run whose first iteration this code does not reproduce is rerun
@@ -220,6 +246,12 @@ def test_a_run_of_other_code_is_reused_when_its_first_iteration_replays_exactly(
         compare.run(tiny(run, checkpoint, replay=True, **one))
         assert (run_dir.parent / "seed1.stale1" / "summary.json").is_file()
         assert "its replay differs in train/loss_critic" in (run / "compare.log").read_text()
+
+
+def grid_run_of(run_dir: Path) -> grid.GridRun:
+    """A grid run of the finished compare run in ``run_dir`` (its train step, for its code record)."""
+    return grid.GridRun(run_dir.name, run_dir, [grid.Step("train", [], run_dir / "summary.json",
+                                                          run_dir / "train.log")])
 
 
 def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
@@ -239,89 +271,86 @@ def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
 def test_threads_are_passed_but_not_recorded() -> None:
     cfg = CompareConfig(mlp_checkpoint=None, critics=["mlp"], threads=1)
     task = cfg.tasks[0]
-    args = compare.train_args(cfg, task, "mlp", 0, Path("x"))
-    assert "threads=1" in args
-    assert runs.record(cfg, args, "mlp") == \
-        runs.record(CompareConfig(critics=["mlp"]), compare.train_args(CompareConfig(critics=["mlp"]), task, "mlp",
-                                                                        0, Path("x")), "mlp")
+    config, _ = compare.train_config(cfg, task, "mlp", 0, Path("x"))
+    assert config.threads == 1
+    unthreaded, _ = compare.train_config(CompareConfig(critics=["mlp"]), task, "mlp", 0, Path("x"))
+    assert runs.record("mlp", config) == runs.record("mlp", unthreaded)
     with pytest.raises(ValueError, match="parallel=0 is invalid"):
         compare.validate(CompareConfig(critics=["mlp"], parallel=0))
 
 
-def test_record_differences_name_the_code_change() -> None:
-    record = {"args": ["seed=0"], "code": {"version": "0.1.0", "scoped_sha256": "a"}, "checkpoints": {}}
-    assert grid.record_differences(record, record) == []
-    changed = {**record, "code": {"version": "0.1.0", "scoped_sha256": "b"}}
-    assert grid.record_differences(record, changed) == ["code changed in scoped_sha256 (a -> b)"]
+def test_record_differences_ignore_an_old_records_code() -> None:
+    """A record no longer holds the code (its steps' code records do); an older version's ``code`` key
+    compares equal on the rest."""
+    record = {"args": ["seed=0"], "checkpoints": {}}
+    old = {**record, "code": {"version": "0.1.0", "scoped_sha256": "a"}, "replayed": [{"code": "x"}]}
+    assert grid.record_differences(record, record) == [] and grid.record_differences(old, record) == []
     nested = {**record, "config": {"algorithm": {"gamma": 0.99}}}
     assert grid.record_differences(nested, {**record, "config": {"algorithm": {"gamma": 0.9}}}) == [
         "config changed in algorithm.gamma (0.99 -> 0.9)"]
-    assert grid.code_alone_differs(record, changed) and not grid.code_alone_differs(record, {**changed, "args": []})
     assert "no compare_run.json" in grid.record_differences(None, record, "compare_run.json")[0]
+    config, _ = compare.train_config(CompareConfig(critics=["mlp"]), CompareTask(), "mlp", 0, Path("r"))
+    assert set(runs.record("mlp", config)) == {"config", "checkpoints"}
 
 
-SCOPE_PROBE = """
-import json, sys
-from marl_vlcm import cli, grid
-try:
-    cli.main(["train", *sys.argv[1:]])
-finally:
-    print("MODULES " + json.dumps(sorted(m.__file__ for n, m in list(sys.modules.items())
-                                          if n.startswith("marl_vlcm") and getattr(m, "__file__", None))))
-"""
-
-
-@pytest.mark.parametrize("args", [
-    ["env=offroad-3ag", "critic=mlp", "critic.hidden=[16]"],
-    ["env=rware-tiny-2ag", "critic=vlcm", "preset=vlcm"]], ids=["offroad-mlp", "rware-vlcm"])
-def test_a_train_run_imports_only_code_in_its_scope(args: list[str], tmp_path: Path) -> None:
-    """A run's code hash leaves out the files :func:`grid.out_of_scope` names: a train run in a fresh
-    interpreter must import none of them (else editing one would not rerun it)."""
+def test_a_train_runs_code_record_changes_with_the_modules_it_imported_only(tmp_path: Path) -> None:
+    """The code record a ``marl-vlcm train`` child writes (a fresh interpreter, as a grid runs it), against
+    copies of this package: a module it imported, moved and renamed with its importers updated, shows no
+    change (1); a code edit to one it imported shows one (2); an edit to another critic's, world family's
+    or job's module, which it never imported, shows none (3)."""
+    import re
     import subprocess
     import sys
 
-    import marl_vlcm
+    from marl_vlcm import provenance
 
-    train = [*args, f"run_dir={tmp_path}", "total_frames=40", "frames_per_batch=40", "env.num_envs=2",
-             "env.max_steps=10", "logger.wandb=false", "algorithm.epochs=1", "algorithm.minibatches=2",
-             "actor.hidden=[16]", "eval.episodes=0"]
-    out = subprocess.run([sys.executable, "-c", SCOPE_PROBE, *train], capture_output=True, text=True, check=True)
-    package = Path(marl_vlcm.__file__).resolve().parent
-    line = next(s for s in out.stdout.splitlines() if s.startswith("MODULES "))
-    imported = [Path(f).resolve().relative_to(package).as_posix() for f in json.loads(line[len("MODULES "):])]
-    assert "jobs/train.py" in imported
-    assert [f for f in imported if grid.out_of_scope(f, train)] == []
-    scope = {r for r, _ in grid.code_files(package) if not grid.out_of_scope(r, train)}
-    assert ("envs/rware/batch.py" in scope) == args[0].startswith("env=rware")  # the other family is left out
-    assert ("conf/preset/vlcm.yaml" in scope) == ("preset=vlcm" in args)
+    run_dir = tmp_path / "run"
+    train = ["env=offroad-2ag", "critic=mlp", "critic.hidden=[16]", f"run_dir={run_dir}", "total_frames=40",
+             "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "logger.wandb=false", "algorithm.epochs=1",
+             "algorithm.minibatches=2", "actor.hidden=[16]", "eval.episodes=0"]
+    subprocess.run([sys.executable, "-m", "marl_vlcm.cli", "train", *train], capture_output=True, check=True)
+    record = json.loads((run_dir / "code.json").read_text())
+    assert {"marl_vlcm.jobs.train", "marl_vlcm.algorithms.mappo", "marl_vlcm.metrics"} <= set(record["modules"])
+    never = ("marl_vlcm.critics.vlcm.critic", "marl_vlcm.envs.rware.batch", "marl_vlcm.jobs.collect",
+             "marl_vlcm.experiments.stats")
+    assert not set(never) & set(record["modules"]) and provenance.code_changes(record) == []
 
+    def package_copy(name: str) -> Path:
+        root = tmp_path / name / "marl_vlcm"
+        shutil.copytree(provenance.package_root(), root, ignore=shutil.ignore_patterns("__pycache__", "conf"))
+        return root
 
-def test_editing_another_critic_or_world_leaves_a_run_in_scope_unchanged() -> None:
-    mlp_offroad = ["env=offroad-3ag", "critic=mlp"]
-    assert grid.out_of_scope("critics/vlcm/critic.py", mlp_offroad)
-    assert not grid.out_of_scope("critics/vlcm/config.py", mlp_offroad)  # train registers every config
-    assert grid.out_of_scope("envs/rware/batch.py", mlp_offroad)
-    assert grid.out_of_scope("conf/preset/rware.yaml", mlp_offroad)
-    assert grid.out_of_scope("jobs/collect.py", mlp_offroad)
-    assert not grid.out_of_scope("envs/offroad/world.py", ["env=rware-tiny-2ag", "critic=mlp"])
-    assert not grid.out_of_scope("critics/mlp/model.py", ["env=offroad-3ag", "critic=my-plugin"])
-    for kept in ("jobs/train.py", "algorithms/mappo.py", "critics/base.py", "envs/torchrl_env.py"):
-        assert not grid.out_of_scope(kept, mlp_offroad)
+    moved = package_copy("moved")  # (1) metrics.py -> shared/run_metrics.py, every importer updated
+    (moved / "shared").mkdir()
+    shutil.move(moved / "metrics.py", moved / "shared" / "run_metrics.py")
+    for path in moved.rglob("*.py"):
+        text = path.read_text()
+        new = re.sub(r"marl_vlcm\.metrics\b", "marl_vlcm.shared.run_metrics", text)
+        if new != text:
+            path.write_text(new)
+    assert provenance.code_changes(record, moved) == []
+    edited = package_copy("edited")  # (2) a code edit to a module it imported
+    text = (edited / "algorithms" / "mappo.py").read_text()
+    (edited / "algorithms" / "mappo.py").write_text(text.replace("def ", "def _unused():\n    return 0\n\n\ndef ", 1))
+    assert provenance.code_changes(record, edited) == ["marl_vlcm.algorithms.mappo"]
+    other = package_copy("other")  # (3) modules it never imported
+    for module in never:
+        path = other / Path(*module.split(".")[1:]).with_suffix(".py")
+        path.write_text(path.read_text() + "\n\ndef _added():\n    return 1\n")
+    assert provenance.code_changes(record, other) == []
 
 
 def test_each_mappo_seed_loads_its_pretraining_seed(tmp_path: Path) -> None:
     """``mlp_checkpoints=[a, b]``: MAPPO seed k loads entry k mod 2, its run record fingerprints that one,
     and ``results.json``'s provenance lists which seeds load which; a single and a list together are refused."""
-    from marl_vlcm.jobs.compare.runs import checkpoint_provenance, record
+    from marl_vlcm.experiments.compare.runs import checkpoint_provenance, record
 
     paths = [str(mlp_checkpoint(tmp_path / f"mlp{i}", i)) for i in range(2)]
     cfg = CompareConfig(mlp_checkpoints=paths, critics=["mlp-pretrained"], seeds=[0, 1, 2])
     task = cfg.tasks[0]
-    loaded = [next(a for a in compare.train_args(cfg, task, "mlp-pretrained", s, Path("r"))
-                   if a.startswith("critic.checkpoint=")) for s in range(3)]
-    assert loaded == [f"critic.checkpoint={paths[i]}" for i in (0, 1, 0)]
-    records = [record(cfg, compare.train_args(cfg, task, "mlp-pretrained", s, Path("r")), "mlp-pretrained")
-               for s in range(2)]
+    configs = [compare.train_config(cfg, task, "mlp-pretrained", s, Path("r"))[0] for s in range(3)]
+    assert [c.critic.checkpoint for c in configs] == [paths[i] for i in (0, 1, 0)]
+    records = [record("mlp-pretrained", c) for c in configs[:2]]
     assert records[0]["checkpoints"]["mlp"] != records[1]["checkpoints"]["mlp"]  # each seed's own weights
     provenance = checkpoint_provenance(cfg)["mlp_checkpoint"]
     assert [row["mappo_seeds"] for row in provenance] == [[0, 2], [1]]
@@ -333,17 +362,16 @@ def test_each_mappo_seed_loads_its_pretraining_seed(tmp_path: Path) -> None:
 def test_a_task_loads_its_own_pretrained_critics(tmp_path: Path) -> None:
     """A task's own ``mlp_checkpoints`` (a language task's critics pretrained on ``id-lang``) replace the
     job's for its runs only; the provenance names which tasks load which; a task without any is refused."""
-    from marl_vlcm.jobs.compare.runs import checkpoint_provenance
+    from marl_vlcm.experiments.compare.runs import checkpoint_provenance
 
     job, own = (str(mlp_checkpoint(tmp_path / name, i)) for i, name in enumerate(("job", "own")))
     cfg = CompareConfig(mlp_checkpoint=job, critics=["mlp-pretrained"], seeds=[0, 1])
     cfg.tasks[3].mlp_checkpoints = [own]
 
     def loaded(task: int) -> str:
-        return next(a for a in compare.train_args(cfg, cfg.tasks[task], "mlp-pretrained", 0, Path("r"))
-                    if a.startswith("critic.checkpoint="))
+        return compare.train_config(cfg, cfg.tasks[task], "mlp-pretrained", 0, Path("r"))[0].critic.checkpoint
 
-    assert loaded(3) == f"critic.checkpoint={own}" and loaded(0) == f"critic.checkpoint={job}"
+    assert loaded(3) == own and loaded(0) == job
     rows = {row["path"]: row for row in checkpoint_provenance(cfg)["mlp_checkpoint"]}
     assert rows[own]["tasks"] == [cfg.tasks[3].name] and cfg.tasks[3].name not in rows[job]["tasks"]
     compare.validate(cfg)
@@ -353,15 +381,12 @@ def test_a_task_loads_its_own_pretrained_critics(tmp_path: Path) -> None:
 
 
 def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
-    """``benchmarks/compare_tables.py`` on the committed report, one task marked as still waiting for seeds: a
+    """``marl-vlcm compare-tables`` on the committed report, one task marked as still waiting for seeds: a
     table per task with all its runs, a row per critic, and a contrast bolded exactly where the report
     declares it."""
-    import importlib.util
+    from marl_vlcm.experiments import compare_tables as tables
 
     root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("compare_tables", root / "benchmarks" / "compare_tables.py")
-    tables = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tables)
     report = json.loads((root / "benchmarks/results/compare-paper/results.json").read_text())
     seeds = {t["name"]: len(t["seeds"]) for t in report["config"]["tasks"]}
     last = list(report["tasks"])[-1]
@@ -379,6 +404,16 @@ def test_compare_tables_lay_out_the_finished_tasks_only() -> None:
     assert not any(f"`{name}` (" in text for name in waiting)
 
 
+def test_compare_tables_take_the_report_as_their_bare_argument(capsys: pytest.CaptureFixture) -> None:
+    """``marl-vlcm compare-tables RESULTS`` prints the tables of every finished task of the report."""
+    results = Path(__file__).resolve().parents[1] / "benchmarks/results/compare-paper/results.json"
+    report = json.loads(results.read_text())
+    cli.main(["compare-tables", str(results)])
+    out = capsys.readouterr().out
+    finished = [n for n, t in report["tasks"].items() if t["verdict"]["kind"] != "seeds"]
+    assert finished and all(f"**`{name}`** (" in out for name in finished) and "Paired contrasts" in out
+
+
 def test_swapped_checkpoints_are_named_by_compare_s_own_keys(tmp_path: Path) -> None:
     """An MLP checkpoint given as ``checkpoint=`` and an MA-VLCM one as ``mlp_checkpoint=``: the error names
     compare's settings, not the ``critic.checkpoint`` of a train run."""
@@ -389,8 +424,8 @@ def test_swapped_checkpoints_are_named_by_compare_s_own_keys(tmp_path: Path) -> 
     vlcm.mkdir()
     (vlcm / "config.json").write_text(json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION}))
     task = CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})
-    small = dict(tasks=[task], seeds=[0], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10,
-                 eval_episodes=2, run_dir=str(tmp_path / "run"))
+    small = dict(tasks=[task], seeds=[0], total_frames=80, frames_per_batch=40,
+                 env=CompareEnv(num_envs=2, max_steps=10), eval_episodes=2, run_dir=str(tmp_path / "run"))
     with pytest.raises(ValueError, match=rf"checkpoint={mlp} is a `marl-vlcm pretrain-mlp` checkpoint, but "
                                          r"checkpoint takes a `marl-vlcm pretrain` one: give it as mlp_checkpoint="):
         compare.validate(CompareConfig(checkpoint=str(mlp), mlp_checkpoint=str(vlcm),

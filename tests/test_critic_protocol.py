@@ -1,24 +1,24 @@
-"""``benchmarks/critic_protocol.py``: the seed aggregation (fast) and the whole runner at tiny scale (slow)."""
+"""``marl-vlcm critic-protocol`` (:mod:`marl_vlcm.experiments.critic_protocol`) and the jobs that read its runs,
+``protocol-variants`` and ``pretrain-budget``: the seed aggregation and the pairings (fast), and the whole
+runners at tiny scale (slow)."""
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from marl_vlcm import cli
+from marl_vlcm.experiments import critic_protocol, pretrain_budget
+from marl_vlcm.experiments import protocol_variants as variants
 
 
 @pytest.fixture(scope="module")
 def protocol():
-    spec = importlib.util.spec_from_file_location("critic_protocol", ROOT / "benchmarks" / "critic_protocol.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return critic_protocol
 
 
 def write_predictions(path: Path, truth: np.ndarray, pred: np.ndarray, episode: np.ndarray) -> str:
@@ -89,10 +89,9 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     from marl_vlcm.envs.offroad.config import OffroadConfig
 
     hints = ["on", "off"] if "planner_hint" in {f.name for f in dataclasses.fields(OffroadConfig)} else ["on"]
-    args = ["--tiny", "--seeds", "0", "--hints", *hints, "--root", str(tmp_path / "root"), "--out",
-            str(tmp_path / "out"),
-            "--parallel", "2"]
-    payload = protocol.main(args)
+    plan = protocol.CriticProtocolConfig(tiny=True, seeds=[0], hints=hints, root=str(tmp_path / "root"),
+                                         out=str(tmp_path / "out"), parallel=2)
+    payload = protocol.run(plan)
     assert set(payload["results"]) == {f"hint-{h}" for h in hints}
     on = payload["results"]["hint-on"]
     assert list(on) == ["td", "mc"] and on["td"]["steps"] == on["mc"]["steps"] == [2]  # equal optimizer steps
@@ -105,29 +104,26 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     assert card["convention"] == "forward" and card["target"] == "td"
     summary = tmp_path / "root/runs/td-hint-on-seed0/summary.json"
     stamp = summary.stat().st_mtime_ns
-    again = protocol.main(args)
+    again = protocol.run(plan)
     assert summary.stat().st_mtime_ns == stamp and again["results"] == payload["results"]
-    partial = protocol.main([*args, "--seeds", "0", "1", "--report"])  # runs nothing; seed 1 is not run
+    partial = protocol.run(dataclasses.replace(plan, seeds=[0, 1], report=True))  # runs nothing; seed 1 is not run
     assert partial["results"] == payload["results"] and summary.stat().st_mtime_ns == stamp
     assert "td-hint-on-seed1" in partial["unfinished_runs"] and "td-hint-on-seed0" in partial["finished_runs"]
     assert not (tmp_path / "root/runs/td-hint-on-seed1").exists()
     if "off" in hints:  # one hint of a grid collected for both: its data are there, nothing is collected again
-        off = protocol.main([*args[:3], "--hints", "off", *args[4 + len(hints):], "--report"])
+        off = protocol.run(dataclasses.replace(plan, hints=["off"], report=True))
         assert off["results"] == {"hint-off": payload["results"]["hint-off"]}
     # another budget in the same root: no run of it is finished (the grid would move the old ones aside, never
     # reuse them)
     with pytest.raises(SystemExit, match="no run of this plan is finished yet"):
-        protocol.main([*args, "--pretrain-extra", "lr=1e-4", "--report"])
+        protocol.run(dataclasses.replace(plan, pretrain_extra=["lr=1e-4"], report=True))
     assert summary.stat().st_mtime_ns == stamp and not list((tmp_path / "root/runs").glob("*.stale*"))
 
 
 def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
-    """``benchmarks/protocol_variants.py``: a variant with smaller errors on the same clips is better on
-    Spearman and MSE (the paired CI excludes 0); a variant equal to the reference is inside the noise;
-    variants evaluated on other clips are refused."""
-    spec = importlib.util.spec_from_file_location("protocol_variants", ROOT / "benchmarks" / "protocol_variants.py")
-    variants = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(variants)
+    """``marl-vlcm protocol-variants``: a variant with smaller errors on the same clips is better on Spearman
+    and MSE (the paired CI excludes 0); a variant equal to the reference is inside the noise; variants
+    evaluated on other clips are refused."""
     rng = np.random.default_rng(0)
     episode = np.repeat(np.arange(30), 4)
     truth = rng.normal(0, 1, 30)[episode] + rng.normal(0, 0.2, episode.size)
@@ -149,10 +145,8 @@ def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
 
 
 def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
-    """``--variant-recipe td --reference-recipe mc``: TD against MC runs of the same tag, labelled by recipe."""
-    spec = importlib.util.spec_from_file_location("protocol_variants", ROOT / "benchmarks" / "protocol_variants.py")
-    variants = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(variants)
+    """``variant_recipe=td reference_recipe=mc``: TD against MC runs of the same tag, labelled by recipe (on the
+    command line: the job writes no config of its own, its results name the command)."""
     rng = np.random.default_rng(1)
     episode = np.repeat(np.arange(30), 4)
     truth = rng.normal(0, 1, 30)[episode]
@@ -163,19 +157,19 @@ def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
             write_predictions(run / "evaluation" / "predictions.csv", truth, truth + rng.normal(0, noise, truth.size),
                               episode)
             (run / "summary.json").write_text(json.dumps({"steps": 10}))
-    payload = variants.main(["--root", str(tmp_path), "--variant", "t", "--reference", "t", "--variant-recipe", "td",
-                             "--reference-recipe", "mc", "--seeds", "0", "1", "--resamples", "200",
-                             "--out", str(tmp_path / "out")])
+    cli.main(["protocol-variants", f"root={tmp_path}", "variant=t", "reference=t", "variant_recipe=td",
+              "reference_recipe=mc", "seeds=[0,1]", "resamples=200", f"out={tmp_path / 'out'}"])
+    payload = json.loads((tmp_path / "out.json").read_text())
     assert (payload["variant"], payload["reference"], payload["recipe"]) == ("t-td", "t-mc", "td vs mc")
     assert payload["results"]["id/w"]["verdict"]["spearman"] == "better" and payload["t-td_steps"] == [10, 10]
+    assert payload["command"].startswith("marl-vlcm protocol-variants variant=t reference=t ")
+    assert not (tmp_path / "config.yaml").exists() and (tmp_path / "out.md").is_file()
 
 
 def test_budget_rule_reads_the_ood_mean_spearman_with_a_shared_bootstrap(protocol, tmp_path: Path) -> None:
     """A variant with smaller errors on every OOD world beats the reference on the OOD mean; one that is
     better on one world and as much worse on another does not; ID worlds do not count."""
-    spec = importlib.util.spec_from_file_location("pretrain_budget", ROOT / "benchmarks" / "pretrain_budget.py")
-    budget = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(budget)
+    budget = pretrain_budget
     rng = np.random.default_rng(3)
     episode = np.repeat(np.arange(40), 4)
     truth = {w: rng.normal(0, 1, 40)[episode] + rng.normal(0, 0.2, episode.size) for w in ("a", "b", "c")}
@@ -203,21 +197,46 @@ def test_budget_rule_reads_the_ood_mean_spearman_with_a_shared_bootstrap(protoco
 
 @pytest.mark.slow
 def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
-    """``benchmarks/pretrain_budget.py --tiny``: two budgets of two seeds, their paired OOD comparison, the
-    chosen budget by the rule, the table and the plot; a rerun with ``--report`` reads the same runs."""
-    spec = importlib.util.spec_from_file_location("pretrain_budget", ROOT / "benchmarks" / "pretrain_budget.py")
-    budget = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(budget)
-    args = ["--tag", "smoke", "--tiny", "--budgets", "2", "4", "--seeds", "0", "1", "--root", str(tmp_path / "root"),
-            "--out", str(tmp_path / "result")]
-    payload = budget.main(args)
+    """``marl-vlcm pretrain-budget tiny=true``: two budgets of two seeds, their paired OOD comparison, the
+    chosen budget by the rule, the table and the plot; a rerun with ``report=true`` reads the same runs."""
+    budget = pretrain_budget
+    curve = budget.PretrainBudgetConfig(tag="smoke", tiny=True, budgets=[2, 4], seeds=[0, 1],
+                                        root=str(tmp_path / "root"), out=str(tmp_path / "result"))
+    payload = budget.run(curve)
     assert payload["finished_budgets"] == [2, 4] and payload["choice"]["chosen"] in (2, 4)
     step = payload["choice"]["steps_up"][0]
     assert (step["from"], step["to"]) == (2, 4) and all(k.startswith("ood/") for k in step["ood_spearman"])
     assert (tmp_path / "result.png").stat().st_size > 1000 and "Chosen budget" in (tmp_path / "result.md").read_text()
-    assert budget.main([*args, "--report"])["curve"].keys() == payload["curve"].keys()
+    assert budget.run(dataclasses.replace(curve, report=True))["curve"].keys() == payload["curve"].keys()
     # the observation-MLP control's curve on the same data: pretrain-mlp runs of their own, no PICP column
-    mlp = budget.main(["--critic", "mlp", *args[:1], "mlp", *args[2:-1], str(tmp_path / "mlp")])
+    mlp = budget.run(dataclasses.replace(curve, critic="mlp", tag="mlp", out=str(tmp_path / "mlp")))
     assert mlp["finished_budgets"] == [2, 4] and mlp["critic"] == "mlp" and mlp["choice"]["chosen"] in (2, 4)
     assert (tmp_path / "root/runs-mlp/mlp-s4-mc-hint-off-seed1/checkpoint/config.json").exists()
     assert "| picp |" not in (tmp_path / "mlp.md").read_text().splitlines()[6]
+
+
+def test_the_protocol_reads_its_split_presets_under_the_cli_and_collects_nothing_in_report_mode(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``marl-vlcm critic-protocol report=true`` on a root with no data: the plan's split presets are composed
+    inside the running CLI (Hydra already initialized), nothing is collected or written, and the error says
+    what to run; a setting out of its choices is refused before that."""
+    root = tmp_path / "root"
+    with pytest.raises(SystemExit, match="data sets are not collected yet.*run without report=true first"):
+        cli.main(["critic-protocol", "tiny=true", f"root={root}", "hints=[on]", "report=true"])
+    assert not root.exists() or not any(root.rglob("*.json"))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli.main(["critic-protocol", "recipes=[td,xx]", f"root={root}"])
+    assert "recipes=['td', 'xx'] is invalid; valid: a list of td, mc" in capsys.readouterr().err
+
+
+def test_the_scale_fills_only_the_settings_left_unset() -> None:
+    """``tiny=true`` takes the tiny scale for what the plan leaves ``None`` (a budget given stays, even the full
+    scale's 300), puts the tiny pretrain overrides first, and names the results after the plan."""
+    plan = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(tiny=True, steps=300, pretrain_extra=["lr=1"]))
+    assert (plan.steps, plan.seeds, plan.split_id, plan.max_steps) == (300, [0, 1], "tiny-id", 12)
+    assert plan.pretrain_extra == [*critic_protocol.TINY_PRETRAIN, "lr=1"]
+    full = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(clips_kind="causal", tag="t", threads=0))
+    assert (full.steps, full.seeds, full.max_steps, full.threads) == (300, [0, 1, 2], None, None)
+    assert full.out.endswith("benchmarks/results/critic_protocol_causal_t")
+    assert pretrain_budget.reused_tags(["300:a", "600=b"]) == {"300": "a", "600": "b"}

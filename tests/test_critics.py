@@ -1,4 +1,5 @@
-"""Contract tests over every registered critic: build from defaults, key and shape, save and reload."""
+"""Contract tests over every registered critic: build from defaults, key and shape, save and reload; and over
+every pretrained model: save_pretrained, from_pretrained, the values of dataset clips."""
 
 from __future__ import annotations
 
@@ -6,7 +7,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from marl_vlcm.critics import WorldInfo, critic_config_class, critic_names, make_critic
+from marl_vlcm.critics import (
+    WorldInfo,
+    critic_config_class,
+    critic_names,
+    make_critic,
+    pretrained_class,
+    pretrained_names,
+)
 from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE, STATE_VALUE, TERMINATED
 
 # a real world's sizes with synthetic metadata and data: critics read the world only through WorldInfo
@@ -78,3 +86,39 @@ def test_critic_state_dict_round_trip(name: str, variant: str | None) -> None:
 def test_unknown_critic_lists_valid_ones() -> None:
     with pytest.raises(ValueError, match="valid critics: mlp, vlcm"):
         critic_config_class("vlm")
+
+
+# the pretrained models of the registered critics, small
+PRETRAINED_SMALL = {"mlp": {"inputs": "observations", "hidden": [16]}, "vlcm": {"gat_hidden": 32, "gat_heads": 2}}
+CARD = {"convention": "causal", "horizon": 4, "gamma": 0.99, "actions": "previous", "target": "mc"}
+
+
+@pytest.mark.parametrize("name", pretrained_names())
+def test_pretrained_model_saves_reloads_and_values_clips(name: str, tiny_dataset, tmp_path) -> None:
+    """The pretrained-critic contract over every registered critic that has one: ``save_pretrained`` writes a
+    checkpoint that names its critic and passes its checks, ``from_pretrained`` reads it back (safetensors and
+    JSON only), and both value a batch of the dataset's clips alike, ``[B]`` each."""
+    from marl_vlcm.critics.checkpoint import checkpoint_critic
+    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
+
+    cls = pretrained_class(name)
+    torch.manual_seed(0)
+    model = cls(cls.config_class(**PRETRAINED_SMALL.get(name, {}))).eval()
+    with torch.no_grad():  # off their init, so that a reload means something
+        for p in model.parameters():
+            if p.requires_grad:
+                p.add_(torch.randn_like(p) * 0.05)
+    model.save_pretrained(tmp_path / "checkpoint", card=CARD)
+    assert checkpoint_critic(tmp_path / "checkpoint") == name
+    cls.check_pretrained(tmp_path / "checkpoint")
+    reloaded = cls.from_pretrained(tmp_path / "checkpoint").eval()
+    assert reloaded.card["target"] == "mc" and reloaded.cfg == model.cfg
+    settings = reloaded.clip_settings()
+    config = ClipConfig(**settings, bootstrap=False, shuffle_buffer=0, clips_per_episode=2, frames=cls.reads_frames)
+    clips = collate_clips(list(ClipDataset(str(tiny_dataset("offroad-2ag")), config))[:3])
+    with torch.no_grad():
+        a, b = model.value_clips(clips.clone()), reloaded.value_clips(clips.clone())
+    for key in ("value", "lower", "upper"):
+        assert a[key].shape == (3,) and torch.isfinite(a[key]).all()
+        torch.testing.assert_close(a[key], b[key])
+    assert (a["lower"] < a["upper"]).all() == cls.interval  # an interval, or a value alone

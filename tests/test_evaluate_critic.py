@@ -1,11 +1,12 @@
-"""``marl-vlcm evaluate-critic``: a critic without an interval (a pretrain-mlp checkpoint), and the splits it
-evaluates (``splits.ood=[]``: none out of distribution)."""
+"""``marl-vlcm evaluate-critic``: a critic without an interval (a pretrain-mlp checkpoint), the splits it
+evaluates (``splits.ood=[]``: none out of distribution), and the checkpoints it refuses."""
 
 from __future__ import annotations
 
 import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -71,3 +72,25 @@ def test_splits_ood_empty_means_no_ood_split(mlp_checkpoint: Path, tiny_dataset,
     fails(["evaluate-critic", f"checkpoint={mlp_checkpoint}", "splits.id=[]", "splits.ood=[]", *QUICK,
            f"run_dir={tmp_path / 'none'}"], capsys, r"expected at least one split with a dataset directory")
     assert not (tmp_path / "merged").exists() and not (tmp_path / "none").exists()
+
+
+def test_the_checkpoint_names_its_critic(mlp_checkpoint: Path, tiny_dataset, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture) -> None:
+    """evaluate-critic finds the critic in the checkpoint's config.json: a folder of none, of a critic not
+    registered, or an MLP on the env's state (it values no dataset clip) is refused before anything is written."""
+    data = tiny_dataset("offroad-2ag")
+    args = ["evaluate-critic", "~splits", f"+splits={{id: [{data}]}}", *QUICK, "adapt_episodes=[]"]
+    unknown = tmp_path / "unknown"
+    shutil.copytree(mlp_checkpoint, unknown)
+    (unknown / "config.json").write_text(json.dumps({**json.loads((unknown / "config.json").read_text()),
+                                                     "critic": "nobody"}))
+    fails([*args, f"checkpoint={unknown}", f"run_dir={tmp_path / 'a'}"], capsys, r"critic='nobody' is invalid; valid")
+    state = tmp_path / "state"
+    cfg = MlpCriticConfig(hidden=[8])
+    save_pretrained(state, torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1)), cfg, {})
+    fails([*args, f"checkpoint={state}", f"run_dir={tmp_path / 'b'}"], capsys, r"holds an MLP on the env's state")
+    fails([*args, f"checkpoint={tmp_path}", f"run_dir={tmp_path / 'c'}"], capsys,
+          r"not a pretrained-critic checkpoint \(no config.json\)")
+    fails([*args, f"checkpoint={mlp_checkpoint}", "backbone=tiny", f"run_dir={tmp_path / 'd'}"], capsys,
+          r"backbone=tiny is invalid with checkpoint=.*critic 'mlp', which has no backbone")
+    assert not any((tmp_path / name).exists() for name in "abcd")

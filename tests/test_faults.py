@@ -638,7 +638,7 @@ def test_pretrain_nan_at_any_step_keeps_the_last_good_checkpoint(dataset: Path, 
 
 
 # -- compare and the grid runner: reuse, stale runs, fingerprints, plot-sweep, validation -----------------
-# (issue 33 items 1, 2, 4, 6, 9 and compare's part of 10; the reuse rule is :mod:`marl_vlcm.grid`'s docstring)
+# (issue 33 items 1, 2, 4, 6, 9 and compare's part of 10; the reuse rule: :mod:`marl_vlcm.experiments.grid`'s docstring)
 
 GRID_TRAIN = ["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"]
 
@@ -650,12 +650,14 @@ def grid_in_process(job: str, args: list[str], log: Path, threads: int | None = 
 
 
 def tiny_compare(root: Path, mlp_checkpoint: Path | None = None, **kw):
-    from marl_vlcm.jobs.compare import CompareConfig, CompareTask
+    from marl_vlcm.experiments.compare import CompareConfig, CompareTask
+    from marl_vlcm.experiments.compare.config import CompareEnv
 
     settings = dict(run_dir=str(root), mlp_checkpoint=None if mlp_checkpoint is None else str(mlp_checkpoint),
                     tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"],
-                    seeds=[0], total_frames=80, frames_per_batch=40, num_envs=2, max_steps=10, eval_episodes=2,
-                    eval_points=2, reference_episodes=1, bootstrap_reps=20, train_overrides=list(GRID_TRAIN))
+                    seeds=[0], total_frames=80, frames_per_batch=40, env=CompareEnv(num_envs=2, max_steps=10),
+                    eval_episodes=2, eval_points=2, reference_episodes=1, bootstrap_reps=20,
+                    train_overrides=list(GRID_TRAIN))
     return CompareConfig(**{**settings, **kw})
 
 
@@ -674,8 +676,7 @@ def model_card_checkpoint(path: Path) -> Path:
 @pytest.fixture(scope="module")
 def compared(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A finished tiny comparison (mlp and mlp-pretrained, seed 0, with evaluation): ``(root, checkpoint)``."""
-    from marl_vlcm import grid
-    from marl_vlcm.jobs import compare
+    from marl_vlcm.experiments import compare, grid
 
     root = tmp_path_factory.mktemp("grid-faults")
     checkpoint = model_card_checkpoint(root / "mlp-checkpoint")
@@ -691,10 +692,11 @@ def copied(compared: tuple[Path, Path], tmp_path: Path) -> Path:
 
 
 def other_code(run_dir: Path) -> None:
-    """Make a finished run's record say that other code made it (as an edit of its code scope would)."""
-    saved = run_dir / "compare_run.json"
-    record = json.loads(saved.read_text())
-    saved.write_text(json.dumps({**record, "code": {"version": "0.0.9", "scoped_sha256": "other"}}))
+    """Make a finished run's code record say that other code made it (as an edit of a module it imported
+    would): its train module's digest is no module's of this code."""
+    saved = run_dir / "code.json"
+    code = json.loads(saved.read_text())
+    saved.write_text(json.dumps({**code, "modules": {**code["modules"], "marl_vlcm.jobs.train": "0" * 64}}))
 
 
 def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path,
@@ -703,9 +705,8 @@ def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path,
     iteration 1 unchanged: the replay covers the evaluation, so the run is rerun, not reused."""
     import functools
 
-    from marl_vlcm import grid
     from marl_vlcm.algorithms import evaluation
-    from marl_vlcm.jobs import compare
+    from marl_vlcm.experiments import compare, grid
     from marl_vlcm.jobs import train as train_job
 
     root, checkpoint = compared
@@ -738,30 +739,36 @@ def test_stale_runs_get_numbered_folders_and_are_never_replaced(compared, tmp_pa
                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     """33.4: code edited (the run moves aside), then reverted (the new run moves aside): both old runs are
     kept, in ``seed0.stale1`` and ``seed0.stale2``."""
-    from marl_vlcm import grid
-    from marl_vlcm.jobs import compare
+    from marl_vlcm import provenance
+    from marl_vlcm.experiments import compare, grid
 
     root, checkpoint = compared
     run = copied(compared, tmp_path)
     run_dir = run / "offroad-2ag" / "mlp" / "seed0"
-    original = json.loads((run_dir / "compare_run.json").read_text())["code"]
-    scope = grid.code_scope
+    original = json.loads((run_dir / "summary.json").read_text())
+    digests = provenance.package_digests
+    train = "marl_vlcm.jobs.train"
     monkeypatch.setattr(grid, "run_job", grid_in_process)
-    monkeypatch.setattr(grid, "code_scope", lambda args, job="train": {**scope(args, job), "scoped_sha256": "edited"})
-    compare.run(tiny_compare(run, checkpoint, replay=False))  # the edit: rerun, the original kept
-    monkeypatch.setattr(grid, "code_scope", scope)
+    # the edit of a module the run imported (its digest today is another), with no replay: rerun, the original kept
+    imported = provenance.imported_modules
+    monkeypatch.setattr(provenance, "package_digests", lambda root=None: {**digests(root), train: "edited"})
+    monkeypatch.setattr(provenance, "imported_modules", lambda: {**imported(), train: "edited"})
+    compare.run(tiny_compare(run, checkpoint, replay=False))
+    assert "code changed (train: marl_vlcm.jobs.train) and no replay check" in (run / "compare.log").read_text()
+    monkeypatch.setattr(provenance, "package_digests", digests)
+    monkeypatch.setattr(provenance, "imported_modules", imported)
     compare.run(tiny_compare(run, checkpoint, replay=False))  # the revert: rerun, the edited run kept
-    code = lambda folder: json.loads((run_dir.with_name(folder) / "compare_run.json").read_text())["code"]  # noqa: E731
-    assert code("seed0.stale1") == original and code("seed0.stale2")["scoped_sha256"] == "edited"
-    assert code("seed0") == original and not run_dir.with_name("seed0.stale3").exists()
+    code = lambda folder: json.loads((run_dir.with_name(folder) / "code.json").read_text())["modules"][train]  # noqa: E731
+    assert json.loads((run_dir.with_name("seed0.stale1") / "summary.json").read_text()) == original
+    assert code("seed0.stale1") == code("seed0") == digests()[train] and code("seed0.stale2") == "edited"
+    assert not run_dir.with_name("seed0.stale3").exists()
 
 
 def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """33.6: ``evaluate-critic`` rewriting a checkpoint's model card does not make compare rerun its runs;
     a change to its weights or config does."""
-    from marl_vlcm import grid
-    from marl_vlcm.jobs import compare
+    from marl_vlcm.experiments import compare, grid
 
     root, checkpoint = compared
     run = copied(compared, tmp_path)
@@ -784,7 +791,7 @@ def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Pat
 def test_plot_sweep_leaves_out_stale_runs_and_splits_settings(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """33.9: over a compare folder, ``.stale*`` runs are not averaged in, runs on the same env with other
     settings (a terrain) are not merged, and a metric key no run logged is refused, naming the logged ones."""
-    from marl_vlcm.jobs import plot_sweep
+    from marl_vlcm.experiments import plot_sweep
 
     def fake_run(folder: Path, terrain: int, gamma: float, value: float) -> None:
         folder.mkdir(parents=True)
@@ -812,7 +819,8 @@ def test_plot_sweep_leaves_out_stale_runs_and_splits_settings(tmp_path: Path, ca
 
 @pytest.mark.parametrize("bad, message", [
     (["frames_per_batch=-40"], r"frames_per_batch=-40 is invalid; valid: a positive integer"),
-    (["num_envs=3"], r"frames_per_batch=40 is invalid: it must be a multiple of env.num_envs \* collector.workers = 3"),
+    (["env.num_envs=3"],
+     r"frames_per_batch=40 is invalid: it must be a multiple of env.num_envs \* collector.workers = 3"),
     (["tasks=[{name: x, env: offroad-3agg, split: id}]"], r"offroad-3agg.*(valid|[Aa]vailable)"),
     (["seeds=[-1]"], r"seeds=\[-1\] is invalid; valid: one or more integers >= 0"),
     (["total_frames=10"], r"total_frames=10 is invalid: less than one batch"),
@@ -826,10 +834,11 @@ def test_compare_validates_every_argument_and_its_runs_before_the_first_run(tmp_
                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """33.10 (compare): each bad argument is refused up front with the bad value and what is valid, not
     inside a child with "see train.log"."""
-    from marl_vlcm import grid
+    from marl_vlcm.experiments import grid
 
     monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
-    tiny = ["critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40", "num_envs=2", "max_steps=10",
+    tiny = ["critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40", "env.num_envs=2",
+            "env.max_steps=10",
             "eval_episodes=2", "eval_points=2", "tasks=[{name: t, env: offroad-2ag, split: id}]"]
     args = [a for a in tiny if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
     fails(["compare", f"run_dir={tmp_path / 'run'}", *args], capsys, message)
@@ -840,8 +849,7 @@ def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """33.10 (compare): a garbled ``summary.json`` is named and counts as not finished: the run resumes from
     its checkpoint (never "reuse ... finished", never a crash)."""
-    from marl_vlcm import grid
-    from marl_vlcm.jobs import compare
+    from marl_vlcm.experiments import compare, grid
 
     root, checkpoint = compared
     run = copied(compared, tmp_path)
@@ -952,7 +960,7 @@ def test_jobs_refuse_another_jobs_outputs(dataset: Path, trained: Path, tmp_path
     fails([*COLLECT, f"out_dir={run}", "pilot_episodes=0", *LEVELS], capsys,
           r"holds the outputs of a `marl-vlcm train` run \(checkpoint.pt\)")
     fails(["compare", f"run_dir={data}", "critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40",
-           "num_envs=2", "max_steps=10", "eval_points=2"], capsys,
+           "env.num_envs=2", "env.max_steps=10", "eval_points=2"], capsys,
           r"holds the outputs of a `marl-vlcm collect` run")
     assert tree(data) == data_before and tree(run) == run_before
     # a job that does not own its folder (evaluation, plots) leaves the owner's config.yaml alone

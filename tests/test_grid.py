@@ -1,5 +1,6 @@
-"""The grid runner (:mod:`marl_vlcm.grid`): its reuse rule case by case with a stand-in job (no training), what
-a code edit does to a run's code scope, and the thread count of its children."""
+"""The grid runner (:mod:`marl_vlcm.experiments.grid`): its reuse rule case by case with a stand-in job (no
+training) over a stand-in package (a code edit, move or rename: which runs it reruns), and the thread count
+of its children."""
 
 from __future__ import annotations
 
@@ -11,15 +12,24 @@ from pathlib import Path
 
 import pytest
 
-from marl_vlcm import grid
+from marl_vlcm import provenance
+from marl_vlcm.experiments import grid
+
+# a stand-in package: a run imports ``marl_vlcm``, ``.algo`` and ``.util`` (``algo`` imports ``util``), never ``.other``
+PACKAGE = {"__init__.py": '"""The package."""\n',
+           "algo.py": "from marl_vlcm.util import scale\n\n\ndef step(x):\n    return scale(x) + 1\n",
+           "util.py": "def scale(x):\n    return 2 * x\n",
+           "other.py": "def unused():\n    return 0\n"}
+IMPORTED = ("marl_vlcm", "marl_vlcm.algo", "marl_vlcm.util")
 
 
 class FakeJobs:
-    """Stands in for ``grid.run_job``: each call writes its step's done file (and records the call)."""
+    """Stands in for ``grid.run_job``: each call writes its step's done file and the code record of a job
+    that imported :data:`IMPORTED` of the package at ``package`` (and records the call)."""
 
-    def __init__(self, fail: set[str] = frozenset()) -> None:
+    def __init__(self, package: Path, fail: set[str] = frozenset()) -> None:
         self.calls: list[list[str]] = []
-        self.fail = fail
+        self.package, self.fail = package, fail
 
     def __call__(self, job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False,
                  **_: object) -> None:
@@ -27,7 +37,10 @@ class FakeJobs:
         run_dir = Path(next(a for a in args if a.startswith("run_dir=")).split("=", 1)[1])
         if run_dir.name in self.fail:
             raise RuntimeError(f"marl-vlcm {job} failed; see {log}")
+        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "summary.json").write_text(json.dumps({"args": args}))
+        today = provenance.package_digests(self.package)
+        (run_dir / "code.json").write_text(json.dumps({"version": "1", "modules": {m: today[m] for m in IMPORTED}}))
 
 
 def one_run(root: Path, name: str = "seed0", record: dict | None = None, replay=None) -> grid.GridRun:
@@ -37,14 +50,32 @@ def one_run(root: Path, name: str = "seed0", record: dict | None = None, replay=
     return grid.GridRun(name, run_dir, [step], record, replay)
 
 
-RECORD = {"args": ["seed=0"], "code": {"version": "1", "scoped_sha256": "a"}, "checkpoints": {}}
+RECORD = {"args": ["seed=0"], "checkpoints": {}}
 
 
 @pytest.fixture
-def jobs(monkeypatch: pytest.MonkeyPatch) -> FakeJobs:
-    fake = FakeJobs()
+def package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """The stand-in package (:data:`PACKAGE`), which the grid takes for this code."""
+    root = tmp_path / "src" / "marl_vlcm"
+    for relative, text in PACKAGE.items():
+        (root / relative).parent.mkdir(parents=True, exist_ok=True)
+        (root / relative).write_text(text)
+    monkeypatch.setattr(provenance, "package_root", lambda: root)
+    return root
+
+
+@pytest.fixture
+def jobs(monkeypatch: pytest.MonkeyPatch, package: Path) -> FakeJobs:
+    fake = FakeJobs(package)
     monkeypatch.setattr(grid, "run_job", fake)
     return fake
+
+
+def edit(path: Path, text: str) -> None:
+    """Rewrite a module (its mtime moved on, so a digest cached by mtime cannot hide the edit)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 10**9))
 
 
 def test_a_run_is_started_then_reused_then_rerun_into_numbered_stale_folders(jobs: FakeJobs, tmp_path: Path) -> None:
@@ -101,24 +132,104 @@ def test_an_unfinished_run_resumes_from_its_checkpoint_and_report_only_runs_noth
     assert (tmp_path / "seed0.stale1" / "summary.json").read_text() == "{not json" and len(jobs.calls) == 2
 
 
-def test_a_run_of_other_code_is_reused_only_when_its_replay_reproduces_it(jobs: FakeJobs, tmp_path: Path) -> None:
-    grid.run_grid([one_run(tmp_path, record=RECORD)], log=print)
-    edited = {**RECORD, "code": {"version": "1", "scoped_sha256": "b"}}
-    replays: list[str] = []
-    same = one_run(tmp_path, record=edited, replay=lambda run: replays.append(run.name) or [])
-    assert grid.run_grid([same], report_only=True, log=print) == {"seed0": False} and replays == []
-    grid.run_grid([same], log=print)
-    saved = json.loads((tmp_path / "seed0" / "grid_run.json").read_text())
-    assert replays == ["seed0"] and saved["code"] == edited["code"] and saved["replayed"][0]["code"] == RECORD["code"]
-    assert len(jobs.calls) == 1  # reused
-    again = {**RECORD, "code": {"version": "1", "scoped_sha256": "c"}}
+def test_a_moved_or_renamed_module_that_a_run_imported_reuses_the_run(jobs: FakeJobs, package: Path) -> None:
+    """(1) ``util`` renamed and moved to ``shared/tools``, its importer ``algo`` updated: the finished run is
+    reused (no replay asked), whatever the comments and docstrings the move brought."""
+    root = package.parent.parent / "runs"
+    grid.run_grid([one_run(root, record=RECORD)], log=print)
+    (package / "util.py").unlink()
+    edit(package / "shared" / "__init__.py", "")
+    edit(package / "shared" / "tools.py", '"""Moved here."""\n\n\ndef scale(x):  # doubled\n    return 2 * x\n')
+    edit(package / "algo.py", PACKAGE["algo.py"].replace("marl_vlcm.util", "marl_vlcm.shared.tools"))
     logged: list[str] = []
-    grid.run_grid([one_run(tmp_path, record=again, replay=lambda run: ["eval/team_return"])], log=logged.append)
-    assert "its replay differs in eval/team_return" in logged[-1] and (tmp_path / "seed0.stale1").is_dir()
-    assert len(jobs.calls) == 2
+    replay = lambda run: pytest.fail("a replay was asked for")  # noqa: E731
+    assert grid.run_grid([one_run(root, record=RECORD, replay=replay)], log=logged.append) == {"seed0": True}
+    assert len(jobs.calls) == 1 and logged[-1] == f"reuse {root / 'seed0'}: finished, with the same record and code"
+    assert grid.code_differences(one_run(root)) == []
+
+
+def test_an_edit_to_a_module_the_run_never_imported_reuses_the_run(jobs: FakeJobs, package: Path) -> None:
+    """(3) ``other`` (which the run never imported) edited, and a module added: the run is reused."""
+    root = package.parent.parent / "runs"
+    grid.run_grid([one_run(root, record=RECORD)], log=print)
+    edit(package / "other.py", "def unused():\n    return 1\n")
+    edit(package / "new.py", "VALUE = 3\n")
+    logged: list[str] = []
+    grid.run_grid([one_run(root, record=RECORD)], log=logged.append)
+    assert len(jobs.calls) == 1 and logged[-1].startswith(f"reuse {root / 'seed0'}: finished")
+
+
+def test_a_code_edit_to_an_imported_module_replays_or_reruns_the_run(jobs: FakeJobs, package: Path) -> None:
+    """(2) a change to ``util``'s code (which the run imported): a report reports the run, saying other code
+    made it; a replay that reproduces it reuses it and refreshes its code record to this code; a replay that
+    differs, or none, reruns it (the old run kept)."""
+    root = package.parent.parent / "runs"
+    run_dir = root / "seed0"
+    grid.run_grid([one_run(root, record=RECORD)], log=print)
+    before = json.loads((run_dir / "code.json").read_text())["modules"]
+    edit(package / "util.py", "def scale(x):\n    return 3 * x\n")
+    replays: list[str] = []
+    same = one_run(root, record=RECORD, replay=lambda run: replays.append(run.name) or [])
+    logged: list[str] = []
+    assert grid.run_grid([same], report_only=True, log=logged.append) == {"seed0": True} and replays == []
+    assert logged[-1].startswith(f"report {run_dir}: finished with the same record, made by other code "
+                                 "(train: marl_vlcm.util)")
+    grid.run_grid([same], log=logged.append)
+    assert replays == ["seed0"] and len(jobs.calls) == 1 and "which this code's replay reproduces" in logged[-1]
+    code = json.loads((run_dir / "code.json").read_text())
+    assert code["modules"]["marl_vlcm.util"] == provenance.package_digests(package)["marl_vlcm.util"]
+    assert code["replayed"][0]["changed"] == {"marl_vlcm.util": before["marl_vlcm.util"]}
+    grid.run_grid([one_run(root, record=RECORD, replay=lambda run: pytest.fail("replayed again"))], log=print)
+    assert len(jobs.calls) == 1  # refreshed: reused as it is
+    edit(package / "algo.py", PACKAGE["algo.py"].replace("+ 1", "+ 2"))
+    grid.run_grid([one_run(root, record=RECORD, replay=lambda run: ["eval/team_return"])], log=logged.append)
+    assert "code changed (train: marl_vlcm.algo) and its replay differs in eval/team_return" in logged[-1]
+    assert (root / "seed0.stale1").is_dir() and len(jobs.calls) == 2
     # no replay check: a code change reruns
-    grid.run_grid([one_run(tmp_path, record=RECORD)], log=logged.append)
-    assert len(jobs.calls) == 3 and (tmp_path / "seed0.stale2").is_dir()
+    edit(package / "__init__.py", "VERSION = 2\n")
+    grid.run_grid([one_run(root, record=RECORD)], log=logged.append)
+    assert "no replay check for this run" in logged[-1] and len(jobs.calls) == 3 and (root / "seed0.stale2").is_dir()
+
+
+def test_a_run_without_a_code_record_is_replayed_and_an_old_record_with_code_still_matches(
+        jobs: FakeJobs, package: Path) -> None:
+    """A run kept from before code records existed counts as made by other code; a saved record that still
+    holds a ``code`` (an older version's) compares equal on the rest."""
+    root = package.parent.parent / "runs"
+    run_dir = root / "seed0"
+    grid.run_grid([one_run(root, record=RECORD)], log=print)
+    (run_dir / "code.json").unlink()
+    (run_dir / "grid_run.json").write_text(json.dumps({**RECORD, "code": {"version": "0.1", "scoped_sha256": "a"}}))
+    logged: list[str] = []
+    assert grid.run_grid([one_run(root, record=RECORD)], report_only=True, log=logged.append) == {"seed0": True}
+    assert "train: no code record (code.json" in logged[-1]
+    grid.run_grid([one_run(root, record=RECORD, replay=lambda run: [])], log=logged.append)
+    assert len(jobs.calls) == 1 and json.loads((run_dir / "grid_run.json").read_text()) == RECORD
+    code = json.loads((run_dir / "code.json").read_text())  # no record to refresh: every module of this code
+    assert code["modules"] == provenance.package_digests(package) and code["replayed"][0]["changed"]
+    (run_dir / "code.json").unlink()
+    grid.run_grid([one_run(root, record=RECORD)], log=logged.append)
+    assert len(jobs.calls) == 2 and (root / "seed0.stale1").is_dir()
+
+
+def test_an_unfinished_run_whose_finished_steps_ran_other_code_is_rerun(jobs: FakeJobs, package: Path) -> None:
+    root = package.parent.parent / "runs"
+    run_dir = root / "seed0"
+
+    def two_steps() -> grid.GridRun:
+        run = one_run(root, record=RECORD)
+        run.steps.append(grid.Step("evaluate-critic", [f"run_dir={run_dir / 'evaluation'}"],
+                                   run_dir / "evaluation" / "summary.json", run_dir / "evaluate.log"))
+        return run
+
+    grid.run_grid([one_run(root, record=RECORD)], log=print)  # the first step only
+    edit(package / "util.py", "def scale(x):\n    return 3 * x\n")
+    (run_dir / "evaluation").mkdir()
+    logged: list[str] = []
+    grid.run_grid([two_steps()], log=logged.append)
+    assert "its finished steps were made by other code (train: marl_vlcm.util)" in logged[0]
+    assert (root / "seed0.stale1" / "summary.json").is_file() and len(jobs.calls) == 3
+    assert json.loads((run_dir / "evaluation" / "code.json").read_text())["modules"]
 
 
 def test_runs_without_a_record_are_reused_when_finished_and_resumed_otherwise(jobs: FakeJobs, tmp_path: Path) -> None:
@@ -132,8 +243,8 @@ def test_runs_without_a_record_are_reused_when_finished_and_resumed_otherwise(jo
 
 
 def test_a_failed_run_starts_no_other_and_the_grid_checks_its_runs(monkeypatch: pytest.MonkeyPatch,
-                                                                   tmp_path: Path) -> None:
-    fake = FakeJobs(fail={"seed0"})
+                                                                   tmp_path: Path, package: Path) -> None:
+    fake = FakeJobs(package, fail={"seed0"})
     monkeypatch.setattr(grid, "run_job", fake)
     runs = [one_run(tmp_path, f"seed{k}", RECORD) for k in range(3)]
     with pytest.raises(RuntimeError, match="failed; see"):
@@ -179,27 +290,6 @@ def test_a_run_held_by_another_grid_is_refused_and_its_job_keeps_the_lock(monkey
         children[0].kill()
         children[0].wait()
     assert not lock_is_held(run.run_dir)  # free once the job is gone
-
-
-def test_a_code_edit_changes_the_scope_of_the_runs_it_can_affect_only(tmp_path: Path) -> None:
-    package = tmp_path / "pkg"
-    files = {"jobs/train.py": "train", "jobs/collect.py": "collect", "critics/mlp/model.py": "mlp",
-             "critics/vlcm/critic.py": "vlcm", "envs/rware/batch.py": "rware", "algorithms/mappo.py": "mappo",
-             "stats.py": "stats", "conf/preset/rware.yaml": "a: 1"}
-    for relative, text in files.items():
-        (package / relative).parent.mkdir(parents=True, exist_ok=True)
-        (package / relative).write_text(text)
-    args = ["env=offroad-3ag", "critic=mlp"]
-    before = grid.code_scope(args, package=package)
-    for relative in ("jobs/collect.py", "critics/vlcm/critic.py", "envs/rware/batch.py", "stats.py",
-                     "conf/preset/rware.yaml"):  # out of this run's scope, or reporting only
-        (package / relative).write_text("edited")
-        assert grid.code_scope(args, package=package) == before, relative
-    for relative in ("jobs/train.py", "critics/mlp/model.py", "algorithms/mappo.py"):
-        (package / relative).write_text("edited " + relative)
-        after = grid.code_scope(args, package=package)
-        assert after != before, relative
-        before = after
 
 
 def test_children_get_the_thread_count_and_overrides_are_formatted_once() -> None:

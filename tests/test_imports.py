@@ -1,7 +1,7 @@
-"""The package's import graph has no cycle. Every module is read with ``ast``: imports at module level and
-inside functions (lazy ones) alike, absolute and relative (``from . import x``), so a cycle hidden behind a
-function-level import still fails here, named module by module. Imports under ``if TYPE_CHECKING:`` are for
-type checkers and never run; they are left out."""
+"""The package's import graph has no cycle, and the core never imports the experiments wing. Every module is
+read with ``ast``: imports at module level and inside functions (lazy ones) alike, absolute and relative
+(``from . import x``), so a cycle hidden behind a function-level import still fails here, named module by
+module. Imports under ``if TYPE_CHECKING:`` are for type checkers and never run; they are left out."""
 
 from __future__ import annotations
 
@@ -137,3 +137,49 @@ def test_cycle_check_finds_lazy_and_relative_cycles() -> None:
     graph = import_graph(sources)
     assert graph["p.c"] == {"p.a"} and graph["p.d"] == {"p.e"} and graph["p.e"] == {"p.f"} and graph["t.hints"] == set()
     assert cycles(graph) == [["p.a", "p.b", "p.c", "p.a"], ["q", "q.sub", "q"]]
+
+
+WING = "marl_vlcm.experiments"
+
+
+def core_imports_of_the_wing(sources: dict[str, tuple[str, bool]]) -> list[str]:
+    """``importer -> imported`` for every core module (one outside :data:`WING`) that imports the experiments
+    wing anywhere in its source (a lazy import counts; ``if TYPE_CHECKING:`` blocks do not)."""
+    bad = []
+    for module, targets in sorted(import_graph(sources).items()):
+        if module == WING or module.startswith(WING + "."):
+            continue
+        bad += [f"{module} -> {t}" for t in sorted(targets) if t == WING or t.startswith(WING + ".")]
+    return bad
+
+
+def test_the_core_never_imports_the_experiments_wing() -> None:
+    """The wing (grids, their statistics and reports) sits above the core: no module of ``marl_vlcm`` outside
+    ``marl_vlcm/experiments/`` imports it, so no run of a core job depends on its code (the CLI reaches the
+    wing's jobs through the module names of ``cli.JOBS`` alone)."""
+    sources = package_sources()
+    assert {WING, f"{WING}.grid", "marl_vlcm.jobs.evaluate_critic", "marl_vlcm.cli"} <= set(sources)
+    found = core_imports_of_the_wing(sources)
+    assert found == [], "core modules importing the experiments wing: " + "; ".join(found)
+
+
+def test_wing_check_finds_lazy_relative_and_from_imports() -> None:
+    """The checker itself: a function-level import, ``from marl_vlcm import experiments``, a relative import
+    from a core package and an import under ``TYPE_CHECKING`` (left out); the wing importing the core passes."""
+    sources = {
+        "marl_vlcm": ("from . import experiments\n", True),
+        "marl_vlcm.jobs": ("", True),
+        "marl_vlcm.jobs.a": ("def f():\n    from marl_vlcm.experiments.grid import run_grid\n", False),
+        "marl_vlcm.jobs.b": ("from marl_vlcm import experiments\n", False),
+        "marl_vlcm.jobs.c": ("from ..experiments import stats\n", False),
+        "marl_vlcm.jobs.d": ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                             "    from marl_vlcm.experiments import grid\n", False),
+        "marl_vlcm.metrics": ("import numpy\n", False),
+        "marl_vlcm.experiments": ("", True),
+        "marl_vlcm.experiments.grid": ("from marl_vlcm.metrics import spearman\nfrom . import stats\n", False),
+        "marl_vlcm.experiments.stats": ("from marl_vlcm.jobs import a\n", False),
+    }
+    assert core_imports_of_the_wing(sources) == ["marl_vlcm -> marl_vlcm.experiments",
+                                                 "marl_vlcm.jobs.a -> marl_vlcm.experiments.grid",
+                                                 "marl_vlcm.jobs.b -> marl_vlcm.experiments",
+                                                 "marl_vlcm.jobs.c -> marl_vlcm.experiments.stats"]

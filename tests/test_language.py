@@ -195,7 +195,7 @@ def test_prompt_swap_bookkeeping(lang_data: Path, tmp_path: Path) -> None:
     """Every test clip valued under its family's 7 prompts and an empty one; the truths are the exact
     counterfactual returns; the figures come per world and per kind, with bootstrap intervals."""
     from marl_vlcm.data.counterfactual import discounted_returns_under
-    from marl_vlcm.prompt_swap import METRICS
+    from marl_vlcm.jobs.prompt_swap import METRICS
 
     results = _evaluate(_save_untrained_vlcm(tmp_path / "ckpt"), lang_data, tmp_path / "eval")
     swap = results["splits"]["id"]["prompt_swap"]
@@ -238,8 +238,8 @@ def test_constant_prompt_removes_the_language(lang_data: Path, tmp_path: Path) -
 
 def test_pretrain_with_a_constant_prompt(lang_data: Path, tmp_path: Path) -> None:
     from marl_vlcm import cli
+    from marl_vlcm.critics.checkpoint import read_card
     from marl_vlcm.data import ClipConfig, ClipDataset, dataset_dirs
-    from marl_vlcm.hub import read_card
 
     config = ClipConfig(horizon=4, clips_per_episode=1, shuffle_buffer=0, frames=False, bootstrap=False,
                         constant_prompt="Drive.")
@@ -255,19 +255,19 @@ def test_pretrain_with_a_constant_prompt(lang_data: Path, tmp_path: Path) -> Non
 
 @pytest.mark.parametrize("code", [False, True])
 def test_mlp_control_with_and_without_the_constraint_code(lang_data: Path, tmp_path: Path, code: bool) -> None:
-    """``pretrain-mlp constraint_code=true`` reads the one-hot code of the prompt's constraint: swapping the
+    """``pretrain critic=mlp constraint_code=true`` reads the one-hot code of the prompt's constraint: swapping the
     prompt moves its values; without the code the values ignore the prompt."""
     import json
 
     from marl_vlcm import cli
 
     run = tmp_path / "mlp"
-    cli.main(["pretrain-mlp", f"data=[{lang_data}]", "target=mc", "steps=20", "batch_size=16",
+    cli.main(["pretrain", "critic=mlp", f"data=[{lang_data}]", "target=mc", "steps=20", "batch_size=16",
               "critic.hidden=[16,16]", f"run_dir={run}", f"constraint_code={str(code).lower()}"])
     config = json.loads((run / "checkpoint" / "config.json").read_text())
     assert config["constraints"] == (list(CONSTRAINT_NAMES) if code else [])
     results = _evaluate(run / "checkpoint", lang_data, tmp_path / "eval")
-    assert results["mode"] == "pretrain-mlp"
+    assert results["critic"] == "mlp" and results["kind"] == "mlp-observations" + ("+constraint-code" if code else "")
     by_clip: dict[tuple, set] = {}
     for row in _swap_rows(tmp_path / "eval"):
         by_clip.setdefault((row["split"], row["world"], row["clip"]), set()).add(row["value"])
@@ -275,15 +275,10 @@ def test_mlp_control_with_and_without_the_constraint_code(lang_data: Path, tmp_p
 
 
 def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> None:
-    """``benchmarks/language_report.py``: a critic whose value follows the counterfactual return under every
+    """``marl-vlcm language-report``: a critic whose value follows the counterfactual return under every
     prompt beats one that ignores the prompt on sign agreement; each seed is scored alone and the figures
     averaged over seeds."""
-    import importlib.util
-
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "language_report.py"
-    spec = importlib.util.spec_from_file_location("language_report", script)
-    report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(report)
+    from marl_vlcm.experiments import language_report as report
     rng = np.random.default_rng(0)
     prompts = ("none", "avoid_rough", "keep_out_north", "")
     clips = [(w, c, c // 2, rng.normal(0, 1), rng.normal(0, 1, 3)) for w in ("t7", "t7-avoid-rough") for c in range(40)]
@@ -303,8 +298,8 @@ def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> N
     for seed in (0, 1):
         write("vlcm", seed, follows=True)
         write("constant", seed, follows=False)
-    payload = report.main(["--root", str(tmp_path), "--seeds", "0", "1", "--critics", "vlcm", "constant",
-                           "--resamples", "200", "--out", str(tmp_path / "report")])
+    payload = report.run(report.LanguageReportConfig(root=str(tmp_path), seeds=[0, 1], critics=["vlcm", "constant"],
+                                                     resamples=200, out=str(tmp_path / "report")))
     groups = payload["splits"]["ood"]
     assert set(groups) == {"avoid_rough", "none", "all"} and groups["all"]["clips"] == 80
     difference = groups["all"]["differences"]["vlcm-constant"]

@@ -1,8 +1,12 @@
 """Layers point one way: ``envs`` knows nothing of the dataset layer, ``critics``, ``algorithms`` or ``jobs``;
 ``data`` knows nothing of ``critics``, ``algorithms`` or ``jobs``; critics know nothing of ``algorithms`` or
-``jobs``, and no critic package imports another; no job (a module behind ``marl-vlcm <job>``) imports
-another. Checked on the source with ``ast``, so an import inside a function counts as much as one at the
-top."""
+``jobs``, and no critic package imports another; no core job (a module behind ``marl-vlcm <job>`` outside the
+experiments wing) imports another job. Checked on the source with ``ast``, so an import inside a function
+counts as much as one at the top.
+
+The wing's jobs (``marl_vlcm.experiments``) may build on one another (``pretrain-budget`` runs
+``critic-protocol``'s plan per budget and pairs the budgets as ``protocol-variants`` does): no run of a core
+job imports them (``tests/test_imports.py``), so no run's code record (``code.json``) lists them."""
 
 from __future__ import annotations
 
@@ -61,11 +65,17 @@ def violations(sources: dict[str, tuple[str, bool]], jobs: set[str]) -> list[str
     return bad
 
 
+def core_jobs() -> set[str]:
+    """The modules of the jobs outside the experiments wing."""
+    return {m for m in JOBS.values() if not within(m, "marl_vlcm.experiments")}
+
+
 def test_layers_point_one_way() -> None:
     sources = package_sources()
     assert "marl_vlcm.envs.torchrl_env" in sources and set(JOBS.values()) <= set(sources)
     assert {"marl_vlcm.data.clips", "marl_vlcm.critics.mlp.pretrain", "marl_vlcm.critics.vlcm.trainer"} <= set(sources)
-    assert violations(sources, set(JOBS.values())) == []
+    assert {"marl_vlcm.jobs.train", "marl_vlcm.jobs.evaluate_critic"} <= core_jobs() < set(JOBS.values())
+    assert violations(sources, core_jobs()) == []
 
 
 def test_layer_check_catches_each_kind_of_violation() -> None:

@@ -63,14 +63,15 @@ def test_wandb_offline_logs_one_step_per_iteration_with_run_names(tmp_path: Path
 
 
 def test_logger_settings_pass_through_compare_grid_and_pipeline() -> None:
-    from marl_vlcm.jobs import logger_args
-    from marl_vlcm.jobs.compare import CompareConfig, CompareTask, train_args
-    from marl_vlcm.jobs.critic_grid import CriticGridConfig
-    from marl_vlcm.jobs.pipeline import PipelineConfig
+    from marl_vlcm.experiments.compare import CompareConfig, CompareTask, train_config
+    from marl_vlcm.experiments.critic_grid import CriticGridConfig
+    from marl_vlcm.experiments.pipeline import PipelineConfig
     from marl_vlcm.jobs.train_config import LoggerConfig
 
     online = LoggerConfig(wandb=True, wandb_mode="online", project="team")
-    args = train_args(CompareConfig(logger=online), CompareTask(), "mlp", 0, Path("run"))
-    assert {"logger.wandb=true", "logger.wandb_mode=online", "logger.project=team"} <= set(args)
-    assert "logger.wandb=false" in logger_args(CompareConfig().logger)  # off unless asked for
-    assert not CriticGridConfig().logger.wandb and not PipelineConfig().logger.wandb
+    config, _ = train_config(CompareConfig(logger=online), CompareTask(), "mlp", 0, Path("run"))
+    assert config.logger == online
+    assert not CompareConfig().logger.wandb  # off unless asked for
+    pipeline = PipelineConfig()
+    assert not CriticGridConfig().logger.wandb and not pipeline.pretrain.logger.wandb
+    assert not pipeline.compare.logger.wandb

@@ -1,5 +1,5 @@
-"""The pretrained-MLP control critic: ``marl-vlcm pretrain-mlp`` on a tiny dataset, its checkpoint
-(config.json + safetensors) loaded by ``critic=mlp critic.checkpoint=...`` on teams of any size."""
+"""The pretrained-MLP control critic: ``marl-vlcm pretrain critic=mlp`` (``pretrain-mlp``) on a tiny dataset, its
+checkpoint (config.json + safetensors) loaded by ``critic=mlp critic.checkpoint=...`` on teams of any size."""
 
 from __future__ import annotations
 
@@ -17,14 +17,31 @@ from marl_vlcm.critics.mlp.model import ObservationValueNet, load_pretrained, sa
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 from marl_vlcm.keys import STATE_VALUE
 
+PRETRAIN_MLP = ["target=mc", "steps=300", "batch_size=32", "critic.hidden=[32,32]"]
+
 
 @pytest.fixture(scope="module")
 def pretrained(tmp_path_factory: pytest.TempPathFactory, tiny_dataset) -> Path:
     root = tmp_path_factory.mktemp("mlp-pretrained")
     data = tiny_dataset("offroad-2ag")
-    cli.main(["pretrain-mlp", f"data=[{data}]", "target=mc", "steps=300", "batch_size=32", "critic.hidden=[32,32]",
-              f"run_dir={root / 'run'}"])
+    cli.main(["pretrain-mlp", f"data=[{data}]", *PRETRAIN_MLP, f"run_dir={root / 'run'}"])
     return root / "run"
+
+
+def test_pretrain_critic_mlp_is_pretrain_mlp(pretrained: Path, tiny_dataset, tmp_path: Path) -> None:
+    """``marl-vlcm pretrain critic=mlp`` is the ``pretrain-mlp`` job under the registry's name: the same keys,
+    the same run (bit for bit), a checkpoint that names its critic."""
+    from marl_vlcm.critics.checkpoint import checkpoint_critic
+
+    run = tmp_path / "run"
+    cli.main(["pretrain", "critic=mlp", f"data=[{tiny_dataset('offroad-2ag')}]", *PRETRAIN_MLP, f"run_dir={run}"])
+    a, b = load_pretrained(pretrained / "checkpoint")[1], load_pretrained(run / "checkpoint")[1]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert checkpoint_critic(run / "checkpoint") == "mlp"
+    assert json.loads((run / "summary.json").read_text())["history"] == \
+        json.loads((pretrained / "summary.json").read_text())["history"]
+    reloaded = ObservationValueNet.from_pretrained(run / "checkpoint")
+    assert all(torch.equal(reloaded.state_dict()[k], v) for k, v in b.items()) and reloaded.card["target"] == "mc"
 
 
 def test_pretraining_fits_the_dataset_returns_and_saves_a_code_free_checkpoint(pretrained: Path) -> None:
@@ -61,11 +78,11 @@ def test_train_runs_with_the_pretrained_critic(pretrained: Path, tmp_path: Path)
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_frozen_pretrained_critic_trains_nothing(pretrained: Path, tmp_path: Path, precision: str) -> None:
-    """``critic.frozen=true``: MAPPO keeps the checkpoint's weights bit for bit in either precision (the
+    """``critic.mode=frozen``: MAPPO keeps the checkpoint's weights bit for bit in either precision (the
     frozen control of a frozen MA-VLCM); it needs a checkpoint and unnormalised values."""
     run = tmp_path / "train"
     args = ["train", "env=offroad-2ag", "critic=mlp", f"critic.checkpoint={pretrained / 'checkpoint'}",
-            "critic.frozen=true", f"precision={precision}", "total_frames=40", "frames_per_batch=40", "env.num_envs=2",
+            "critic.mode=frozen", f"precision={precision}", "total_frames=40", "frames_per_batch=40", "env.num_envs=2",
             "env.max_steps=10", "+env.overrides.map_size=24", "logger.wandb=false", "eval.episodes=0",
             "algorithm.minibatches=2"]
     cli.main([*args, "algorithm.value_norm=false", f"run_dir={run}"])
@@ -73,12 +90,23 @@ def test_frozen_pretrained_critic_trains_nothing(pretrained: Path, tmp_path: Pat
     _, weights = load_pretrained(pretrained / "checkpoint")
     assert all(torch.equal(learner[f"critic.net.{k}"], v) for k, v in weights.items())
     env = make_train_env("offroad-2ag", 2, seed=0, max_steps=10, map_size=24)
-    critic = make_critic(MlpCriticConfig(checkpoint=str(pretrained / "checkpoint"), frozen=True),
+    critic = make_critic(MlpCriticConfig(checkpoint=str(pretrained / "checkpoint"), mode="frozen"),
                          world_info(env, "offroad-2ag", {"max_steps": 10, "map_size": 24}))
-    with pytest.raises(ValueError, match="algorithm.value_norm=true is invalid with critic.frozen=true"):
+    with pytest.raises(ValueError, match="algorithm.value_norm=true is invalid with critic.mode=frozen"):
         critic.check_algorithm(MappoConfig(value_norm=True))
-    with pytest.raises(ValueError, match="critic.frozen=true needs critic.checkpoint"):
-        MlpCriticConfig(frozen=True)
+    with pytest.raises(ValueError, match="critic.mode=frozen needs critic.checkpoint"):
+        MlpCriticConfig(mode="frozen")
+    with pytest.warns(DeprecationWarning, match="critic.frozen=true is critic.mode=frozen"):  # the older word
+        assert MlpCriticConfig(checkpoint="x", frozen=True).mode == "frozen"
+    with pytest.raises(ValueError, match="critic.mode='lora' is invalid for critic=mlp; valid: full, head, frozen"):
+        MlpCriticConfig(checkpoint="x", mode="lora")
+
+
+def test_head_mode_trains_the_last_layer_only(pretrained: Path) -> None:
+    env = make_train_env("offroad-2ag", 2, seed=0, max_steps=10, map_size=24)
+    critic = make_critic(MlpCriticConfig(checkpoint=str(pretrained / "checkpoint"), mode="head"),
+                         world_info(env, "offroad-2ag", {"max_steps": 10, "map_size": 24}))
+    assert {n for n, p in critic.named_parameters() if p.requires_grad} == {"net.head.0.weight", "net.head.0.bias"}
 
 
 def test_a_checkpoint_that_does_not_fit_is_refused(tmp_path: Path) -> None:

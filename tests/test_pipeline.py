@@ -6,15 +6,18 @@ import json
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from marl_vlcm import cli
 
-TINY = ["id_split=tiny-id", "ood_split=tiny-ood", "episodes=4", "test_episodes=4", "max_steps=12", "pretrain_steps=2",
-        "horizon=4", "mappo_frames=80", "frames_per_batch=40", "num_envs=2", "mappo_max_steps=10",
+TINY = ["id_split=tiny-id", "ood_split=tiny-ood", "episodes=4", "test_episodes=4", "max_steps=12", "pretrain.steps=2",
+        "pretrain.data.clip.horizon=4", "compare.total_frames=80", "compare.frames_per_batch=40",
+        "compare.env.num_envs=2", "compare.env.max_steps=10", "compare.reference_episodes=4",
         "levels=[{name: random, kind: random}, {name: expert}]",
-        "tasks=[{name: offroad-2ag, env: offroad-2ag, split: id, overrides: {map_size: 24}}]"]
+        "compare.tasks=[{name: offroad-2ag, env: offroad-2ag, split: id, overrides: {map_size: 24}}]"]
 
 
+@pytest.mark.e2e
 def test_pipeline_runs_every_stage(tmp_path: Path) -> None:
     root = tmp_path / "pipeline"
     cli.main(["pipeline", f"run_dir={root}", *TINY])
@@ -38,7 +41,7 @@ def test_pipeline_runs_every_stage(tmp_path: Path) -> None:
 
 
 def test_unknown_stage_is_refused(tmp_path: Path) -> None:
-    from marl_vlcm.jobs.pipeline import PipelineConfig, run
+    from marl_vlcm.experiments.pipeline import PipelineConfig, run
 
     with pytest.raises(ValueError, match=r"stages \['train'\] are invalid; valid: collect, pretrain"):
         run(PipelineConfig(run_dir=str(tmp_path), stages=["train"]))
@@ -75,7 +78,7 @@ def test_report_has_the_stage_timings_and_a_stage_alone_keeps_the_others(tmp_pat
                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """The report stage reads the timings of the stages before it; ``stages=[report]`` later replaces the
     report's own row of ``timings.json`` and keeps the others'."""
-    from marl_vlcm.jobs import pipeline
+    from marl_vlcm.experiments import pipeline
 
     ran: list[str] = []
     monkeypatch.setattr(pipeline, "marl_vlcm", lambda log, job, *args: ran.append(job))  # no subprocesses
@@ -96,6 +99,29 @@ def test_report_has_the_stage_timings_and_a_stage_alone_keeps_the_others(tmp_pat
 
 def test_a_mappo_budget_that_would_be_cut_is_refused_before_any_stage(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit):
-        cli.main(["pipeline", f"run_dir={tmp_path / 'p'}", "mappo_frames=100", "frames_per_batch=40", "num_envs=2"])
-    assert "mappo_frames=100 is invalid: it must be a multiple of frames_per_batch = 40" in capsys.readouterr().err
+        cli.main(["pipeline", f"run_dir={tmp_path / 'p'}", "compare.total_frames=100", "compare.frames_per_batch=40",
+                  "compare.env.num_envs=2"])
+    assert "compare.total_frames=100 is invalid: it must be a multiple of compare.frames_per_batch = 40" in \
+        capsys.readouterr().err
     assert not (tmp_path / "p").exists()
+
+
+def test_a_setting_travels_from_the_pipeline_to_each_train_run_as_typed_fields(tmp_path: Path) -> None:
+    """``pipeline compare.total_frames=... compare.env.num_envs=...`` is the ``CompareConfig`` the compare stage
+    starts from (its config file, read back by Hydra), whose runs' ``TrainConfig`` carry the same values."""
+    from marl_vlcm import configs
+    from marl_vlcm.experiments.compare import train_config
+    from marl_vlcm.experiments.pipeline import PipelineConfig, stage_configs
+
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PipelineConfig), OmegaConf.from_dotlist(
+        ["compare.total_frames=480", "compare.frames_per_batch=48", "compare.env.num_envs=4", "pretrain.steps=7"])))
+    stages = stage_configs(cfg, tmp_path)
+    assert stages["pretrain"].steps == 7 and stages["pretrain"].data.train == [str(tmp_path / "data" / "train")]
+    compare = stages["compare"]
+    path = configs.write(tmp_path / "compare" / "config.yaml", "compare", compare, {})
+    read = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(type(compare)),
+                                               {k: v for k, v in OmegaConf.load(path).items() if k != "defaults"}))
+    assert read == compare
+    train, _ = train_config(read, read.tasks[1], "vlcm-frozen", 0, tmp_path / "run")
+    assert (train.total_frames, train.frames_per_batch, train.env.num_envs, train.env.max_steps) == (480, 48, 4, 100)
+    assert train.critic.checkpoint == str(tmp_path / "pretrain" / "checkpoint") and train.critic.mode == "frozen"

@@ -83,11 +83,12 @@ def test_every_default_is_fp32_whatever_the_cpu(bf16_native_cpu, capsys) -> None
 
     assert precision.resolve_precision("auto", "cpu") == "bf16"  # the simulated CPU is bf16-native
     assert TrainConfig.precision == "fp32"
-    for preset in ("offroad", "rware", "benchmarl", "vlcm"):
+    for preset in ("offroad", "rware", "benchmarl"):
         cli.main(["train", f"preset={preset}", "--cfg", "job"])
         assert "\nprecision: fp32\n" in capsys.readouterr().out, preset
-    cli.main(["train", "--cfg", "job"])
-    assert "\nprecision: fp32\n" in capsys.readouterr().out
+    for critic in ("mlp", "vlcm"):
+        cli.main(["train", f"critic={critic}", "--cfg", "job"])
+        assert "\nprecision: fp32\n" in capsys.readouterr().out, critic
 
 
 def test_train_on_a_bf16_native_cpu_runs_fp32_by_default(bf16_native_cpu, tmp_path) -> None:
@@ -104,7 +105,7 @@ def test_train_on_a_bf16_native_cpu_runs_fp32_by_default(bf16_native_cpu, tmp_pa
 
 TINY = ["critic=mlp", "seed=0", "total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10",
         "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "critic.hidden=[16]",
-        "eval.episodes=2", "eval.video=false", "logger.wandb=false"]  # as tools/reference_results.py
+        "eval.episodes=2", "eval.video=false", "logger.wandb=false"]  # as tests/reference_results.py
 # bf16 train checkpoints in the wrapped layout (``critic.critic.*``, the actor's network under ``module.``),
 # written by marl-vlcm 0.1.0 with TINY on env=offroad-3ag, and on env=offroad-2ag with a GRU actor
 WRAPPED = {"offroad-3ag": ("wrapped-bf16-offroad-3ag.pt", []),

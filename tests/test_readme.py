@@ -1,8 +1,8 @@
 """The README's quickstart runs as written: its shell commands, in order, from an empty folder, at a tiny scale.
 
-The commands are read from the README's quickstart block, so an edit there is what this test runs. Only the
-scale changes: each job gets overrides appended (Hydra keeps the last value of a key) and the splits are
-swapped for their one-world smoke versions.
+The commands are read from the README's quickstart blocks (every ```bash block of its "Quickstart" section),
+so an edit there is what this test runs. Only the scale changes: each job gets overrides appended (Hydra keeps
+the last value of a key) and the splits are swapped for their one-world smoke versions.
 """
 
 from __future__ import annotations
@@ -36,27 +36,42 @@ TINY = {
     "pretrain": TINY_PRETRAIN,
     "evaluate-critic": ["clips=4", "bootstrap_resamples=20", "adapt_episodes=[0]"],
     "pretrain-mlp": ["steps=2", "batch_size=8"],
-    "critic-grid": ["clips=4", "variants=[{name: tiny-lora, overrides: ['model.mode=lora']}]",
+    "critic-grid": ["clips=4", "variants=[{name: tiny-lora, overrides: ['model.adapters=lora']}]",
                     "pretrain_overrides=[" + ",".join(f"'{o}'" for o in TINY_PRETRAIN) + "]"],
     "train": TINY_TRAIN,
     "evaluate-policy": ["episodes=1"],
-    "compare": [TINY_TASK, "total_frames=80", "frames_per_batch=40", "num_envs=2", "max_steps=10", "seeds=[0]",
+    "compare": [TINY_TASK, "total_frames=80", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "seeds=[0]",
                 "eval_episodes=1", "eval_points=1", "reference_episodes=1", "bootstrap_reps=20",
                 "train_overrides=['actor.hidden=[8]','algorithm.epochs=1','algorithm.minibatches=1']"],
     "plot-sweep": [],
     "pipeline": ["id_split=tiny-id", "ood_split=tiny-ood", "episodes=2", "test_episodes=2", "max_steps=12",
-                 "pretrain_steps=2", "horizon=4", "mappo_frames=80", "frames_per_batch=40", "num_envs=2",
-                 "mappo_max_steps=10", "levels=[{name: random, kind: random}, {name: expert}]", TINY_TASK],
+                 "pretrain.steps=2", "pretrain.data.clip.horizon=4", "compare.total_frames=80",
+                 "compare.frames_per_batch=40", "compare.env.num_envs=2", "compare.env.max_steps=10",
+                 "levels=[{name: random, kind: random}, {name: expert}]", f"compare.{TINY_TASK}"],
 }
 
 
-def quickstart_commands() -> list[list[str]]:
-    """The ``marl-vlcm`` commands of the README's quickstart block, continuation lines joined, comments cut."""
+# the research jobs of marl_vlcm/experiments: they run on the benchmarks' run folders, so the README names them
+# (its map of the repository) rather than giving them a quickstart step
+RESEARCH_JOBS = {"critic-protocol", "pretrain-budget", "rware-curves", "language-report", "protocol-variants",
+                 "compare-tables", "contrast-level", "keep-runs"}
+
+
+def quickstart_section() -> str:
+    """The README's "Quickstart" section, up to the next section."""
     text = README.read_text()
-    section = text[text.index("## Quickstart"):]
-    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
+    start = text.index("## Quickstart\n")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end >= 0 else len(text)]
+
+
+def quickstart_commands() -> list[list[str]]:
+    """The ``marl-vlcm`` commands of the README's quickstart blocks, in order, continuation lines joined,
+    comments cut."""
+    blocks = re.findall(r"^```bash\n(.*?)^```", quickstart_section(), re.S | re.M)
+    assert blocks, "the README's quickstart has no bash block"
     commands = []
-    for line in block.replace("\\\n", " ").splitlines():
+    for line in "".join(blocks).replace("\\\n", " ").splitlines():
         words = shlex.split(line, comments=True)
         if words:
             assert words[0] == "marl-vlcm", f"the quickstart runs marl-vlcm only: {line!r}"
@@ -72,8 +87,16 @@ def tiny(args: list[str]) -> list[str]:
 
 
 def test_quickstart_covers_every_job() -> None:
+    """Every job but the research ones has a quickstart step, at a scale the slow test knows; the research
+    jobs are named in the README."""
     jobs = {args[0] for args in quickstart_commands()}
-    assert jobs == set(cli.JOBS), f"jobs without a quickstart line: {sorted(set(cli.JOBS) - jobs)}"
+    assert jobs <= set(cli.JOBS), f"quickstart lines of no job: {sorted(jobs - set(cli.JOBS))}"
+    core = set(cli.JOBS) - RESEARCH_JOBS
+    assert core <= jobs, f"jobs without a quickstart line: {sorted(core - jobs)}"
+    assert jobs <= set(TINY), f"quickstart jobs without a tiny scale: {sorted(jobs - set(TINY))}"
+    text = README.read_text()
+    unnamed = sorted(job for job in RESEARCH_JOBS & set(cli.JOBS) if f"`{job}`" not in text)
+    assert not unnamed, f"research jobs the README does not name: {unnamed}"
 
 
 @pytest.mark.slow
@@ -91,8 +114,13 @@ def test_quickstart_runs_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
 
 def test_readme_is_a_guide_within_its_limit() -> None:
-    """At most 12,000 characters, and no dates or commit hashes: results and their history live elsewhere."""
+    """At most 12,000 characters, and no dates or commit hashes: results and their history live elsewhere. It
+    maps the repository, says how to contribute and links every page of docs/."""
     text = README.read_text()
+    for heading in ("## Quickstart\n", "## Map of the repository\n", "## Contributing\n"):
+        assert heading in text, f"README.md lacks {heading.strip()!r}"
+    unlinked = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if f"(docs/{p.name})" not in text]
+    assert not unlinked, f"docs the README does not link: {unlinked}"
     assert len(text) <= 12_000, f"README.md is {len(text)} characters"
     assert not re.findall(r"\b20\d\d-\d\d-\d\d\b", text), "dates in README.md"
     assert not re.findall(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b", text), "commit hashes in README.md"

@@ -1,6 +1,6 @@
 """Fixed seeds keep giving the same figures: tiny MAPPO runs on both worlds, a tiny collection and a tiny
 MA-VLCM pretraining in fp32, against ``tests/data/reference_results.json`` (written by
-``python tools/reference_results.py tests/data/reference_results.json``), and the MAPPO runs in bf16 against
+``python tests/reference_results.py tests/data/reference_results.json``), and the MAPPO runs in bf16 against
 ``tests/data/reference_results_bf16.json`` (``... reference_results_bf16.json --bf16``). Rewrite them only for a
 change that is meant to change results, and say so in the commit.
 
@@ -10,15 +10,13 @@ up to ~1e-4 relative over these two iterations."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
+import reference_results
+
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("reference_results", ROOT / "tools" / "reference_results.py")
-reference_results = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(reference_results)
 
 
 def differences(expected, got, path: str = "", rel: float = 1e-5, abs_: float = 1e-7) -> list[str]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marl_vlcm import stats
+from marl_vlcm.experiments import stats
 
 
 def test_verdict_names_a_winner_only_when_the_ci_excludes_a_tie() -> None:
@@ -112,7 +112,7 @@ def test_paired_contrast_holds_its_level_under_no_difference(seeds: int) -> None
     """Differences with no effect (normal, and heavy-tailed: Laplace) give p < 0.05 about 5% of the time,
     and the CI excludes 0 exactly when they do. A bootstrap p-value of 3 or 5 differences fails this: it
     sits at its floor whenever they share a sign (1 in 4 at 3 seeds). (Strongly skewed differences push
-    the t-test above its level: benchmarks/contrast_level.py measures it.)"""
+    the t-test above its level: `marl-vlcm contrast-level` measures it.)"""
     rng = np.random.default_rng(seeds)
     for draw in (lambda size: rng.normal(size=size), lambda size: rng.laplace(size=size)):
         contrasts = [stats.paired_contrast(d, np.zeros(seeds)) for d in draw((400, seeds))]

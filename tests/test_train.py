@@ -57,6 +57,7 @@ def test_multirun_sweep_and_its_plot(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert (root / "sweep.png").stat().st_size > 0
 
 
+@pytest.mark.e2e
 def test_multiprocess_collection(tmp_path: Path) -> None:
     run_dir = tmp_path / "workers"
     cli.main(["train", "env=offroad-3ag", "collector.workers=2", f"run_dir={run_dir}", *TINY, "eval.episodes=0"])

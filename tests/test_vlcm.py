@@ -16,9 +16,10 @@ from omegaconf import OmegaConf
 from tensordict import NonTensorStack, TensorDict
 
 from marl_vlcm import cli
+from marl_vlcm.critics.checkpoint import load_trainable_state
 from marl_vlcm.critics.vlcm import losses
 from marl_vlcm.critics.vlcm.backbones import load_backbone, save_tiny
-from marl_vlcm.critics.vlcm.checkpoint import load_trainable_state, model_config
+from marl_vlcm.critics.vlcm.config import model_config
 from marl_vlcm.critics.vlcm.model import (
     GraphEncoder,
     VisionLanguageCritic,
@@ -53,9 +54,9 @@ def batch(data: Path) -> TensorDict:
     return collate_clips(clips[:4])
 
 
-def model(mode: str = "frozen", backbone: str = "tiny", **kw) -> VisionLanguageCritic:
+def model(adapters: str = "none", backbone: str = "tiny", **kw) -> VisionLanguageCritic:
     torch.manual_seed(0)
-    return VisionLanguageCritic(VlcmModelConfig(backbone=backbone, mode=mode, **SMALL, **kw)).eval()
+    return VisionLanguageCritic(VlcmModelConfig(backbone=backbone, adapters=adapters, **SMALL, **kw)).eval()
 
 
 def test_offline_loading_path_matches_in_memory_model(backbone_dir: Path) -> None:
@@ -91,7 +92,7 @@ def test_tiny_4tok_has_a_quarter_of_the_visual_tokens(tmp_path: Path, batch: Ten
         load_critic(tmp_path / "ckpt", backbone=load_backbone("tiny"))
 
 
-@pytest.mark.parametrize("mode", ["frozen", "lora"])
+@pytest.mark.parametrize("mode", ["none", "lora"])
 def test_only_intended_parameters_train(mode: str) -> None:
     critic = model(mode)
     counts = trainable_parameters(critic)
@@ -193,7 +194,7 @@ def test_graph_is_permutation_invariant_and_ignores_masked_agents() -> None:
         h(obs, left=None)
 
 
-@pytest.mark.parametrize("mode", ["frozen", "lora"])
+@pytest.mark.parametrize("mode", ["none", "lora"])
 def test_adapters_and_heads_save_and_reload(mode: str, batch: TensorDict, tmp_path: Path) -> None:
     critic = model(mode)
     with torch.no_grad():  # move the trainable weights off their init so the reload means something
@@ -210,6 +211,28 @@ def test_adapters_and_heads_save_and_reload(mode: str, batch: TensorDict, tmp_pa
     with torch.no_grad():
         torch.testing.assert_close(reloaded.eval()(batch)["value"], critic(batch)["value"])
     assert card["convention"] == "causal"
+
+
+def test_old_checkpoints_say_mode_and_load_as_adapters(batch: TensorDict, tmp_path: Path) -> None:
+    """A card written before ``model.adapters`` (``model.mode``, no ``critic`` entry) is read in today's words:
+    ``lora`` -> ``adapters=lora``, ``frozen`` -> ``adapters=none``; new cards say ``adapters`` only."""
+    from marl_vlcm.critics.checkpoint import checkpoint_critic
+
+    critic = model("lora")
+    save_critic(tmp_path / "ckpt", critic, {"convention": "causal", "horizon": 6, "gamma": 0.99, "step": 0})
+    card = json.loads((tmp_path / "ckpt/config.json").read_text())
+    assert card["critic"] == "vlcm" and card["model"]["adapters"] == "lora" and "mode" not in card["model"]
+    old = {k: v for k, v in card.items() if k != "critic"}
+    old["model"] = {**{k: v for k, v in card["model"].items() if k != "adapters"}, "mode": "lora"}
+    (tmp_path / "ckpt/config.json").write_text(json.dumps(old))
+    assert checkpoint_critic(tmp_path / "ckpt") == "vlcm"
+    reloaded = VisionLanguageCritic.from_pretrained(tmp_path / "ckpt")
+    assert reloaded.cfg.adapters == "lora" and reloaded.cfg.mode is None
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded.eval()(batch)["value"], critic(batch)["value"])
+    assert model_config({"model": {**old["model"], "mode": "frozen"}}).adapters == "none"
+    with pytest.warns(DeprecationWarning, match="model.mode=lora is deprecated: it is model.adapters=lora"):
+        assert VlcmModelConfig(mode="lora").adapters == "lora"
 
 
 def test_checkpoint_of_another_backbone_is_refused(tmp_path: Path, backbone_dir: Path) -> None:
@@ -267,7 +290,9 @@ def test_clip_longer_than_the_context_is_refused(batch: TensorDict) -> None:
     critic.backbone.max_positions = 50
     with pytest.raises(ValueError, match="more than the backbone's context of 50"):
         critic(batch)
-    with pytest.raises(ValueError, match="mode='full' is invalid; valid: frozen, lora"):
+    with pytest.raises(ValueError, match="model.adapters='frozen' is invalid; valid: none, lora"):
+        VlcmModelConfig(adapters="frozen")
+    with pytest.raises(ValueError, match="model.mode='full' is invalid; valid: frozen, lora"):
         VlcmModelConfig(mode="full")
 
 
@@ -449,6 +474,7 @@ def one_process_two_streams(data: Path, tmp_path_factory: pytest.TempPathFactory
     return one
 
 
+@pytest.mark.e2e
 def test_two_process_ddp_equals_one_process_and_reads_half_the_data(data: Path, tmp_path: Path,
                                                                     one_process_two_streams: Path) -> None:
     """DDP on 2 processes takes the steps of 1 process with the same effective batch and streams, each
@@ -475,6 +501,7 @@ def test_two_process_ddp_equals_one_process_and_reads_half_the_data(data: Path, 
         trainer_of(data, two, steps=4, batch_size=4, micro_batch=1, resume=True, **{"data.streams": 1})
 
 
+@pytest.mark.e2e
 def test_two_node_torchrun_equals_one_process(data: Path, tmp_path: Path, one_process_two_streams: Path) -> None:
     """Two ``torchrun`` launchers on this machine, one per node (``--nnodes=2``, a localhost rendezvous)."""
     run_dir, port = tmp_path / "nodes", free_port()
@@ -500,13 +527,14 @@ def test_streams_must_fit_the_processes_and_the_data(data: Path, tmp_path: Path)
         trainer_of(data, tmp_path / "b", steps=1, batch_size=4, micro_batch=1, **{"data.streams": 4})
 
 
+@pytest.mark.e2e
 def test_critic_grid_trains_evaluates_and_tabulates_variants(data: Path, tmp_path: Path) -> None:
     shared = [*TINY_PRETRAIN, "steps=2"]
     out = tmp_path / "grid"
     cli.main(["critic-grid", f"train=[{data}]", f"calibration=[{data}]", f"+splits={{id: [{data}], ood: [{data}]}}",
               "clips=4", f"run_dir={out}", "pretrain_overrides=[" + ",".join(f"'{a}'" for a in shared) + "]",
-              "variants=[{name: frozen, overrides: ['model.mode=frozen']}, "
-              "{name: no-gat, overrides: ['model.mode=frozen', 'model.graph=false']}]"])
+              "variants=[{name: frozen, overrides: ['model.adapters=none']}, "
+              "{name: no-gat, overrides: ['model.adapters=none', 'model.graph=false']}]"])
     results = json.loads((out / "results.json").read_text())
     assert list(results) == ["frozen", "no-gat"] and results["no-gat"]["steps"] == 2
     card = json.loads((out / "no-gat/checkpoint/config.json").read_text())

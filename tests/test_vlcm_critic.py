@@ -11,7 +11,7 @@ import torch
 
 from marl_vlcm import cli
 from marl_vlcm.critics import make_critic
-from marl_vlcm.critics.vlcm.checkpoint import load_trainable_state
+from marl_vlcm.critics.checkpoint import load_trainable_state
 from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 from marl_vlcm.keys import STATE_VALUE, VALUE_TARGET
@@ -19,7 +19,7 @@ from marl_vlcm.keys import STATE_VALUE, VALUE_TARGET
 SMALL_MODEL = ["model.gat_hidden=32", "model.gat_heads=2"]
 SMALL_CRITIC = [f"critic.{o}" for o in SMALL_MODEL]  # the same, for a critic without a checkpoint
 TINY_TRAIN = ["total_frames=160", "frames_per_batch=80", "env.num_envs=4", "env.max_steps=10", "logger.wandb=false",
-              "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "eval.episodes=0", "preset=vlcm"]
+              "algorithm.epochs=1", "algorithm.minibatches=2", "actor.hidden=[16]", "eval.episodes=0"]
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +37,9 @@ def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def pretrained_lora(pretrained: Path) -> Path:
-    """The same, in ``lora`` mode (adapters in the checkpoint)."""
+    """The same, with LoRA adapters (in the checkpoint)."""
     run = pretrained.parent.parent / "pretrain-lora"
-    cli.main(["pretrain", f"data.train=[{pretrained.parent.parent / 'data'}]", f"run_dir={run}", "model.mode=lora",
+    cli.main(["pretrain", f"data.train=[{pretrained.parent.parent / 'data'}]", f"run_dir={run}", "model.adapters=lora",
               "data.clip.horizon=4", "data.workers=0", "batch_size=4", "micro_batch=2", "steps=2", "stats_clips=16",
               "logger.wandb=false", *SMALL_MODEL])
     return run / "checkpoint"
@@ -193,17 +193,18 @@ def test_bad_critic_settings_are_refused(pretrained: Path, tmp_path: Path) -> No
     with pytest.raises(ValueError, match="must not see a_t"):
         make_critic(VlcmCriticConfig(checkpoint=str(forward)), world)
     with pytest.raises(ValueError, match="algorithm.value_norm=true is invalid with critic=vlcm"):
-        cli_train_error(pretrained, [])
+        cli_train_error(pretrained, ["algorithm.value_norm=true"])
     with pytest.raises(ValueError, match="algorithm.gamma=0.9 is invalid"):
-        cli_train_error(pretrained, ["algorithm.value_norm=false", "algorithm.gamma=0.9"])
+        cli_train_error(pretrained, ["algorithm.gamma=0.9"])
     with pytest.raises(ValueError, match="renders no BEV frames"):
         make_train_env("vmas/balance", 2, bev_resolution=64)
-    with pytest.raises(ValueError, match="critic.mode='full' is invalid"):
+    with pytest.raises(ValueError, match="critic.mode='full' is invalid for critic=vlcm; valid: frozen, head, lora"):
         VlcmCriticConfig(mode="full")
+    assert train_config(pretrained, []).algorithm.value_norm is False  # critic=vlcm turns it off by itself
 
 
-def cli_train_error(checkpoint: Path, overrides: list[str]) -> None:
-    """Build the trainer directly (Hydra would turn the error into an exit code)."""
+def train_config(checkpoint: Path, overrides: list[str]):
+    """The ``train`` config Hydra composes for ``critic=vlcm critic.checkpoint=...`` and ``overrides``."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
@@ -211,9 +212,16 @@ def cli_train_error(checkpoint: Path, overrides: list[str]) -> None:
 
     cli._register(train)
     args = ["env=offroad-3ag", "critic=vlcm", f"critic.checkpoint={checkpoint}", "run_dir=/tmp/unused",
-            *[a for a in TINY_TRAIN if not a.startswith("preset")], *overrides]
+            *TINY_TRAIN, *overrides]
     with initialize_config_module(config_module="marl_vlcm.conf", version_base="1.3"):
-        train.Trainer(OmegaConf.to_object(compose("train", overrides=args)))
+        return OmegaConf.to_object(compose("train", overrides=args))
+
+
+def cli_train_error(checkpoint: Path, overrides: list[str]) -> None:
+    """Build the trainer directly (Hydra would turn the error into an exit code)."""
+    from marl_vlcm.jobs import train
+
+    train.Trainer(train_config(checkpoint, overrides))
 
 
 def modes_critic(name: str, mode: str, checkpoint: Path | None = None, **cfg_overrides):

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from marl_vlcm import cli, hub
-from marl_vlcm.critics.vlcm import checkpoint as ckpt
+from marl_vlcm.critics import checkpoint as ckpt
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
@@ -34,9 +34,9 @@ def batch(tmp_path_factory: pytest.TempPathFactory) -> TensorDict:
     return collate_clips(clips[:3])
 
 
-def trained(mode: str) -> VisionLanguageCritic:
+def trained(adapters: str) -> VisionLanguageCritic:
     torch.manual_seed(0)
-    model = VisionLanguageCritic(VlcmModelConfig(mode=mode, **SMALL)).eval()
+    model = VisionLanguageCritic(VlcmModelConfig(adapters=adapters, **SMALL)).eval()
     with torch.no_grad():  # off their init (LoRA's B starts at zero), so that a reload means something
         for p in model.parameters():
             if p.requires_grad:
@@ -73,7 +73,7 @@ def test_folder_round_trip_gives_identical_outputs(lora_dir, batch: TensorDict) 
 
 
 def test_frozen_model_has_no_adapter_folder(batch: TensorDict, tmp_path: Path) -> None:
-    model = trained("frozen")
+    model = trained("none")
     model.save_pretrained(tmp_path / "frozen")
     assert not (tmp_path / "frozen/adapter").exists()
     assert torch.equal(values(VisionLanguageCritic.from_pretrained(tmp_path / "frozen"), batch), values(model, batch))

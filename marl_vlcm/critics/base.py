@@ -3,7 +3,8 @@
 A critic is a ``TensorDictModuleBase`` that reads the keys it declares in ``in_keys`` and writes
 ``("agents", "state_value")`` of shape ``[*B, n_agents, 1]``. MAPPO only ever calls
 :meth:`Critic.forward` (inside the loss, with gradient) and :meth:`Critic.estimate_values` (once per
-collected batch, without gradient, for GAE), so a critic is swapped by config alone.
+collected batch, without gradient, for GAE), so a critic is swapped by config alone. What a critic's
+checkpoints hold, its pretrained value model, is :mod:`marl_vlcm.critics.pretrained`'s contract.
 """
 
 from __future__ import annotations

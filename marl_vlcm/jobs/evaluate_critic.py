@@ -10,14 +10,18 @@ a critic is deployed to a new task), measured on the world's later episodes.
 
 ``prompt_swap=true`` also values every test clip of a world with task constraints under every other prompt
 of its family and under an empty prompt, against its exact counterfactual returns (:mod:`marl_vlcm.prompt_swap`).
-``checkpoint`` may also be a ``marl-vlcm pretrain-mlp`` checkpoint (the observation-MLP controls, with or
-without the one-hot constraint code), valued on the same clips with no interval: its PICP and MPIW are
-``NaN`` in ``evaluation.json`` (``"interval": false``) and ``n/a`` in the table, which is titled by the
-critic's kind, not as an MA-VLCM.
+``checkpoint`` is the checkpoint of any critic ``marl-vlcm pretrain critic=<name>`` trains: its
+``config.json`` names the critic (:func:`marl_vlcm.critics.checkpoint.checkpoint_critic`), whose pretrained
+model (:class:`~marl_vlcm.critics.pretrained.PretrainedCritic`, found in the critic registry) loads it, says
+how its clips are cut and values them. A critic without an interval (the observation-MLP controls, with or
+without the one-hot constraint code; a plugin critic's value model) is valued on the same clips: its PICP and
+MPIW are ``NaN`` in ``evaluation.json`` (``"interval": false``) and ``n/a`` in the table, which is titled by
+the critic's kind, not as an MA-VLCM.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import re
@@ -32,7 +36,7 @@ import torch
 from omegaconf import MISSING
 
 from marl_vlcm.io import atomic_path, read_json
-from marl_vlcm.prompt_swap import CSV_EMPTY, prompt_swap_results, prompt_swap_table
+from marl_vlcm.jobs.prompt_swap import CSV_EMPTY, prompt_swap_results, prompt_swap_table
 
 METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 
@@ -40,13 +44,15 @@ METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 @dataclass
 class EvaluateCriticConfig:
     """Attributes:
-        checkpoint: a pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``).
+        checkpoint: a pretrained critic's checkpoint folder (``<pretrain run_dir>/checkpoint``, of any
+            critic: its ``config.json`` names it) or hub id.
         splits: split name -> dataset (or split) directories, e.g. ``{id: [...], ood: [...]}``; a split given
             ``[]`` is left out (``splits.ood=[]``: no OOD split). ``splits={id: [...]}`` on the command line
             merges with the default splits (its ``ood`` stays), so drop one with ``splits.ood=[]``.
         clips: test clips per world, spread evenly over its episodes (anchors seeded per episode).
         batch_size: clips per forward (one "iteration" of the s/iteration column).
-        backbone: load the backbone from here instead of the checkpoint's (e.g. a local copy).
+        backbone: load the backbone from here instead of the checkpoint's (e.g. a local copy; an MA-VLCM's
+            only).
         bootstrap_resamples / confidence: the episode-bootstrap intervals of every figure (seeded by ``seed``).
         adapt_episodes: numbers ``k`` of a world's first episodes (by collection index) whose clips
             recalibrate its split-conformal margin (``0``: the checkpoint's ID margin); each ``k`` is
@@ -100,7 +106,7 @@ def metrics_with_ci(pred: np.ndarray, truth: np.ndarray, lower: np.ndarray, uppe
                     *, resamples: int, confidence: float, seed: int) -> dict[str, Any]:
     """:func:`value_metrics` plus ``ci`` (``{metric: [lo, hi]}``, the episode-bootstrap interval) and
     ``episodes`` (how many clusters the clips came from)."""
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     point = value_metrics(pred, truth, lower, upper)
     ci = cluster_bootstrap(lambda i: {k: v for k, v in value_metrics(pred[i], truth[i], lower[i], upper[i]).items()
@@ -118,61 +124,27 @@ def episode_index(meta: dict[str, Any]) -> int:
     return int(found.group(1))
 
 
-class ObservationCriticValues:
-    """A ``pretrain-mlp`` checkpoint as the value model of ``evaluate-critic``: the value of each clip's valued
-    step from the agents' observations and the steps left (and, for a ``constraint_code`` critic, the code of
-    the constraint the clip's prompt states; none for a prompt that states none). No interval: lower = upper."""
+def load_pretrained(checkpoint: str, backbone: str | None = None):
+    """The pretrained critic of a checkpoint folder or hub id, through the critic registry: the critic its
+    ``config.json`` names, loaded by that critic's pretrained model (``backbone``: an MA-VLCM's backbone
+    from another source), in eval mode; a ``ValueError`` when its tensors are not finite."""
+    from marl_vlcm.checkpoint import non_finite_tensors
+    from marl_vlcm.critics.checkpoint import checkpoint_critic, resolve
+    from marl_vlcm.critics.registry import pretrained_class
 
-    def __init__(self, directory: str) -> None:
-        from marl_vlcm.critics.mlp.config import MlpCriticConfig
-        from marl_vlcm.critics.mlp.model import ARCHITECTURE, ObservationValueNet, load_pretrained
-
-        saved, weights = load_pretrained(directory)
-        config = MlpCriticConfig(**{k: saved[k] for k in ARCHITECTURE if k in saved})
-        self.net = ObservationValueNet(config)
-        self.net.load_state_dict(weights)
-        self.net.eval()
-        training = saved.get("training", {})
-        kind = "mlp-observations" + ("+constraint-code" if config.constraints else "")
-        self.card = {"horizon": 1, "convention": "causal", "gamma": float(training.get("gamma", 0.99)),
-                     "actions": "current", "target": training.get("target"), "coverage": 0.9,
-                     "model": {"backbone": kind, "mode": "pretrain-mlp"}}
-
-    @torch.no_grad()
-    def estimates(self, batch) -> dict[str, torch.Tensor]:
-        """``{"value", "lower", "upper"}`` ``[B]`` of a collated clip batch."""
-        from marl_vlcm.envs.info import world_family
-        from marl_vlcm.envs.offroad.constraints import constraint_of_prompt
-
-        rows = torch.arange(batch.batch_size[0])
-        at = batch["value_index"]
-        obs, left, agents = batch["obs"][rows, at], batch["time_left"][rows, at], batch["agent_mask"]
-        prompts, worlds = batch.get_non_tensor("prompt"), batch.get_non_tensor("world")
-        values = []
-        for b in range(len(rows)):
-            family = self.net.family_index(world_family(worlds[b]))
-            code = constraint_of_prompt(prompts[b]) if self.net.constraints else None
-            values.append(self.net(self.net.features(obs[b], family, left[b], code), family, agents[b]))
-        value = torch.stack(values)
-        return {"value": value, "lower": value, "upper": value}
-
-
-def is_mlp_checkpoint(directory: str) -> bool:
-    """Whether ``directory`` holds a ``pretrain-mlp`` checkpoint (its config has the observation layout)."""
-    config = Path(directory) / "config.json"
-    try:
-        return config.is_file() and "obs_width" in json.loads(config.read_text())
-    except ValueError:  # not JSON: the MA-VLCM checks say so
-        return False
+    directory = resolve(checkpoint)
+    model = pretrained_class(checkpoint_critic(directory)).from_pretrained(
+        directory, overrides={"backbone": backbone} if backbone else None)
+    bad = non_finite_tensors(model.pretrained_state())
+    if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
+        raise ValueError(f"checkpoint {checkpoint} holds {len(bad)} non-finite tensor(s) ({', '.join(bad[:4])}); "
+                         "refusing to evaluate it")
+    return model.eval()
 
 
 def clip_estimates(model, batch) -> dict[str, torch.Tensor]:
-    """Value and interval ``[B]`` of each clip's valued step, from a VLCM or an :class:`ObservationCriticValues`."""
-    if isinstance(model, ObservationCriticValues):
-        return model.estimates(batch)
-    from marl_vlcm.critics.vlcm.model import clip_values
-
-    return clip_values(model(batch), batch["value_index"])
+    """Value and interval ``[B]`` of each clip's valued step (a pretrained critic's ``value_clips``)."""
+    return model.value_clips(batch)
 
 
 def held_out_anchors(episode, count: int, seed: int) -> list[int]:
@@ -190,6 +162,16 @@ def clip_allocation(episodes: int, clips: int, seed: int) -> np.ndarray:
     return counts
 
 
+def clip_config(card: dict[str, Any], seed: int, frames: bool = True):
+    """The clips of a pretrained critic whose :meth:`clip_settings` are ``card`` (``horizon``, ``convention``,
+    ``gamma``, ``actions``, ``constant_prompt``), for evaluation: no bootstrap, in order, seeded."""
+    from marl_vlcm.data import ClipConfig
+
+    return ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
+                      actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed,
+                      constant_prompt=card.get("constant_prompt"), frames=frames)
+
+
 @torch.no_grad()
 def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size: int, seed: int,
             adapt_first: int = 0, adapt_clips: int = 16) -> dict[str, Any]:
@@ -200,7 +182,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
     with arrays ``pred, truth, lower, upper`` (float) and ``episode`` (collection index) per clip."""
     from tqdm import tqdm
 
-    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips, episode_clips
+    from marl_vlcm.data import ClipDataset, collate_clips, episode_clips
 
     per_world: dict[str, dict[str, Any]] = {}
     seconds, batches = 0.0, 0
@@ -211,9 +193,7 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
         manifest = read_json(Path(directory) / "manifest.json")
         n_episodes = int(manifest["episodes"])
         counts = clip_allocation(n_episodes, clips, seed)
-        cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
-                         actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed,
-                         constant_prompt=card.get("constant_prompt"))
+        cfg = clip_config(card, seed, frames=getattr(model, "reads_frames", True))
         name = Path(directory).name
         if name in per_world:
             raise ValueError(f"{directory}: a second world named {name!r} in one split (its results would mix with "
@@ -268,7 +248,7 @@ def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int
     clip (the main table's) under every prompt of its family and under an empty prompt, with its exact
     counterfactual return (``card["gamma"]``) under each constraint. Returns ``(rows per world, the
     directories skipped for storing no decomposition)``; rows as :data:`marl_vlcm.prompt_swap.ROW_FIELDS`."""
-    from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips, episode_clips
+    from marl_vlcm.data import ClipDataset, collate_clips, episode_clips
     from marl_vlcm.data.counterfactual import (
         constraint_family,
         discounted_returns_under,
@@ -276,15 +256,15 @@ def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int
         prompt_under,
         recorded_constraint,
     )
-    from marl_vlcm.prompt_swap import EMPTY, ROW_FIELDS
+    from marl_vlcm.jobs.prompt_swap import EMPTY, ROW_FIELDS
 
     constant = card.get("constant_prompt")  # a critic pretrained without language reads its constant text only
     worlds, skipped = {}, []
     for directory in dirs:
         n_episodes = int(json.loads((Path(directory) / "manifest.json").read_text())["episodes"])
         counts = clip_allocation(n_episodes, clips, seed)
-        cfg = ClipConfig(horizon=card["horizon"], convention=card["convention"], gamma=card["gamma"],
-                         actions=card.get("actions", "current"), bootstrap=False, shuffle_buffer=0, seed=seed)
+        cfg = dataclasses.replace(clip_config(card, seed, frames=getattr(model, "reads_frames", True)),
+                                  constant_prompt=None)  # the prompts are set below
         rows: dict[str, list] = {k: [] for k in ROW_FIELDS}
         pending: list[tuple[dict[str, Any], dict[str, Any]]] = []
 
@@ -330,7 +310,7 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
     the test clips of its episodes from ``max(ks)`` on. The recalibration is split-conformal on the world's
     own clips: the interval widens (or narrows) by the conformal quantile of ``max(lower - y, y - upper)``."""
     from marl_vlcm.critics.vlcm.losses import conformal_margin
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     test, adapt = world["test"], world["adapt"]
     held = test["episode"] >= max(ks)
@@ -362,17 +342,23 @@ def adaptive_coverage(world: dict[str, Any], ks: list[int], coverage: float, *, 
 
 def validate(cfg: EvaluateCriticConfig) -> None:
     """Fail before any work (and before the CLI writes ``config.yaml``) on a count or seed out of range, a
-    dataset that does not exist, or a checkpoint that cannot be evaluated: not an MA-VLCM checkpoint, one
-    without its training card (a bare ``save_pretrained`` folder), or one with NaN or infinite weights."""
+    dataset that does not exist, or a checkpoint that cannot be evaluated: not a pretrained critic's, one of a
+    critic not registered (or without a pretrained model), one that does not say how its clips are cut (a bare
+    MA-VLCM ``save_pretrained`` folder), or one with NaN or infinite weights (its critic's
+    ``check_pretrained``)."""
+    from marl_vlcm.critics.checkpoint import checkpoint_critic
+    from marl_vlcm.critics.registry import pretrained_class
     from marl_vlcm.data import dataset_dirs
-    from marl_vlcm.hub import check_card, check_finite_weights, read_card
     from marl_vlcm.validation import check_positive, check_seed
 
     check_positive("batch_size", cfg.batch_size, "int")
     check_seed("seed", cfg.seed)
-    if Path(cfg.checkpoint).is_dir() and not is_mlp_checkpoint(cfg.checkpoint):  # a hub id: checked in run
-        check_card(cfg.checkpoint, read_card(cfg.checkpoint))
-        check_finite_weights(cfg.checkpoint)
+    if Path(cfg.checkpoint).is_dir():  # a hub id: checked in run, once loaded
+        critic = pretrained_class(checkpoint_critic(cfg.checkpoint))
+        critic.check_pretrained(cfg.checkpoint)
+        if cfg.backbone and critic.critic_name != "vlcm":
+            raise ValueError(f"backbone={cfg.backbone} is invalid with checkpoint={cfg.checkpoint}: a checkpoint of "
+                             f"critic {critic.critic_name!r}, which has no backbone (an MA-VLCM's setting)")
     splits = given_splits(cfg)
     if not splits:
         raise ValueError(f"splits={dict(cfg.splits)} is invalid: expected at least one split with a dataset "
@@ -398,48 +384,65 @@ def constraint_kinds() -> dict[str, str]:
     return {name: c.kind for name, c in CONSTRAINTS.items()}
 
 
+def too_small_for_adaptation(sources: dict[str, list[str]], ks: list[int]) -> tuple[list[str], set[str]]:
+    """``(warnings, directories)``: the worlds too small for the adaptation table (none of their episodes
+    left to test after the first ``max(ks)``), which get none (said so, and printed); the rest do."""
+    warnings, too_small = [], set()
+    for directory in (d for dirs in sources.values() for d in dirs):
+        episodes = read_json(Path(directory) / "manifest.json")["episodes"]
+        if ks and episodes <= ks[-1]:
+            too_small.add(directory)
+            warnings.append(f"{directory}: {episodes} episodes leave none to test after the first {ks[-1]}: "
+                            f"no adaptive coverage (collect more episodes, or lower adapt_episodes)")
+    for warning in warnings:
+        print(f"warning: {warning}")
+    return warnings, too_small
+
+
+def write_outputs(out: Path, results: dict[str, Any], rows: list[tuple], swap_rows: list[tuple],
+                  scatter: dict[str, tuple[np.ndarray, np.ndarray]]) -> str:
+    """``evaluation.json``, ``predictions.csv`` (one row per test clip), ``prompt_swap.csv`` (one row per test
+    clip and prompt, with a prompt swap), ``table.md`` and ``values.png`` in ``out``; returns the table."""
+    from marl_vlcm.plots import plot_value_scatter
+
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / "evaluation.json") as tmp:
+        tmp.write_text(json.dumps(results, indent=1))
+    with atomic_path(out / "predictions.csv") as tmp:  # for analyses beyond the table
+        tmp.write_text("split,world,truth,pred,lower,upper,episode\n"
+                       + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n"
+                                 for s, w, t, p, lo, hi, e in rows))
+    if swap_rows:
+        fields = ("clip", "episode", "constraint", "true_constraint", "value", "truth")
+        with atomic_path(out / "prompt_swap.csv") as tmp:
+            tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(
+                f"{s},{w},{c},{e},{k or CSV_EMPTY},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
+                for c, e, k, t, v, y in zip(*(r[f] for f in fields))))
+    table = table_ii(results)
+    if any("prompt_swap" in entry for entry in results["splits"].values()):
+        table += "\n\n" + prompt_swap_table(results)
+    with atomic_path(out / "table.md") as tmp:
+        tmp.write_text(table + "\n")
+    plot_value_scatter(scatter, out / "values.png")
+    return table
+
+
 def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
-    from marl_vlcm.checkpoint import non_finite_tensors
-    from marl_vlcm.critics.vlcm.checkpoint import write_model_card
-    from marl_vlcm.critics.vlcm.model import load_critic
     from marl_vlcm.data import dataset_dirs
     from marl_vlcm.envs.info import world_family
-    from marl_vlcm.hub import check_card
-    from marl_vlcm.plots import plot_value_scatter
 
     validate(cfg)
     sources = {split: dataset_dirs(dirs) for split, dirs in given_splits(cfg).items()}
     ks = sorted(cfg.adapt_episodes)
-    warnings, too_small = [], set()
-    for dirs in sources.values():  # a world too small for the adaptation gets none (said so), the rest do
-        for directory in dirs:
-            episodes = read_json(Path(directory) / "manifest.json")["episodes"]
-            if ks and episodes <= ks[-1]:
-                too_small.add(directory)
-                warnings.append(f"{directory}: {episodes} episodes leave none to test after the first {ks[-1]}: "
-                                f"no adaptive coverage (collect more episodes, or lower adapt_episodes)")
-    for warning in warnings:
-        print(f"warning: {warning}")
-    mlp = is_mlp_checkpoint(cfg.checkpoint)
-    if mlp:
-        model = ObservationCriticValues(cfg.checkpoint)
-        card = model.card
-    else:
-        overrides = {"backbone": cfg.backbone} if cfg.backbone else {}
-        model, card = load_critic(cfg.checkpoint, **overrides)
-        check_card(cfg.checkpoint, card)
-        bad = non_finite_tensors(model.trainable_state_dict())
-        if bad:  # a hub checkpoint, checked once loaded (a folder was checked by validate)
-            raise ValueError(f"checkpoint {cfg.checkpoint} holds {len(bad)} non-finite tensor(s) "
-                             f"({', '.join(bad[:4])}); "
-                             "refusing to evaluate it")
-        model.eval()
+    warnings, too_small = too_small_for_adaptation(sources, ks)
+    model = load_pretrained(cfg.checkpoint, cfg.backbone)
+    card = {**model.card, **model.clip_settings()}  # how it was trained, and how its clips are cut
     coverage = float(card.get("coverage", 0.9))
-    interval = not mlp  # a pretrain-mlp critic gives a value only (lower = upper): no PICP, no MPIW
+    interval = model.interval  # a critic without one gives a value only (lower = upper): no PICP, no MPIW
     figures = (lambda m: m) if interval else without_interval
     boot = {"resamples": cfg.bootstrap_resamples, "confidence": cfg.confidence, "seed": cfg.seed}
-    results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "backbone": card["model"]["backbone"],
-                               "mode": card["model"]["mode"], "convention": card["convention"],
+    results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "critic": model.critic_name, **model.describe(),
+                               "convention": card["convention"],
                                "target": card.get("target"), "coverage": coverage, "interval": interval,
                                "bootstrap": {"unit": "episode", "resamples": cfg.bootstrap_resamples,
                                              "confidence": cfg.confidence, "seed": cfg.seed},
@@ -481,31 +484,12 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
             if swap_worlds:
                 results["splits"][split]["prompt_swap"] = prompt_swap_results(swap_worlds, constraint_kinds(), **boot)
                 swap_rows += [(split, name, rows) for name, rows in swap_worlds.items()]
-    out = Path(cfg.run_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / "evaluation.json") as tmp:
-        tmp.write_text(json.dumps(results, indent=1))
-    with atomic_path(out / "predictions.csv") as tmp:  # one row per test clip, for analyses beyond the table
-        tmp.write_text("split,world,truth,pred,lower,upper,episode\n"
-                       + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n"
-                                 for s, w, t, p, lo, hi, e in rows))
-    if swap_rows:  # one row per (test clip, prompt) of the prompt swap
-        with atomic_path(out / "prompt_swap.csv") as tmp:
-            tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(
-                f"{s},{w},{c},{e},{k or CSV_EMPTY},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
-                for c, e, k, t, v, y in zip(*(r[f] for f in ("clip", "episode", "constraint", "true_constraint",
-                                                              "value", "truth")))))
-    table = table_ii(results)
-    if any("prompt_swap" in entry for entry in results["splits"].values()):
-        table += "\n\n" + prompt_swap_table(results)
-    with atomic_path(out / "table.md") as tmp:
-        tmp.write_text(table + "\n")
-    plot_value_scatter(scatter, out / "values.png")
-    # the checkpoint's model card gets its Table II (unless evaluated on another backbone; an MLP has none)
-    if not cfg.backbone and not mlp:
+    table = write_outputs(Path(cfg.run_dir), results, rows, swap_rows, scatter)
+    # the checkpoint keeps its Table II (the MA-VLCM's model card), unless evaluated on another backbone
+    if not cfg.backbone and Path(cfg.checkpoint).is_dir():
         try:
-            write_model_card(cfg.checkpoint, card, evaluation=table)
-        except OSError as error:  # e.g. a read-only hub cache
+            model.record_evaluation(cfg.checkpoint, table)
+        except OSError as error:  # e.g. a read-only folder
             print(f"model card of {cfg.checkpoint} not updated: {error}")
     print(table)
     return results
@@ -524,7 +508,7 @@ def without_interval(m: dict[str, Any]) -> dict[str, Any]:
 def with_ci(m: dict[str, Any], key: str, sign: str = "", interval: bool = True) -> str:
     """``value [lo, hi]`` of one figure of a metrics dict (the value alone when there is no interval; ``n/a``
     for MPIW and PICP of a critic without an interval)."""
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     if not interval and key in INTERVAL_METRICS:
         return "n/a"
@@ -532,12 +516,15 @@ def with_ci(m: dict[str, Any], key: str, sign: str = "", interval: bool = True) 
 
 
 def table_title(results: dict[str, Any]) -> str:
-    """The table's title: ``MA-VLCM <backbone>`` for an MA-VLCM, the critic's kind (``mlp-observations``)
-    with ``no interval`` for a critic without one."""
+    """The table's title: the critic's kind (``MA-VLCM <backbone>`` with its adapters for an MA-VLCM,
+    ``mlp-observations`` for the MLP control), with ``no interval`` for a critic without one."""
     clips = f"{results['convention']} clips"
+    kind = results.get("kind") or f"MA-VLCM {results.get('backbone')}"  # evaluations written before ``kind``
+    adapters = results.get("adapters", results.get("mode"))
+    details = f"adapters {adapters}, {clips}" if adapters is not None else clips
     if results.get("interval", True):
-        return f"MA-VLCM {results['backbone']} ({results['mode']}, {clips})"
-    return f"{results['backbone']} critic ({results['mode']}, {clips}; no interval: PICP and MPIW n/a)"
+        return f"{kind} ({details})"
+    return f"{kind} critic ({details}; no interval: PICP and MPIW n/a)"
 
 
 def table_ii(results: dict[str, Any]) -> str:

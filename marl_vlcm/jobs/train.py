@@ -36,6 +36,7 @@ from marl_vlcm.checkpoint import (
     wrapped_layout_keys,
 )
 from marl_vlcm.critics import critic_names, make_critic
+from marl_vlcm.critics.modes import legacy_critic_dict
 from marl_vlcm.critics.registry import critic_env_kwargs
 from marl_vlcm.envs.torchrl_env import BACKENDS, episode_limit, make_train_env, train_env_names, world_info
 from marl_vlcm.io import atomic_path, remove_stale_temps
@@ -69,7 +70,11 @@ def check_resume(cfg: TrainConfig) -> None:
     if trained_in != runs_in:  # bf16 and fp32 runs part after one step: the resumed run would be neither
         raise ValueError(f"{path} was trained in {trained_in}, but precision={cfg.precision} runs in {runs_in} on "
                          f"device={cfg.device} here; resume with precision={trained_in}")
-    differences = config_differences(state["config"], asdict(cfg), RESUME_MAY_CHANGE, default_values(cfg))
+    saved, new = dict(state["config"]), asdict(cfg)
+    for config in (saved, new):  # a deprecated critic word (the MLP's ``frozen``) is compared as today's
+        if isinstance(config.get("critic"), dict):
+            config["critic"] = legacy_critic_dict(config["critic"])
+    differences = config_differences(saved, new, RESUME_MAY_CHANGE, default_values(cfg))
     if differences:
         raise ValueError(f"resume=true: the config differs from the one {path} was trained with in "
                          f"{len(differences)} field(s) that must match: " + "; ".join(differences)
@@ -95,6 +100,18 @@ def validate(cfg: TrainConfig) -> None:
             raise ValueError(f"{key}={value} is invalid: expected a positive integer")
     check_ranges(cfg)
     check_collector(cfg.collector)
+    check_budgets(cfg)
+    check_collector_installed(cfg.collector)
+    check_device(cfg.device)
+    check_critic = getattr(cfg.critic, "check", None)  # the critic's own values and checkpoint kind
+    if callable(check_critic):
+        check_critic()
+    if cfg.resume:
+        check_resume(cfg)
+
+
+def check_budgets(cfg: TrainConfig) -> None:
+    """Batches that split evenly over envs, minibatches and chunks, and budgets that nothing cuts or rounds."""
     envs = collector_envs(cfg.collector, cfg.env.num_envs)
     per = "collector.nodes" if cfg.collector.backend == "ray" else "collector.workers"
     check_multiple("frames_per_batch", cfg.frames_per_batch, f"env.num_envs * {per}", envs)
@@ -119,13 +136,6 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.env.max_steps is not None and both is not None and both != cfg.env.max_steps:
         raise ValueError(f"env.max_steps={cfg.env.max_steps} and env.overrides.max_steps={both} disagree; valid: "
                          "set the episode limit once, as env.max_steps")
-    check_collector_installed(cfg.collector)
-    check_device(cfg.device)
-    check_critic = getattr(cfg.critic, "check", None)  # the critic's own values and checkpoint kind
-    if callable(check_critic):
-        check_critic()
-    if cfg.resume:
-        check_resume(cfg)
 
 
 def check_ranges(cfg: TrainConfig) -> None:
@@ -156,10 +166,11 @@ class _EnvFactory:
     and Ray actors)."""
 
     def __init__(self, name: str, num_envs: int, kwargs: dict[str, Any], actor) -> None:
-        self.name, self.num_envs, self.kwargs, self.actor = name, num_envs, dict(kwargs), actor
+        # not ``self.kwargs``: TorchRL's collectors pass a factory's ``kwargs`` attribute to its call
+        self.name, self.num_envs, self.env_kwargs, self.actor = name, num_envs, dict(kwargs), actor
 
     def __call__(self):
-        return add_actor_inputs(make_train_env(self.name, self.num_envs, **self.kwargs), self.actor)
+        return add_actor_inputs(make_train_env(self.name, self.num_envs, **self.env_kwargs), self.actor)
 
 
 class Trainer:
@@ -213,9 +224,6 @@ class Trainer:
     def _make_collector(self, env):
         cfg = self.cfg
         make = _EnvFactory(cfg.env.name, cfg.env.num_envs, self.collect_kwargs, self.actor)
-        if cfg.collector.backend == "local":  # MultiSyncCollector's workers take the closure (as before)
-            make = lambda: add_actor_inputs(  # noqa: E731
-                make_train_env(cfg.env.name, cfg.env.num_envs, **self.collect_kwargs), self.actor)
         return make_collector(cfg.collector, make, self.actor, cfg.frames_per_batch, device=cfg.device,
                               seed=cfg.seed + 7919 * self.iteration, env=env)
 

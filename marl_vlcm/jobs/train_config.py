@@ -9,6 +9,7 @@ from omegaconf import MISSING
 
 from marl_vlcm.algorithms.actor import ActorConfig
 from marl_vlcm.algorithms.mappo import MappoConfig
+from marl_vlcm.metrics_logger import LoggerConfig
 
 
 @dataclass
@@ -57,15 +58,6 @@ class CollectorConfig:
     nodes: int = 1
     cpus_per_node: float = 1.0
     ray_address: str | None = None
-
-
-@dataclass
-class LoggerConfig:
-    """CSV always; wandb offline unless ``wandb_mode=online``."""
-
-    wandb: bool = True
-    wandb_mode: str = "offline"
-    project: str = "marl-vlcm"
 
 
 @dataclass
@@ -132,7 +124,7 @@ def register_configs() -> None:
     """Register the train config and its groups (``env``, ``critic``) with Hydra's ConfigStore."""
     from hydra.core.config_store import ConfigStore
 
-    from marl_vlcm.critics.registry import critic_config_class, critic_names
+    from marl_vlcm.critics.registry import critic_names, critic_option
     from marl_vlcm.envs.torchrl_env import train_env_names
 
     store = ConfigStore.instance()
@@ -140,5 +132,5 @@ def register_configs() -> None:
     for name in train_env_names():
         group, _, option = f"env/{name}".rpartition("/")
         store.store(group=group, name=option, node=EnvConfig(name=name), package="env")
-    for name in critic_names():
-        store.store(group="critic", name=name, node=critic_config_class(name))
+    for name in critic_names():  # a critic's own settings of MAPPO come with it (critic=vlcm: value_norm=false)
+        store.store(group="critic", name=name, **critic_option(name))

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import ClassVar
+
+from marl_vlcm.critics.checkpoint import CONFIG, WEIGHTS, read_checkpoint_config  # noqa: F401  (re-exported)
+from marl_vlcm.critics.modes import check_critic_mode
 
 INPUTS = ("state", "observations")
-CONFIG, WEIGHTS = "config.json", "model.safetensors"
+# what MAPPO trains of an MLP critic (``critic.mode``, :mod:`marl_vlcm.critics.modes`)
+MODES = ("full", "head", "frozen")
 
 
 @dataclass
@@ -30,10 +34,16 @@ class MlpCriticConfig:
         constraints: names of task constraints (Offroad's); non-empty, each agent's features also carry the
             one-hot code of the world's constraint among them (zeros where none is given): the structured
             alternative to stating the constraint in a prompt (``pretrain-mlp constraint_code=true``).
-        checkpoint: a ``marl-vlcm pretrain-mlp`` checkpoint directory (``config.json`` +
-            ``model.safetensors``): the critic starts from its weights and takes its architecture
-            (``inputs``, ``hidden``, ``activation``, the layout); MAPPO then keeps training it at ``lr``.
+        checkpoint: a ``marl-vlcm pretrain critic=mlp`` (``pretrain-mlp``) checkpoint directory
+            (``config.json`` + ``model.safetensors``): the critic starts from its weights and takes its
+            architecture (``inputs``, ``hidden``, ``activation``, the layout).
+        mode: what MAPPO trains (:mod:`marl_vlcm.critics.modes`): ``full`` (every weight, at ``lr``),
+            ``head`` (the last linear layer only) or ``frozen`` (nothing: the pretrained critic as it is);
+            ``head`` and ``frozen`` need a ``checkpoint``.
+        frozen: deprecated: ``critic.frozen=true`` is ``critic.mode=frozen`` (``None``: unset).
     """
+
+    MODES: ClassVar[tuple[str, ...]] = MODES
 
     name: str = "mlp"
     hidden: list[int] = field(default_factory=lambda: [256, 256])
@@ -47,14 +57,24 @@ class MlpCriticConfig:
     time_left: bool = True
     constraints: list[str] = field(default_factory=list)
     checkpoint: str | None = None
-    frozen: bool = False
+    mode: str = "full"
+    frozen: bool | None = None
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUTS:
             raise ValueError(f"critic.inputs={self.inputs!r} is invalid; valid: {', '.join(INPUTS)}")
-        if self.frozen and self.checkpoint is None:
-            raise ValueError("critic.frozen=true needs critic.checkpoint (a marl-vlcm pretrain-mlp checkpoint): a "
-                             "frozen critic from scratch would value every state with random weights")
+        if self.frozen is not None:
+            warnings.warn("critic.frozen is deprecated: critic.frozen=true is critic.mode=frozen", DeprecationWarning,
+                          stacklevel=3)
+            if self.frozen and self.mode not in ("full", "frozen"):
+                raise ValueError(f"critic.frozen=true (deprecated: critic.mode=frozen) contradicts "
+                                 f"critic.mode={self.mode}; set critic.mode only")
+            self.mode, self.frozen = "frozen" if self.frozen else self.mode, None
+        check_critic_mode(self.name, self.mode, self.MODES)
+        if self.mode != "full" and self.checkpoint is None:
+            raise ValueError(f"critic.mode={self.mode} needs critic.checkpoint (a marl-vlcm pretrain critic=mlp "
+                             "checkpoint): a critic from scratch that does not train in full would value states "
+                             "with random weights")
 
     def check(self) -> None:
         """Before any work: a positive ``lr`` and, when set, a ``checkpoint`` that is a pretrain-mlp one."""
@@ -64,24 +84,3 @@ class MlpCriticConfig:
         if self.checkpoint is not None:
             read_checkpoint_config(self.checkpoint)
 
-
-def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
-    """The ``config.json`` of a ``marl-vlcm pretrain-mlp`` checkpoint directory; a ``FileNotFoundError`` or
-    ``ValueError`` names the directory and says what it is instead (an MA-VLCM checkpoint: ``critic=vlcm``)."""
-    from marl_vlcm.hub import FORMAT
-    from marl_vlcm.io import read_json
-
-    directory = Path(directory)
-    missing = [name for name in (CONFIG, WEIGHTS) if not (directory / name).is_file()]
-    if missing:
-        raise FileNotFoundError(f"critic.checkpoint={directory} is not a pretrain-mlp checkpoint: missing "
-                                f"{', '.join(missing)}")
-    config = read_json(directory / CONFIG)
-    if isinstance(config, dict) and config.get("format") == FORMAT:
-        raise ValueError(f"critic.checkpoint={directory} is an MA-VLCM checkpoint (marl-vlcm pretrain), not a "
-                         "pretrain-mlp one: use critic=vlcm for it, or give critic=mlp a marl-vlcm pretrain-mlp "
-                         "checkpoint (<run_dir>/checkpoint)")
-    if not isinstance(config, dict) or not {"inputs", "hidden", "training"} <= set(config):
-        raise ValueError(f"critic.checkpoint={directory} is not a pretrain-mlp checkpoint: {directory / CONFIG} "
-                         "lacks its architecture (inputs, hidden) and training record")
-    return config

@@ -1,23 +1,25 @@
 """The learned centralized critic: ``V(state)`` (or ``V(observations)``) for every agent.
 
-``critic.checkpoint=DIR`` starts it from a ``marl-vlcm pretrain-mlp`` checkpoint: ``config.json`` (the
-architecture and how it was trained) and ``model.safetensors`` (weights only: loading runs no code).
+``critic.checkpoint=DIR`` starts it from a ``marl-vlcm pretrain critic=mlp`` (``pretrain-mlp``) checkpoint:
+``config.json`` (the architecture and how it was trained) and ``model.safetensors`` (weights only: loading
+runs no code). :class:`ObservationValueNet` is the MLP's pretrained model (what ``evaluate-critic`` values clips
+with), an MLP on the env's state one a checkpoint may also hold (:func:`save_pretrained`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from marl_vlcm.critics import checkpoint as files
 from marl_vlcm.critics.base import Critic
-from marl_vlcm.critics.mlp.config import CONFIG, WEIGHTS, MlpCriticConfig
+from marl_vlcm.critics.mlp.config import MlpCriticConfig
+from marl_vlcm.critics.pretrained import PretrainedCritic
 from marl_vlcm.envs.info import WorldInfo
-from marl_vlcm.io import atomic_path
 from marl_vlcm.keys import OBSERVATION, STATE, STATE_VALUE
 from marl_vlcm.nn import activation_class, mlp
 
@@ -28,8 +30,9 @@ ARCHITECTURE = ("hidden", "activation", "per_agent_heads", "orthogonal_init", "i
                 "time_left", "constraints")
 
 
-class ObservationValueNet(nn.Module):
-    """Team-size-invariant value of a team from its agents' observations (a Deep Sets MLP).
+class ObservationValueNet(PretrainedCritic):
+    """Team-size-invariant value of a team from its agents' observations (a Deep Sets MLP): the MLP's
+    pretrained model.
 
     Per agent: ``[o^i zero-padded to obs_width, one-hot world family, min(time_left / 500, 1)]`` (and the
     one-hot code of the task constraint among ``constraints``, when the config lists some),
@@ -38,8 +41,15 @@ class ObservationValueNet(nn.Module):
     ``head * value_scale + value_shift`` (the return's own scale).
     """
 
+    critic_name = "mlp"
+    config_class = MlpCriticConfig
+
     def __init__(self, cfg: MlpCriticConfig) -> None:
-        super().__init__()
+        super().__init__(cfg)
+        if cfg.inputs != "observations":
+            raise ValueError(f"critic.inputs={cfg.inputs!r}: the MLP's pretrained model reads the agents' "
+                             "observations (critic.inputs=observations); an MLP on the env's state values no clip "
+                             "of the dataset, which records no state")
         if not cfg.hidden:
             raise ValueError("critic.hidden=[] is invalid with critic.inputs=observations: expected >= 1 layer")
         self.obs_width, self.families, self.time_left = cfg.obs_width, list(cfg.families), cfg.time_left
@@ -94,6 +104,47 @@ class ObservationValueNet(nn.Module):
             pooled = (h * weight).sum(-2) / weight.sum(-2).clamp(min=1.0)
         return self.head(pooled).squeeze(-1) * self.value_scale + self.value_shift
 
+    # -- the pretrained-critic contract ------------------------------------------------------------------
+    def value_states(self, states) -> torch.Tensor:
+        """``[B]`` values of dataset states (:func:`~marl_vlcm.critics.pretrained.states_at`): from the
+        observations and the steps left, and for a ``constraints`` critic the code of the constraint each
+        state's prompt states (none for a prompt that states none)."""
+        from marl_vlcm.envs.info import world_family
+        from marl_vlcm.envs.offroad.constraints import constraint_of_prompt
+
+        prompts, worlds = states.get_non_tensor("prompt"), states.get_non_tensor("world")
+        obs, left, agents = states["obs"], states["time_left"], states["agent_mask"]
+        values = []
+        for b in range(states.batch_size[0]):
+            family = self.family_index(world_family(worlds[b]))
+            code = constraint_of_prompt(prompts[b]) if self.constraints else None
+            values.append(self(self.features(obs[b], family, left[b], code), family, agents[b]))
+        return torch.stack(values)
+
+    def set_value_statistics(self, mean: float, std: float) -> None:
+        self.value_shift.fill_(mean)
+        self.value_scale.fill_(std)
+
+    def clip_settings(self) -> dict[str, Any]:
+        """One step per clip, with its own action (which it does not read), at the training discount."""
+        return {**super().clip_settings(), "actions": "current"}
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "mlp-observations" + ("+constraint-code" if self.constraints else "")}
+
+    def config_dict(self) -> dict[str, Any]:
+        """The architecture fields (:data:`ARCHITECTURE`): a checkpoint fixes these, not the run's ``lr``."""
+        return {k: getattr(self.cfg, k) for k in ARCHITECTURE}
+
+    @classmethod
+    def check_pretrained(cls, directory: str | Path) -> dict[str, Any]:
+        config = files.read_checkpoint_config(directory)
+        if config.get("inputs") != "observations":
+            raise ValueError(f"{directory} holds an MLP on the env's state (inputs={config.get('inputs')!r}): it "
+                             "values no clip of the dataset, which records the agents' observations only")
+        files.check_finite_weights(directory)
+        return config
+
 
 class MlpCritic(Critic):
     """``inputs=state``: reads ``"state"`` ``[*B, state_dim]``; ``inputs=observations``: reads
@@ -127,14 +178,18 @@ class MlpCritic(Critic):
             except RuntimeError as exc:
                 raise ValueError(f"critic.checkpoint={cfg.checkpoint} does not fit env={world.name!r} "
                                  f"(state_dim={world.state_dim}): {exc}") from exc
-        if cfg.frozen:
+        if cfg.mode != "full":  # head: the last linear layer trains; frozen: nothing
             self.net.requires_grad_(False)
+            if cfg.mode == "head":
+                last_linear(self.net).requires_grad_(True)
 
     def check_algorithm(self, algorithm) -> None:
-        if self.cfg.frozen and algorithm.value_norm:
-            raise ValueError("algorithm.value_norm=true is invalid with critic.frozen=true: a frozen critic predicts "
-                             "returns on its pretraining scale, which PopArt normalisation would misread; set "
-                             "algorithm.value_norm=false")
+        from marl_vlcm.critics.modes import PRETRAINED_SCALE
+
+        if self.cfg.mode in PRETRAINED_SCALE and algorithm.value_norm:
+            raise ValueError(f"algorithm.value_norm=true is invalid with critic.mode={self.cfg.mode}: the pretrained "
+                             "critic predicts returns on its pretraining scale, which PopArt normalisation would "
+                             "misread; set algorithm.value_norm=false")
 
     def forward(self, tensordict):
         if self.cfg.inputs == "state":
@@ -149,24 +204,26 @@ class MlpCritic(Critic):
         return tensordict
 
 
-def save_pretrained(directory: str | Path, net: nn.Module, cfg: MlpCriticConfig, training: dict[str, Any]) -> Path:
-    """Write ``config.json`` (the architecture fields of ``cfg`` and ``training``) and ``model.safetensors``."""
-    from safetensors.torch import save_file
+def last_linear(net: nn.Module) -> nn.Linear:
+    """The last linear layer of an MLP critic's network (``critic.mode=head`` trains it alone)."""
+    return [m for m in net.modules() if isinstance(m, nn.Linear)][-1]
 
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    config = {**{k: getattr(cfg, k) for k in ARCHITECTURE}, "training": training}
-    with atomic_path(directory / WEIGHTS) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
-    with atomic_path(directory / CONFIG) as tmp:
-        tmp.write_text(json.dumps(config, indent=1))
-    return directory
+
+def save_pretrained(directory: str | Path, net: nn.Module, cfg: MlpCriticConfig, training: dict[str, Any]) -> Path:
+    """Write a checkpoint of ``net`` (an :class:`ObservationValueNet`, or the MLP of an ``inputs=state``
+    critic) atomically: ``config.json`` (the architecture fields of ``cfg``, ``"critic": "mlp"`` and
+    ``training``) and ``model.safetensors`` (:mod:`marl_vlcm.critics.checkpoint`)."""
+    if isinstance(net, ObservationValueNet):
+        net.save_pretrained(directory, card=training)
+        return Path(directory)
+
+    def write(tmp: Path) -> None:
+        files.write_weights(tmp, net.state_dict())
+        files.write_config(tmp, "mlp", {k: getattr(cfg, k) for k in ARCHITECTURE}, training)
+
+    return files.write_atomically(directory, write)
 
 
 def load_pretrained(directory: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """``(config, state_dict)`` of a :func:`save_pretrained` directory (safetensors: no code runs)."""
-    from marl_vlcm.critics.mlp.config import read_checkpoint_config
-    from marl_vlcm.io import read_safetensors
-
-    config = read_checkpoint_config(directory)
-    return config, read_safetensors(Path(directory) / WEIGHTS)
+    return files.read_checkpoint_config(directory), files.read_weights(directory)

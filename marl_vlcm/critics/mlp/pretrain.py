@@ -1,4 +1,5 @@
-"""Pretraining of the observation-based MLP critic on the MA-VLCM's dataset and targets.
+"""Pretraining of the observation-based MLP critic on the MA-VLCM's dataset and targets (``marl-vlcm pretrain
+critic=mlp``, or its older name ``marl-vlcm pretrain-mlp``).
 
 The control that separates "pretrained" from "vision-language": the same episodes, team reward, discount
 and target as a VLCM (``like=<VLCM checkpoint>`` copies its card's data, ``gamma``, ``horizon`` and
@@ -28,11 +29,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_vlcm.critics.checkpoint import read_card
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
-from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+from marl_vlcm.critics.mlp.model import ObservationValueNet
 from marl_vlcm.data import ClipConfig, ClipDataset, dataset_dirs, discounted_returns
 from marl_vlcm.envs.info import world_family
-from marl_vlcm.hub import read_card
 from marl_vlcm.io import atomic_path
 from marl_vlcm.metrics import explained_variance, spearman
 
@@ -43,7 +44,7 @@ DEFAULTS: dict[str, Any] = {"gamma": 0.99, "horizon": 32, "target": "td"}
 
 @dataclass
 class MlpPretrainConfig:
-    """``marl-vlcm pretrain-mlp``.
+    """``marl-vlcm pretrain critic=mlp`` (``marl-vlcm pretrain-mlp``).
 
     Attributes:
         like: a ``marl-vlcm pretrain`` (MA-VLCM) checkpoint whose card's training data, ``gamma``,
@@ -60,7 +61,8 @@ class MlpPretrainConfig:
             Offroad constraint name, ``none`` included): the control that knows the constraint without words.
         steps / batch_size / lr: Adam steps on minibatches of states.
         seed: seeds the initialisation and the minibatches.
-        run_dir: the checkpoint goes to ``<run_dir>/checkpoint`` (``critic.checkpoint=`` that directory).
+        run_dir: the checkpoint goes to ``<run_dir>/checkpoint`` (``critic.checkpoint=`` that directory,
+            ``evaluate-critic checkpoint=`` too).
         overwrite: replace the run in ``run_dir`` (without it, a ``run_dir`` holding a run is refused).
     """
 
@@ -72,7 +74,7 @@ class MlpPretrainConfig:
     ema: float = 0.99
     critic: MlpCriticConfig = field(default_factory=lambda: MlpCriticConfig(inputs="observations", hidden=[128, 128]))
     constraint_code: bool = False
-    steps: int = 750  # the budget benchmarks/pretrain_budget.py --critic mlp chooses
+    steps: int = 750  # the budget `marl-vlcm pretrain-budget critic=mlp` chooses
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0
@@ -89,6 +91,22 @@ class MlpPretrainConfig:
         for key in ("steps", "batch_size", "horizon"):
             if getattr(self, key) is not None and getattr(self, key) < 1:
                 raise ValueError(f"{key}={getattr(self, key)} is invalid: expected an integer >= 1")
+
+    def validate(self) -> None:
+        """Fail before any work on a value out of range, missing data or a ``like`` that is not a checkpoint (the
+        run directory is checked by the CLI and by the ``pretrain`` job)."""
+        from marl_vlcm.validation import check_interval, check_positive, check_seed
+
+        check_seed("seed", self.seed)
+        check_positive("lr", self.lr, "learning rate")
+        if self.gamma is not None:  # None: the like card's (checked when it was trained) or the default
+            check_interval("gamma", self.gamma, 0.0, 1.0, low_open=True, high_open=False)
+        check_interval("ema", self.ema, 0.0, 1.0, low_open=False, high_open=True)
+        resolve(self)
+
+    def run(self) -> dict[str, Any]:
+        """Pretrain and write ``<run_dir>/checkpoint`` and ``<run_dir>/summary.json``; returns the summary."""
+        return run(self)
 
 
 def resolve(cfg: MlpPretrainConfig) -> dict[str, Any]:
@@ -230,7 +248,7 @@ def run(cfg: MlpPretrainConfig) -> dict[str, Any]:
     training = {**setting, "like": cfg.like, "constraint_code": cfg.constraint_code, "steps": cfg.steps,
                 "batch_size": cfg.batch_size, "lr": cfg.lr,
                 "ema": cfg.ema, "seed": cfg.seed, "states": int(sizes.sum()), **quality}
-    save_pretrained(run_dir / "checkpoint", net, critic, training)
+    net.save_pretrained(run_dir / "checkpoint", card=training)
     summary = {**training, "wall_s": time.perf_counter() - start, "history": history, "config": asdict(cfg)}
     with atomic_path(run_dir / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=1, default=str))

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
+from marl_vlcm.critics.modes import check_critic_mode, resolve_adapters
 from marl_vlcm.envs.info import world_family  # noqa: F401  (re-exported)
 
-MODES = ("frozen", "lora")  # the model's: whether it carries LoRA adapters
-CRITIC_MODES = ("frozen", "head", "lora")  # what MAPPO trains of a VLCM critic
+# what MAPPO trains of a VLCM critic (``critic.mode``, :mod:`marl_vlcm.critics.modes`): the backbone never trains
+CRITIC_MODES = ("frozen", "head", "lora")
 ATTENTION = ("sdpa", "eager")
 
 
@@ -20,7 +22,10 @@ class VlcmModelConfig:
             ``llava-onevision-0.5b``, ``llava-next-video-7b``, a hub id or a directory.
         backbone_revision: the hub revision (branch, tag or commit) of the backbone; checkpoints record the
             commit they were trained on, so a reloaded model gets the same weights.
-        mode: ``frozen`` (GAT, projection and heads train) or ``lora`` (plus LoRA adapters in the VLM).
+        adapters: what the model carries beside its own modules (graph, projection, embeddings and heads,
+            which always train in pretraining): ``none`` (the backbone as it is) or ``lora`` (LoRA adapters in
+            the VLM, trained too). See :mod:`marl_vlcm.critics.modes`.
+        mode: deprecated (``frozen`` -> ``adapters=none``, ``lora`` -> ``adapters=lora``): ``None``.
         lora_rank / lora_alpha / lora_dropout: LoRA settings (the paper's r=16, alpha=32).
         lora_layers: put adapters in the top ``lora_layers`` layers of the language model only (and none in
             the vision tower); ``None``: in every layer of both, as in the paper.
@@ -46,7 +51,8 @@ class VlcmModelConfig:
 
     backbone: str = "tiny"
     backbone_revision: str | None = None
-    mode: str = "frozen"
+    adapters: str = "none"
+    mode: str | None = None
     lora_rank: int = 16
     lora_alpha: int = 32
     lora_dropout: float = 0.0
@@ -66,8 +72,7 @@ class VlcmModelConfig:
     gradient_checkpointing: bool = False
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode={self.mode!r} is invalid; valid: {', '.join(MODES)}")
+        self.adapters, self.mode = resolve_adapters(self.adapters, self.mode), None
         if self.lora_layers is not None and self.lora_layers < 1:
             raise ValueError(f"lora_layers={self.lora_layers} is invalid; valid: a number of layers >= 1, "
                              "or None (all)")
@@ -81,6 +86,10 @@ class VlcmCriticConfig:
 
     Attributes:
         name: registry name.
+        algorithm_settings: (a class constant, not a field) what MAPPO must use with this critic, which
+            ``critic=vlcm`` sets in ``train`` (:func:`marl_vlcm.critics.registry.critic_option`): the VLCM
+            predicts discounted returns on its dataset's scale, so PopArt value normalisation is off
+            (:meth:`VlcmCritic.check_algorithm` refuses ``algorithm.value_norm=true`` given on the command line).
         checkpoint: a ``marl-vlcm pretrain`` checkpoint directory (``None``: an untrained model from
             ``model``, for smoke tests only). Must be trained on ``causal`` clips with ``previous`` actions.
         mode: what MAPPO trains (the backbone's own weights never train; the visual tokens are computed once
@@ -117,6 +126,9 @@ class VlcmCriticConfig:
             ``eager``: the plain matmul-softmax, for comparison).
     """
 
+    algorithm_settings: ClassVar[dict[str, Any]] = {"value_norm": False}
+    MODES: ClassVar[tuple[str, ...]] = CRITIC_MODES
+
     name: str = "vlcm"
     checkpoint: str | None = None
     mode: str = "frozen"
@@ -133,8 +145,7 @@ class VlcmCriticConfig:
     attn_implementation: str = "sdpa"
 
     def __post_init__(self) -> None:
-        if self.mode not in CRITIC_MODES:
-            raise ValueError(f"critic.mode={self.mode!r} is invalid; valid: {', '.join(CRITIC_MODES)}")
+        check_critic_mode(self.name, self.mode, self.MODES)
         if self.mode != "lora" and (self.lora_layers is not None or self.train_graph):
             raise ValueError(f"critic.lora_layers={self.lora_layers} / critic.train_graph={self.train_graph} are "
                              f"read in critic.mode=lora only; critic.mode={self.mode!r} trains "
@@ -165,10 +176,20 @@ class VlcmCriticConfig:
         for key in ("horizon", "bev_resolution", "window_batch"):
             check_positive(f"critic.{key}", getattr(self, key), "int")
         if self.checkpoint is not None:
-            from marl_vlcm.hub import check_mappo_checkpoint
+            from marl_vlcm.critics.checkpoint import check_mappo_checkpoint
 
             check_mappo_checkpoint(self.checkpoint)
 
     def env_kwargs(self) -> dict:
         """What the env must emit for this critic: BEV frames, the graph and the episode seed."""
         return {"bev_resolution": self.bev_resolution}
+
+
+def model_config(card: dict, **overrides) -> VlcmModelConfig:
+    """The :class:`VlcmModelConfig` of a checkpoint card, in today's words (a legacy ``model.mode`` is its
+    ``model.adapters``, :mod:`marl_vlcm.critics.modes`; cards written before ``time_left`` or ``input_norm``
+    existed describe models without them)."""
+    from marl_vlcm.critics.modes import legacy_model_dict
+
+    return VlcmModelConfig(**{"time_left": False, "input_norm": False, **legacy_model_dict(card["model"]),
+                              **overrides})

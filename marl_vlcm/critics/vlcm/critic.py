@@ -41,10 +41,10 @@ import torch
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 from marl_vlcm.critics.base import Critic
-from marl_vlcm.critics.vlcm.checkpoint import checkpoint_tokenizer, model_config
+from marl_vlcm.critics.checkpoint import check_mappo_checkpoint
+from marl_vlcm.critics.vlcm.config import model_config
 from marl_vlcm.critics.vlcm.losses import pinball_loss
-from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, load_weights
-from marl_vlcm.hub import check_mappo_checkpoint
+from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, checkpoint_tokenizer, load_weights
 from marl_vlcm.keys import ACTION, DONE, OBSERVATION, STATE_VALUE, VALUE_TARGET
 
 WINDOW, POSITION, CACHED = ("vlcm", "window"), ("vlcm", "position"), ("vlcm", "value")
@@ -96,9 +96,9 @@ class VlcmCritic(Critic):
             self.horizon, self.gamma = card["horizon"], card["gamma"]
             self.constant_prompt = card.get("constant_prompt")  # pretrained with the language removed
         lora = cfg.mode == "lora"
-        if cfg.checkpoint is None or (lora and model_cfg.mode != "lora"):
-            # no checkpoint, or a frozen one tuned by MAPPO: fresh adapters where ``lora_layers`` puts them
-            model_cfg.mode = "lora" if lora else "frozen"
+        if cfg.checkpoint is None or (lora and model_cfg.adapters != "lora"):
+            # no checkpoint, or one without adapters tuned by MAPPO: fresh adapters where ``lora_layers`` puts them
+            model_cfg.adapters = "lora" if lora else "none"
             model_cfg.lora_layers = cfg.lora_layers if lora else None
         # else the checkpoint's own architecture: a LoRA-pretrained VLCM keeps its adapters (frozen below, or
         # merged below the top ``lora_layers``)
@@ -192,7 +192,7 @@ class VlcmCritic(Critic):
         if algorithm.value_norm:
             raise ValueError("algorithm.value_norm=true is invalid with critic=vlcm: the VLCM predicts returns on "
                              "the dataset's scale, which PopArt normalisation would misread; set "
-                             "algorithm.value_norm=false (preset=vlcm does)")
+                             "algorithm.value_norm=false (critic=vlcm sets it unless the command line sets it)")
         if self.gamma is not None and abs(algorithm.gamma - self.gamma) > 1e-9:
             raise ValueError(f"algorithm.gamma={algorithm.gamma} is invalid with "
                              f"critic.checkpoint={self.cfg.checkpoint}:"

@@ -18,27 +18,28 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from huggingface_hub import ModelHubMixin
 from tensordict import TensorDict
 from torch import nn
 
-from marl_vlcm.critics.vlcm.backbones import BACKBONES, is_built, load_backbone
-from marl_vlcm.critics.vlcm.checkpoint import (
+from marl_vlcm.critics import checkpoint as files
+from marl_vlcm.critics.checkpoint import (
     FILE_ENTRIES,
+    FORMAT,
+    FORMAT_VERSION,
     TOKENIZER,
     backbone_fingerprint,
+    card_adapters,
     check_fingerprint,
-    checkpoint_tokenizer,
-    load_trainable_state,
-    model_config,
+    read_card,
     write_atomically,
     write_card,
     write_tensors,
 )
-from marl_vlcm.critics.vlcm.config import MODES, VlcmModelConfig, world_family  # noqa: F401  (re-exported)
+from marl_vlcm.critics.pretrained import PretrainedCritic
+from marl_vlcm.critics.vlcm.backbones import BACKBONES, SPECIAL_TOKENS, is_built, load_backbone
+from marl_vlcm.critics.vlcm.config import VlcmModelConfig, model_config, world_family  # noqa: F401  (re-exported)
 from marl_vlcm.envs.info import ObservationLayout
 from marl_vlcm.envs.registry import observation_layout
-from marl_vlcm.hub import FORMAT, FORMAT_VERSION, read_card, resolve
 
 # LoRA targets, as full-match regexes on module paths: the vision tower's and the LM's attention and MLP
 # projections only, so the VLCM's own modules (graph, projection, heads) never match.
@@ -243,21 +244,25 @@ class GraphEncoder(nn.Module):
         return (self.node_states(inputs) * weights).sum(2) / weights.sum(2).clamp(min=1.0)
 
 
-class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
+class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
                            tags=["ma-vlcm", "multi-agent-reinforcement-learning", "value-function"]):
-    """The MA-VLCM. Trainable: graph module, ``W_proj``, ``<OBS>`` and time embeddings, heads (and the
-    LoRA adapters in ``lora`` mode); the backbone's own weights are always frozen.
+    """The MA-VLCM, the ``vlcm`` critic's pretrained model. Trainable: graph module, ``W_proj``, ``<OBS>`` and
+    time embeddings, heads (and the LoRA adapters with ``adapters=lora``); the backbone's own weights are always
+    frozen.
 
-    Shared as the Hugging Face Hub shares models (``huggingface_hub.ModelHubMixin``):
+    Shared as the Hugging Face Hub shares models (:class:`~marl_vlcm.critics.pretrained.PretrainedCritic`):
     ``VisionLanguageCritic.from_pretrained(folder_or_hub_id, revision=...)``, ``save_pretrained(folder)`` and
-    ``push_to_hub(repo_id)``; the layout is described in :mod:`marl_vlcm.critics.vlcm.checkpoint`.
+    ``push_to_hub(repo_id)``; the layout is described in :mod:`marl_vlcm.critics.checkpoint`.
     ``card`` holds the training metadata saved with it (clip convention, horizon, gamma, data, recipe).
     """
 
+    critic_name = "vlcm"
+    config_class = VlcmModelConfig
+    interval = True
+    reads_frames = True
+
     def __init__(self, cfg: VlcmModelConfig, backbone=None, tokenizer=None, attn_implementation: str = "sdpa") -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.card: dict[str, Any] = {}
+        super().__init__(cfg)
         dtype = torch.bfloat16 if cfg.dtype == "bf16" else torch.float32
         self.backbone = backbone if backbone is not None else load_backbone(
             cfg.backbone, dtype=dtype, revision=cfg.backbone_revision, tokenizer=tokenizer,
@@ -265,7 +270,7 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         self.backbone.requires_grad_(False)
         if cfg.gradient_checkpointing:
             self.backbone.model.gradient_checkpointing_enable()
-        if cfg.mode == "lora":
+        if cfg.adapters == "lora":
             self._add_lora()
         width = self.backbone.hidden_size
         self.graph = GraphEncoder(cfg) if cfg.graph else None  # None: the no-GAT ablation
@@ -285,14 +290,15 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         self.register_buffer("conformal_margin", torch.zeros(families))
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
-    def _save_pretrained(self, save_directory: Path) -> None:
-        self.write_checkpoint(save_directory, self.card)
+    def write_pretrained(self, directory: Path, card: dict[str, Any]) -> None:
+        self.write_checkpoint(directory, card)
 
     def write_checkpoint(self, directory: str | Path, card: dict[str, Any]) -> Path:
         """Write every file of a checkpoint of this model, with the training metadata ``card`` (convention,
-        horizon, gamma, step, ...), into ``directory`` (not atomic: see :func:`save_critic`)."""
+        horizon, gamma, step, ...), into ``directory`` (not atomic: see :meth:`save_pretrained`)."""
         directory = Path(directory)
         cfg = asdict(self.cfg)
+        cfg.pop("mode", None)  # the deprecated word (``adapters`` says it)
         cfg["backbone_revision"] = (cfg.get("backbone_revision")
                                     or getattr(self.backbone.model.config, "_commit_hash", None))
         state = self.trainable_state_dict()
@@ -307,17 +313,55 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
         write_tensors(directory, state, lora_config)
         if is_built(self.backbone.name):  # built, not downloaded: the tokenizer travels with the checkpoint
             (directory / TOKENIZER).write_text(self.backbone.tokenizer.backend_tokenizer.to_str())
-        write_card(directory, {**card, "format": FORMAT, "format_version": FORMAT_VERSION, "model": cfg,
-                               "backbone_fingerprint": backbone_fingerprint(self.backbone)})
+        write_card(directory, {**card, "critic": self.critic_name, "format": FORMAT, "format_version": FORMAT_VERSION,
+                               "model": cfg, "backbone_fingerprint": backbone_fingerprint(self.backbone)})
         return directory
 
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: str | None = None, cache_dir: str | None = None,
                          force_download: bool = False, local_files_only: bool = False, token: str | bool | None = None,
-                         backbone=None, **model_overrides: Any) -> "VisionLanguageCritic":
-        directory = resolve(model_id, revision, cache_dir=cache_dir, force_download=force_download,
-                            local_files_only=local_files_only, token=token)
-        return load_critic(directory, backbone=backbone, **model_overrides)[0]
+                         backbone=None, overrides: dict[str, Any] | None = None,
+                         **model_overrides: Any) -> "VisionLanguageCritic":
+        directory = files.resolve(model_id, revision, cache_dir=cache_dir, force_download=force_download,
+                                  local_files_only=local_files_only, token=token)
+        return cls.load_pretrained(directory, {**(overrides or {}), **model_overrides}, backbone=backbone)
+
+    @classmethod
+    def load_pretrained(cls, directory: str | Path, overrides: dict[str, Any] | None = None,
+                        backbone=None) -> "VisionLanguageCritic":
+        """:func:`load_critic`'s model (``overrides``: of its :class:`VlcmModelConfig`)."""
+        return load_critic(directory, backbone=backbone, **(overrides or {}))[0]
+
+    @classmethod
+    def check_pretrained(cls, directory: str | Path) -> dict[str, Any]:
+        """The card of a checkpoint ``evaluate-critic`` can value clips with: it records how its clips are cut
+        (not a bare ``save_pretrained`` folder) and its weights are finite."""
+        card = files.check_card(directory, read_card(directory))
+        files.check_finite_weights(directory)
+        return card
+
+    # -- the pretrained-critic contract ------------------------------------------------------------------
+    def pretrained_state(self) -> dict[str, torch.Tensor]:
+        return self.trainable_state_dict()
+
+    def value_clips(self, clips: TensorDict) -> TensorDict:
+        """Each clip's value and calibrated interval at its ``value_index`` (its value under either
+        convention)."""
+        return clip_values(self(clips), clips["value_index"])
+
+    def clip_settings(self) -> dict[str, Any]:
+        """The clips of its card: convention, horizon, gamma, actions and the constant prompt, if any."""
+        card = self.card
+        return {"horizon": card["horizon"], "convention": card["convention"], "gamma": card["gamma"],
+                "actions": card.get("actions", "current"), "constant_prompt": card.get("constant_prompt")}
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": f"MA-VLCM {self.cfg.backbone}", "backbone": self.cfg.backbone,
+                "adapters": self.cfg.adapters}
+
+    def record_evaluation(self, directory: str | Path, table: str) -> None:
+        """The evaluation table goes into the checkpoint's model card (``README.md``)."""
+        files.write_model_card(directory, read_card(directory), evaluation=table)
 
     def _add_lora(self) -> None:
         from peft import LoraConfig, inject_adapter_in_model
@@ -494,8 +538,14 @@ class VisionLanguageCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
 def save_critic(directory: str | Path, model: VisionLanguageCritic, card: dict[str, Any]) -> Path:
     """Write a checkpoint of ``model`` with ``card`` (convention, horizon, gamma, step, ...) into ``directory``
     atomically (a sibling temp dir renamed into place); a full disk raises an ``OSError(ENOSPC)`` naming
-    the directory."""
+    the directory (``model.save_pretrained(directory, card=card)``)."""
     return write_atomically(directory, lambda tmp: model.write_checkpoint(tmp, card))
+
+
+def checkpoint_tokenizer(directory: str | Path, card: dict[str, Any] | None = None):
+    """The tokenizer saved with a checkpoint of a built-in tiny backbone (``None`` for a downloaded one), with
+    the tiny backbones' special tokens (:func:`marl_vlcm.critics.checkpoint.checkpoint_tokenizer`)."""
+    return files.checkpoint_tokenizer(directory, card, pad_token=SPECIAL_TOKENS[0], unk_token=SPECIAL_TOKENS[1])
 
 
 def load_critic(directory: str | Path, backbone=None,
@@ -513,17 +563,17 @@ def load_critic(directory: str | Path, backbone=None,
 def load_weights(model: VisionLanguageCritic, directory: str | Path,
                  allow_new_adapters: bool = False) -> dict[str, Any]:
     """Load a checkpoint's tensors into ``model`` in place, after checking the backbone fingerprint.
-    ``allow_new_adapters``: a ``frozen`` checkpoint may seed a ``lora`` model (its fresh adapters start
+    ``allow_new_adapters``: a checkpoint without adapters may seed a model with them (its fresh adapters start
     as the identity: LoRA's B matrices are zero)."""
     card = read_card(directory)
     check_fingerprint(directory, card, model.backbone)
-    state = load_trainable_state(directory)
+    state = files.read_weights(directory)
     missing = set(model.trainable_state_dict()) - set(state)
     if allow_new_adapters:
         missing = {k for k in missing if "lora_" not in k}
     unexpected = set(state) - set(model.state_dict())
     if missing or unexpected:
-        raise ValueError(f"checkpoint {directory} does not fit the model (mode {card['model']['mode']!r}): missing "
+        raise ValueError(f"checkpoint {directory} does not fit the model (adapters {card_adapters(card)!r}): missing "
                          f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
     model.load_state_dict(state, strict=False)
     return card

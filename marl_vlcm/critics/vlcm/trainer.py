@@ -37,6 +37,8 @@ from marl_vlcm.checkpoint import (
     non_finite_tensors,
     save_checkpoint,
 )
+from marl_vlcm.critics.checkpoint import read_card
+from marl_vlcm.critics.modes import legacy_model_dict
 from marl_vlcm.critics.vlcm.backbones import is_built, tiny_corpus_sha256
 from marl_vlcm.critics.vlcm.losses import (
     conformal_margin,
@@ -47,7 +49,6 @@ from marl_vlcm.critics.vlcm.losses import (
 )
 from marl_vlcm.critics.vlcm.model import QUANTILES, VisionLanguageCritic, clip_values, load_weights, save_critic
 from marl_vlcm.data import ClipDataset, collate_clips, dataset_dirs, shard_urls
-from marl_vlcm.hub import read_card
 from marl_vlcm.io import read_json, remove_stale_temps
 
 CHECKPOINT, TRAINER_STATE = "checkpoint", "trainer_state.pt"
@@ -87,8 +88,9 @@ def check_resume(cfg) -> dict[str, Any]:
                          "start a new run)")
     state = load_checkpoint(path)
     if "config" in state:
-        differences = config_differences(state["config"], asdict(cfg), RESUME_MAY_CHANGE,
-                                         default_values(cfg))
+        saved = dict(state["config"])  # a run begun before ``model.adapters``: its ``model.mode`` in today's words
+        saved["model"] = {**legacy_model_dict(saved.get("model", {})), "mode": None}
+        differences = config_differences(saved, asdict(cfg), RESUME_MAY_CHANGE, default_values(cfg))
         if differences:
             raise ValueError(f"resume=true: the config differs from the one {path} was trained with in "
                              f"{len(differences)} field(s) that must match: " + "; ".join(differences)
@@ -142,7 +144,7 @@ class LossModule(torch.nn.Module):
 
 
 class VlcmTrainer:
-    """Runs ``marl-vlcm pretrain`` (see :class:`marl_vlcm.jobs.pretrain.PretrainConfig`)."""
+    """Runs ``marl-vlcm pretrain`` (see :class:`marl_vlcm.critics.vlcm.pretrain.VlcmPretrainConfig`)."""
 
     def __init__(self, cfg) -> None:
         self.cfg = cfg
@@ -319,14 +321,14 @@ class VlcmTrainer:
         if self.dist.rank == 0:
             from marl_vlcm.metrics_logger import MetricsLogger
 
-            variant = f"{cfg.model.backbone}-{cfg.model.mode}".replace("/", "-")
+            variant = f"{cfg.model.backbone}-{cfg.model.adapters}".replace("/", "-")
             self.logger = MetricsLogger(self.run_dir, cfg.logger, asdict(cfg), resume_step=self.step or None,
                                         job="pretrain", name=f"pretrain-{variant}-seed{cfg.seed}",
                                         group=f"pretrain-{variant}",
-                                        tags=["pretrain", cfg.model.backbone, cfg.model.mode, f"seed{cfg.seed}"])
+                                        tags=["pretrain", cfg.model.backbone, cfg.model.adapters, f"seed{cfg.seed}"])
         per_step = self.accumulation * self.dist.world_size
         stream = self.micro_batches(skip=self.step * per_step)
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.mode}",
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.adapters}",
                    unit="step", disable=self.dist.rank != 0, dynamic_ncols=True)
         self.model.train()
         began = time.perf_counter()

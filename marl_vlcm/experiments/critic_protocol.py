@@ -1,4 +1,5 @@
-"""The MA-VLCM training recipes compared under the critic evaluation protocol (docs/design.md).
+"""``marl-vlcm critic-protocol``: the MA-VLCM training recipes compared under the critic evaluation protocol
+(docs/design.md).
 
 Collects the data once (``marl-vlcm collect``; each collection resumes): ID training (seed 0), conformal
 calibration (ID worlds, seed 3), ID test (``split=id-test``: 100 episodes per world, seed 1) and OOD test
@@ -19,32 +20,38 @@ a 95% CI from one bootstrap over test episodes shared by all seeds (every run is
 clips), the per-seed values with their own CIs, train s/step, and one line per comparison (TD vs MC, hint
 on vs off) saying whether the CIs separate. Writes ``benchmarks/results/critic_protocol.json`` and ``.md``.
 
-Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``--steps`` each; on the 2-core machine, two
+Run (the full grid: 2 recipes x 2 hint settings x 3 seeds; budget ``steps`` each; on the 2-core machine, two
 runs at a time, a TD run of 300 steps takes ~28 min and an MC run ~18 min at the median step, the data
 collection ~45 min):
-``.venv/bin/python benchmarks/critic_protocol.py [--parallel 2]``. A smoke at tiny scale:
-``--tiny --out /tmp/critic_protocol`` (minutes). ``--report`` runs nothing and writes the results of the runs
-finished so far (the same flags select the plan; the files list the finished and unfinished runs).
+``marl-vlcm critic-protocol [parallel=2]``. A smoke at tiny scale:
+``tiny=true out=/tmp/critic_protocol`` (minutes). ``report=true`` runs nothing and writes the results of the
+runs finished so far (the same settings select the plan; the files list the finished and unfinished runs).
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
-import os
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-from marl_vlcm.grid import hydra_value  # noqa: E402
-
-from common import machine  # noqa: E402
+from marl_vlcm.critics.modes import ADAPTERS
+from marl_vlcm.experiments.grid import CHECKOUT, hydra_value
+from marl_vlcm.experiments.results import (
+    RESULTS,
+    check_choice,
+    check_choices,
+    command_line,
+    machine,
+    settings,
+    write_texts,
+)
+from marl_vlcm.io import read_text
 
 CRITICS = ("vlcm", "mlp")
 RECIPES = {"td": ["target=td", "ema=0.99", "data.clip.bootstrap=true"],
@@ -59,7 +66,10 @@ CLIPS = {"forward": ["data.clip.convention=forward", "data.clip.actions=current"
 # what every run shares besides its clips: lr 1e-3 and 32 clips per episode (the best lr and clip density of
 # the tiny model in benchmarks/bench_vlcm.py runs)
 COMMON = ["data.clip.clips_per_episode=32", "lr=1e-3", "logger.wandb=false"]
-# --tiny: a minutes-long smoke of the whole protocol (not for results)
+# the settings that ``None`` leaves to the scale: the full protocol's, and (``tiny=true``) a minutes-long smoke of
+# the whole protocol (not for results)
+FULL = {"split_id": "id", "split_ood": "ood", "train_episodes": 100, "calib_episodes": 50, "test_episodes": 100,
+        "max_steps": None, "steps": 300, "seeds": [0, 1, 2], "clips": 200, "resamples": 2000, "adapt": [0, 1, 2, 5]}
 TINY = {"split_id": "tiny-id", "split_ood": "tiny-ood", "train_episodes": 5, "calib_episodes": 5, "test_episodes": 6,
         "max_steps": 12, "steps": 2, "seeds": [0, 1], "clips": 6, "resamples": 50, "adapt": [0, 1, 2]}
 TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8",
@@ -68,20 +78,115 @@ TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.c
 TINY_PRETRAIN_MLP = ["horizon=6", "batch_size=16"]
 
 
+@dataclass
+class CriticProtocolConfig:
+    """The plan of ``marl-vlcm critic-protocol``. A setting left ``None`` takes the scale's value (:data:`FULL`,
+    or :data:`TINY` with ``tiny=true``); one given on the command line wins either way.
+
+    Attributes:
+        root: data and runs (collections in ``<root>/data``, runs in ``<root>/runs*``, logs in ``<root>/logs``).
+        out: results path without suffix (``.json`` and ``.md`` are written); ``None``:
+            ``benchmarks/results/critic_protocol[_causal|_mlp][_<tag>]`` of the checkout.
+        recipes: the pretraining recipes (:data:`RECIPES`: ``td``, ``mc``).
+        hints: the Offroad planner-hint settings (``on``, ``off``).
+        seeds: the pretraining seeds of every recipe and hint setting (``None``: ``[0, 1, 2]``).
+        steps: optimizer steps of every run, equal for all recipes (``None``: 300).
+        critic: ``vlcm``: ``marl-vlcm pretrain``; ``mlp``: the observation-MLP control (``marl-vlcm
+            pretrain-mlp`` on the same training episodes and target; its runs go to ``<root>/runs-mlp`` and
+            ``out`` gets an ``_mlp`` suffix; it has no intervals, so its PICP is not a coverage).
+        adapters: what the MA-VLCM's pretraining adds to its backbone (``model.adapters``: ``none``, ``lora``).
+        clips_kind: ``forward``: the paper's evaluation clips; ``causal``: the clips of MAPPO's ``critic=vlcm``
+            (its runs go to ``<root>/runs-causal`` and ``out`` gets a ``_causal`` suffix).
+        threads: torch threads per job (0 or ``None``: torch's default).
+        parallel: collections and runs at a time (each logs to its log file instead of the terminal).
+        split_id / split_ood: the split presets of the ID and OOD data (``None``: ``id`` / ``ood``).
+        train_episodes / calib_episodes / test_episodes: episodes per world of the training, calibration and
+            test sets (``None``: 100 / 50 / 100).
+        max_steps: episode cap of every collected world (``None``: the worlds' own; 12 with ``tiny``).
+        clips: test clips per world (``None``: 200).
+        resamples: bootstrap resamples (``None``: 2000).
+        adapt: the adaptive-conformal ``k`` (``None``: ``[0, 1, 2, 5]``).
+        pretrain_extra: more pretrain overrides (every run).
+        tag: a variant of the plan on the same data (another backbone or budget, say): its runs are
+            ``<tag>-<recipe>-hint-<h>-seed<s>``, its results ``critic_protocol[_causal]_<tag>.{json,md}``.
+        tiny: a minutes-long smoke at tiny scale (not for results): :data:`TINY` for the settings left ``None``,
+            and :data:`TINY_PRETRAIN` (or :data:`TINY_PRETRAIN_MLP`) before ``pretrain_extra``.
+        report: run nothing: write the results of the runs finished so far (a partial grid).
+    """
+
+    root: str = str(CHECKOUT / "runs" / "critic_protocol")
+    out: str | None = None
+    recipes: list[str] = field(default_factory=lambda: list(RECIPES))
+    hints: list[str] = field(default_factory=lambda: list(HINTS))
+    seeds: list[int] | None = None
+    steps: int | None = None
+    critic: str = "vlcm"
+    adapters: str = "lora"
+    clips_kind: str = "forward"
+    threads: int | None = 1
+    parallel: int = 1
+    split_id: str | None = None
+    split_ood: str | None = None
+    train_episodes: int | None = None
+    calib_episodes: int | None = None
+    test_episodes: int | None = None
+    max_steps: int | None = None
+    clips: int | None = None
+    resamples: int | None = None
+    adapt: list[int] | None = None
+    pretrain_extra: list[str] = field(default_factory=list)
+    tag: str | None = None
+    tiny: bool = False
+    report: bool = False
+
+
+def validate(cfg: CriticProtocolConfig) -> None:
+    """Refuse a setting out of its choices before anything is collected or run."""
+    check_choices("recipes", cfg.recipes, list(RECIPES))
+    check_choices("hints", cfg.hints, list(HINTS))
+    check_choice("critic", cfg.critic, CRITICS)
+    check_choice("adapters", cfg.adapters, ADAPTERS)
+    check_choice("clips_kind", cfg.clips_kind, list(CLIPS))
+    if cfg.parallel < 1:
+        raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of jobs at a time")
+    if cfg.tag is not None and not cfg.tag.replace("-", "").replace("_", "").isalnum():
+        raise ValueError(f"tag={cfg.tag!r} is invalid; valid: letters, digits, '-' and '_'")
+
+
+def scaled(cfg: CriticProtocolConfig) -> CriticProtocolConfig:
+    """``cfg`` with every setting it leaves ``None`` taken from its scale (:data:`FULL` or :data:`TINY`), the
+    tiny pretrain overrides before its own, ``threads`` 0 as ``None`` and ``out`` resolved."""
+    scale = TINY if cfg.tiny else FULL
+    values = {k: (v if getattr(cfg, k) is None else getattr(cfg, k)) for k, v in scale.items()}
+    extra = ((TINY_PRETRAIN_MLP if cfg.critic == "mlp" else TINY_PRETRAIN) if cfg.tiny else []) + cfg.pretrain_extra
+    out = cfg.out
+    if out is None:
+        name = "critic_protocol" + {"runs": "", "runs-causal": "_causal", "runs-mlp": "_mlp"}[
+            runs_dir_name(cfg.critic, cfg.clips_kind)]
+        out = str(RESULTS / (name + (f"_{cfg.tag}" if cfg.tag else "")))
+    return dataclasses.replace(cfg, **values, pretrain_extra=list(extra), threads=cfg.threads or None, out=out)
+
+
 def runs_dir_name(critic: str, clips_kind: str) -> str:
-    """The folder under ``--root`` that holds a plan's runs."""
+    """The folder under ``root`` that holds a plan's runs."""
     return "runs-mlp" if critic == "mlp" else "runs-causal" if clips_kind == "causal" else "runs"
 
 
 def split_worlds(split: str) -> list[dict[str, Any]]:
     """The worlds of a split preset (``marl_vlcm/conf/split``), as ``{env, name, overrides}``."""
+    import contextlib
+
     from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
     from marl_vlcm.jobs import collect
 
     collect.register_configs()
-    with initialize_config_module(config_module="marl_vlcm.conf", version_base="1.3"):
+    # under the CLI, Hydra is initialized already (with the same presets package)
+    context = contextlib.nullcontext() if GlobalHydra.instance().is_initialized() else \
+        initialize_config_module(config_module="marl_vlcm.conf", version_base="1.3")
+    with context:
         cfg = OmegaConf.to_container(compose("collect", overrides=[f"split={split}"]), resolve=True)
     return [{"env": w["env"], "name": w["name"] or w["env"], "overrides": dict(w["overrides"])} for w in cfg["worlds"]]
 
@@ -93,14 +198,14 @@ def is_offroad(world: dict[str, Any]) -> bool:
 
 
 def run_logged(args: list[str], log: Path, threads: int | None, echo: bool = True) -> None:
-    """``marl-vlcm <args>`` in a subprocess (:func:`marl_vlcm.grid.run_job`), its output kept in ``log`` and,
+    """``marl-vlcm <args>`` in a subprocess (:func:`marl_vlcm.experiments.grid.run_job`), output kept in ``log`` and,
     with ``echo``, shown (its progress bars; off when runs go in parallel, whose bars would interleave)."""
-    from marl_vlcm.grid import run_job
+    from marl_vlcm.experiments.grid import run_job
 
     run_job(args[0], args[1:], log, threads, echo)
 
 
-def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, list[str]]]:
+def collect_data(args: CriticProtocolConfig, root: Path) -> dict[str, dict[str, list[str]]]:
     """Collect (or resume) every set; ``{hint: {set: [dataset dirs]}}``. The hint-on directory holds every
     world (only the RWARE ones when just hint off is asked for); the hint-off one the Offroad worlds with
     ``planner_hint: false``, and hint off reads RWARE from the hint-on directory."""
@@ -136,15 +241,15 @@ def collect_data(args: argparse.Namespace, root: Path) -> dict[str, dict[str, li
         done.write_text(json.dumps(command))
 
     if pending and args.report:
-        raise SystemExit(f"--report: {len(pending)} data sets are not collected yet (first: {pending[0][1].parent}); "
-                         "run without --report first")
+        raise SystemExit(f"report=true: {len(pending)} data sets are not collected yet (first: "
+                         f"{pending[0][1].parent}); run without report=true first")
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:  # the collections write disjoint directories
         for future in [pool.submit(collect, *job) for job in pending]:
             future.result()
     return dirs
 
 
-def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int,
+def run_config(args: CriticProtocolConfig, recipe: str, hint: str, seed: int,
                data: dict[str, list[str]]) -> dict[str, Any]:
     """Everything a run's results depend on (compared on resume)."""
     threads = [f"threads={args.threads}"] if args.threads else []
@@ -153,7 +258,8 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int,
                     f"seed={seed}", *threads, *args.pretrain_extra]
     else:
         pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]",
-                    f"data.calibration=[{','.join(data['calib'])}]", f"model.mode={args.mode}", f"steps={args.steps}",
+                    f"data.calibration=[{','.join(data['calib'])}]", f"model.adapters={args.adapters}",
+                    f"steps={args.steps}",
                     f"checkpoint_every={max(1, args.steps // 4)}", f"seed={seed}", *threads, *CLIPS[args.clips_kind],
                     *COMMON, *RECIPES[recipe], *args.pretrain_extra]
     evaluate = [f"+splits={{id: [{','.join(data['test-id'])}], ood: [{','.join(data['test-ood'])}]}}",
@@ -165,7 +271,7 @@ def run_config(args: argparse.Namespace, recipe: str, hint: str, seed: int,
 def grid_run(config: dict[str, Any], run_dir: Path):
     """One run of the plan for the grid runner: its pretraining (resumed from ``trainer_state.pt``) and its
     evaluation, with ``config`` as its record (``protocol.json``)."""
-    from marl_vlcm.grid import GridRun, Step
+    from marl_vlcm.experiments.grid import GridRun, Step
 
     log = run_dir / "run.log"
     pretrain, evaluation = config["pretrain"], run_dir / "evaluation"
@@ -178,7 +284,7 @@ def grid_run(config: dict[str, Any], run_dir: Path):
 
 def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     """What the aggregation reads of a finished run: its steps, train time per step and evaluation."""
-    from marl_vlcm.grid import read_json
+    from marl_vlcm.experiments.grid import read_json
 
     summary = read_json(run_dir / "summary.json")
     evaluation = run_dir / "evaluation"
@@ -197,9 +303,10 @@ def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
 
 
 def read_predictions(path: str) -> dict[tuple[str, str], dict[str, np.ndarray]]:
-    """``{(split, world): {truth, pred, lower, upper, episode}}`` of an ``evaluate-critic`` predictions.csv."""
+    """``{(split, world): {truth, pred, lower, upper, episode}}`` of an ``evaluate-critic`` predictions.csv (or
+    its ``.gz``, as kept runs store it)."""
     rows: dict[tuple[str, str], list[list[float]]] = {}
-    lines = Path(path).read_text().splitlines()
+    lines = read_text(path).splitlines()
     header = lines[0].split(",")
     for line in lines[1:]:
         cells = line.split(",")
@@ -211,7 +318,7 @@ def seed_mean_ci(per_seed: list[dict[str, np.ndarray]], resamples: int, seed: in
     """The mean over seeds of every metric with a 95% CI from one episode bootstrap shared by the seeds
     (each seed's predictions of the same test clips, so a resample draws the same episodes for all)."""
     from marl_vlcm.jobs.evaluate_critic import value_metrics
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     truth, episodes = per_seed[0]["truth"], per_seed[0]["episode"]
     for p in per_seed[1:]:
@@ -232,7 +339,7 @@ def adaptive_mean_ci(per_seed: list[dict[str, np.ndarray]], rows: list[list[dict
     """Adaptive coverage per k as the mean over seeds with a 95% CI from one episode bootstrap shared by the
     seeds: each seed's test intervals widened by its recorded margin shift, on the held-out episodes
     (from ``max(k)`` on) that ``evaluate-critic`` scores every k on."""
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     ks = [row["k"] for row in rows[0]]
     truth, episodes = per_seed[0]["truth"], per_seed[0]["episode"]
@@ -280,7 +387,7 @@ def aggregate(runs: dict[tuple[str, str, int], dict[str, Any]], resamples: int) 
 def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     """One row per comparison (TD vs MC within a hint setting, hint on vs off within a recipe), world and
     metric: both seed means with their CIs and whether the CIs separate."""
-    from marl_vlcm.stats import intervals_separate
+    from marl_vlcm.experiments.stats import intervals_separate
 
     pairs = []
     for hint, recipes in results.items():
@@ -305,7 +412,7 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def cell(value: float, ci: list[float]) -> str:
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     return format_with_ci(value, ci, ".3f")
 
@@ -317,7 +424,7 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
              "[its own CI]. A difference whose CIs overlap is not a finding.", ""]
     if meta["unfinished_runs"]:
         lines += [f"Partial grid: {len(meta['finished_runs'])} runs finished; not yet: "
-                  f"{', '.join(meta['unfinished_runs'])} (the same command without `--report` continues).", ""]
+                  f"{', '.join(meta['unfinished_runs'])} (the same command without `report=true` continues).", ""]
     for hint, recipes in results.items():
         lines += [f"## Planner hint {hint.removeprefix('hint-')}", ""]
         for recipe, r in recipes.items():
@@ -359,61 +466,19 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol", help="data and runs")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="results path without suffix (.json and .md are written); default "
-                             "benchmarks/results/critic_protocol[_causal]")
-    parser.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
-    parser.add_argument("--hints", nargs="+", default=list(HINTS), choices=list(HINTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=300, help="optimizer steps of every run (equal for all recipes)")
-    parser.add_argument("--critic", default="vlcm", choices=list(CRITICS),
-                        help="vlcm: marl-vlcm pretrain; mlp: the observation-MLP control (marl-vlcm pretrain-mlp on "
-                             "the same training episodes and target; its runs go to <root>/runs-mlp and --out gets "
-                             "an _mlp suffix; it has no intervals, so its PICP is not a coverage)")
-    parser.add_argument("--mode", default="lora", choices=["frozen", "lora"])
-    parser.add_argument("--clips-kind", default="forward", choices=list(CLIPS),
-                        help="forward: the paper's evaluation clips; causal: the clips of MAPPO's critic=vlcm (its "
-                             "runs go to <root>/runs-causal and --out gets a _causal suffix)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per job (0: torch's default)")
-    parser.add_argument("--parallel", type=int, default=1,
-                        help="collections and runs at a time (each logs to its log file instead of the terminal)")
-    parser.add_argument("--split-id", default="id")
-    parser.add_argument("--split-ood", default="ood")
-    parser.add_argument("--train-episodes", type=int, default=100)
-    parser.add_argument("--calib-episodes", type=int, default=50)
-    parser.add_argument("--test-episodes", type=int, default=100)
-    parser.add_argument("--max-steps", type=int, default=None, help="episode cap of every collected world")
-    parser.add_argument("--clips", type=int, default=200, help="test clips per world")
-    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
-    parser.add_argument("--adapt", nargs="+", type=int, default=[0, 1, 2, 5], help="adaptive conformal k")
-    parser.add_argument("--pretrain-extra", nargs="*", default=[], help="more pretrain overrides (every run)")
-    parser.add_argument("--tag", default=None,
-                        help="a variant of the plan on the same data (another backbone or budget, say): its runs are "
-                             "<tag>-<recipe>-hint-<h>-seed<s>, its results critic_protocol[_causal]_<tag>.{json,md}")
-    parser.add_argument("--tiny", action="store_true", help="a minutes-long smoke at tiny scale (not for results)")
-    parser.add_argument("--report", action="store_true",
-                        help="run nothing: write the results of the runs finished so far (a partial grid)")
-    args = parser.parse_args(argv)
-    if args.tiny:  # the tiny scale's defaults; arguments given explicitly still win
-        parser.set_defaults(**TINY)
-        args = parser.parse_args(argv)
-        args.pretrain_extra = (TINY_PRETRAIN_MLP if args.critic == "mlp" else TINY_PRETRAIN) + args.pretrain_extra
-    args.threads = args.threads or None
-    if args.tag is not None and not args.tag.replace("-", "").replace("_", "").isalnum():
-        raise SystemExit(f"--tag {args.tag!r} is invalid; valid: letters, digits, '-' and '_'")
-    runs_dir = runs_dir_name(args.critic, args.clips_kind)
-    if args.out is None:
-        name = "critic_protocol" + {"runs": "", "runs-causal": "_causal", "runs-mlp": "_mlp"}[runs_dir]
-        args.out = ROOT / "benchmarks" / "results" / (name + (f"_{args.tag}" if args.tag else ""))
-    root = args.root.resolve()
+def run(cfg: CriticProtocolConfig) -> dict[str, Any]:
+    """Collect, pretrain and evaluate the plan (or, ``report=true``, read its finished runs), then write the
+    results; the payload of the JSON."""
+    validate(cfg)
+    command = command_line("critic-protocol", cfg)
+    args = scaled(cfg)
+    root = Path(args.root).resolve()
     started = time.perf_counter()
     data = collect_data(args, root)
     plan = [(recipe, hint, seed) for hint in args.hints for recipe in args.recipes for seed in args.seeds]
-    from marl_vlcm.grid import file_logger, run_grid
+    from marl_vlcm.experiments.grid import file_logger, run_grid
 
+    runs_dir = runs_dir_name(args.critic, args.clips_kind)
     prefix = f"{args.tag}-" if args.tag else ""
     names = {key: f"{prefix}{key[0]}-hint-{key[1]}-seed{key[2]}" for key in plan}
     configs = {key: run_config(args, *key, data[key[1]]) for key in plan}
@@ -423,25 +488,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # the plan's order, which aggregate keeps
     runs = {key: run_result(configs[key], root / runs_dir / names[key]) for key in plan if finished[names[key]]}
     if not runs:
-        raise SystemExit("--report: no run of this plan is finished yet")
+        raise SystemExit("report=true: no run of this plan is finished yet")
     results = aggregate(runs, args.resamples)
     rows = comparisons(results)
-    meta = {"machine": machine(), "command": "python benchmarks/critic_protocol.py " + " ".join(argv or sys.argv[1:]),
-            "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+    meta = {"machine": machine(), "command": command, "settings": settings(args),
             "common_overrides": CLIPS[args.clips_kind] + COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
             "finished_runs": [names[key] for key in runs],
             "unfinished_runs": [names[key] for key in plan if key not in runs],
             "wall_s": time.perf_counter() - started}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)
     payload = {**meta, "results": results, "comparisons": rows}
-    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, rows, meta))):
-        path = args.out.with_suffix(suffix)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")
+    write_texts(out, ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, rows, meta))))
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
     return payload
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`CriticProtocolConfig` as Hydra's ``critic-protocol`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="critic-protocol", node=CriticProtocolConfig)

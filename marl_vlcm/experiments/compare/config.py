@@ -1,38 +1,46 @@
-"""The configuration of ``marl-vlcm compare``: its tasks, critics and budgets, the ``marl-vlcm train``
-arguments of each run, and the checks of every setting before any run."""
+"""The configuration of ``marl-vlcm compare``: its tasks, critics and budgets, the resolved ``marl-vlcm train``
+config of each run (:func:`train_config`), and the checks of every setting before any run."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm.grid import override
-from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig, TrainConfig
 from marl_vlcm.precision import resolve_precision
 
-# critic -> its own train overrides; "{checkpoint}" / "{mlp_checkpoint}" are the job's checkpoints. Every critic
-# but ``mlp`` (MAPPO's standard critic, as MAPPO runs it: global state, PopArt value normalisation) predicts
-# returns on their own scale (``algorithm.value_norm=false``), so that each matched pair differs in one thing:
-# pretraining (mlp-obs / mlp-pretrained), the representation frozen (mlp-pretrained-frozen / vlcm-frozen) or
-# tuned (mlp-pretrained / vlcm-head, vlcm-lora)
-UNNORMALISED = "algorithm.value_norm=false"
-CRITICS: dict[str, list[str]] = {
-    "mlp": ["critic=mlp"],
+
+@dataclass(frozen=True)
+class CompareCritic:
+    """A critic of the comparison: the train job's ``critic`` option, the train settings it adds
+    (``{dotted key: value}``) and the compare setting naming the checkpoint it loads (``None``: none)."""
+
+    option: str
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    checkpoint: str | None = None
+
+
+# Every critic but ``mlp`` (MAPPO's standard critic, as MAPPO runs it: global state, PopArt value
+# normalisation) predicts returns on their own scale (``algorithm.value_norm=false``), so that each matched pair
+# differs in one thing: pretraining (mlp-obs / mlp-pretrained), the representation frozen (mlp-pretrained-frozen
+# / vlcm-frozen) or tuned (mlp-pretrained / vlcm-head, vlcm-lora)
+UNNORMALISED = {"algorithm.value_norm": False}
+CRITICS: dict[str, CompareCritic] = {
+    "mlp": CompareCritic("mlp"),
     # mlp-pretrained's architecture and inputs (observations and steps left) from scratch
-    "mlp-obs": ["critic=mlp", "critic.inputs=observations", UNNORMALISED],
-    "mlp-pretrained": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}", UNNORMALISED],
-    "mlp-pretrained-frozen": ["critic=mlp", "critic.checkpoint={mlp_checkpoint}", "critic.frozen=true", UNNORMALISED],
-    "vlcm-frozen": ["critic=vlcm", "critic.mode=frozen", UNNORMALISED, "critic.checkpoint={checkpoint}"],
-    "vlcm-head": ["critic=vlcm", "critic.mode=head", UNNORMALISED, "critic.checkpoint={checkpoint}"],
+    "mlp-obs": CompareCritic("mlp", {"critic.inputs": "observations", **UNNORMALISED}),
+    "mlp-pretrained": CompareCritic("mlp", UNNORMALISED, "mlp_checkpoint"),
+    "mlp-pretrained-frozen": CompareCritic("mlp", {"critic.mode": "frozen", **UNNORMALISED}, "mlp_checkpoint"),
+    "vlcm-frozen": CompareCritic("vlcm", {"critic.mode": "frozen", **UNNORMALISED}, "checkpoint"),
+    "vlcm-head": CompareCritic("vlcm", {"critic.mode": "head", **UNNORMALISED}, "checkpoint"),
     # adapters in the top LM layer (benchmarks/README.md: the MAPPO iteration by critic mode)
-    "vlcm-lora": ["critic=vlcm", "critic.mode=lora", "critic.lora_layers=1", UNNORMALISED,
-                  "critic.checkpoint={checkpoint}"],
+    "vlcm-lora": CompareCritic("vlcm", {"critic.mode": "lora", "critic.lora_layers": 1, **UNNORMALISED},
+                               "checkpoint"),
 }
 # critic -> the job setting naming the checkpoint it loads
-CHECKPOINT_OF = {"mlp-pretrained": "mlp_checkpoint", "mlp-pretrained-frozen": "mlp_checkpoint",
-                 "vlcm-frozen": "checkpoint", "vlcm-head": "checkpoint", "vlcm-lora": "checkpoint"}
+CHECKPOINT_OF = {name: c.checkpoint for name, c in CRITICS.items() if c.checkpoint}
 BASELINE = "mlp"
 # the contrasts the report states, each the paired difference a - b over seeds (all Holm-corrected together):
 # what pretraining adds, what the vision-language representation adds frozen and tuned, and the standard
@@ -106,6 +114,14 @@ def task_critics(cfg: "CompareConfig", task: CompareTask) -> list[str]:
 
 
 @dataclass
+class CompareEnv:
+    """The train job's ``env.num_envs`` and ``env.max_steps`` of every run (``None``: the task preset's)."""
+
+    num_envs: int | None = None
+    max_steps: int | None = None
+
+
+@dataclass
 class CompareConfig:
     """Attributes:
         checkpoint: the pretrained MA-VLCM (``<pretrain run_dir>/checkpoint``) of the ``vlcm-*`` critics.
@@ -117,8 +133,8 @@ class CompareConfig:
             ``CONTRASTS`` need every one).
         seeds: training seeds of every task (``None``: each task's own).
         budgets: frames per run by world family, for tasks without their own ``total_frames``.
-        total_frames / frames_per_batch / num_envs / max_steps: set for every run when not ``None`` (smoke
-            tests and the pipeline); ``None`` keeps the task preset's.
+        total_frames / frames_per_batch / env.num_envs / env.max_steps: the train settings of these names,
+            set for every run when not ``None`` (smoke tests and the pipeline); ``None`` keeps the task preset's.
         metric: the curve every statistic reads: ``eval/team_return`` (the deterministic policy on
             ``eval_episodes`` full episodes, ``eval_points`` times per run) or ``train/team_return``.
         final_points: the final return is the mean of a run's last ``final_points`` curve points.
@@ -127,12 +143,12 @@ class CompareConfig:
         learn_margin: a critic learned on a task when the 95% CI of its final return lies above the random
             policy's return + ``learn_margin`` x (expert - random).
         bootstrap_reps: bootstrap resamples of every CI.
-        train_overrides: more ``marl-vlcm train`` overrides for every run.
+        train_overrides: more ``marl-vlcm train`` settings for every run (``key=value``, merged last).
         logger: the logger settings of every run (wandb off unless ``logger.wandb=true``).
         parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
         threads: torch and OpenMP threads of every run (``None``: torch's default); not part of a run's
             record, so a grid can be continued with another ``parallel`` / ``threads``.
-        replay: ``false`` (the default): a finished run made by other code (a changed code scope) is rerun.
+        replay: ``false`` (the default): a finished run made by other code (a module it imported changed) is rerun.
             ``true``: it is replayed up to its first evaluation and reused when this code reproduces every
             metric the statistics read there; an edit whose effect begins later passes that check, so use
             it only for edits known to leave later iterations alone (e.g. logging).
@@ -152,8 +168,7 @@ class CompareConfig:
     budgets: dict[str, int] = field(default_factory=lambda: {"offroad": 1_228_800, "rware": 4_992_000})
     total_frames: int | None = None
     frames_per_batch: int | None = None
-    num_envs: int | None = None
-    max_steps: int | None = None
+    env: CompareEnv = field(default_factory=lambda: CompareEnv())
     metric: str = "eval/team_return"
     eval_points: int = 16
     eval_episodes: int = 16
@@ -173,25 +188,6 @@ class CompareConfig:
 
 def preset_path(name: str) -> Path:
     return Path(__file__).resolve().parents[2] / "conf" / "preset" / f"{name}.yaml"
-
-
-def preset_settings(name: str | None) -> dict[str, Any]:
-    """A preset yaml as flat ``{dotted key: value}`` train overrides."""
-    if name is None:
-        return {}
-    from omegaconf import OmegaConf
-
-    flat: dict[str, Any] = {}
-
-    def walk(node: Any, prefix: str) -> None:
-        if isinstance(node, dict):
-            for key, value in node.items():
-                walk(value, f"{prefix}{key}.")
-        else:
-            flat[prefix[:-1]] = node
-
-    walk(OmegaConf.to_container(OmegaConf.load(preset_path(name))), "")
-    return flat
 
 
 def frames(cfg: CompareConfig, task: CompareTask) -> int:
@@ -226,35 +222,46 @@ def checkpoint_for(cfg: CompareConfig, setting: str, seed: int, task: CompareTas
     return several[seed % len(several)] if several else None
 
 
-def train_args(cfg: CompareConfig, task: CompareTask, critic: str, seed: int, run_dir: Path) -> list[str]:
-    """The ``marl-vlcm train`` overrides of one run: the task's preset (``critic.*`` keys for the MLP critics
-    only), the job's budget, the critic's own overrides, then ``train_overrides``."""
+def train_config(cfg: CompareConfig, task: CompareTask, critic: str, seed: int,
+                 run_dir: Path) -> tuple[TrainConfig, dict[str, str]]:
+    """The resolved ``marl-vlcm train`` config of one run and its group choices, from one composed base
+    (``env=<task.env> critic=<option>``) by merges against the train schema, in this order: the task's preset
+    (its ``critic.*`` keys for the MLP critics only), the job's budget, evaluation and logger, the critic's
+    own settings and checkpoint, the task's world overrides, then ``train_overrides``."""
+    from omegaconf import OmegaConf
+
+    from marl_vlcm import configs
+
     if critic not in CRITICS:
         raise ValueError(f"critic {critic!r} is invalid; valid: {', '.join(CRITICS)}")
-    settings = {k: v for k, v in preset_settings(task.preset).items()
-                if not (k.startswith("critic.") and not critic.startswith("mlp"))}
-    settings.update({"logger.wandb": cfg.logger.wandb})
+    own = CRITICS[critic]
+    base, choices = configs.compose("train", [f"env={task.env}", f"critic={own.option}"])
+    node = OmegaConf.structured(base)
+    if task.preset is not None:
+        preset = OmegaConf.load(preset_path(task.preset))
+        if own.option != "mlp":
+            preset.pop("critic", None)
+        node = OmegaConf.merge(node, preset)
     total = frames(cfg, task)
-    settings["total_frames"] = total
-    for key, value in (("frames_per_batch", cfg.frames_per_batch), ("env.num_envs", cfg.num_envs),
-                       ("env.max_steps", cfg.max_steps)):
-        if value is not None:
-            settings[key] = value
-    if cfg.eval_episodes > 0:
-        batch = int(settings.get("frames_per_batch", TrainConfig.frames_per_batch))
-        settings["eval.every_frames"] = eval_every_frames(task.name, total, batch, cfg.eval_points)
-        settings["eval.episodes"] = cfg.eval_episodes
-        settings["eval.video"] = False
-        settings["eval.sampled"] = True  # the sampled policy's return, reported beside the deterministic one
+    settings: dict[str, Any] = {"seed": seed, "run_dir": str(run_dir), "total_frames": total,
+                                "frames_per_batch": cfg.frames_per_batch, "env.num_envs": cfg.env.num_envs,
+                                "env.max_steps": cfg.env.max_steps, "threads": cfg.threads}
+    settings = {k: v for k, v in settings.items() if v is not None}
+    batch = int(settings.get("frames_per_batch", node.frames_per_batch))
+    if cfg.eval_episodes > 0:  # the sampled policy's return is reported beside the deterministic one
+        settings.update({"eval.every_frames": eval_every_frames(task.name, total, batch, cfg.eval_points),
+                         "eval.episodes": cfg.eval_episodes, "eval.video": False, "eval.sampled": True})
     else:
         settings["eval.episodes"] = 0
-    own = [a.format(checkpoint=checkpoint_for(cfg, "checkpoint", seed, task),
-                    mlp_checkpoint=checkpoint_for(cfg, "mlp_checkpoint", seed, task)) for a in CRITICS[critic]]
-    args = [f"env={task.env}", f"seed={seed}", f"run_dir={run_dir}", *own,
-            *[override(k, v) for k, v in settings.items() if k != "logger.wandb"], *logger_args(cfg.logger)]
-    args += [override(f"+env.overrides.{k}", v) for k, v in task.overrides.items()]
-    args += [f"threads={cfg.threads}"] if cfg.threads else []
-    return args + list(cfg.train_overrides)
+    if own.checkpoint:
+        settings["critic.checkpoint"] = checkpoint_for(cfg, own.checkpoint, seed, task)
+    settings.update(own.settings)
+    settings.update({f"env.overrides.{k}": v for k, v in task.overrides.items()})
+    settings.update(configs.dotlist(cfg.train_overrides, "train_overrides"))
+    for key, value in settings.items():
+        OmegaConf.update(node, key, value, merge=True)
+    node.logger = OmegaConf.structured(cfg.logger)
+    return OmegaConf.to_object(node), choices
 
 
 # compare's checkpoint settings -> the job that writes the checkpoint each takes
@@ -334,8 +341,26 @@ def _positive(name: str, value: int | None) -> None:
 def validate(cfg: CompareConfig) -> None:
     """Fail before any run on a bad critic, a missing checkpoint or one of the other kind (``checkpoint`` and
     ``mlp_checkpoint`` swapped), a bad metric, split, seed or count, or a task whose budget is unknown. The
-    train arguments of every run are checked by the train job's own validation too
-    (:func:`marl_vlcm.grid.validate_children`, at the start of ``run``)."""
+    train config of every run is checked by the train job's own validation too (``compare.validate``, at
+    the start of ``run``)."""
+    _check_critics(cfg)
+    _check_counts(cfg)
+    if not cfg.tasks:
+        raise ValueError("tasks=[] is invalid; valid: one or more tasks")
+    for task in cfg.tasks:
+        _check_task(cfg, task)
+    names = [t.name for t in cfg.tasks]
+    if len(set(names)) != len(names):
+        raise ValueError(f"task names must be unique: {names}")
+    from marl_vlcm import configs
+
+    child = configs.dotlist(cfg.train_overrides, "train_overrides")
+    # the runs' precision, checked once here: a warning where bf16 would be emulated, auto resolved
+    resolve_precision(child.get("precision", TrainConfig.precision), child.get("device", TrainConfig.device))
+
+
+def _check_critics(cfg: CompareConfig) -> None:
+    """Known critics, each with the pretrained checkpoints it loads, of the right kind."""
     bad = [c for c in cfg.critics if c not in CRITICS]
     if bad:
         raise ValueError(f"critics {bad} are invalid; valid: {', '.join(CRITICS)}")
@@ -357,43 +382,38 @@ def validate(cfg: CompareConfig) -> None:
                 raise ValueError(f"critic {critic} needs {setting}=<{made_by} run_dir>/checkpoint (or the task's "
                                  f"own {setting}s; task {task.name} has neither; without it the critic would be "
                                  "untrained)")
+
+
+def _check_counts(cfg: CompareConfig) -> None:
+    """The metric, and every count, budget and share in its range."""
     if cfg.parallel < 1:
         raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of runs at a time")
     if cfg.metric not in METRICS:
         raise ValueError(f"metric={cfg.metric!r} is invalid; valid: {', '.join(METRICS)}")
     if cfg.metric.startswith("eval/") and cfg.eval_episodes <= 0:
         raise ValueError("metric=eval/team_return needs eval_episodes > 0 (or metric=train/team_return)")
-    for name in ("total_frames", "frames_per_batch", "num_envs", "max_steps", "threads"):
+    for name in ("total_frames", "frames_per_batch", "threads", "eval_points", "final_points", "bootstrap_reps"):
         _positive(name, getattr(cfg, name))
-    for name in ("eval_points", "final_points", "bootstrap_reps"):
-        _positive(name, getattr(cfg, name))
+    for name in ("num_envs", "max_steps"):
+        _positive(f"env.{name}", getattr(cfg.env, name))
     for name in ("eval_episodes", "reference_episodes"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name}={getattr(cfg, name)} is invalid; valid: 0 or more episodes")
     if not 0 <= cfg.learn_margin < 1:
         raise ValueError(f"learn_margin={cfg.learn_margin} is invalid; valid: a share of the expert's margin in [0, 1)")
-    if not cfg.tasks:
-        raise ValueError("tasks=[] is invalid; valid: one or more tasks")
-    for task in cfg.tasks:
-        if task.split not in SPLITS:
-            raise ValueError(f"task {task.name}: split={task.split!r} is invalid; valid: {', '.join(SPLITS)}")
-        seeds = task_seeds(cfg, task)
-        wrong = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
-        if wrong or not seeds:
-            raise ValueError(f"task {task.name}: seeds={seeds} is invalid; valid: one or more integers >= 0")
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"task {task.name}: seeds={seeds} repeat a seed; valid: distinct seeds")
-        _positive(f"task {task.name}: total_frames", task.total_frames)
-        frames(cfg, task)
-        if task.preset is not None and not preset_path(task.preset).is_file():
-            raise ValueError(f"task {task.name}: preset={task.preset!r} is not a file of marl_vlcm/conf/preset")
-        batch = int(cfg.frames_per_batch or preset_settings(task.preset).get("frames_per_batch",
-                                                                                 TrainConfig.frames_per_batch))
-        if cfg.eval_episodes > 0:  # exactly eval_points evaluations per run
-            eval_every_frames(task.name, frames(cfg, task), batch, cfg.eval_points)
-    names = [t.name for t in cfg.tasks]
-    if len(set(names)) != len(names):
-        raise ValueError(f"task names must be unique: {names}")
-    child = dict(arg.split("=", 1) for arg in cfg.train_overrides if "=" in arg)
-    # the runs' precision, checked once here: a warning where bf16 would be emulated, auto resolved
-    resolve_precision(child.get("precision", TrainConfig.precision), child.get("device", TrainConfig.device))
+
+
+def _check_task(cfg: CompareConfig, task: CompareTask) -> None:
+    """A task's split, seeds, budget and preset (its evaluation points: :func:`train_config`)."""
+    if task.split not in SPLITS:
+        raise ValueError(f"task {task.name}: split={task.split!r} is invalid; valid: {', '.join(SPLITS)}")
+    seeds = task_seeds(cfg, task)
+    wrong = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+    if wrong or not seeds:
+        raise ValueError(f"task {task.name}: seeds={seeds} is invalid; valid: one or more integers >= 0")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"task {task.name}: seeds={seeds} repeat a seed; valid: distinct seeds")
+    _positive(f"task {task.name}: total_frames", task.total_frames)
+    frames(cfg, task)
+    if task.preset is not None and not preset_path(task.preset).is_file():
+        raise ValueError(f"task {task.name}: preset={task.preset!r} is not a file of marl_vlcm/conf/preset")

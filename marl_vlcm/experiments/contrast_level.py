@@ -1,4 +1,5 @@
-"""How often each CI method of the critic comparison claims a difference that is not there, over 3 and 5 seeds.
+"""``marl-vlcm contrast-level``: how often each CI method of the critic comparison claims a difference that is
+not there, over 3 and 5 seeds.
 
 Simulates paired per-seed differences with no effect (normal; heavy-tailed: Laplace; skewed: a centred
 exponential) and counts how often the 95% interval excludes 0: the paired t-test of ``stats.paired_contrast``
@@ -7,20 +8,37 @@ studentised bootstrap (bootstrap-t, with how often its interval is unbounded); a
 that holds its level does so 5% of the time. Then the coverage of one critic's mean (``stats.t_interval``
 against ``stats.bootstrap_mean``), and the t-test's power at a true difference of 1 and 2 standard deviations.
 
-Run: ``.venv/bin/python benchmarks/contrast_level.py`` (about a minute; writes results/contrast_level.json).
+Run: ``marl-vlcm contrast-level`` (about a minute; writes benchmarks/results/contrast_level.json).
 """
 
 from __future__ import annotations
 
-import argparse
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import bootstrap
 
-from marl_vlcm import stats
+from marl_vlcm.experiments import stats
+from marl_vlcm.experiments.results import machine, write_results
+from marl_vlcm.validation import check_positive
 
-from common import machine, write_results
+
+@dataclass
+class ContrastLevelConfig:
+    """Attributes:
+        sims: simulated contrasts per condition.
+        resamples: bootstrap resamples per contrast.
+    """
+
+    sims: int = 4000
+    resamples: int = 2000
+
+
+def validate(cfg: ContrastLevelConfig) -> None:
+    """Refuse counts that are not positive."""
+    check_positive("sims", cfg.sims, "int")
+    check_positive("resamples", cfg.resamples, "int")
+
 
 DRAWS = {"normal": lambda rng, size: rng.normal(size=size),
          "laplace": lambda rng, size: rng.laplace(size=size),
@@ -29,6 +47,8 @@ DRAWS = {"normal": lambda rng, size: rng.normal(size=size),
 
 def bootstrap_excludes_zero(d: np.ndarray, method: str, resamples: int, seed: int) -> np.ndarray:
     """Per row of ``d`` ``[sims, n]``: whether scipy's 95% bootstrap CI of the mean (``method``) excludes 0."""
+    from scipy.stats import bootstrap
+
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore")  # degenerate resamples of 3 differences
         ci = bootstrap((d,), np.mean, axis=-1, vectorized=True, method=method, n_resamples=resamples,
@@ -51,11 +71,10 @@ def studentised_bootstrap(d: np.ndarray, resamples: int, seed: int) -> tuple[np.
     return (low > 0) | (high < 0), ~(np.isfinite(low) & np.isfinite(high))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sims", type=int, default=4000, help="simulated contrasts per condition")
-    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples per contrast")
-    args = parser.parse_args()
+def run(cfg: ContrastLevelConfig) -> dict:
+    """Simulate every condition and write ``benchmarks/results/contrast_level.json``; its figures."""
+    validate(cfg)
+    args = cfg
     rng = np.random.default_rng(0)
     out: dict = {"machine": machine(), "sims": args.sims, "resamples": args.resamples, "false_positive": {},
                  "coverage_of_a_mean": {}, "t_test_power": {},
@@ -90,7 +109,11 @@ def main() -> None:
             print(f"{seeds} seeds: a difference of {effect:g} sd is found {power:.1%} of the time by the t-test, "
                   f"{boot_t:.1%} by the studentised bootstrap")
     print(f"wrote {write_results('contrast_level', out)}")
+    return out
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`ContrastLevelConfig` as Hydra's ``contrast-level`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="contrast-level", node=ContrastLevelConfig)

@@ -11,13 +11,15 @@ Stages, each a ``marl-vlcm`` job of its own (run one alone with the command the 
    timings of ``timings.json``.
 
 Finished stages are skipped on a rerun (each stage resumes or reuses its outputs: ``compare`` by the grid
-runner's reuse rule, :mod:`marl_vlcm.grid`). Every stage is a subprocess run by :func:`marl_vlcm.grid.run_job`;
-its output shows and goes to ``<run_dir>/pipeline.log``. ``timings.json`` holds the seconds of each stage's last
-run: a run of some stages (``stages=[report]``) replaces their rows and keeps the others'.
+runner's reuse rule, :mod:`marl_vlcm.experiments.grid`). Every stage is a subprocess run by
+:func:`marl_vlcm.experiments.grid.run_job`; its output shows and goes to ``<run_dir>/pipeline.log``.
+``timings.json`` holds the seconds of each stage's last run: a run of some stages (``stages=[report]``)
+replaces their rows and keeps the others'.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import time
@@ -25,13 +27,37 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm import grid
+from marl_vlcm import configs
+from marl_vlcm.critics.vlcm.pretrain import VlcmDataConfig, VlcmPretrainConfig
+from marl_vlcm.data import ClipConfig
+from marl_vlcm.experiments import grid
+from marl_vlcm.experiments.compare.config import CompareConfig, CompareEnv, CompareTask
 from marl_vlcm.io import atomic_path
-from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
 from marl_vlcm.validation import check_multiple
 
 STAGES = ("collect", "pretrain", "evaluate", "compare", "report")
+
+
+def pretrain_defaults() -> VlcmPretrainConfig:
+    """The pretrain stage: 150 steps of the tiny MA-VLCM on 16-step causal clips (previous actions), 16 per
+    episode; its data, calibration data and ``run_dir`` are the pipeline's own."""
+    clip = ClipConfig(horizon=16, convention="causal", actions="previous", clips_per_episode=16,
+                      seed="${pretrain.seed}")
+    return VlcmPretrainConfig(steps=150, data=VlcmDataConfig(clip=clip), logger=LoggerConfig(wandb=False),
+                              run_dir="${run_dir}/pretrain")
+
+
+def compare_defaults() -> CompareConfig:
+    """The compare stage: MAPPO with the learned critic and with the frozen VLCM, one seed, smoke-scale
+    budgets; its statistics read the training curve (no evaluation episodes) with the same verdict logic.
+    Its ``checkpoint`` and ``run_dir`` are the pipeline's own."""
+    tasks = [CompareTask("rware-tiny-2ag", "rware-tiny-2ag", "id"),
+             CompareTask("offroad-3ag-t0", "offroad-3ag", "id", {"terrain_seed": 0})]
+    return CompareConfig(tasks=tasks, critics=["mlp", "vlcm-frozen"], seeds=[0], total_frames=24_000,
+                         frames_per_batch=2_400, env=CompareEnv(num_envs=12, max_steps=100),
+                         metric="train/team_return", eval_episodes=0, final_points=3, reference_episodes=5,
+                         run_dir="${run_dir}/compare")
 
 
 @dataclass
@@ -40,14 +66,16 @@ class PipelineConfig:
         stages: which stages to run, in order (default: all).
         episodes / test_episodes: episodes per world of the training and of each test/calibration set.
         max_steps: episode cap of every collected world.
-        pretrain_steps: optimizer steps of the VLCM (effective batch 32).
-        horizon: clip length H of the VLCM.
-        mappo_frames / frames_per_batch / num_envs / mappo_max_steps: each MAPPO run's budget.
-        tasks: compare tasks as ``{name, env, split, overrides}``; critics: compare critics; seeds (one seed
-            gives no who-won verdict but "no critic learned": a winner needs a CI, so at least 3 seeds).
         id_split / ood_split: the split presets (``marl_vlcm/conf/split``) to collect.
         levels: policy levels of the collection (``None``: collect's defaults), as ``{name, kind, ...}``.
-        logger: the logger settings of the pretraining and MAPPO runs (wandb off unless ``logger.wandb=true``).
+        pretrain: the ``marl-vlcm pretrain`` config of the pretrain stage, under its own names
+            (``pretrain.steps``, ``pretrain.data.clip.horizon``); its data and ``run_dir`` are set here.
+        clips: test clips per world of the evaluate stage.
+        compare: the ``marl-vlcm compare`` config of the compare stage, under its own names
+            (``compare.total_frames``, ``compare.env.num_envs``, ``compare.critics``, ``compare.seeds``: one
+            seed gives no who-won verdict but "no critic learned"; a winner needs a CI, so at least 3 seeds);
+            its ``checkpoint`` and ``run_dir`` are set here. Each of its runs is a ``marl-vlcm train`` whose
+            config is built from these fields (:func:`marl_vlcm.experiments.compare.config.train_config`).
     """
 
     run_dir: str = "runs/pipeline"
@@ -55,21 +83,12 @@ class PipelineConfig:
     episodes: int = 10
     test_episodes: int = 5
     max_steps: int = 100
-    pretrain_steps: int = 150
-    horizon: int = 16
-    mappo_frames: int = 24_000
-    frames_per_batch: int = 2_400
-    num_envs: int = 12
-    mappo_max_steps: int = 100
-    tasks: list[dict[str, Any]] = field(default_factory=lambda: [
-        {"name": "rware-tiny-2ag", "env": "rware-tiny-2ag", "split": "id"},
-        {"name": "offroad-3ag-t0", "env": "offroad-3ag", "split": "id", "overrides": {"terrain_seed": 0}}])
-    critics: list[str] = field(default_factory=lambda: ["mlp", "vlcm-frozen"])
-    seeds: list[int] = field(default_factory=lambda: [0])
     id_split: str = "id"
     ood_split: str = "ood"
     levels: list[dict[str, Any]] | None = None
-    logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
+    pretrain: VlcmPretrainConfig = field(default_factory=pretrain_defaults)
+    clips: int = 50
+    compare: CompareConfig = field(default_factory=compare_defaults)
 
 
 def marl_vlcm(log: Path, job: str, *args: str) -> None:
@@ -82,13 +101,36 @@ def marl_vlcm(log: Path, job: str, *args: str) -> None:
         raise RuntimeError(f"stage failed: {error}") from error
 
 
+def start(log: Path, job: str, config: Any, choices: dict[str, str], *extra: str) -> None:
+    """Run ``marl-vlcm <job>`` from ``config`` (its resolved config, a dataclass): written once to
+    ``<config.run_dir>/config.yaml``, which the job starts from (:mod:`marl_vlcm.configs`)."""
+    path = configs.write(Path(config.run_dir) / f"{configs.CONFIG_NAME}.yaml", job, config, choices)
+    marl_vlcm(log, job, *configs.start_flags(path), *extra)
+
+
 def validate(cfg: PipelineConfig) -> None:
     """Fail before any stage on an unknown stage or a MAPPO budget that the compare stage's runs would cut."""
     unknown = [s for s in cfg.stages if s not in STAGES]
     if unknown:
         raise ValueError(f"stages {unknown} are invalid; valid: {', '.join(STAGES)}")
-    check_multiple("frames_per_batch", cfg.frames_per_batch, "num_envs", cfg.num_envs)
-    check_multiple("mappo_frames", cfg.mappo_frames, "frames_per_batch", cfg.frames_per_batch)
+    compare = cfg.compare
+    if compare.frames_per_batch and compare.env.num_envs:
+        check_multiple("compare.frames_per_batch", compare.frames_per_batch, "compare.env.num_envs",
+                       compare.env.num_envs)
+    if compare.total_frames and compare.frames_per_batch:
+        check_multiple("compare.total_frames", compare.total_frames, "compare.frames_per_batch",
+                       compare.frames_per_batch)
+
+
+def stage_configs(cfg: PipelineConfig, root: Path) -> dict[str, Any]:
+    """The pretrain and compare stages' configs: the pipeline's, with the folders and checkpoint it sets."""
+    data, resume = root / "data", (root / "pretrain" / "trainer_state.pt").is_file()
+    pretrain = dataclasses.replace(cfg.pretrain, run_dir=str(root / "pretrain"), resume=resume,
+                                   data=dataclasses.replace(cfg.pretrain.data, train=[str(data / "train")],
+                                                            calibration=[str(data / "calib")]))
+    compare = dataclasses.replace(cfg.compare, checkpoint=str(root / "pretrain" / "checkpoint"),
+                                  run_dir=str(root / "compare"))
+    return {"pretrain": pretrain, "compare": compare}
 
 
 def run(cfg: PipelineConfig) -> dict[str, Any]:
@@ -99,7 +141,7 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
     log = root / "pipeline.log"
     timings = read_timings(root)
     for stage in cfg.stages:
-        start = time.perf_counter()
+        begun = time.perf_counter()
         print(f"\n=== stage {STAGES.index(stage) + 1}/{len(STAGES)}: {stage} ===", flush=True)
         if stage == "collect":
             levels = [grid.override("levels", cfg.levels)] if cfg.levels else []
@@ -110,26 +152,16 @@ def run(cfg: PipelineConfig) -> dict[str, Any]:
                 marl_vlcm(log, "collect", f"split={split}", f"seed={seed}", f"episodes={episodes}",
                           f"max_steps={cfg.max_steps}", f"out_dir={data / name}", *levels)
         elif stage == "pretrain":
-            marl_vlcm(log, "pretrain", f"data.train=[{data / 'train'}]", f"data.calibration=[{data / 'calib'}]",
-                      f"steps={cfg.pretrain_steps}", f"data.clip.horizon={cfg.horizon}",
-                      "data.clip.clips_per_episode=16",
-                      *logger_args(cfg.logger), f"run_dir={root / 'pretrain'}",
-                      grid.override("resume", (root / "pretrain" / "trainer_state.pt").is_file()))
+            start(log, "pretrain", stage_configs(cfg, root)["pretrain"], {"critic": "vlcm"})
         elif stage == "evaluate":
             marl_vlcm(log, "evaluate-critic", f"checkpoint={checkpoint}",
-                      f"+splits={{id: [{data / 'test'}], ood: [{data / 'ood'}]}}", "clips=50",
+                      f"+splits={{id: [{data / 'test'}], ood: [{data / 'ood'}]}}", f"clips={cfg.clips}",
                       f"run_dir={root / 'evaluation'}")
         elif stage == "compare":
-            marl_vlcm(log, "compare", f"checkpoint={checkpoint}", grid.override("tasks", cfg.tasks),
-                      grid.override("critics", cfg.critics), grid.override("seeds", cfg.seeds),
-                      f"total_frames={cfg.mappo_frames}", f"frames_per_batch={cfg.frames_per_batch}",
-                      f"num_envs={cfg.num_envs}", f"max_steps={cfg.mappo_max_steps}", f"run_dir={root / 'compare'}",
-                      # the training curve (no evaluation episodes: a smoke-scale budget), the same verdict logic
-                      "metric=train/team_return", "eval_episodes=0", "final_points=3",
-                      f"reference_episodes={cfg.test_episodes}", *logger_args(cfg.logger))
+            start(log, "compare", stage_configs(cfg, root)["compare"], {})
         elif stage == "report":
             write_report(root)  # reads the timings.json written after each stage before it
-        timings[stage] = time.perf_counter() - start
+        timings[stage] = time.perf_counter() - begun
         write_timings(root, timings)
         print(f"=== {stage} done in {timings[stage]:.0f} s ===", flush=True)
     return timings
@@ -175,7 +207,7 @@ def dataset_table(root: Path) -> list[str]:
 def write_report(root: Path) -> Path:
     """``report.md`` and ``report.html`` (plots embedded): the dataset, the critic's Table II and the MAPPO
     comparison, with their plots."""
-    from marl_vlcm.report import write_reports
+    from marl_vlcm.experiments.report import write_reports
 
     lines = ["# marl-vlcm pipeline report", "", "## 1. Dataset", "",
              "Team return per policy level (mean ± std over episodes) of each collected set and world.", ""]

@@ -1,11 +1,12 @@
-"""MAPPO learning curves on RWARE at the published scale: ``preset=rware``, 20M frames, several seeds.
+"""``marl-vlcm rware-curves``: MAPPO learning curves on RWARE at the published scale: ``preset=rware``, 20M
+frames, several seeds.
 
 Each run is ``marl-vlcm train env=<world> preset=rware seed=<k> run_dir=<root>/<world>/seed<k>``, run by the
-grid runner (:mod:`marl_vlcm.grid`; these runs carry no record: the train job checks a resumed run's saved
+grid runner (:mod:`marl_vlcm.experiments.grid`; these runs carry no record: the train job checks a resumed run's saved
 config itself): it starts the runs that have not started, resumes (``resume=true``) those with a checkpoint
-and skips finished ones, one after the other (or ``--parallel`` at a time, one OpenMP thread each), so the
+and skips finished ones, one after the other (or ``parallel`` at a time, one OpenMP thread each), so the
 same command continues the grid after an interruption, run by run and iteration by iteration (a run
-checkpoints every 10 iterations). ``--report``
+checkpoints every 10 iterations). ``report=true``
 only reads what the runs have logged so far and writes ``benchmarks/results/rware_curves.json`` and
 ``rware_curves.png``: per world the deterministic evaluation return (16 episodes every 1M frames) and the
 training return, per seed and as the mean over seeds with a 95% bootstrap band (over seeds), beside the
@@ -13,35 +14,66 @@ zero-noise scripted expert's return (16 seeded episodes) and 60% of it. Team ret
 over steps of the mean per-agent reward); the JSON also gives it summed over agents, EPyMARL's convention
 (``x n_agents``), and the last evaluation of every run as a share of the expert's.
 
-``--actor`` picks the policy: ``mlp`` (feed-forward, ``actor.rnn=false``; runs in
+``actor`` picks the policy: ``mlp`` (feed-forward, ``actor.rnn=false``; runs in
 ``benchmarks/runs/rware-curves``, results ``rware_curves.*``) or ``gru`` (``actor.rnn=true``;
 ``benchmarks/runs/rware-curves-gru``, ``rware_curves_gru.*``); ``rware_curves_actors.png`` puts the two
 actors' mean curves side by side. The run folders are tracked by git, so a fresh clone resumes them.
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/rware_curves.py`` (about 1.5 h per run on one free
-core); ``... --report`` to refresh the JSON and the plot from partial runs.
+Run: ``OMP_NUM_THREADS=1 marl-vlcm rware-curves`` (about 1.5 h per run on one free core); ``... report=true`` to
+refresh the JSON and the plot from partial runs.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from common import RESULTS, write_results
+from marl_vlcm.experiments.grid import CHECKOUT
+from marl_vlcm.experiments.results import RESULTS, check_choice, shell_override, write_results
+from marl_vlcm.validation import check_positive
 
-ROOT = Path(__file__).resolve().parents[1]
 # committed run folders (config, CSV logs, last checkpoint): a fresh clone continues the runs where they stopped
-RUNS = ROOT / "benchmarks" / "runs"
+RUNS = CHECKOUT / "benchmarks" / "runs"
 WORLDS = ("rware-tiny-2ag", "rware-tiny-4ag")
 # actor -> (train overrides on top of preset=rware, runs folder, results name)
 ACTORS = {"mlp": (["actor.rnn=false"], "rware-curves", "rware_curves"),
           "gru": (["actor.rnn=true"], "rware-curves-gru", "rware_curves_gru")}
 ACTOR_NAMES = {"mlp": "feed-forward", "gru": "GRU"}
+
+
+@dataclass
+class RwareCurvesConfig:
+    """The grid and report of ``marl-vlcm rware-curves``.
+
+    Attributes:
+        worlds: the RWARE worlds (default :data:`WORLDS`).
+        seeds: the seeds of every world.
+        actor: the policy (:data:`ACTORS`): ``mlp`` (feed-forward) or ``gru``.
+        root: the runs folder (``None``: ``benchmarks/runs/rware-curves[-gru]`` of the checkout, tracked by git).
+        total_frames: each run's budget (20M: the preset's own).
+        parallel: runs at a time (one core each).
+        report: only write the JSON and plot of the runs so far.
+    """
+
+    worlds: list[str] = field(default_factory=lambda: list(WORLDS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    actor: str = "mlp"
+    root: str | None = None
+    total_frames: int = 20_000_000
+    parallel: int = 1
+    report: bool = False
+
+
+def validate(cfg: RwareCurvesConfig) -> None:
+    """Refuse an actor out of :data:`ACTORS` and a budget or parallelism that is not positive."""
+    check_choice("actor", cfg.actor, list(ACTORS))
+    check_positive("total_frames", cfg.total_frames, "int")
+    check_positive("parallel", cfg.parallel, "int")
 
 
 def run_dir(root: Path, world: str, seed: int) -> Path:
@@ -58,7 +90,7 @@ def train_args(world: str, seed: int, directory: Path, total_frames: int | None,
 
 def grid_runs(root: Path, worlds: list[str], seeds: list[int], total_frames: int | None, actor: str) -> list:
     """The runs of the grid, seed by seed: each a train step resumed from its ``checkpoint.pt``."""
-    from marl_vlcm.grid import GridRun, Step
+    from marl_vlcm.experiments.grid import GridRun, Step
 
     runs = []
     for seed in seeds:
@@ -81,7 +113,7 @@ def read_scalar(directory: Path, key: str) -> list[tuple[int, float]]:
 
 def bootstrap_band(values: np.ndarray, resamples: int = 2000) -> tuple[float, float]:
     """95% percentile bootstrap band of the mean over ``values`` (one per seed): ``stats.bootstrap_mean``."""
-    from marl_vlcm.stats import bootstrap_mean
+    from marl_vlcm.experiments.stats import bootstrap_mean
 
     interval = bootstrap_mean(np.asarray(values, np.float64), resamples)
     return float(interval.low), float(interval.high)
@@ -89,7 +121,7 @@ def bootstrap_band(values: np.ndarray, resamples: int = 2000) -> tuple[float, fl
 
 def expert_return(root: Path, world: str) -> float:
     """The zero-noise scripted expert's mean team return on ``world`` (16 seeded episodes, cached in ``root``)."""
-    from marl_vlcm.jobs.compare.references import reference_returns
+    from marl_vlcm.experiments.compare.references import reference_returns
 
     return reference_returns(world, {}, None, 16, root / "references.json")["expert"]
 
@@ -242,32 +274,26 @@ def plot_actors(path: Path) -> None:
     finish(fig, axes[0], path)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--worlds", nargs="+", default=list(WORLDS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--actor", choices=list(ACTORS), default="mlp", help="feed-forward or GRU policy")
-    parser.add_argument("--root", type=Path, help="runs folder (default: benchmarks/runs/rware-curves[-gru])")
-    parser.add_argument("--total-frames", type=int, default=20_000_000)
-    parser.add_argument("--parallel", type=int, default=1, help="runs at a time (one core each)")
-    parser.add_argument("--report", action="store_true", help="only write the JSON and plot of the runs so far")
-    args = parser.parse_args()
+def run(cfg: RwareCurvesConfig) -> None:
+    """Run (unless ``report=true``) the grid, then write the curves' JSON and plots."""
+    validate(cfg)
+    args = cfg
     overrides, folder, name = ACTORS[args.actor]
-    args.root = args.root or RUNS / folder
+    root = Path(args.root) if args.root else RUNS / folder
     total = None if args.total_frames == 20_000_000 else args.total_frames  # the preset's budget
-    from marl_vlcm.grid import run_grid
+    from marl_vlcm.experiments.grid import run_grid
 
-    run_grid(grid_runs(args.root, args.worlds, args.seeds, total, args.actor), parallel=args.parallel, threads=1,
+    run_grid(grid_runs(root, args.worlds, args.seeds, total, args.actor), parallel=args.parallel, threads=1,
              report_only=args.report, desc="rware curves")
     previous = RESULTS / f"{name}.json"
     recorded = json.loads(previous.read_text())["curves"] if previous.exists() else {}
     # a run over some worlds or seeds reports them beside the ones already recorded, never instead of them
     worlds = list(dict.fromkeys([*args.worlds, *recorded]))
     seeds = sorted({*args.seeds, *(int(s) for entry in recorded.values() for s in entry["runs"])})
-    curves = report(args.root, worlds, seeds, args.total_frames, recorded)
-    command_line = "OMP_NUM_THREADS=1 python benchmarks/rware_curves.py " + " ".join(
-        ["--actor", args.actor, "--worlds", *worlds, "--seeds", *map(str, seeds),
-         "--total-frames", str(args.total_frames)])
+    curves = report(root, worlds, seeds, args.total_frames, recorded)
+    command_line = "OMP_NUM_THREADS=1 marl-vlcm rware-curves " + " ".join(
+        [shell_override("actor", args.actor), shell_override("worlds", worlds), shell_override("seeds", seeds),
+         shell_override("total_frames", args.total_frames)])
     path = write_results(name, {"command": command_line, "preset": "rware", "overrides": overrides,
                                 "curves": curves})
     plot(curves, RESULTS / f"{name}.png", f"MAPPO ({ACTOR_NAMES[args.actor]} actor)")
@@ -275,5 +301,8 @@ def main() -> None:
     print(f"wrote {path}, {RESULTS / f'{name}.png'} and {RESULTS / 'rware_curves_actors.png'}")
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`RwareCurvesConfig` as Hydra's ``rware-curves`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="rware-curves", node=RwareCurvesConfig)

@@ -9,18 +9,23 @@
   of one episode share its policy level, start and terrain) get a cluster (episode) bootstrap:
   :func:`cluster_bootstrap` resamples whole clusters with replacement and recomputes every statistic on the
   rows of the drawn clusters; the interval is the percentile interval of those replicates
-  (``scipy.stats.bootstrap`` resamples rows only, hence this helper).
+  (``scipy.stats.bootstrap`` resamples rows only, hence this helper). It and :func:`format_with_ci` live in
+  the core's :mod:`marl_vlcm.metrics` (``evaluate-critic`` computes them, and the core never imports this
+  wing); they are re-exported here.
 """
 
 from __future__ import annotations
 
 import contextlib
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+
+# the core's cluster bootstrap and its text, re-exported (module docstring)
+from marl_vlcm.metrics import cluster_bootstrap, cluster_indices, cluster_resamples, format_with_ci  # noqa: F401
 
 CONFIDENCE = 0.95
 
@@ -143,7 +148,7 @@ def paired_contrast(a: Sequence[float], b: Sequence[float]) -> Contrast:
     t-interval and the two-sided paired t-test of ``mean = 0`` (the CI excludes 0 exactly when p < 0.05).
     A bootstrap cannot test at 3 to 5 seeds: every resample of differences that share a sign keeps that
     sign, so its p-value sits at its floor under no effect for 2 of the 2^n sign patterns (1 in 4 at 3
-    seeds); the t-test holds its level there (``benchmarks/contrast_level.py``). Pairs with a NaN side are
+    seeds); the t-test holds its level there (``marl-vlcm contrast-level``). Pairs with a NaN side are
     dropped; with fewer than 2 pairs, or differences all equal, the interval is the point and the p-value 1
     (0 where they are all equal and not 0)."""
     from scipy.stats import ttest_1samp
@@ -582,58 +587,6 @@ def improvement_text(p: dict[str, float]) -> str:
     return "no difference shown (CI includes 0.5)"
 
 
-def cluster_indices(clusters: Sequence) -> list[np.ndarray]:
-    """Row indices of each distinct cluster label, in order of first appearance."""
-    labels = np.asarray(clusters)
-    if labels.ndim != 1:
-        raise ValueError(f"clusters must be one label per row, got shape {labels.shape}")
-    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
-    order = np.argsort(first)  # cluster ids by first appearance
-    return [np.flatnonzero(inverse == c) for c in order]
-
-
-def cluster_resamples(clusters: Sequence, resamples: int, seed: int) -> list[np.ndarray]:
-    """Row indices of ``resamples`` bootstrap samples: each draws as many clusters as there are, with
-    replacement, and takes all rows of every drawn cluster."""
-    groups = cluster_indices(clusters)
-    if not groups:
-        raise ValueError("cluster_resamples needs at least one row")
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(groups), size=(resamples, len(groups)))
-    return [np.concatenate([groups[c] for c in row]) for row in draws]
-
-
-def cluster_bootstrap(statistic: Callable[[np.ndarray], dict[str, float]], clusters: Sequence, *,
-                      resamples: int = 2000, confidence: float = 0.95,
-                      seed: int = 0) -> dict[str, tuple[float, float]]:
-    """Percentile ``confidence`` interval of each figure ``statistic`` returns, resampling clusters.
-
-    Args:
-        statistic: maps row indices (into the arrays it closes over) to named figures.
-        clusters: one label per row (e.g. the episode key of each clip).
-        resamples: bootstrap replicates (seeded by ``seed``: the same call gives the same intervals).
-        confidence: coverage of the interval, e.g. 0.95 for the 2.5 and 97.5 percentiles.
-
-    Returns:
-        ``{name: (lo, hi)}``; replicates where a figure is NaN (e.g. a Spearman rho on a resample whose
-        truths are all equal) are left out of its interval, and a figure NaN on every replicate gets
-        ``(nan, nan)``. With one cluster the interval is the point value (nothing to resample).
-    """
-    if resamples < 1:
-        raise ValueError(f"resamples={resamples} is invalid: expected an int >= 1")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence={confidence} is invalid: expected a float in (0, 1)")
-    replicates = [statistic(rows) for rows in cluster_resamples(clusters, resamples, seed)]
-    alpha = (1.0 - confidence) / 2.0
-    out: dict[str, tuple[float, float]] = {}
-    for name in replicates[0]:
-        values = np.array([r[name] for r in replicates], dtype=float)
-        values = values[np.isfinite(values)]
-        out[name] = ((float(np.quantile(values, alpha)), float(np.quantile(values, 1.0 - alpha)))
-                     if values.size else (float("nan"), float("nan")))
-    return out
-
-
 def intervals_separate(a: Sequence[float], b: Sequence[float]) -> bool:
     """Whether two ``(lo, hi)`` intervals are disjoint (NaN bounds never separate)."""
     a_lo, a_hi = a
@@ -641,11 +594,3 @@ def intervals_separate(a: Sequence[float], b: Sequence[float]) -> bool:
     if not all(np.isfinite([a_lo, a_hi, b_lo, b_hi])):
         return False
     return bool(a_hi < b_lo or b_hi < a_lo)
-
-
-def format_with_ci(value: float, ci: Sequence[float] | None = None, spec: str = ".3f") -> str:
-    """``value [lo, hi]`` (the value alone when there is no finite interval)."""
-    text = f"{value:{spec}}"
-    if ci is None or not all(np.isfinite(ci)):
-        return text
-    return f"{text} [{ci[0]:{spec}}, {ci[1]:{spec}}]"

@@ -1,10 +1,11 @@
 """``marl-vlcm critic-grid``: pretrain and evaluate a grid of MA-VLCM variants (the paper's Table II).
 
-Every variant is one ``marl-vlcm pretrain`` run with its own overrides (mode, backbone, the no-GAT ablation)
-on the same data and budget, then ``marl-vlcm evaluate-critic`` on the same ID and OOD test data, in
-``<run_dir>/<variant>/``, run by the grid runner (:mod:`marl_vlcm.grid`: a finished variant whose record,
-i.e. arguments, code scope and data fingerprints, matches is reused; a killed one resumes from its trainer
-state; any other is moved to ``<variant>.stale<k>`` and rerun; ``critic-grid.log`` says which). Outputs:
+Every variant is one ``marl-vlcm pretrain`` run with its own overrides (adapters, backbone, the no-GAT
+ablation) on the same data and budget, then ``marl-vlcm evaluate-critic`` on the same ID and OOD test data, in
+``<run_dir>/<variant>/``, run by the grid runner (:mod:`marl_vlcm.experiments.grid`: a finished variant whose
+record, i.e. arguments and data fingerprints, matches and whose code records show no changed module is reused;
+a killed one resumes from its trainer state; any other is moved to ``<variant>.stale<k>`` and rerun;
+``critic-grid.log`` says which). Outputs:
 ``table.md`` laid out like the paper's Table II (a block of metric rows per variant; columns: split x world
 family), ``results.json`` and ``boxplots.png`` (Spearman and MSE of each variant over the worlds of all splits).
 The default grid runs on a CPU; ``preset=grid-paper`` is the paper's (two backbone sizes, on a GPU).
@@ -17,11 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm import grid
+from marl_vlcm.experiments import grid
+from marl_vlcm.experiments.stats import format_with_ci
 from marl_vlcm.io import atomic_path
 from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
-from marl_vlcm.stats import format_with_ci
 
 METRICS = (("spearman", "Spearman rho"), ("mse", "MSE"), ("mae", "MAE"), ("bias", "bias (mean pred - truth)"),
            ("mpiw", "interval width (MPIW)"), ("picp", "coverage (PICP, 90% target)"))
@@ -37,8 +38,8 @@ class GridVariant:
 
 def tiny_grid() -> list[GridVariant]:
     """The grid on this CPU: the tiny backbone frozen and with LoRA, and LoRA without the graph module."""
-    return [GridVariant("tiny-frozen", ["model.mode=frozen"]), GridVariant("tiny-lora", ["model.mode=lora"]),
-            GridVariant("tiny-lora-no-gat", ["model.mode=lora", "model.graph=false"])]
+    return [GridVariant("tiny-frozen", ["model.adapters=none"]), GridVariant("tiny-lora", ["model.adapters=lora"]),
+            GridVariant("tiny-lora-no-gat", ["model.adapters=lora", "model.graph=false"])]
 
 
 @dataclass
@@ -84,7 +85,8 @@ def validate(cfg: CriticGridConfig) -> None:
 
 def grid_runs(cfg: CriticGridConfig, root: Path) -> list[grid.GridRun]:
     """One run per variant: its pretraining (resumed from ``trainer_state.pt``) then its evaluation; its record
-    holds both jobs' arguments, their code scopes and the fingerprints of every data folder they read."""
+    holds both jobs' arguments and the fingerprints of every data folder they read (their code: the
+    ``code.json`` each job writes, by the grid's reuse rule)."""
     splits = "{" + ", ".join(f"{k}: {_listing(v)}" for k, v in cfg.splits.items()) + "}"
     data = grid.data_fingerprint([*cfg.train, *cfg.calibration, *(d for dirs in cfg.splits.values() for d in dirs)])
     runs = []
@@ -97,8 +99,6 @@ def grid_runs(cfg: CriticGridConfig, root: Path) -> list[grid.GridRun]:
                     f"run_dir={out / 'evaluation'}"]
         record = {"args": {"pretrain": [a for a in pretrain if not a.startswith(("run_dir=", "threads="))],
                            "evaluate-critic": [a for a in evaluate if not a.startswith(("run_dir=", "checkpoint="))]},
-                  "code": {"pretrain": grid.code_scope(pretrain, "pretrain"),
-                           "evaluate-critic": grid.code_scope(evaluate, "evaluate-critic")},
                   "data": data}
         runs.append(grid.GridRun(variant.name, out, [
             grid.Step("pretrain", pretrain, out / "summary.json", out / "pretrain.log", out / "trainer_state.pt"),

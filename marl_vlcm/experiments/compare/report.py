@@ -9,8 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from marl_vlcm.jobs.compare.config import VALUE_KEYS, CompareConfig, CompareTask, frames, task_critics, task_seeds
-from marl_vlcm.stats import LEVEL_TOLERANCE, Interval, improvement_text
+from marl_vlcm.experiments.compare.config import (
+    VALUE_KEYS,
+    CompareConfig,
+    CompareTask,
+    frames,
+    task_critics,
+    task_seeds,
+)
+from marl_vlcm.experiments.stats import LEVEL_TOLERANCE, Interval, improvement_text
 
 REPORT = Template("""# Critic comparison
 

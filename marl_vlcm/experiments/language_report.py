@@ -1,12 +1,12 @@
-"""The language ablations' table: does the MA-VLCM's value follow the prompt, against critics that know the
-constraint without words and critics that do not know it?
+"""``marl-vlcm language-report``: the language ablations' table: does the MA-VLCM's value follow the prompt,
+against critics that know the constraint without words and critics that do not know it?
 
 Reads the runs of ``benchmarks/language_ablations.sh`` (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``,
 one row per test clip and prompt of its family: its true prompt, every other constraint of the family and the
 empty prompt, with the exact counterfactual return). Every critic is scored on the same clips, so per split
 (``id``, ``ood``, ``heldout``) and group (each constraint kind of the clips' true constraints, and all clips):
 
-* the figures of :mod:`marl_vlcm.prompt_swap` (swapped Spearman and MSE against the counterfactual returns,
+* the figures of :mod:`marl_vlcm.jobs.prompt_swap` (swapped Spearman and MSE against the counterfactual returns,
   sign agreement, empty-prompt shift) and the true prompt's Spearman, of each seed's critic alone, then their
   **mean over seeds** (what one pretraining run gives, not an ensemble of the seeds);
 * 95% CIs from a bootstrap of the test episodes (``world/episode`` clusters), **one draw shared by every
@@ -19,26 +19,24 @@ is swapped: its sign agreement is 0 (a tie never has the return difference's sig
 the true-prompt one's share of the counterfactual spread. What the words add over knowing the constraint is
 ``vlcm - mlp-code``; over not knowing it, ``vlcm - constant`` and ``vlcm - mlp``.
 
-Run (after the ablations): ``.venv/bin/python benchmarks/language_report.py --root runs/language`` (writes
+Run (after the ablations): ``marl-vlcm language-report root=runs/language`` (writes
 ``benchmarks/results/language_ablations.{json,md,png}``).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
+import io
 import json
-import os
-import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from common import machine  # noqa: E402
+from marl_vlcm.experiments.grid import CHECKOUT
+from marl_vlcm.experiments.results import RESULTS, check_choices, command_line, machine, write_texts
+from marl_vlcm.io import read_text
 
 CRITICS = ("vlcm", "constant", "mlp-code", "mlp")
 REFERENCE = "vlcm"
@@ -48,12 +46,40 @@ UNORDERED = ("empty_shift",)  # no direction is better: its difference is "highe
 ALL = "all"
 
 
-def read_rows(path: Path) -> dict[str, np.ndarray]:
-    """A ``prompt_swap.csv`` as columns (``value`` and ``truth`` as floats, the emptied prompt as ``EMPTY``)."""
-    from marl_vlcm.prompt_swap import CSV_EMPTY, EMPTY
+@dataclass
+class LanguageReportConfig:
+    """The runs ``marl-vlcm language-report`` reads and where its table goes.
 
-    with open(path, newline="") as f:
-        records = list(csv.DictReader(f))
+    Attributes:
+        root: the language ablations' runs (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``).
+        seeds: the seeds of every critic.
+        critics: the critics (:data:`CRITICS`; :data:`REFERENCE` among them).
+        resamples: bootstrap resamples of the test episodes.
+        seed: the bootstrap's seed.
+        out: results prefix (``.json``, ``.md`` and ``.png`` are written).
+    """
+
+    root: str = str(CHECKOUT / "runs" / "language")
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    critics: list[str] = field(default_factory=lambda: list(CRITICS))
+    resamples: int = 2000
+    seed: int = 0
+    out: str = str(RESULTS / "language_ablations")
+
+
+def validate(cfg: LanguageReportConfig) -> None:
+    """Refuse a critic out of :data:`CRITICS`, and critics without the reference."""
+    check_choices("critics", cfg.critics, CRITICS)
+    if REFERENCE not in cfg.critics:
+        raise SystemExit(f"critics={cfg.critics} lacks {REFERENCE}, the critic the others are compared with")
+
+
+def read_rows(path: Path) -> dict[str, np.ndarray]:
+    """A ``prompt_swap.csv`` (or its ``.gz``, as kept runs store it) as columns (``value`` and ``truth`` as
+    floats, the emptied prompt as ``EMPTY``)."""
+    from marl_vlcm.jobs.prompt_swap import CSV_EMPTY, EMPTY
+
+    records = list(csv.DictReader(io.StringIO(read_text(path), newline="")))  # or prompt_swap.csv.gz
     if not records:
         raise ValueError(f"{path} has no rows")
     columns = {k: np.array([r[k] for r in records]) for k in records[0]}
@@ -77,7 +103,7 @@ def seed_rows(paths: list[Path]) -> list[dict[str, np.ndarray]]:
 def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str]) -> dict[str, np.ndarray]:
     """The rows of ``split`` for each constraint kind of the clips' true constraints and for ``all``, each
     with a clip id unique across worlds and its ``world/episode`` cluster, in prompt-swap form."""
-    from marl_vlcm.prompt_swap import EMPTY, with_true_columns
+    from marl_vlcm.jobs.prompt_swap import EMPTY, with_true_columns
 
     in_split = rows["split"] == split
     world_clip = np.char.add(np.char.add(rows["world"], "/"), rows["clip"])
@@ -102,8 +128,8 @@ def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str])
 def figures(seeds: list[dict[str, np.ndarray]], index: np.ndarray | slice) -> dict[str, float]:
     """The prompt-swap figures and the true prompt's Spearman on rows ``index``, of each seed's table, averaged
     over the seeds."""
+    from marl_vlcm.jobs.prompt_swap import swap_figures
     from marl_vlcm.metrics import spearman
-    from marl_vlcm.prompt_swap import swap_figures
 
     per_seed = []
     for rows in seeds:
@@ -117,7 +143,7 @@ def figures(seeds: list[dict[str, np.ndarray]], index: np.ndarray | slice) -> di
 def group_report(per_critic: dict[str, list[dict[str, np.ndarray]]], resamples: int, seed: int) -> dict[str, Any]:
     """Each critic's seed-mean figures with CIs and each ablation's paired difference from :data:`REFERENCE`,
     on one episode bootstrap shared by all critics and seeds (``per_critic``: one row table per seed)."""
-    from marl_vlcm.stats import cluster_resamples
+    from marl_vlcm.metrics import cluster_resamples
 
     reference = per_critic[REFERENCE][0]
     for name, seeds in per_critic.items():
@@ -158,7 +184,7 @@ def group_report(per_critic: dict[str, list[dict[str, np.ndarray]]], resamples: 
 
 
 def markdown(payload: dict[str, Any]) -> str:
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     names = {"true_spearman": "true-prompt Spearman", "swap_spearman": "swapped Spearman", "swap_mse": "swapped MSE",
              "sign_agreement": "sign agreement", "empty_shift": "empty-prompt shift"}
@@ -209,22 +235,17 @@ def plot(payload: dict[str, Any], path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def run(cfg: LanguageReportConfig) -> dict[str, Any]:
+    """Score every critic and seed on the prompt-swap rows and write the table; the payload of the JSON."""
     from marl_vlcm.jobs.evaluate_critic import constraint_kinds
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "language")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--critics", nargs="+", default=list(CRITICS), choices=list(CRITICS))
-    parser.add_argument("--resamples", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "language_ablations")
-    args = parser.parse_args(argv)
-    if REFERENCE not in args.critics:
-        raise SystemExit(f"--critics {args.critics} lacks {REFERENCE}, the critic the others are compared with")
-    paths = {c: [args.root / c / f"seed{s}" / "evaluation" / "prompt_swap.csv" for s in args.seeds]
+    validate(cfg)
+    args = cfg
+    root = Path(args.root)
+    paths = {c: [root / c / f"seed{s}" / "evaluation" / "prompt_swap.csv" for s in args.seeds]
              for c in args.critics}
-    missing = [str(p) for ps in paths.values() for p in ps if not p.is_file()]
+    missing = [str(p) for ps in paths.values() for p in ps
+               if not p.is_file() and not p.with_name(p.name + ".gz").is_file()]
     if missing:
         raise SystemExit(f"{len(missing)} evaluations are not there yet (run benchmarks/language_ablations.sh): "
                          + ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else ""))
@@ -236,19 +257,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         splits[split] = {g: group_report({c: [s[g] for s in grouped[c]] for c in args.critics}, args.resamples,
                                          args.seed)
                          for g in grouped[REFERENCE][0]}
-    command = "python benchmarks/language_report.py " + " ".join(argv or sys.argv[1:])
-    payload = {"machine": machine(), "command": command,
+    payload = {"machine": machine(), "command": command_line("language-report", cfg),
                "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(payload))):
-        path = args.out.with_suffix(suffix)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    plot(payload, args.out.with_suffix(".png"))
+    out = Path(args.out)
+    write_texts(out, ((".json", json.dumps(payload, indent=1)), (".md", markdown(payload))))
+    plot(payload, out.with_suffix(".png"))
     print(markdown(payload))
     return payload
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`LanguageReportConfig` as Hydra's ``language-report`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="language-report", node=LanguageReportConfig)

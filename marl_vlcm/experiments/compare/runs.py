@@ -1,23 +1,24 @@
-"""The runs of ``marl-vlcm compare`` as a grid (:mod:`marl_vlcm.grid`): one ``marl-vlcm train`` per task,
-critic and seed, its record (what its results depend on) and its replay check."""
+"""The runs of ``marl-vlcm compare`` as a grid (:mod:`marl_vlcm.experiments.grid`): one ``marl-vlcm train`` per
+task, critic and seed, started from its resolved config, its record (what its results depend on) and its replay
+check."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from marl_vlcm import grid
-from marl_vlcm.jobs.compare.config import (
+from marl_vlcm.experiments import grid
+from marl_vlcm.experiments.compare.config import (
     CHECKPOINT_OF,
     CompareConfig,
     CompareTask,
     checkpoint_list,
     task_critics,
     task_seeds,
-    train_args,
 )
 
 RECORD = "compare_run.json"
@@ -42,19 +43,14 @@ def resolved(config: Any) -> dict[str, Any]:
     return {k: v for k, v in values.items() if k not in NOT_RECORDED}
 
 
-def record(cfg: CompareConfig, args: list[str], critic: str, config: Any | None = None) -> dict[str, Any]:
-    """What must match for a finished run to be reused: its train arguments (but ``run_dir`` and
-    ``threads``), its resolved train config, its code scope (:func:`marl_vlcm.grid.code_scope`) and the
-    fingerprints (weights and config) of the checkpoints its critic loads."""
+def record(critic: str, config: Any) -> dict[str, Any]:
+    """What must match for a finished run to be reused: its resolved train config (but the settings of
+    :data:`NOT_RECORDED`) and the fingerprints (weights and config) of the checkpoints its critic loads (its
+    code is the ``code.json`` its train job wrote: the grid's reuse rule)."""
     setting = CHECKPOINT_OF.get(critic)
-    chosen = [a.split("=", 1)[1] for a in args if a.startswith("critic.checkpoint=")]  # the seed's (train_args)
-    loads = {"vlcm" if setting == "checkpoint" else "mlp": chosen[-1]} if setting and chosen else {}
-    out = {"args": sorted(a for a in args if not a.startswith(("run_dir=", "threads="))),
-           "code": grid.code_scope(args),
-           "checkpoints": {k: grid.checkpoint_fingerprint(v) for k, v in loads.items()}}
-    if config is not None:
-        out["config"] = resolved(config)
-    return out
+    loads = {"vlcm" if setting == "checkpoint" else "mlp": config.critic.checkpoint} if setting else {}
+    return {"config": resolved(config),
+            "checkpoints": {k: grid.checkpoint_fingerprint(v) for k, v in loads.items()}}
 
 
 def _same_number(a: Any, b: Any) -> bool:
@@ -66,14 +62,17 @@ def replay_differences(run: grid.GridRun) -> list[str]:
     iteration when it has none: same seed, arguments and checkpoints, in a temporary folder), differs from
     what the run logged at those points: every metric of the curve but the timings, so the train metrics
     (losses, entropy, returns, value quality) and the evaluation the statistics read. Empty: reproduced."""
-    args, threads = run.extra["args"], run.extra.get("threads")
-    curve = grid.read_json(run.steps[0].done)["curve"]
+    step, threads = run.steps[0], run.extra.get("threads")
+    curve = grid.read_json(step.done)["curve"]
     last = next((i for i, point in enumerate(curve) if any(k.startswith("eval/") for k in point)), 0)
     with tempfile.TemporaryDirectory(prefix="replay-", dir=run.run_dir.parent) as tmp:
-        replay = [a for a in args if not a.startswith(("total_frames=", "run_dir="))]
-        replay += [f"total_frames={curve[last]['frames']}", f"run_dir={tmp}"]
-        grid.run_job("train", replay, Path(tmp) / "train.log", threads)
-        again = grid.read_json(Path(tmp) / "summary.json")["curve"]
+        replay = grid.Step.of("train", dataclasses.replace(step.config, total_frames=curve[last]["frames"],
+                                                           run_dir=tmp), step.choices,
+                              Path(tmp) / "summary.json", Path(tmp) / "train.log")
+        grid.run_job("train", replay.command(resume=False), replay.log, threads)
+        again = grid.read_json(replay.done)["curve"]
+        code = Path(tmp) / "code.json"  # the replay's code record: the run's own if it has none
+        run.extra["replay_code"] = [grid.read_json(code) if code.is_file() else None]
     if len(again) != last + 1:
         return [f"points ({last + 1} logged, {len(again)} replayed)"]
     differ = sorted({k for before, now in zip(curve[:last + 1], again) for k in set(before) | set(now)
@@ -81,18 +80,18 @@ def replay_differences(run: grid.GridRun) -> list[str]:
     return differ
 
 
-def grid_runs(cfg: CompareConfig, root: Path, configs: list[Any] | None = None) -> list[grid.GridRun]:
-    """The grid of ``cfg`` under ``root``: per run its train step (resumed from ``checkpoint.pt``), record
-    and replay check (``cfg.replay``); ``configs``: the resolved train configs, in :func:`jobs` order."""
+def grid_runs(cfg: CompareConfig, root: Path, configs: list[tuple[Any, dict[str, str]]]) -> list[grid.GridRun]:
+    """The grid of ``cfg`` under ``root``: per run its train step (started from the run's ``config.yaml``,
+    resumed from ``checkpoint.pt``), record and replay check (``cfg.replay``); ``configs``: the resolved train
+    configs and their group choices, in :func:`jobs` order (``compare.validate``)."""
     out = []
-    for i, (task, critic, seed) in enumerate(jobs(cfg)):
+    for (task, critic, seed), (config, choices) in zip(jobs(cfg), configs, strict=True):
         run_dir = root / task.name / critic / f"seed{seed}"
-        args = train_args(cfg, task, critic, seed, run_dir)
-        step = grid.Step("train", args, run_dir / "summary.json", run_dir / "train.log", run_dir / "checkpoint.pt")
-        out.append(grid.GridRun(run_key(task, critic, seed), run_dir, [step],
-                                record(cfg, args, critic, configs[i] if configs else None),
-                                replay_differences if cfg.replay else None,
-                                extra={"args": args, "threads": cfg.threads}))
+        config = dataclasses.replace(config, run_dir=str(run_dir))
+        step = grid.Step.of("train", config, choices, run_dir / "summary.json", run_dir / "train.log",
+                            run_dir / "checkpoint.pt")
+        out.append(grid.GridRun(run_key(task, critic, seed), run_dir, [step], record(critic, config),
+                                replay_differences if cfg.replay else None, extra={"threads": cfg.threads}))
     return out
 
 

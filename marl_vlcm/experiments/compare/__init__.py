@@ -12,13 +12,14 @@ difference over seeds, paired t-test, Holm-corrected over the report) differs in
 ``mlp_checkpoints`` give MAPPO seed k the pretraining seed k mod their length.
 
 Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, run by the grid
-runner (:mod:`marl_vlcm.grid`, whose docstring states when a finished run is reused, resumed or rerun; a
-rerun one is kept in ``seed<k>.stale<n>``). A run's record (``compare_run.json``) holds its train
-arguments, resolved train config, code scope and checkpoint fingerprints; its replay check reruns it up to
-its first evaluation (:func:`runs.replay_differences`). ``compare.log`` says what happened to each run.
+runner (:mod:`marl_vlcm.experiments.grid`, whose docstring states when a finished run is reused, resumed or
+rerun; a rerun one is kept in ``seed<k>.stale<n>``). A run's record (``compare_run.json``) holds its train
+arguments, resolved train config and checkpoint fingerprints, and its ``code.json`` the modules it imported;
+its replay check reruns it up to its first evaluation (:func:`runs.replay_differences`). ``compare.log`` says
+what happened to each run.
 
 The job's modules: :mod:`.config` (tasks, critics, train arguments, validation), :mod:`.runs` (the grid),
-:mod:`.references` (expert and random returns), :mod:`marl_vlcm.stats` (every statistic) and
+:mod:`.references` (expert and random returns), :mod:`marl_vlcm.experiments.stats` (every statistic) and
 :mod:`.report` (``report.md``). Outputs (``run_dir``): ``results.json``; per task a plot of the return (95%
 t-bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
 Spearman; the paired contrasts; per world family rliable aggregates (IQM, mean and optimality gap with
@@ -34,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from marl_vlcm import grid
-from marl_vlcm.jobs.compare import config as _config
-from marl_vlcm.jobs.compare.config import (
+from marl_vlcm.experiments import grid
+from marl_vlcm.experiments.compare import config as _config
+from marl_vlcm.experiments.compare.config import (
     BASELINE,
     CONTRASTS,
     CRITICS,
@@ -48,47 +49,54 @@ from marl_vlcm.jobs.compare.config import (
     frames,
     task_critics,
     task_seeds,
-    train_args,
+    train_config,
 )
-from marl_vlcm.jobs.compare.references import reference_returns
-from marl_vlcm.jobs.compare.runs import RECORD, checkpoint_provenance, grid_runs, jobs, run_key
+from marl_vlcm.experiments.compare.references import reference_returns
+from marl_vlcm.experiments.compare.runs import RECORD, checkpoint_provenance, grid_runs, jobs, run_key
 
 __all__ = ["BASELINE", "CONTRASTS", "CRITICS", "CompareConfig", "CompareTask", "default_tasks", "frames",
-           "register_configs", "run", "task_seeds", "train_args", "validate"]
+           "register_configs", "run", "task_seeds", "train_config", "validate"]
 
 # runs per task (on every task of a family) below which the rliable aggregates are not computed: a
 # bootstrap over fewer seeds gives intervals that mean nothing
 MIN_AGGREGATE_RUNS = 3
 
 
-_VALIDATED: dict[str, list[Any]] = {}  # config -> its runs' resolved train configs (the CLI validates, then runs)
+_VALIDATED: dict[str, list[Any]] = {}  # config -> its runs' train configs (the CLI validates, then runs)
 
 
-def validate(cfg: CompareConfig) -> list[Any]:
-    """Check every setting (:func:`config.validate`), then the train arguments of every run with the train
-    job's own validation, all before the first run; the resolved train configs, in the grid's order."""
+def validate(cfg: CompareConfig) -> list[tuple[Any, dict[str, str]]]:
+    """Check every setting (:func:`config.validate`), then build the train config of every run
+    (:func:`config.train_config`) and check it with the train job's own validation, all before the first run;
+    the configs and their group choices, in the grid's order."""
     import json
+
+    from marl_vlcm.jobs import train
 
     _config.validate(cfg)
     key = json.dumps(asdict(cfg), sort_keys=True, default=str)
     if key not in _VALIDATED:
         root = Path(cfg.run_dir)
-        runs = jobs(cfg)
-        arg_lists = [train_args(cfg, t, c, s, root / t.name / c / f"seed{s}") for t, c, s in runs]
+        built = []
+        for task, critic, seed in jobs(cfg):
+            name = run_key(task, critic, seed)
+            try:
+                config, choices = train_config(cfg, task, critic, seed, root / task.name / critic / f"seed{seed}")
+                train.validate(config)
+            except Exception as error:  # the merge's and the train job's errors both name the bad value
+                raise ValueError(f"run {name}: marl-vlcm train refuses its config: {error}") from error
+            built.append((config, choices))
         _VALIDATED.clear()
-        # the seeds of a task and critic are composed once: train interpolates ``seed`` into ``run_dir`` only,
-        # which every run sets
-        _VALIDATED[key] = grid.validate_children("train", arg_lists, [run_key(t, c, s) for t, c, s in runs],
-                                                 vary=("seed", "run_dir"))
+        _VALIDATED[key] = built
     return _VALIDATED[key]
 
 
 def run(cfg: CompareConfig) -> dict[str, Any]:
-    from marl_vlcm import stats
     from marl_vlcm.envs.info import world_family
-    from marl_vlcm.jobs.compare.report import report
+    from marl_vlcm.experiments import stats
+    from marl_vlcm.experiments.compare.report import report
+    from marl_vlcm.experiments.report import write_reports
     from marl_vlcm.plots import plot_bands
-    from marl_vlcm.report import write_reports
 
     configs = validate(cfg)
     from marl_vlcm.run_dir import check_run_dir
@@ -116,7 +124,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     results: dict[str, Any] = {"config": {k: v for k, v in asdict(cfg).items() if k != "defaults"}, "code": code,
                                "checkpoints": checkpoint_provenance(cfg), "pending_runs": pending, "tasks": {}}
     for task in tasks:
-        refs = reference_returns(task.env, task.overrides, cfg.max_steps, cfg.reference_episodes,
+        refs = reference_returns(task.env, task.overrides, cfg.env.max_steps, cfg.reference_episodes,
                                  root / "references.json")
         entry = {"split": task.split, "env": task.env, "overrides": task.overrides,
                  **stats.task_statistics(by_task[task.name], refs, cfg.metric, list(VALUE_KEYS), cfg.final_points,

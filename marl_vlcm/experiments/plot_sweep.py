@@ -3,7 +3,7 @@ over seeds), one line per group of runs that differ in their seed only.
 
 A run is a folder with a ``summary.json`` holding a learning curve (a ``train`` run's); other jobs'
 summaries beside them (a ``pretrain`` run in a pipeline folder) are skipped and counted, and runs a grid
-moved aside (``seed0.stale1``: see :mod:`marl_vlcm.grid`) are left out. Runs are grouped by their label
+moved aside (``seed0.stale1``: see :mod:`marl_vlcm.experiments.grid`) are left out. Runs are grouped by their label
 (world and critic) and, where runs of one label differ in other settings of their ``config.yaml`` (a
 terrain, a ``gamma``), by those settings too, which the legend then names. The root and the key are checked
 (:func:`validate`) before anything is written."""
@@ -16,7 +16,7 @@ from typing import Any
 
 from omegaconf import MISSING
 
-from marl_vlcm.grid import is_stale
+from marl_vlcm.experiments.grid import is_stale
 from marl_vlcm.io import read_json
 
 # settings that do not make two runs different experiments

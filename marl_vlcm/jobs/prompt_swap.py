@@ -64,7 +64,7 @@ def swap_metrics(rows: dict[str, np.ndarray], clusters: np.ndarray, *, resamples
                  seed: int) -> dict[str, Any]:
     """:func:`swap_figures` with ``ci`` (episode-bootstrap intervals over ``clusters``, one label per row)
     and the counts they rest on."""
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     rows = with_true_columns(rows)
     point = swap_figures(rows)
@@ -107,7 +107,7 @@ def prompt_swap_results(worlds: dict[str, dict[str, np.ndarray]], kind_of: dict[
 
 def prompt_swap_table(results: dict[str, Any]) -> str:
     """Markdown table of the prompt-swap figures of every split, per constraint kind then per world."""
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     level = int(round(100 * results.get("bootstrap", {}).get("confidence", 0.95)))
     lines = [f"Prompt swap: values under every other prompt of a clip's family and under an empty prompt "

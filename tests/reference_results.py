@@ -2,9 +2,9 @@
 MA-VLCM pretraining, all in fp32; and the same MAPPO runs in bf16. ``tests/test_same_results.py`` runs the
 same jobs and compares with the recorded files.
 
-Run: ``python tools/reference_results.py [OUT.json] [--bf16]`` (default: print the fp32 figures). Run it on a
+Run: ``python tests/reference_results.py [OUT.json] [--bf16]`` (default: print the fp32 figures). Run it on a
 git ref to record that ref's figures: ``git worktree add /tmp/ref REF && (cd /tmp/ref && PYTHONPATH=. python
-tools/reference_results.py)``.
+tests/reference_results.py)``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """One runner for every grid of ``marl-vlcm`` jobs: ``compare``, ``critic-grid``, ``pipeline`` and the long
-benchmark runners (``benchmarks/rware_curves.py``, ``benchmarks/critic_protocol.py``).
+benchmark runners (``rware-curves``, ``critic-protocol``).
 
 A grid is a list of :class:`GridRun` handed to :func:`run_grid` (as BenchMARL's ``Benchmark`` drives its
 ``Experiment`` s). Each run is one folder and one or more :class:`Step` s, each a ``marl-vlcm <job>``
@@ -8,23 +8,34 @@ run whether to reuse, resume, rerun or start it, runs ``parallel`` runs at a tim
 failure, and in report-only mode runs nothing.
 
 **The reuse rule** (stated here only; ``docs/reliability.md`` "Run reuse" and the tests follow it).
-A run with a record (:attr:`GridRun.record`: what its results depend on, e.g. the code-scope hash, the
-resolved config, data and checkpoint fingerprints) keeps it beside its outputs (``<run_dir>/<record_name>``):
+A run with a record (:attr:`GridRun.record`: what its results depend on but the code, e.g. its arguments,
+resolved config, data and checkpoint fingerprints) keeps it beside its outputs (``<run_dir>/<record_name>``).
+The code a run ran is its steps' code records (:mod:`marl_vlcm.provenance`: the ``marl_vlcm`` modules the job
+imported, each by a digest of its code, written by the job when it ends, ``code.json`` beside the step's done
+file or :attr:`Step.code`); it *shows a change* when a recorded module's code is no module's of the package
+today (:func:`marl_vlcm.provenance.code_changes`: a module moved or renamed, its importers updated, shows
+none; an edit to a module the run never imported shows none) or when a finished step has no code record (a
+run kept from before code records existed). A saved record's ``code`` and ``replayed`` keys (older
+versions') are ignored when records are compared.
 
-1. *reused*: every step is finished (its done file holds valid JSON) and the saved record equals this one;
-2. *reused after a replay*: finished, the records differ in ``code`` alone, and the run's replay check
+1. *reused*: every step is finished (its done file holds valid JSON), the saved record equals this one and
+   no step's code record shows a change;
+2. *reused after a replay*: the same but some code record shows a change, and the run's replay check
    (:attr:`GridRun.replay`: this code runs the start of the run again and compares every metric the
-   statistics read) finds no difference; the record gets this code, the old code kept under ``replayed``;
-3. *resumed*: not finished, the saved record equals this one; every unfinished step runs again, with
-   ``resume=true`` where its resume marker (a checkpoint) exists;
-4. *rerun*: anything else (another record, no record, a garbled done file with nothing to resume from).
-   The old folder is moved to ``<run_dir>.stale<k>``, ``k`` the first free number from 1: a stale run is
-   never deleted nor replaced. After a code edit, a run is therefore reused only where the edit leaves
-   its code scope unchanged or its replay reproduces it; otherwise it is rerun and the old one kept.
+   statistics read) finds no difference; its code records are refreshed to this code's digests
+   (:func:`marl_vlcm.provenance.refreshed`; the changed modules listed under ``replayed``);
+3. *resumed*: not finished, the saved record equals this one and no finished step's code record shows a
+   change; every unfinished step runs again, with ``resume=true`` where its resume marker (a checkpoint)
+   exists;
+4. *rerun*: anything else (another record, no record, changed code without a replay that reproduces it, a
+   garbled done file with nothing to resume from). The old folder is moved to ``<run_dir>.stale<k>``,
+   ``k`` the first free number from 1: a stale run is never deleted nor replaced.
 
 A run without a record (``record=None``: e.g. the benchmark runs tracked by git, whose job checks its
 own saved config on resume) is reused when finished, resumed when its marker exists, else started.
-Report-only mode reuses by rules 1 and 3 only (rule 2 needs a replay): every other run is pending.
+Report-only mode runs, replays and moves nothing: every finished run with a saved record is reported as it
+was made, whatever its code and whether or not its record matches this grid's (the log names each difference,
+so every report regenerates from the kept runs and says what differs); every other run is pending.
 
 A run that runs holds its lock (:func:`run_lock`, a ``flock`` on ``.<folder name>.lock`` beside its folder,
 inherited by its job's process) from the decision until its job exits, so a second grid on the same runs
@@ -55,21 +66,8 @@ from marl_vlcm.io import GarbledFileError, atomic_path, read_json
 
 # the model card of a checkpoint folder: rewritten by ``evaluate-critic``, read by no model
 MODEL_CARDS = ("README.md",)
-# modules that only report: editing them does not change a run
-REPORTING = ("grid.py", "jobs/compare/report.py", "jobs/compare/report.md.jinja", "jobs/compare/__init__.py",
-             "jobs/compare/runs.py", "jobs/compare/references.py", "jobs/pipeline.py", "jobs/demo.py",
-             "jobs/plot_sweep.py", "jobs/critic_grid.py", "report.py", "stats.py")
 # the checkout (the package's parent folder): record paths inside it are written relative to it
-CHECKOUT = Path(__file__).resolve().parents[1]
-# job -> the package modules of that job (the other jobs' modules are out of its runs' code scope)
-JOB_MODULES = {"train": ("jobs/__init__.py", "jobs/train.py", "jobs/train_config.py"),
-               "pretrain": ("jobs/__init__.py", "jobs/pretrain.py", "jobs/train_config.py"),
-               "pretrain-mlp": ("jobs/__init__.py", "jobs/pretrain_mlp.py", "jobs/train_config.py"),
-               "evaluate-critic": ("jobs/__init__.py", "jobs/evaluate_critic.py", "jobs/train_config.py")}
-# the packages of the built-in critics: a train run of one never imports the other
-CRITIC_PACKAGES = ("mlp", "vlcm")
-# world family -> the packages its train runs never import (rware's wrapper reads the offroad package's specs)
-OTHER_WORLDS = {"offroad": ("envs/rware/",), "rware": ()}
+CHECKOUT = Path(__file__).resolve().parents[2]
 
 
 # -- overrides --------------------------------------------------------------------------------------------
@@ -171,57 +169,13 @@ def _package() -> Path:
     return Path(marl_vlcm.__file__).resolve().parent
 
 
-def code_files(package: Path | None = None) -> list[tuple[str, Path]]:
-    """``(relative path, file)`` of the package's run code: every ``.py``, ``.yaml`` and ``.jinja`` file but
-    the reporting modules (:data:`REPORTING`)."""
-    package = package or _package()
-    paths = [p for pattern in ("*.py", "*.yaml", "*.jinja") for p in package.rglob(pattern)]
-    return [(p.relative_to(package).as_posix(), p) for p in sorted(paths)
-            if p.relative_to(package).as_posix() not in REPORTING]
-
-
-def out_of_scope(relative: str, args: Sequence[str], job: str = "train") -> bool:
-    """Whether a package file cannot affect the ``marl-vlcm <job>`` run of ``args`` (so its code hash leaves
-    it out): another job's module, a preset the arguments do not name (grids pass a preset's values as
-    arguments), and for ``train`` another critic's package or another world family's
-    (:data:`OTHER_WORLDS`). ``tests/test_compare.py`` checks that a train run imports none of them."""
-    from marl_vlcm.envs.info import world_family
-
-    named = dict(a.split("=", 1) for a in args if "=" in a and not a.startswith("+"))
-    if relative.startswith("jobs/") and relative not in JOB_MODULES.get(job, ()):
-        return True
-    if relative.startswith("conf/preset/") and relative != f"conf/preset/{named.get('preset')}.yaml":
-        return True
-    if job != "train":
-        return False
-    parts, critic = relative.split("/"), named.get("critic", "mlp")  # train's default (a plugin critic keeps all)
-    if parts[0] == "critics" and len(parts) > 2 and critic in CRITIC_PACKAGES and parts[1] != critic:
-        return parts[2] not in ("__init__.py", "config.py")  # train registers every critic's config
-    return any(relative.startswith(p) for p in OTHER_WORLDS.get(world_family(named.get("env", "")), ()))
-
-
-def code_scope(args: Sequence[str], job: str = "train", package: Path | None = None) -> dict[str, str]:
-    """A run's code version: the package version and a sha256 of the run code in its scope
-    (:func:`out_of_scope`; ``package``: the package folder, by default this one), so that editing another
-    critic, world family or job leaves finished runs valid, and editing code in the scope reruns them."""
-    import marl_vlcm
-
-    digest = hashlib.sha256()
-    for relative, path in code_files(package):
-        if not out_of_scope(relative, args, job):
-            digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
-    return {"version": marl_vlcm.__version__, "scoped_sha256": digest.hexdigest()}
-
-
 def code_version() -> dict[str, str]:
-    """The package version, a sha256 of all its run code (:func:`code_files`) and the git commit: what made
-    a grid's report (a run's own record holds its scoped hash)."""
+    """What made a grid's report: the package version, the git commit and a sha256 over the digests of every
+    package module (:func:`marl_vlcm.provenance.source_digest`; a run's own code is its code records)."""
     import marl_vlcm
+    from marl_vlcm.provenance import source_digest
 
-    digest = hashlib.sha256()
-    for relative, path in code_files():
-        digest.update(relative.encode() + b"\0" + path.read_bytes() + b"\0")
-    return {"version": marl_vlcm.__version__, "source_sha256": digest.hexdigest(), "git": git_commit()}
+    return {"version": marl_vlcm.__version__, "source_sha256": source_digest(), "git": git_commit()}
 
 
 def git_commit() -> str:
@@ -268,62 +222,49 @@ def run_job(job: str, args: list[str], log: Path, threads: int | None = None, ec
         raise RuntimeError(f"marl-vlcm {job} {' '.join(args)} failed ({code}); see {log}")
 
 
-def validate_children(job: str, arg_lists: Sequence[Sequence[str]], names: Sequence[str] | None = None,
-                      vary: Sequence[str] = ()) -> list[Any]:
-    """Compose every ``marl-vlcm <job>`` argument list with Hydra and run the job's own ``validate`` on it,
-    in this process and before any child starts; the resolved configs (dataclasses). Lists that differ only
-    in the top-level settings ``vary`` (which no other setting may interpolate) are composed once and those
-    settings set on a copy. A bad list raises
-    ``ValueError`` naming the run (``names``) and the job's message (the bad value and the valid choices)."""
-    import contextlib
-    import dataclasses
-    import importlib
-
-    import yaml
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-    from omegaconf import OmegaConf
-
-    from marl_vlcm.cli import JOBS, PRESETS, _register
-    from marl_vlcm.plugins import load_plugins
-
-    load_plugins()
-    module = importlib.import_module(JOBS[job])
-    _register(module)
-    context = contextlib.nullcontext() if GlobalHydra.instance().is_initialized() else \
-        initialize_config_module(config_module=PRESETS.removeprefix("pkg://"), version_base="1.3")
-    composed: dict[tuple[str, ...], Any] = {}
-    configs = []
-    with context:
-        for i, args in enumerate(arg_lists):
-            name = names[i] if names else " ".join(args)
-            varied = {a.split("=", 1)[0]: a.split("=", 1)[1] for a in args if a.split("=", 1)[0] in vary}
-            shared = tuple(a for a in args if a.split("=", 1)[0] not in vary)
-            try:
-                if shared not in composed:
-                    composed[shared] = OmegaConf.to_object(compose(job, overrides=list(args)))
-                cfg = dataclasses.replace(composed[shared], **{k: yaml.safe_load(v) if k != "run_dir" else v
-                                                               for k, v in varied.items()})
-                if hasattr(module, "validate"):
-                    module.validate(cfg)
-            except Exception as error:  # Hydra's and the job's errors both name the bad value
-                raise ValueError(f"run {name}: marl-vlcm {job} refuses its arguments: {error}") from error
-            configs.append(cfg)
-    return configs
-
-
 # -- the grid ---------------------------------------------------------------------------------------------
 
 @dataclass
 class Step:
     """One ``marl-vlcm <job>`` of a run: finished when ``done`` holds valid JSON; resumed with
-    ``resume=true`` when ``resume_marker`` exists (a checkpoint of a killed run)."""
+    ``resume=true`` when ``resume_marker`` exists (a checkpoint of a killed run). ``code``: the code record
+    its job writes when it ends (default: ``code.json`` beside ``done``). A step with a ``config`` (the job's
+    resolved config, a dataclass, and ``choices``, its group choices: :func:`marl_vlcm.configs.compose`) has
+    it written once to its run folder's ``config.yaml`` and starts from that file; ``args`` are then empty."""
 
     job: str
     args: list[str]
     done: Path
     log: Path
     resume_marker: Path | None = None
+    code: Path | None = None
+    config: Any = None
+    choices: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, job: str, config: Any, choices: dict[str, str], done: Path, log: Path,
+           resume_marker: Path | None = None) -> Step:
+        """The step that runs ``job`` from its resolved ``config`` (whose ``run_dir`` holds it)."""
+        return cls(job, [], done, log, resume_marker, config=config, choices=choices)
+
+    def command(self, resume: bool) -> list[str]:
+        """The arguments of this step's ``marl-vlcm <job>``: its config file's flags (written here, once) or
+        its ``args``, with ``resume=true`` when ``resume``."""
+        if self.config is None:
+            return [a for a in self.args if not a.startswith("resume=")] + (["resume=true"] if resume else [])
+        from marl_vlcm import configs
+        from marl_vlcm.run_dir import config_name
+
+        run_dir = Path(self.config.run_dir)
+        path = configs.write(run_dir / config_name(self.job, run_dir), self.job, self.config, self.choices)
+        return configs.start_flags(path) + (["resume=true"] if resume else [])
+
+    @property
+    def code_record(self) -> Path:
+        """The path of this step's code record."""
+        from marl_vlcm.provenance import CODE_RECORD
+
+        return self.code if self.code is not None else self.done.parent / CODE_RECORD
 
 
 @dataclass
@@ -365,13 +306,17 @@ def _saved_record(run: GridRun, record_name: str, log: Callable[[str], None]) ->
         return None
 
 
+# keys of a saved record that no comparison reads: older versions' code scope and replay history
+IGNORED_KEYS = ("code", "replayed")
+
+
 def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_name: str = "record") -> list[str]:
     """Why a recorded run is not the one asked for (empty: it is), one reason per differing key."""
     if old is None:
         return [f"no {record_name} beside it (made by another tool or an older version)"]
     reasons = []
     for key in sorted(set(old) | set(new)):
-        if key == "replayed" or old.get(key) == new.get(key):
+        if key in IGNORED_KEYS or old.get(key) == new.get(key):
             continue
         if key == "args":
             was, now = old.get(key) or [], new.get(key) or []
@@ -397,12 +342,46 @@ def _flat(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def code_alone_differs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
-    """Whether a saved record differs from ``new`` in its ``code`` alone."""
-    if old is None:
-        return False
-    strip = lambda r: {k: v for k, v in r.items() if k not in ("code", "replayed")}  # noqa: E731
-    return strip(old) == strip(new) and old.get("code") != new.get("code")
+def code_differences(run: GridRun, steps: Sequence[Step] | None = None) -> list[str]:
+    """Where the code that made ``run``'s steps (``steps``: those only) is not this code (empty: it is),
+    one entry per step that shows a change (the reuse rule, module docstring): its job and the modules
+    whose code changed, or that it has no code record."""
+    from marl_vlcm.provenance import code_changes
+
+    out = []
+    for step in run.steps if steps is None else steps:
+        try:
+            changes = code_changes(read_json(step.code_record))
+        except (OSError, GarbledFileError):
+            out.append(f"{step.job}: no code record ({step.code_record.name}; made by an older version)")
+            continue
+        if changes:
+            out.append(f"{step.job}: {', '.join(changes[:6])}" + (f" and {len(changes) - 6} more"
+                                                                   if len(changes) > 6 else ""))
+    return out
+
+
+def refresh_code_records(run: GridRun) -> None:
+    """After a replay that reproduced ``run``: its steps' code records get this code's digests
+    (:func:`marl_vlcm.provenance.refreshed`), the modules that changed listed under ``replayed``. A step
+    without a record takes the one its replay wrote (``run.extra["replay_code"]``, by step), else every
+    module of the package (so any later edit shows)."""
+    from marl_vlcm.provenance import code_changes, code_record, package_digests, refreshed
+
+    replayed = run.extra.get("replay_code") or []
+    for i, step in enumerate(run.steps):
+        try:
+            old = read_json(step.code_record)
+        except (OSError, GarbledFileError):
+            old = None
+        if old is None:
+            new = replayed[i] if i < len(replayed) and replayed[i] else {**code_record(), "modules": package_digests()}
+            changed: Any = "no code record"
+        else:
+            new = refreshed(old)
+            changed = {name: old["modules"][name] for name in code_changes(old)}
+        history = (old or {}).get("replayed", []) + [{"changed": changed, "on": time.strftime("%Y-%m-%d")}]
+        write_json(step.code_record, {**new, "replayed": history})
 
 
 def portable(value: Any, checkout: Path | None = None) -> Any:
@@ -437,22 +416,35 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
     old = portable(_saved_record(run, record_name, log))
     reasons = record_differences(old, record, record_name) if run.run_dir.exists() else []
     if finished and not reasons:
-        log(f"reuse {run.run_dir}: finished, with the same record")
-        return "reuse"
-    if finished and code_alone_differs(old, record):
-        if report_only:
-            log(f"left out {run.run_dir}: made by other code; the grid without report-only mode replays it and "
-                "reuses it if this code reproduces it")
-            return "pending"
-        differences = run.replay(run) if run.replay is not None else ["no replay check for this run"]
-        if not differences:
-            log(f"reuse {run.run_dir}: made by other code ({old['code']}), which this code's replay reproduces")
-            history = old.get("replayed", []) + [{"code": old["code"], "on": time.strftime("%Y-%m-%d")}]
-            write_json(run.run_dir / record_name, {**record, "replayed": history})
+        changed = code_differences(run)
+        if not changed:
+            log(f"reuse {run.run_dir}: finished, with the same record and code")
             return "reuse"
-        reasons = [f"code changed and its replay differs in {', '.join(differences[:6])}"]
+        if report_only:
+            log(f"report {run.run_dir}: finished with the same record, made by other code ({'; '.join(changed)}); "
+                "the grid without report-only mode replays or reruns it")
+            return "reuse"
+        differences = run.replay(run) if run.replay is not None else None
+        if differences == []:
+            log(f"reuse {run.run_dir}: made by other code ({'; '.join(changed)}), which this code's replay "
+                "reproduces")
+            refresh_code_records(run)
+            write_json(run.run_dir / record_name, {**record, **({"replayed": old["replayed"]}
+                                                               if old and "replayed" in old else {})})
+            return "reuse"
+        reasons = [f"code changed ({'; '.join(changed)}) and "
+                   + (f"its replay differs in {', '.join(differences[:6])}" if differences
+                      else "no replay check for this run")]
     if report_only:
+        if finished and old is not None:  # what is kept is reported, as it was made
+            log(f"report {run.run_dir}: finished, its record differs from this grid's in "
+                f"{'; '.join(reasons[:6])}; the grid without report-only mode reruns it")
+            return "reuse"
         return "pending"
+    if not finished and not reasons and run.run_dir.exists():
+        done = [s for s in run.steps if _step_done(s)]
+        if changed := code_differences(run, done) if done else []:
+            reasons = [f"its finished steps were made by other code ({'; '.join(changed)})"]
     resumable = any(s.resume_marker and s.resume_marker.exists() and not _step_done(s) for s in run.steps)
     if run.run_dir.exists() and (reasons or (garbled and not resumable)):
         why = "; ".join(reasons) or "a garbled done file and nothing to resume from"
@@ -511,8 +503,7 @@ def execute(run: GridRun, threads: int | None = None, echo: bool = False, keep_f
         if _step_done(step):
             continue
         resume = step.resume_marker is not None and step.resume_marker.exists()
-        args = [a for a in step.args if not a.startswith("resume=")] + (["resume=true"] if resume else [])
-        run_job(step.job, args, step.log, threads, echo, keep_fds=keep_fds)
+        run_job(step.job, step.command(resume), step.log, threads, echo, keep_fds=keep_fds)
 
 
 def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None = None, report_only: bool = False,

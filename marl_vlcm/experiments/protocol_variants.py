@@ -1,5 +1,5 @@
-"""Paired comparisons of variants of the critic protocol run on the same data and test clips
-(``benchmarks/critic_protocol.py --tag``): another backbone, another pretraining budget.
+"""``marl-vlcm protocol-variants``: paired comparisons of variants of the critic protocol run on the same data
+and test clips (``marl-vlcm critic-protocol tag=...``): another backbone, another pretraining budget.
 
 Every run of a plan is evaluated on the same test clips, so two variants pair clip by clip and seed by
 seed. For each split and world, the difference ``variant - reference`` of every metric of the seed-mean
@@ -11,33 +11,71 @@ Verdict per (split, world, metric): ``better`` / ``worse`` when the CI excludes 
 lower is better; ``|bias|`` and ``|picp - 0.9|`` are compared the same way), else ``inside`` the noise.
 
 Run (after both variants' runs are finished):
-``.venv/bin/python benchmarks/protocol_variants.py --variant tiny4tok --reference tiny``
-(``--recipe mc --hint off --seeds 0 1 2 --clips-kind causal`` by default; writes
+``marl-vlcm protocol-variants variant=tiny4tok reference=tiny``
+(``recipe=mc hint=off seeds=[0,1,2] clips_kind=causal`` by default; writes
 ``benchmarks/results/protocol_<variant>_vs_<reference>.{json,md}``). Two recipes of one plan pair the same
-way: ``--variant T --reference T --variant-recipe td --reference-recipe mc`` (TD against MC at a budget).
+way: ``variant=T reference=T variant_recipe=td reference_recipe=mc`` (TD against MC at a budget).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from omegaconf import MISSING
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-from critic_protocol import METRICS, read_predictions  # noqa: E402
-
-from common import machine  # noqa: E402
+from marl_vlcm.experiments.critic_protocol import METRICS, read_predictions
+from marl_vlcm.experiments.grid import CHECKOUT
+from marl_vlcm.experiments.results import RESULTS, check_choice, check_choices, command_line, machine, write_texts
 
 # metrics where the variant is better when the difference is below zero; |bias| and coverage error are
 # compared as distances from their ideal (0, and the intervals' nominal 0.9)
 LOWER_IS_BETTER = {"mse", "mae", "abs_bias", "coverage_error", "mpiw"}
 NOMINAL_COVERAGE = 0.9
+
+
+@dataclass
+class ProtocolVariantsConfig:
+    """The two variants ``marl-vlcm protocol-variants`` pairs.
+
+    Attributes:
+        variant: the ``tag`` of the variant's critic-protocol runs.
+        reference: the ``tag`` of the reference's runs.
+        root: the critic protocol's data and runs (``marl-vlcm critic-protocol root=``).
+        clips_kind: the runs' clips (``forward``: ``<root>/runs``; ``causal``: ``<root>/runs-causal``).
+        recipe: the recipe of both variants' runs.
+        variant_recipe: the variant's recipe instead (TD against MC: ``variant=T reference=T variant_recipe=td
+            reference_recipe=mc``); ``None``: ``recipe``.
+        reference_recipe: the reference's recipe instead; ``None``: ``recipe``.
+        hint: the Offroad planner-hint setting of both (``on``, ``off``).
+        seeds: the seeds of both.
+        resamples: bootstrap resamples.
+        metrics: the figures of the Markdown table (the JSON has all).
+        out: results prefix (``None``: ``benchmarks/results/protocol_<variant>_vs_<reference>`` of the checkout).
+    """
+
+    variant: str = MISSING
+    reference: str = MISSING
+    root: str = str(CHECKOUT / "runs" / "critic_protocol")
+    clips_kind: str = "causal"
+    recipe: str = "mc"
+    variant_recipe: str | None = None
+    reference_recipe: str | None = None
+    hint: str = "off"
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    resamples: int = 2000
+    metrics: list[str] = field(default_factory=lambda: ["spearman", "mse", "abs_bias", "coverage_error"])
+    out: str | None = None
+
+
+def validate(cfg: ProtocolVariantsConfig) -> None:
+    """Refuse a setting out of its choices before anything is read."""
+    check_choice("clips_kind", cfg.clips_kind, ("forward", "causal"))
+    check_choice("hint", cfg.hint, ("on", "off"))
+    check_choices("metrics", cfg.metrics, [*METRICS, "abs_bias", "coverage_error"])
 
 
 def run_name(tag: str, recipe: str, hint: str, seed: int) -> str:
@@ -51,7 +89,7 @@ def variant_predictions(runs: Path, tag: str, recipe: str, hint: str, seeds: lis
     for seed in seeds:
         path = runs / run_name(tag, recipe, hint, seed) / "evaluation" / "predictions.csv"
         if not path.exists():
-            raise SystemExit(f"{path} does not exist: run benchmarks/critic_protocol.py --tag {tag} first")
+            raise SystemExit(f"{path} does not exist: run marl-vlcm critic-protocol tag={tag} first")
         out.append(read_predictions(str(path)))
     return out
 
@@ -70,7 +108,7 @@ def figures(per_seed: list[dict[str, np.ndarray]], rows: np.ndarray) -> dict[str
 def paired_differences(variant: list[dict], reference: list[dict], resamples: int, seed: int = 0) -> dict[str, Any]:
     """Per ``split/world``: both variants' seed-mean figures and their difference with a 95% CI from one
     episode bootstrap over the shared test clips, and the verdict per metric (module docstring)."""
-    from marl_vlcm.stats import cluster_bootstrap
+    from marl_vlcm.metrics import cluster_bootstrap
 
     out: dict[str, Any] = {}
     for key in variant[0]:
@@ -100,7 +138,7 @@ def paired_differences(variant: list[dict], reference: list[dict], resamples: in
 
 
 def markdown(results: dict[str, Any], meta: dict[str, Any], metrics: list[str]) -> str:
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     lines = [f"# {meta['variant']} against {meta['reference']} (paired, episode bootstrap)", "",
              f"`{meta['command']}`; {meta['recipe']} recipe, hint {meta['hint']}, seeds {meta['seeds']}.", "",
@@ -115,23 +153,11 @@ def markdown(results: dict[str, Any], meta: dict[str, Any], metrics: list[str]) 
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol")
-    parser.add_argument("--clips-kind", default="causal", choices=["forward", "causal"])
-    parser.add_argument("--variant", required=True, help="the --tag of the variant")
-    parser.add_argument("--reference", required=True, help="the --tag of the reference")
-    parser.add_argument("--recipe", default="mc", help="the recipe of both variants' runs")
-    parser.add_argument("--variant-recipe", default=None, help="the variant's recipe instead (TD against MC: "
-                        "--variant T --reference T --variant-recipe td --reference-recipe mc)")
-    parser.add_argument("--reference-recipe", default=None, help="the reference's recipe instead")
-    parser.add_argument("--hint", default="off", choices=["on", "off"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--resamples", type=int, default=2000)
-    parser.add_argument("--metrics", nargs="+", default=["spearman", "mse", "abs_bias", "coverage_error"])
-    parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    runs = args.root / ("runs-causal" if args.clips_kind == "causal" else "runs")
+def run(cfg: ProtocolVariantsConfig) -> dict[str, Any]:
+    """Pair the two variants' predictions and write the differences; the payload of the JSON."""
+    validate(cfg)
+    args = cfg
+    runs = Path(args.root) / ("runs-causal" if args.clips_kind == "causal" else "runs")
     recipes = {"variant": args.variant_recipe or args.recipe, "reference": args.reference_recipe or args.recipe}
     # a variant's label: its tag, with its recipe where the two recipes differ
     labels = {side: getattr(args, side) + (f"-{recipes[side]}" if len(set(recipes.values())) > 1 else "")
@@ -139,7 +165,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     variant = variant_predictions(runs, args.variant, recipes["variant"], args.hint, args.seeds)
     reference = variant_predictions(runs, args.reference, recipes["reference"], args.hint, args.seeds)
     results = paired_differences(variant, reference, args.resamples)
-    meta = {"machine": machine(), "command": "python benchmarks/protocol_variants.py " + " ".join(argv or sys.argv[1:]),
+    meta = {"machine": machine(), "command": command_line("protocol-variants", cfg),
             "variant": labels["variant"], "reference": labels["reference"],
             "recipe": " vs ".join(dict.fromkeys(recipes.values())), "hint": args.hint,
             "seeds": args.seeds, "resamples": args.resamples}
@@ -148,17 +174,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 .read_text()) for s in args.seeds]
         meta[f"{labels[side]}_steps"] = [s["steps"] for s in summaries]
         meta[f"{labels[side]}_train_wall_s"] = [s.get("train_wall_s") for s in summaries]
-    out = args.out or ROOT / "benchmarks" / "results" / f"protocol_{labels['variant']}_vs_{labels['reference']}"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out) if args.out else RESULTS / f"protocol_{labels['variant']}_vs_{labels['reference']}"
     payload = {**meta, "results": results}
-    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, meta, args.metrics))):
-        path = out.with_suffix(suffix)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    write_texts(out, ((".json", json.dumps(payload, indent=1)), (".md", markdown(results, meta, args.metrics))))
     print(markdown(results, meta, args.metrics))
     return payload
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`ProtocolVariantsConfig` as Hydra's ``protocol-variants`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="protocol-variants", node=ProtocolVariantsConfig)

@@ -1,8 +1,9 @@
-"""The MA-VLCM's quality against pretraining steps (the budget curve) and the budget it is trained at.
+"""``marl-vlcm pretrain-budget``: the MA-VLCM's quality against pretraining steps (the budget curve) and the
+budget it is trained at.
 
-For each budget ``B`` of ``--budgets``, the critic protocol's plan (``--recipe``, ``--hint``, ``--seeds``;
-``benchmarks/critic_protocol.py``) pretrains one run per seed of ``B`` optimizer steps, its schedule (warm-up,
-cosine decay) set to that length, under the tag ``<tag>-s<B>`` (``--reuse B=TAG``: a finished plan of that
+For each budget ``B`` of ``budgets``, the critic protocol's plan (``recipe``, ``hint``, ``seeds``;
+``marl-vlcm critic-protocol``) pretrains one run per seed of ``B`` optimizer steps, its schedule (warm-up,
+cosine decay) set to that length, under the tag ``<tag>-s<B>`` (``reuse=[B:TAG]``: a finished plan of that
 many steps under another tag), on the protocol's data, and evaluates it on the ``id-test`` and ``ood-test``
 clips. Then, per budget and world: Spearman, MSE, bias and PICP of the seed mean with episode-bootstrap CIs
 (the protocol's), the core-hours of a run, and a plot of Spearman against steps and core-hours. A step's
@@ -22,56 +23,112 @@ smaller one), the report says the curve had not levelled off. Per world, the pai
 each step to the next budget is listed too, with the budget the per-world rule would choose (the smallest
 whose next budget raises no OOD world with a CI above zero).
 
-``--critic mlp`` draws the same curve for the observation-MLP control (``marl-vlcm pretrain-mlp`` on the same
+``critic=mlp`` draws the same curve for the observation-MLP control (``marl-vlcm pretrain-mlp`` on the same
 training episodes and target, budgets 750 to 12,000 steps of 256 states; it has no interval, so no PICP).
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/pretrain_budget.py --tag tiny4tok --reuse 300=tiny4tok
---extra model.backbone=tiny-4tok [--parallel 2]``; the MLP's: ``... --critic mlp --tag mlp`` (resumable: a rerun
-skips finished runs, and a killed run resumes from its trainer state); ``--report`` writes the figures of the
+Run: ``OMP_NUM_THREADS=1 marl-vlcm pretrain-budget tag=tiny4tok reuse=[300:tiny4tok]
+"extra=['model.backbone=tiny-4tok']" [parallel=2]``; the MLP's: ``... critic=mlp tag=mlp`` (resumable: a rerun
+skips finished runs, and a killed run resumes from its trainer state); ``report=true`` writes the figures of the
 budgets whose runs are all finished (``benchmarks/results/pretrain_budget_<tag>.{json,md,png}``).
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
-import os
-import sys
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from omegaconf import MISSING
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import critic_protocol  # noqa: E402
-import protocol_variants  # noqa: E402
-
-from common import machine  # noqa: E402
+from marl_vlcm.experiments import critic_protocol, protocol_variants
+from marl_vlcm.experiments.grid import CHECKOUT
+from marl_vlcm.experiments.results import RESULTS, check_choice, command_line, machine, write_texts
 
 SHOWN = ("spearman", "mse", "bias", "picp")
 # doublings from 300 steps of 32 clips (the MA-VLCM) and from 750 steps of 256 states (the MLP control)
 BUDGETS = {"vlcm": [300, 600, 1200, 2400, 4800], "mlp": [750, 1500, 3000, 6000, 12000]}
 
 
-def budget_tags(args: argparse.Namespace) -> dict[int, str]:
-    reuse = dict(item.split("=", 1) for item in args.reuse)
+
+
+@dataclass
+class PretrainBudgetConfig:
+    """The budget curve of ``marl-vlcm pretrain-budget``.
+
+    Attributes:
+        tag: the variant (its runs are ``<tag>-s<steps>-...``).
+        root: the critic protocol's data and runs (``marl-vlcm critic-protocol root=``).
+        critic: ``vlcm``: the MA-VLCM; ``mlp``: the observation-MLP control (``marl-vlcm pretrain-mlp``).
+        budgets: optimizer steps of each point of the curve (``None``: :data:`BUDGETS` of the critic).
+        reuse: ``BUDGET:TAG`` items: a finished plan of that budget under another tag (``reuse=[300:tiny4tok]``).
+        extra: more pretrain overrides (every run).
+        recipe: the protocol's recipe of every run (``td``, ``mc``).
+        hint: the Offroad planner-hint setting of every run (``on``, ``off``).
+        seeds: the pretraining seeds of every budget.
+        clips_kind: the protocol's clips (``forward``, ``causal``).
+        parallel: runs at a time.
+        resamples: bootstrap resamples of the budget rule.
+        report: run nothing: the figures of the finished budgets.
+        tiny: the protocol's minutes-long smoke scale (not for results).
+        out: results prefix (``None``: ``benchmarks/results/pretrain_budget_<tag>`` of the checkout).
+    """
+
+    tag: str = MISSING
+    root: str = str(CHECKOUT / "runs" / "critic_protocol")
+    critic: str = "vlcm"
+    budgets: list[int] | None = None
+    reuse: list[str] = field(default_factory=list)
+    extra: list[str] = field(default_factory=list)
+    recipe: str = "mc"
+    hint: str = "off"
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    clips_kind: str = "causal"
+    parallel: int = 1
+    resamples: int = 2000
+    report: bool = False
+    tiny: bool = False
+    out: str | None = None
+
+
+def reused_tags(reuse: list[str]) -> dict[str, str]:
+    """``{budget: tag}`` of the ``BUDGET:TAG`` items (``BUDGET=TAG`` is read too)."""
+    return dict(item.replace("=", ":", 1).split(":", 1) for item in reuse)
+
+
+def validate(cfg: PretrainBudgetConfig) -> None:
+    """Refuse a setting out of its choices, or a ``reuse`` item that is not ``BUDGET:TAG``."""
+    check_choice("critic", cfg.critic, critic_protocol.CRITICS)
+    check_choice("recipe", cfg.recipe, list(critic_protocol.RECIPES))
+    check_choice("hint", cfg.hint, critic_protocol.HINTS)
+    check_choice("clips_kind", cfg.clips_kind, list(critic_protocol.CLIPS))
+    bad = [item for item in cfg.reuse if not re.fullmatch(r"\d+[:=][\w-]+", item)]
+    if bad:
+        raise ValueError(f"reuse={bad} is invalid; valid: BUDGET:TAG items, e.g. reuse=[300:tiny4tok]")
+
+
+def budget_tags(args: PretrainBudgetConfig) -> dict[int, str]:
+    reuse = reused_tags(args.reuse)
     return {b: reuse.get(str(b), f"{args.tag}-s{b}") for b in args.budgets}
 
 
-def protocol_args(args: argparse.Namespace, budget: int, tag: str, report: bool) -> list[str]:
-    out = args.root / "budget" / f"critic_protocol_{tag}"
-    return ["--root", str(args.root), "--critic", args.critic, "--clips-kind", args.clips_kind,
-            "--recipes", args.recipe, "--hints", args.hint,
-            "--seeds", *map(str, args.seeds), "--steps", str(budget), "--tag", tag, "--parallel", str(args.parallel),
-            "--out", str(out), *(["--pretrain-extra", *args.extra] if args.extra else []),
-            *(["--report"] if report else []), *(["--tiny"] if args.tiny else [])]
+def protocol_config(args: PretrainBudgetConfig, budget: int, tag: str,
+                    report: bool) -> critic_protocol.CriticProtocolConfig:
+    """The critic protocol's plan of one budget."""
+    out = Path(args.root) / "budget" / f"critic_protocol_{tag}"
+    return critic_protocol.CriticProtocolConfig(
+        root=str(args.root), critic=args.critic, clips_kind=args.clips_kind, recipes=[args.recipe], hints=[args.hint],
+        seeds=list(args.seeds), steps=budget, tag=tag, parallel=args.parallel, out=str(out),
+        pretrain_extra=list(args.extra), report=report, tiny=args.tiny)
 
 
-def budget_results(args: argparse.Namespace, budget: int, tag: str) -> dict[str, Any] | None:
+def budget_results(args: PretrainBudgetConfig, budget: int, tag: str) -> dict[str, Any] | None:
     """The protocol's aggregated figures of a budget whose runs are all finished (else ``None``)."""
     try:
-        payload = critic_protocol.main(protocol_args(args, budget, tag, report=True))
+        payload = critic_protocol.run(protocol_config(args, budget, tag, report=True))
     except SystemExit:
         return None
     if payload["unfinished_runs"]:
@@ -86,8 +143,7 @@ def ood_spearman_replicates(per_seed: list[dict], resamples: int, seed: int = 0)
     """Per OOD world, the seed-mean Spearman of a variant's per-seed predictions on all its test clips
     (entry 0) and on each of ``resamples`` bootstrap draws of the world's test episodes (entries 1...; the
     draws depend on the episodes and ``seed`` only, so variants on the same clips share them)."""
-    from marl_vlcm.metrics import spearman
-    from marl_vlcm.stats import cluster_resamples
+    from marl_vlcm.metrics import cluster_resamples, spearman
 
     worlds = sorted(k for k in per_seed[0] if k[0] == "ood")
     if not worlds:
@@ -111,11 +167,11 @@ def mean_ood_spearman_difference(a: dict[tuple[str, str], np.ndarray],
     return {"difference": float(differences[0]), "ci": [low, high], "beats": low > 0}
 
 
-def choose_budget(args: argparse.Namespace, finished: dict[int, str]) -> dict[str, Any]:
+def choose_budget(args: PretrainBudgetConfig, finished: dict[int, str]) -> dict[str, Any]:
     """The chosen budget by the module docstring's rule: every larger budget against every smaller one on
     the OOD mean Spearman, and per OOD world the paired Spearman difference of each step to the next budget
     with the per-world rule's choice."""
-    runs = args.root / critic_protocol.runs_dir_name(args.critic, args.clips_kind)
+    runs = Path(args.root) / critic_protocol.runs_dir_name(args.critic, args.clips_kind)
     budgets = sorted(finished)
     predictions = {b: protocol_variants.variant_predictions(runs, finished[b], args.recipe, args.hint, args.seeds)
                    for b in budgets}
@@ -200,7 +256,7 @@ def cost_line(curve: dict[int, dict[str, Any]], critic: str) -> str:
 
 
 def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dict[str, Any]) -> str:
-    from marl_vlcm.stats import format_with_ci
+    from marl_vlcm.metrics import format_with_ci
 
     budgets = sorted(curve)
     shown = SHOWN if meta["critic"] == "vlcm" else tuple(k for k in SHOWN if k != "picp")  # the MLP has no interval
@@ -232,54 +288,37 @@ def markdown(curve: dict[int, dict[str, Any]], choice: dict[str, Any], meta: dic
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=ROOT / "runs" / "critic_protocol")
-    parser.add_argument("--tag", required=True, help="the variant (runs <tag>-s<steps>-...)")
-    parser.add_argument("--critic", default="vlcm", choices=list(critic_protocol.CRITICS),
-                        help="vlcm: the MA-VLCM; mlp: the observation-MLP control (marl-vlcm pretrain-mlp)")
-    parser.add_argument("--budgets", nargs="+", type=int, default=None,
-                        help=f"optimizer steps (default: {BUDGETS})")
-    parser.add_argument("--reuse", nargs="*", default=[], help="BUDGET=TAG: a finished plan of that budget")
-    parser.add_argument("--extra", nargs="*", default=[], help="more pretrain overrides (every run)")
-    parser.add_argument("--recipe", default="mc", choices=list(critic_protocol.RECIPES))
-    parser.add_argument("--hint", default="off", choices=list(critic_protocol.HINTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--clips-kind", default="causal", choices=list(critic_protocol.CLIPS))
-    parser.add_argument("--parallel", type=int, default=1)
-    parser.add_argument("--resamples", type=int, default=2000)
-    parser.add_argument("--report", action="store_true", help="run nothing: the figures of the finished budgets")
-    parser.add_argument("--tiny", action="store_true", help="the protocol's minutes-long smoke scale (not for results)")
-    parser.add_argument("--out", type=Path, default=None, help="results prefix (default benchmarks/results/...)")
-    args = parser.parse_args(argv)
-    args.budgets = args.budgets or BUDGETS[args.critic]
+def run(cfg: PretrainBudgetConfig) -> dict[str, Any]:
+    """Run (unless ``report=true``) every budget's plan, cheapest first, then write the curve, the chosen budget
+    and the plot; the payload of the JSON."""
+    validate(cfg)
+    command = command_line("pretrain-budget", cfg)
+    args = dataclasses.replace(cfg, budgets=list(cfg.budgets or BUDGETS[cfg.critic]))
     tags = budget_tags(args)
     if not args.report:
         for budget, tag in tags.items():  # the cheapest first: a sitting that ends early leaves whole budgets
-            critic_protocol.main(protocol_args(args, budget, tag, report=False))
+            critic_protocol.run(protocol_config(args, budget, tag, report=False))
     curve = {b: r for b, t in tags.items() if (r := budget_results(args, b, t)) is not None}
     if not curve:
         raise SystemExit("no budget has all its runs finished yet")
     choice = choose_budget(args, {b: tags[b] for b in curve})
-    meta = {"machine": machine(), "command": "python benchmarks/pretrain_budget.py " + " ".join(argv or sys.argv[1:]),
+    meta = {"machine": machine(), "command": command,
             "critic": args.critic, "tag": args.tag, "tags": {str(b): t for b, t in tags.items()},
             "recipe": args.recipe, "hint": args.hint,
             "seeds": args.seeds, "finished_budgets": sorted(curve),
             "unfinished_budgets": [b for b in args.budgets if b not in curve]}
-    out = args.out or ROOT / "benchmarks" / "results" / f"pretrain_budget_{args.tag}"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out) if args.out else RESULTS / f"pretrain_budget_{args.tag}"
     cost = step_cost(curve, args.critic)
     cost = {"step_cost_s": cost, "core_hours_per_run": {str(b): core_hours(curve[b], cost) for b in sorted(curve)}}
     payload = {**meta, **cost, "choice": choice, "curve": {str(b): curve[b] for b in sorted(curve)}}
-    for suffix, text in ((".json", json.dumps(payload, indent=1)), (".md", markdown(curve, choice, meta))):
-        path = out.with_suffix(suffix)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    write_texts(out, ((".json", json.dumps(payload, indent=1)), (".md", markdown(curve, choice, meta))))
     plot(curve, out.with_suffix(".png"), args.critic)
     print(markdown(curve, choice, meta))
     return payload
 
 
-if __name__ == "__main__":
-    main()
+def register_configs() -> None:
+    """Store :class:`PretrainBudgetConfig` as Hydra's ``pretrain-budget`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="pretrain-budget", node=PretrainBudgetConfig)

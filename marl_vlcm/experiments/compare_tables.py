@@ -1,19 +1,38 @@
-"""The critic comparison's tables for benchmarks/README.md, read from a ``compare`` report's ``results.json``.
+"""``marl-vlcm compare-tables RESULTS``: the critic comparison's tables for benchmarks/README.md, read from a
+``compare`` report's ``results.json``.
 
 Per task with all its runs: each critic's figures (seed means [95% CI]) and the task's basis (final return or
-AUC, as :mod:`marl_vlcm.stats` chose it); then one table of the paired contrasts on every such task, each on
+AUC, as :mod:`marl_vlcm.experiments.stats` chose it); then one table of the paired contrasts on every such task, each on
 that task's basis (**declared** where the Holm-corrected p < 0.05), and the ``rliable`` aggregates of each
 task family. The figures are the report's own; this only lays them out.
 
-Run: ``.venv/bin/python benchmarks/compare_tables.py benchmarks/results/compare-paper/results.json``.
+Run: ``marl-vlcm compare-tables benchmarks/results/compare-paper/results.json`` (the tables go to stdout).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from omegaconf import MISSING
+
+
+@dataclass
+class CompareTablesConfig:
+    """Attributes:
+        results: a ``compare`` report's ``results.json`` (also the first bare argument: ``marl-vlcm
+            compare-tables RESULTS``).
+    """
+
+    results: str = MISSING
+
+
+def validate(cfg: CompareTablesConfig) -> None:
+    """Refuse a ``results`` that is not a file."""
+    if not Path(cfg.results).is_file():
+        raise ValueError(f"results={cfg.results} is not a file; valid: a compare report's results.json")
 
 
 def interval(ci: dict[str, float], signed: bool = False) -> str:
@@ -108,11 +127,9 @@ def aggregate_table(aggregate: dict[str, Any]) -> list[str]:
     return lines
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("results", type=Path, help="a compare report's results.json")
-    args = parser.parse_args()
-    report = json.loads(args.results.read_text())
+def tables(report: dict[str, Any]) -> str:
+    """The tables of a ``compare`` report (its ``results.json``, read): per finished task, the contrasts, the
+    aggregates."""
     configs = {t["name"]: t for t in report["config"]["tasks"]}
     budgets = report["config"]["budgets"]
     seeds = {n: len(c["seeds"] or report["config"]["seeds"]) for n, c in configs.items()}
@@ -126,8 +143,19 @@ def main() -> None:
                   f"Holm over {report['contrast_family']} figures):", ""]
         lines += contrast_table(done) + [""]
     lines += aggregate_table(report["aggregate"])
-    print("\n".join(lines))
+    return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    main()
+def run(cfg: CompareTablesConfig) -> str:
+    """Print the tables of ``cfg.results`` (and return them)."""
+    validate(cfg)
+    text = tables(json.loads(Path(cfg.results).read_text()))
+    print(text)
+    return text
+
+
+def register_configs() -> None:
+    """Store :class:`CompareTablesConfig` as Hydra's ``compare-tables`` config."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="compare-tables", node=CompareTablesConfig)
