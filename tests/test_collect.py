@@ -7,7 +7,6 @@ import fcntl
 import hashlib
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import pytest
 
 from marl_vlcm import cli
 
-from conftest import TINY_SPLIT, TWO_LEVELS
+from conftest import TINY_SPLIT, TWO_LEVELS, fails
 
 TINY = ["episodes=4", "max_steps=10", "episodes_per_shard=2", "pilot_episodes=0", TWO_LEVELS]
 OOD = "worlds=[{env: offroad-3ag, name: offroad-3ag-t5, overrides: {map_size: 24, terrain_seed: 5}}]"
@@ -28,15 +27,6 @@ def tree(directory: Path) -> dict[str, str]:
     """sha256 of every file under ``directory``, hidden ones included."""
     return {str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(directory.rglob("*")) if p.is_file()}
-
-
-def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
-    """``marl-vlcm <args>`` exits non-zero with an error matching ``pattern``."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli.main(args)
-    err = capsys.readouterr().err
-    assert info.value.code != 0 and re.search(pattern, err, re.S), err[-3000:]
 
 
 def dead_pid() -> int:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import shutil
 from pathlib import Path
 
@@ -16,17 +15,9 @@ from marl_vlcm import cli
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
 
+from conftest import fails
+
 QUICK = ["clips=4", "bootstrap_resamples=10"]
-
-
-def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
-    """``marl-vlcm <args>`` exits non-zero with an error matching ``pattern`` (Hydra prints it)."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli.main(args)
-    assert info.value.code != 0
-    err = capsys.readouterr().err
-    assert re.search(pattern, err, re.S), err[-3000:]
 
 
 @pytest.fixture(scope="module")

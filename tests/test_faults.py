@@ -35,6 +35,8 @@ from marl_vlcm.data import ClipConfig, ClipDataset, DataError
 from marl_vlcm.jobs import collect
 from marl_vlcm.jobs.check_data import check_dataset
 
+from conftest import fails
+
 ROOT = Path(__file__).resolve().parents[1]
 DRIVER = Path(__file__).with_name("kill_driver.py")
 COLLECT = ["collect", "env=offroad-2ag", "episodes=6", "+overrides.max_steps=12", "+overrides.map_size=24",
@@ -110,16 +112,6 @@ def driver(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     return subprocess.run([sys.executable, str(DRIVER), *args], env=env, capture_output=True, text=True,
                           timeout=timeout)
-
-
-def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
-    """``marl-vlcm <args>`` exits non-zero (Hydra prints the error) with an error matching ``pattern``."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli.main(args)
-    assert info.value.code != 0
-    err = capsys.readouterr().err
-    assert re.search(pattern, err, re.S), err[-3000:]
 
 
 def collect_dataset(out: Path, *extra: str) -> Path:
@@ -1076,47 +1068,7 @@ def test_jobs_check_every_argument_before_writing(job: str, args: list[str], pat
         assert tree(checkpoint) == before  # the model card was not rewritten
 
 
-# -- loading a critic or a backbone never runs code shipped with it ---------------------------------------------
-CUSTOM_CODE = '''from pathlib import Path
-Path({marker!r}).write_text("custom code ran")
-from transformers import PretrainedConfig, PreTrainedTokenizerFast
-
-
-class CustomConfig(PretrainedConfig):
-    model_type = "custom-vlm"
-
-
-class CustomTokenizer(PreTrainedTokenizerFast):
-    """Never imported by marl-vlcm: loading refuses a folder's own code."""
-'''
-
-
-def backbone_with_code(directory: Path, where: str) -> tuple[Path, Path]:
-    """A saved tiny backbone whose config (``where="config"``) or tokenizer config maps to a Python file of its
-    own (``auto_map``) that writes a marker file when imported; ``(folder, marker)``."""
-    marker = directory / "CUSTOM_CODE_RAN"
-    (directory / "custom.py").write_text(CUSTOM_CODE.format(marker=str(marker)))
-    name = {"config": "config.json", "tokenizer": "tokenizer_config.json"}[where]
-    config = json.loads((directory / name).read_text())
-    if where == "config":
-        config.update(model_type="custom-vlm", auto_map={"AutoConfig": "custom.CustomConfig"})
-    else:
-        config.update(tokenizer_class="CustomTokenizer", auto_map={"AutoTokenizer": [None, "custom.CustomTokenizer"]})
-    (directory / name).write_text(json.dumps(config))
-    return directory, marker
-
-
-@pytest.fixture
-def critic_on_a_backbone_with_code(tmp_path: Path, request: pytest.FixtureRequest) -> tuple[Path, Path]:
-    """``(critic checkpoint, marker)``: an MA-VLCM whose ``model.backbone`` is a local folder that then gets
-    code of its own (in its config or its tokenizer config, ``request.param``)."""
-    from marl_vlcm.critics.vlcm.backbones import save_tiny
-
-    backbone = save_tiny(tmp_path / "backbone")
-    checkpoint = tiny_vlcm(tmp_path / "checkpoint", backbone=str(backbone))
-    return checkpoint, backbone_with_code(backbone, request.param)[1]
-
-
+# -- loading a critic or a backbone never runs code shipped with it (the fixture: conftest.py) ---------
 @pytest.mark.parametrize("critic_on_a_backbone_with_code", ["config", "tokenizer"], indirect=True)
 def test_loading_a_critic_runs_no_code_of_its_backbone(critic_on_a_backbone_with_code: tuple[Path, Path]) -> None:
     from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_critic

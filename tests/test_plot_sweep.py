@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import pytest
@@ -11,15 +10,7 @@ from omegaconf import OmegaConf
 
 from marl_vlcm import cli
 
-
-def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
-    """``marl-vlcm <args>`` exits non-zero with an error matching ``pattern`` (Hydra prints it)."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli.main(args)
-    assert info.value.code != 0
-    err = capsys.readouterr().err
-    assert re.search(pattern, err, re.S), err[-3000:]
+from conftest import fails
 
 
 def train_run(folder: Path, seed: int, value: float) -> None:

@@ -6,17 +6,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from marl_vlcm import cli
 from marl_vlcm.run_dir import check_run_dir, config_name, outputs_in
 
-from conftest import TINY_SPLIT, TINY_TRAIN
+from conftest import TINY_SPLIT, TINY_TRAIN, fails
 
 TRAIN = ["train", "env=offroad-2ag", "critic=mlp", "precision=fp32", *TINY_TRAIN]
 
@@ -25,15 +23,6 @@ def tree(directory: Path) -> dict[str, str]:
     """sha256 of every file under ``directory``."""
     return {str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(directory.rglob("*")) if p.is_file()}
-
-
-def fails(args: list[str], capsys: pytest.CaptureFixture, pattern: str) -> None:
-    """``marl-vlcm <args>`` exits non-zero with an error matching ``pattern``."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli.main(args)
-    err = capsys.readouterr().err
-    assert info.value.code != 0 and re.search(pattern, err, re.S), err[-3000:]
 
 
 def evaluate_critic_folder(directory: Path) -> Path:
