@@ -168,3 +168,17 @@ def dotlist(overrides: Sequence[str], setting: str) -> dict[str, Any]:
             raise ValueError(f"{setting}: {entry!r} is invalid; valid: key=value settings (e.g. algorithm.epochs=2)")
         out[key] = yaml.safe_load(value) if value else None
     return out
+
+
+# settings of a run's config that do not change its results (a grid may continue with others)
+NOT_RESULTS = ("run_dir", "threads", "resume", "defaults")
+
+
+def resolved(cfg: Any, skip: Sequence[str] = NOT_RESULTS) -> dict[str, Any]:
+    """A resolved config (a dataclass) as JSON values, without the top-level settings ``skip``: what a grid's
+    run record holds of it."""
+    import json
+
+    values = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    return {k: v for k, v in values.items() if k not in skip}
+

@@ -113,10 +113,13 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     if "off" in hints:  # one hint of a grid collected for both: its data are there, nothing is collected again
         off = protocol.run(dataclasses.replace(plan, hints=["off"], report=True))
         assert off["results"] == {"hint-off": payload["results"]["hint-off"]}
-    # another budget in the same root: no run of it is finished (the grid would move the old ones aside, never
-    # reuse them)
-    with pytest.raises(SystemExit, match="no run of this plan is finished yet"):
-        protocol.run(dataclasses.replace(plan, pretrain_extra=["lr=1e-4"], report=True))
+    assert partial["other_records"] == {}
+    # another recipe in the same root: report mode reports the kept runs as they were made and names what
+    # differs (the grid itself would move them aside and rerun them, never reuse them)
+    variant = protocol.run(dataclasses.replace(plan, pretrain_extra=["lr=1e-4"], report=True))
+    assert set(variant["other_records"]) == set(variant["finished_runs"]) == set(payload["finished_runs"])
+    assert all(keys == ["pretrain.lr"] for keys in variant["other_records"].values())
+    assert "Kept runs of other settings" in (tmp_path / "out.md").read_text()
     assert summary.stat().st_mtime_ns == stamp and not list((tmp_path / "root/runs").glob("*.stale*"))
 
 

@@ -3,9 +3,9 @@
 Every variant is one ``marl-vlcm pretrain`` run with its own overrides (adapters, backbone, the no-GAT
 ablation) on the same data and budget, then ``marl-vlcm evaluate-critic`` on the same ID and OOD test data, in
 ``<run_dir>/<variant>/``, run by the grid runner (:mod:`marl_vlcm.experiments.grid`: a finished variant whose
-record, i.e. arguments and data fingerprints, matches and whose code records show no changed module is reused;
-a killed one resumes from its trainer state; any other is moved to ``<variant>.stale<k>`` and rerun;
-``critic-grid.log`` says which). Outputs:
+record, i.e. both jobs' resolved configs and data fingerprints, matches and whose code records show no changed
+module is reused; a killed one resumes from its trainer state; any other is moved to ``<variant>.stale<k>``
+and rerun; ``critic-grid.log`` says which). Outputs:
 ``table.md`` laid out like the paper's Table II (a block of metric rows per variant; columns: split x world
 family), ``results.json`` and ``boxplots.png`` (Spearman and MSE of each variant over the worlds of all splits).
 The default grid runs on a CPU; ``preset=grid-paper`` is the paper's (two backbone sizes, on a GPU).
@@ -13,15 +13,16 @@ The default grid runs on a CPU; ``preset=grid-paper`` is the paper's (two backbo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_vlcm import configs
 from marl_vlcm.experiments import grid
 from marl_vlcm.experiments.stats import format_with_ci
 from marl_vlcm.io import atomic_path
-from marl_vlcm.jobs import logger_args
 from marl_vlcm.jobs.train_config import LoggerConfig
 
 METRICS = (("spearman", "Spearman rho"), ("mse", "MSE"), ("mae", "MAE"), ("bias", "bias (mean pred - truth)"),
@@ -69,41 +70,56 @@ class CriticGridConfig:
     defaults: list[Any] = field(default_factory=lambda: ["_self_", {"preset": None}])
 
 
-def _listing(paths: list[str]) -> str:
-    return "[" + ",".join(paths) + "]"
-
-
 def validate(cfg: CriticGridConfig) -> None:
-    """Fail before any run on variants without distinct names or data folders without a manifest."""
+    """Fail before any run on variants without distinct names, data folders without a manifest, or a variant
+    whose pretrain config the pretrain job refuses."""
     names = [v.name for v in cfg.variants]
     if len(set(names)) != len(names) or not names:
         raise ValueError(f"variants={names} is invalid: expected at least one variant, with distinct names")
     if cfg.threads is not None and cfg.threads <= 0:
         raise ValueError(f"threads={cfg.threads} is invalid; valid: a positive number (or null)")
     grid.data_fingerprint([*cfg.train, *cfg.calibration, *(d for dirs in cfg.splits.values() for d in dirs)])
+    from marl_vlcm.jobs import pretrain
+
+    for variant in cfg.variants:
+        try:
+            pretrain.validate(variant_configs(cfg, variant, Path(cfg.run_dir) / variant.name)[0])
+        except Exception as error:  # Hydra's and the job's errors both name the bad value
+            raise ValueError(f"variant {variant.name}: marl-vlcm pretrain refuses its config: {error}") from error
+
+
+def variant_configs(cfg: CriticGridConfig, variant: GridVariant, out: Path) -> tuple[Any, dict[str, str], Any]:
+    """A variant's resolved ``pretrain`` config and group choices (``pretrain_overrides`` then the variant's
+    own, composed by Hydra, with the grid's data, logger and folder set on it), and its ``evaluate-critic``
+    config."""
+    from marl_vlcm.jobs.evaluate_critic import EvaluateCriticConfig
+
+    pretrain, choices = configs.compose("pretrain", [*cfg.pretrain_overrides, *variant.overrides])
+    pretrain = configs.merged(pretrain, {"data.train": list(cfg.train), "data.calibration": list(cfg.calibration),
+                                         "run_dir": str(out), "threads": cfg.threads})
+    pretrain = dataclasses.replace(pretrain, logger=dataclasses.replace(cfg.logger))
+    evaluate = EvaluateCriticConfig(checkpoint=str(out / "checkpoint"), splits=dict(cfg.splits), clips=cfg.clips,
+                                    run_dir=str(out / "evaluation"))
+    return pretrain, choices, evaluate
 
 
 def grid_runs(cfg: CriticGridConfig, root: Path) -> list[grid.GridRun]:
-    """One run per variant: its pretraining (resumed from ``trainer_state.pt``) then its evaluation; its record
-    holds both jobs' arguments and the fingerprints of every data folder they read (their code: the
-    ``code.json`` each job writes, by the grid's reuse rule)."""
-    splits = "{" + ", ".join(f"{k}: {_listing(v)}" for k, v in cfg.splits.items()) + "}"
+    """One run per variant: its pretraining (resumed from ``trainer_state.pt``) then its evaluation, each
+    started from its resolved config; its record holds both configs and the fingerprints of every data folder
+    they read (their code: the ``code.json`` each job writes, by the grid's reuse rule)."""
     data = grid.data_fingerprint([*cfg.train, *cfg.calibration, *(d for dirs in cfg.splits.values() for d in dirs)])
     runs = []
     for variant in cfg.variants:
         out = root / variant.name
-        threads = [f"threads={cfg.threads}"] if cfg.threads else []
-        pretrain = [f"data.train={_listing(cfg.train)}", f"data.calibration={_listing(cfg.calibration)}",
-                    f"run_dir={out}", *logger_args(cfg.logger), *threads, *cfg.pretrain_overrides, *variant.overrides]
-        evaluate = [f"checkpoint={out / 'checkpoint'}", f"+splits={splits}", f"clips={cfg.clips}",
-                    f"run_dir={out / 'evaluation'}"]
-        record = {"args": {"pretrain": [a for a in pretrain if not a.startswith(("run_dir=", "threads="))],
-                           "evaluate-critic": [a for a in evaluate if not a.startswith(("run_dir=", "checkpoint="))]},
+        pretrain, choices, evaluate = variant_configs(cfg, variant, out)
+        record = {"config": {"pretrain": configs.resolved(pretrain),
+                             "evaluate-critic": configs.resolved(evaluate, (*configs.NOT_RESULTS, "checkpoint"))},
                   "data": data}
         runs.append(grid.GridRun(variant.name, out, [
-            grid.Step("pretrain", pretrain, out / "summary.json", out / "pretrain.log", out / "trainer_state.pt"),
-            grid.Step("evaluate-critic", evaluate, out / "evaluation" / "evaluation.json", out / "evaluate.log")],
-            record))
+            grid.Step.of("pretrain", pretrain, choices, out / "summary.json", out / "pretrain.log",
+                         out / "trainer_state.pt"),
+            grid.Step.of("evaluate-critic", evaluate, {}, out / "evaluation" / "evaluation.json",
+                         out / "evaluate.log")], record))
     return runs
 
 

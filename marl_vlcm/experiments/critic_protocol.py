@@ -249,37 +249,48 @@ def collect_data(args: CriticProtocolConfig, root: Path) -> dict[str, dict[str, 
     return dirs
 
 
-def run_config(args: CriticProtocolConfig, recipe: str, hint: str, seed: int,
-               data: dict[str, list[str]]) -> dict[str, Any]:
-    """Everything a run's results depend on (compared on resume)."""
-    threads = [f"threads={args.threads}"] if args.threads else []
+def run_config(args: CriticProtocolConfig, recipe: str, hint: str, seed: int, data: dict[str, list[str]],
+               run_dir: Path) -> dict[str, Any]:
+    """One run of the plan: its pretraining job, config and group choices (composed once from the recipe's and
+    the clips' settings, then this run's data, budget and seed and ``pretrain_extra`` merged in, in that order)
+    and its evaluation config."""
+    from marl_vlcm import configs
+    from marl_vlcm.jobs.evaluate_critic import EvaluateCriticConfig
+
+    extra = configs.dotlist(args.pretrain_extra, "pretrain_extra")
     if args.critic == "mlp":  # the observation-MLP control: the same training episodes, gamma, horizon and target
-        pretrain = ["pretrain-mlp", f"data=[{','.join(data['train'])}]", f"target={recipe}", f"steps={args.steps}",
-                    f"seed={seed}", *threads, *args.pretrain_extra]
+        job, (base, choices) = "pretrain-mlp", configs.compose("pretrain-mlp")
+        settings = {"data": data["train"], "target": recipe}
     else:
-        pretrain = ["pretrain", f"data.train=[{','.join(data['train'])}]",
-                    f"data.calibration=[{','.join(data['calib'])}]", f"model.adapters={args.adapters}",
-                    f"steps={args.steps}",
-                    f"checkpoint_every={max(1, args.steps // 4)}", f"seed={seed}", *threads, *CLIPS[args.clips_kind],
-                    *COMMON, *RECIPES[recipe], *args.pretrain_extra]
-    evaluate = [f"+splits={{id: [{','.join(data['test-id'])}], ood: [{','.join(data['test-ood'])}]}}",
-                f"clips={args.clips}", f"bootstrap_resamples={args.resamples}",
-                f"adapt_episodes={hydra_value(args.adapt)}"]
-    return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "pretrain": pretrain, "evaluate": evaluate}
+        job, (base, choices) = "pretrain", configs.compose("pretrain", [*CLIPS[args.clips_kind], *COMMON,
+                                                                        *RECIPES[recipe]])
+        settings = {"data.train": data["train"], "data.calibration": data["calib"], "model.adapters": args.adapters,
+                    "checkpoint_every": max(1, args.steps // 4)}
+    settings.update({"steps": args.steps, "seed": seed, "threads": args.threads or None, "run_dir": str(run_dir),
+                     **extra})
+    evaluate = EvaluateCriticConfig(checkpoint=str(run_dir / "checkpoint"),
+                                    splits={"id": data["test-id"], "ood": data["test-ood"]}, clips=args.clips,
+                                    bootstrap_resamples=args.resamples, adapt_episodes=list(args.adapt),
+                                    run_dir=str(run_dir / "evaluation"))
+    return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "job": job,
+            "pretrain": configs.merged(base, settings), "choices": choices, "evaluate": evaluate}
 
 
 def grid_run(config: dict[str, Any], run_dir: Path):
     """One run of the plan for the grid runner: its pretraining (resumed from ``trainer_state.pt``) and its
-    evaluation, with ``config`` as its record (``protocol.json``)."""
+    evaluation, each started from its config; its record (``protocol.json``): the recipe, hint and seed and both
+    resolved configs."""
+    from marl_vlcm import configs
     from marl_vlcm.experiments.grid import GridRun, Step
 
-    log = run_dir / "run.log"
-    pretrain, evaluation = config["pretrain"], run_dir / "evaluation"
-    resume = run_dir / "trainer_state.pt" if pretrain[0] == "pretrain" else None  # pretrain-mlp takes a minute
+    log, job, evaluation = run_dir / "run.log", config["job"], run_dir / "evaluation"
+    resume = run_dir / "trainer_state.pt" if job == "pretrain" else None  # pretrain-mlp takes a minute
+    record = {"recipe": config["recipe"], "planner_hint": config["planner_hint"], "seed": config["seed"],
+              "pretrain": configs.resolved(config["pretrain"]),
+              "evaluate": configs.resolved(config["evaluate"], (*configs.NOT_RESULTS, "checkpoint"))}
     return GridRun(run_dir.name, run_dir, [
-        Step(pretrain[0], [*pretrain[1:], f"run_dir={run_dir}"], run_dir / "summary.json", log, resume),
-        Step("evaluate-critic", [f"checkpoint={run_dir / 'checkpoint'}", *config["evaluate"], f"run_dir={evaluation}"],
-             evaluation / "evaluation.json", log)], record=config)
+        Step.of(job, config["pretrain"], config["choices"], run_dir / "summary.json", log, resume),
+        Step.of("evaluate-critic", config["evaluate"], {}, evaluation / "evaluation.json", log)], record=record)
 
 
 def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
@@ -422,6 +433,11 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]], meta: dict[str
              f"Command: `{meta['command']}`; {meta['machine']['cores']} cores, {meta['machine']['date']}. "
              "Each cell: mean over seeds [95% CI, one episode bootstrap shared by the seeds]; per seed: value "
              "[its own CI]. A difference whose CIs overlap is not a finding.", ""]
+    if meta.get("other_records"):
+        keys = sorted({k for differing in meta["other_records"].values() for k in differing})
+        lines += [f"Kept runs of other settings: {len(meta['other_records'])} runs were made with a record that "
+                  f"differs from this plan's (in {', '.join(f'`{k}`' for k in keys[:8])}; each run in the JSON's "
+                  "`other_records`); their figures are of the runs as they were made.", ""]
     if meta["unfinished_runs"]:
         lines += [f"Partial grid: {len(meta['finished_runs'])} runs finished; not yet: "
                   f"{', '.join(meta['unfinished_runs'])} (the same command without `report=true` continues).", ""]
@@ -476,13 +492,14 @@ def run(cfg: CriticProtocolConfig) -> dict[str, Any]:
     started = time.perf_counter()
     data = collect_data(args, root)
     plan = [(recipe, hint, seed) for hint in args.hints for recipe in args.recipes for seed in args.seeds]
-    from marl_vlcm.experiments.grid import file_logger, run_grid
+    from marl_vlcm.experiments.grid import file_logger, other_records, run_grid
 
     runs_dir = runs_dir_name(args.critic, args.clips_kind)
     prefix = f"{args.tag}-" if args.tag else ""
     names = {key: f"{prefix}{key[0]}-hint-{key[1]}-seed{key[2]}" for key in plan}
-    configs = {key: run_config(args, *key, data[key[1]]) for key in plan}
-    finished = run_grid([grid_run(configs[key], root / runs_dir / names[key]) for key in plan], parallel=args.parallel,
+    configs = {key: run_config(args, *key, data[key[1]], root / runs_dir / names[key]) for key in plan}
+    grid_runs = [grid_run(configs[key], root / runs_dir / names[key]) for key in plan]
+    finished = run_grid(grid_runs, parallel=args.parallel,
                         threads=args.threads, report_only=args.report, record_name="protocol.json",
                         log=file_logger(root / "logs" / "critic_protocol.log"), desc="critic protocol", echo=True)
     # the plan's order, which aggregate keeps
@@ -495,6 +512,7 @@ def run(cfg: CriticProtocolConfig) -> dict[str, Any]:
             "common_overrides": CLIPS[args.clips_kind] + COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},
             "finished_runs": [names[key] for key in runs],
             "unfinished_runs": [names[key] for key in plan if key not in runs],
+            "other_records": other_records(grid_runs),
             "wall_s": time.perf_counter() - started}
     out = Path(args.out)
     payload = {**meta, "results": results, "comparisons": rows}

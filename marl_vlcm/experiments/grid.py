@@ -3,13 +3,14 @@ benchmark runners (``rware-curves``, ``critic-protocol``).
 
 A grid is a list of :class:`GridRun` handed to :func:`run_grid` (as BenchMARL's ``Benchmark`` drives its
 ``Experiment`` s). Each run is one folder and one or more :class:`Step` s, each a ``marl-vlcm <job>``
-subprocess (its output in a log file, its thread count set by ``OMP_NUM_THREADS``). The runner decides per
+subprocess (its output in a log file, its thread count set by ``OMP_NUM_THREADS``) started from its resolved
+config, written once to its folder's ``config.yaml`` (:mod:`marl_vlcm.configs`). The runner decides per
 run whether to reuse, resume, rerun or start it, runs ``parallel`` runs at a time, starts no new run after a
 failure, and in report-only mode runs nothing.
 
 **The reuse rule** (stated here only; ``docs/reliability.md`` "Run reuse" and the tests follow it).
-A run with a record (:attr:`GridRun.record`: what its results depend on but the code, e.g. its arguments,
-resolved config, data and checkpoint fingerprints) keeps it beside its outputs (``<run_dir>/<record_name>``).
+A run with a record (:attr:`GridRun.record`: what its results depend on but the code, e.g. its jobs'
+resolved configs, data and checkpoint fingerprints) keeps it beside its outputs (``<run_dir>/<record_name>``).
 The code a run ran is its steps' code records (:mod:`marl_vlcm.provenance`: the ``marl_vlcm`` modules the job
 imported, each by a digest of its code, written by the job when it ends, ``code.json`` beside the step's done
 file or :attr:`Step.code`); it *shows a change* when a recorded module's code is no module's of the package
@@ -35,7 +36,8 @@ A run without a record (``record=None``: e.g. the benchmark runs tracked by git,
 own saved config on resume) is reused when finished, resumed when its marker exists, else started.
 Report-only mode runs, replays and moves nothing: every finished run with a saved record is reported as it
 was made, whatever its code and whether or not its record matches this grid's (the log names each difference,
-so every report regenerates from the kept runs and says what differs); every other run is pending.
+and :func:`other_records` lists them for the report to state, so every report regenerates from the kept runs
+and says what differs); every other run is pending.
 
 A run that runs holds its lock (:func:`run_lock`, a ``flock`` on ``.<folder name>.lock`` beside its folder,
 inherited by its job's process) from the decision until its job exits, so a second grid on the same runs
@@ -331,6 +333,12 @@ def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_n
     return reasons
 
 
+def differing_keys(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """The dotted keys in which two records differ (nested dicts flattened; lists compared whole)."""
+    was, now = (_flat({k: v for k, v in r.items() if k not in IGNORED_KEYS}) for r in (old, new))
+    return sorted(k for k in set(was) | set(now) if was.get(k, "<absent>") != now.get(k, "<absent>"))
+
+
 def _flat(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """A nested dict as ``{dotted key: leaf}``."""
     out: dict[str, Any] = {}
@@ -397,6 +405,16 @@ def portable(value: Any, checkout: Path | None = None) -> Any:
     return value
 
 
+# ``GridRun.extra`` key of a run reported in report-only mode with a record that differs from the grid's: why
+OTHER_RECORD = "other_record"
+
+
+def other_records(runs: Sequence[GridRun]) -> dict[str, list[str]]:
+    """The runs a report-only grid reported although their records differ from its own, each with the keys
+    that differ (the report states them: its figures are of runs made with those settings)."""
+    return {run.name: run.extra[OTHER_RECORD] for run in runs if OTHER_RECORD in run.extra}
+
+
 def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str], None]) -> str:
     """Apply the reuse rule (module docstring) to one run: ``reuse``, ``resume``, ``start`` or (report-only)
     ``pending``; moves a run that is rerun to its stale folder and writes the record of a run that runs."""
@@ -436,9 +454,10 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
                    + (f"its replay differs in {', '.join(differences[:6])}" if differences
                       else "no replay check for this run")]
     if report_only:
-        if finished and old is not None:  # what is kept is reported, as it was made
+        if finished and old is not None:  # what is kept is reported, as it was made, and says how it differs
             log(f"report {run.run_dir}: finished, its record differs from this grid's in "
                 f"{'; '.join(reasons[:6])}; the grid without report-only mode reruns it")
+            run.extra[OTHER_RECORD] = differing_keys(old, record)
             return "reuse"
         return "pending"
     if not finished and not reasons and run.run_dir.exists():

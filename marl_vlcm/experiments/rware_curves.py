@@ -30,19 +30,20 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from marl_vlcm.experiments.grid import CHECKOUT
+from marl_vlcm.experiments.grid import CHECKOUT, override
 from marl_vlcm.experiments.results import RESULTS, check_choice, shell_override, write_results
 from marl_vlcm.validation import check_positive
 
 # committed run folders (config, CSV logs, last checkpoint): a fresh clone continues the runs where they stopped
 RUNS = CHECKOUT / "benchmarks" / "runs"
 WORLDS = ("rware-tiny-2ag", "rware-tiny-4ag")
-# actor -> (train overrides on top of preset=rware, runs folder, results name)
-ACTORS = {"mlp": (["actor.rnn=false"], "rware-curves", "rware_curves"),
-          "gru": (["actor.rnn=true"], "rware-curves-gru", "rware_curves_gru")}
+# actor -> (train settings on top of preset=rware, runs folder, results name)
+ACTORS = {"mlp": ({"actor.rnn": False}, "rware-curves", "rware_curves"),
+          "gru": ({"actor.rnn": True}, "rware-curves-gru", "rware_curves_gru")}
 ACTOR_NAMES = {"mlp": "feed-forward", "gru": "GRU"}
 
 
@@ -80,24 +81,29 @@ def run_dir(root: Path, world: str, seed: int) -> Path:
     return root / world / f"seed{seed}"
 
 
-def train_args(world: str, seed: int, directory: Path, total_frames: int | None, actor: str = "mlp") -> list[str]:
-    """The train arguments of one run (the grid runner adds ``resume=true`` when it has a checkpoint)."""
-    args = [f"env={world}", "preset=rware", *ACTORS[actor][0], f"seed={seed}", f"run_dir={directory}"]
-    if total_frames is not None:
-        args.append(f"total_frames={total_frames}")
-    return args
+def train_config(world: str, seed: int, directory: Path, total_frames: int,
+                 actor: str = "mlp") -> tuple[Any, dict[str, str]]:
+    """The resolved train config of one run and its group choices: ``env=<world> preset=rware`` composed once,
+    with the actor's, seed's, folder's and budget's settings merged in."""
+    from marl_vlcm import configs
+
+    base, choices = configs.compose("train", [f"env={world}", "preset=rware"])
+    settings = {**ACTORS[actor][0], "seed": seed, "run_dir": str(directory), "total_frames": total_frames}
+    return configs.merged(base, settings), choices
 
 
-def grid_runs(root: Path, worlds: list[str], seeds: list[int], total_frames: int | None, actor: str) -> list:
-    """The runs of the grid, seed by seed: each a train step resumed from its ``checkpoint.pt``."""
+def grid_runs(root: Path, worlds: list[str], seeds: list[int], total_frames: int, actor: str) -> list:
+    """The runs of the grid, seed by seed: each a train step started from its config, resumed from its
+    ``checkpoint.pt``."""
     from marl_vlcm.experiments.grid import GridRun, Step
 
     runs = []
     for seed in seeds:
         for world in worlds:
             directory = run_dir(root, world, seed)
-            step = Step("train", train_args(world, seed, directory, total_frames, actor), directory / "summary.json",
-                        directory / "train.log", directory / "checkpoint.pt")
+            config, choices = train_config(world, seed, directory, total_frames, actor)
+            step = Step.of("train", config, choices, directory / "summary.json", directory / "train.log",
+                           directory / "checkpoint.pt")
             runs.append(GridRun(f"{world}/seed{seed}", directory, [step]))
     return runs
 
@@ -278,12 +284,11 @@ def run(cfg: RwareCurvesConfig) -> None:
     """Run (unless ``report=true``) the grid, then write the curves' JSON and plots."""
     validate(cfg)
     args = cfg
-    overrides, folder, name = ACTORS[args.actor]
+    settings, folder, name = ACTORS[args.actor]
     root = Path(args.root) if args.root else RUNS / folder
-    total = None if args.total_frames == 20_000_000 else args.total_frames  # the preset's budget
     from marl_vlcm.experiments.grid import run_grid
 
-    run_grid(grid_runs(root, args.worlds, args.seeds, total, args.actor), parallel=args.parallel, threads=1,
+    run_grid(grid_runs(root, args.worlds, args.seeds, args.total_frames, args.actor), parallel=args.parallel, threads=1,
              report_only=args.report, desc="rware curves")
     previous = RESULTS / f"{name}.json"
     recorded = json.loads(previous.read_text())["curves"] if previous.exists() else {}
@@ -294,6 +299,7 @@ def run(cfg: RwareCurvesConfig) -> None:
     command_line = "OMP_NUM_THREADS=1 marl-vlcm rware-curves " + " ".join(
         [shell_override("actor", args.actor), shell_override("worlds", worlds), shell_override("seeds", seeds),
          shell_override("total_frames", args.total_frames)])
+    overrides = [override(key, value) for key, value in settings.items()]
     path = write_results(name, {"command": command_line, "preset": "rware", "overrides": overrides,
                                 "curves": curves})
     plot(curves, RESULTS / f"{name}.png", f"MAPPO ({ACTOR_NAMES[args.actor]} actor)")

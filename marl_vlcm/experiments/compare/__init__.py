@@ -122,7 +122,8 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     if pending:
         log(f"report of a partial grid: {len(runs) - len(pending)} of {len(runs)} runs finished")
     results: dict[str, Any] = {"config": {k: v for k, v in asdict(cfg).items() if k != "defaults"}, "code": code,
-                               "checkpoints": checkpoint_provenance(cfg), "pending_runs": pending, "tasks": {}}
+                               "checkpoints": checkpoint_provenance(cfg), "pending_runs": pending,
+                               "other_records": grid.other_records(runs), "tasks": {}}
     for task in tasks:
         refs = reference_returns(task.env, task.overrides, cfg.env.max_steps, cfg.reference_episodes,
                                  root / "references.json")
@@ -149,7 +150,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     results["aggregate"] = stats.family_aggregates(families, results["tasks"], cfg.critics, BASELINE,
                                                    cfg.bootstrap_reps, MIN_AGGREGATE_RUNS, root)
     text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS,
-                  results["contrast_family"], results["checkpoints"])
+                  results["contrast_family"], results["checkpoints"], results["other_records"])
     write_reports(root, text, "marl-vlcm critic comparison")
     grid.write_json(root / "results.json", results)
     print(text)

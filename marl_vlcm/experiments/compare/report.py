@@ -3,7 +3,8 @@ tables come from :func:`markdown_table`, and every figure from ``results.json``'
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from string import Template
 from typing import Any
 
@@ -167,19 +168,33 @@ def _checkpoints(provenance: dict[str, list[dict[str, Any]]]) -> str:
                               "tasks"], rows) + "\n\n")
 
 
+def other_settings(other_records: Mapping[str, Sequence[str]]) -> str:
+    """The report's note on the kept runs it reads whose records differ from the grid's: how many, and in
+    which keys (the most common sets first)."""
+    if not other_records:
+        return ""
+    counts = Counter(tuple(keys) for keys in other_records.values())
+    listed = "\n".join(f"- {n} runs: {', '.join(f'`{k}`' for k in keys)}" for keys, n in counts.most_common(8))
+    return (f"**Kept runs of other settings**: {len(other_records)} of the runs below were made with a record "
+            "that differs from this grid's in the keys listed (`results.json` `other_records` names each run, "
+            f"`compare.log` each value); their figures are of the runs as they were made.\n\n{listed}\n\n")
+
+
 def report(cfg: CompareConfig, tasks: list[CompareTask], results: dict[str, Any], aggregates: dict[str, Any],
            pending: Sequence[str] = (), min_runs: int = 3, contrast_family: int = 0,
-           checkpoints: dict[str, list[dict[str, Any]]] | None = None) -> str:
+           checkpoints: dict[str, list[dict[str, Any]]] | None = None,
+           other_records: Mapping[str, Sequence[str]] | None = None) -> str:
     """``report.md``: protocol, references, the pretrained critics, per-task table and who won, aggregates,
-    plots; a partial grid (``pending`` runs) says so first."""
-    partial = ""
+    plots; a partial grid (``pending`` runs) says so first, and so do kept runs whose records differ from the
+    grid's (``other_records``, report-only mode)."""
+    partial = other_settings(other_records or {})
     if pending:
         planned = {t.name: len(task_seeds(cfg, t)) for t in cfg.tasks}
         done = {(t, c): len(r["seeds"]) for t, entry in results.items() for c, r in entry["critics"].items()}
         table = markdown_table(["task", *cfg.critics], [[t.name, *(f"{done.get((t.name, c), 0)} / {planned[t.name]}"
                                                                   if c in task_critics(cfg, t) else "-"
                                                                   for c in cfg.critics)] for t in cfg.tasks])
-        partial = PARTIAL.substitute(pending=len(pending), table=table)
+        partial += PARTIAL.substitute(pending=len(pending), table=table)
     task_rows = [[t.name, t.split.upper(), f"{t.env} {t.overrides or ''}", len(task_seeds(cfg, t)),
                   f"{frames(cfg, t):,}", _number(results[t.name]["references"]["random"]),
                   _number(results[t.name]["references"]["expert"])]

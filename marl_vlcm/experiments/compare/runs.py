@@ -7,10 +7,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tempfile
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from marl_vlcm import configs
 from marl_vlcm.experiments import grid
 from marl_vlcm.experiments.compare.config import (
     CHECKPOINT_OF,
@@ -22,8 +22,6 @@ from marl_vlcm.experiments.compare.config import (
 )
 
 RECORD = "compare_run.json"
-# train settings that do not change a run's results (a grid may continue with others)
-NOT_RECORDED = ("run_dir", "threads", "resume", "defaults")
 
 
 def run_key(task: CompareTask, critic: str, seed: int) -> str:
@@ -35,21 +33,13 @@ def jobs(cfg: CompareConfig) -> list[tuple[CompareTask, str, int]]:
     return [(t, c, s) for t in cfg.tasks for c in task_critics(cfg, t) for s in task_seeds(cfg, t)]
 
 
-def resolved(config: Any) -> dict[str, Any]:
-    """A resolved train config as JSON values, without the settings that do not change results."""
-    import json
-
-    values = json.loads(json.dumps(asdict(config), default=str))
-    return {k: v for k, v in values.items() if k not in NOT_RECORDED}
-
-
 def record(critic: str, config: Any) -> dict[str, Any]:
-    """What must match for a finished run to be reused: its resolved train config (but the settings of
-    :data:`NOT_RECORDED`) and the fingerprints (weights and config) of the checkpoints its critic loads (its
-    code is the ``code.json`` its train job wrote: the grid's reuse rule)."""
+    """What must match for a finished run to be reused: its resolved train config (but the settings that
+    change no result, :data:`marl_vlcm.configs.NOT_RESULTS`) and the fingerprints (weights and config) of the
+    checkpoints its critic loads (its code is the ``code.json`` its train job wrote: the grid's reuse rule)."""
     setting = CHECKPOINT_OF.get(critic)
     loads = {"vlcm" if setting == "checkpoint" else "mlp": config.critic.checkpoint} if setting else {}
-    return {"config": resolved(config),
+    return {"config": configs.resolved(config),
             "checkpoints": {k: grid.checkpoint_fingerprint(v) for k, v in loads.items()}}
 
 
