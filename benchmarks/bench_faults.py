@@ -1,4 +1,4 @@
-"""Run the fault-injection suite (``tests/test_faults.py``: the default subset and the ``slow`` matrix) and
+"""Run the fault-injection suite (the tests marked ``faults``: the default subset and the ``slow`` matrix) and
 record how many fault cases ran and how many held, per kind, in ``benchmarks/results/faults.json``.
 
     python benchmarks/bench_faults.py            # both subsets (the full matrix takes ~15-25 min on 2 cores)
@@ -31,12 +31,12 @@ def kind(name: str) -> str:
 
 
 def run(marker: str) -> tuple[list[dict], float]:
-    """Run the suite's ``marker`` subset; one dict per case (name, outcome, seconds)."""
+    """Run the fault cases of the ``marker`` subset; one dict per case (name, outcome, seconds)."""
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report.xml"
         start = time.perf_counter()
         subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
-                        "tests/test_faults.py", "-m", marker, f"--junitxml={report}"], cwd=ROOT)
+                        "tests", "-m", f"faults and ({marker})", f"--junitxml={report}"], cwd=ROOT)
         wall = time.perf_counter() - start
         cases = []
         for case in ET.parse(report).getroot().iter("testcase"):

@@ -111,8 +111,12 @@ _COMPOSED: dict[tuple[str, tuple[str, ...]], tuple[Any, dict[str, str]]] = {}
 
 def compose(job: str, overrides: Sequence[str] = ()) -> tuple[Any, dict[str, str]]:
     """``marl-vlcm <job> <overrides>`` composed by Hydra in this process, as the CLI would (plugins loaded, the
-    job's configs registered): its config as a dataclass and its group choices. Cached by arguments; each call
-    returns a copy, so callers may edit it."""
+    job's configs registered): its config as an OmegaConf node typed by the job's schema, and its group choices.
+    Interpolations (``run_dir``'s ``${seed}``, a clip stream's seed) stay unresolved until :func:`merged` turns
+    the node into the dataclass, so they follow the settings merged in. Cached by arguments; each call returns
+    a copy."""
+    import copy
+
     key = (job, tuple(overrides))
     if key not in _COMPOSED:
         import contextlib
@@ -120,7 +124,7 @@ def compose(job: str, overrides: Sequence[str] = ()) -> tuple[Any, dict[str, str
         from hydra import compose as hydra_compose
         from hydra import initialize_config_module
         from hydra.core.global_hydra import GlobalHydra
-        from omegaconf import OmegaConf, open_dict
+        from omegaconf import open_dict
 
         from marl_vlcm.plugins import load_plugins
 
@@ -133,25 +137,26 @@ def compose(job: str, overrides: Sequence[str] = ()) -> tuple[Any, dict[str, str
         choices = chosen_groups(node.hydra.runtime.choices)
         with open_dict(node):
             del node["hydra"]
-        _COMPOSED[key] = (OmegaConf.to_object(node), choices)
-    cfg, choices = _COMPOSED[key]
-    return _copy(cfg), dict(choices)
-
-
-def _copy(cfg: Any) -> Any:
-    import copy
-
-    return copy.deepcopy(cfg) if dataclasses.is_dataclass(cfg) else cfg
+        _COMPOSED[key] = (node, choices)
+    node, choices = _COMPOSED[key]
+    return copy.deepcopy(node), dict(choices)
 
 
 def merged(cfg: Any, settings: Mapping[str, Any]) -> Any:
-    """``cfg`` (a dataclass) with ``settings`` (``{dotted key: value}``) merged in by OmegaConf against its
-    schema: a key it lacks or a value of the wrong type raises, naming the key."""
-    from omegaconf import OmegaConf
+    """``cfg`` (a dataclass, or a node of :func:`compose`) with ``settings`` (``{dotted key: value}``) merged in
+    by OmegaConf against its schema, as the dataclass (interpolations resolved after the merge): a key it lacks
+    or a value of the wrong type raises, naming the key."""
+    import contextlib
 
-    node = OmegaConf.structured(cfg)
+    from omegaconf import DictConfig, OmegaConf, open_dict
+
+    node = cfg.copy() if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
     for key, value in settings.items():
-        OmegaConf.update(node, key, value, merge=True)
+        parent = OmegaConf.select(node, key.rpartition(".")[0]) if "." in key else node
+        # a free-form dict field (a world's ``env.overrides``) takes new keys; a dataclass node refuses them
+        free = isinstance(parent, DictConfig) and OmegaConf.get_type(parent) is dict
+        with open_dict(parent) if free else contextlib.nullcontext():
+            OmegaConf.update(node, key, value, merge=True)
     return OmegaConf.to_object(node)
 
 

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from marl_vlcm import cli
+from marl_vlcm.data import ClipConfig, ClipDataset
 
 PACKAGE = Path(__file__).resolve().parents[1] / "marl_vlcm"
 
@@ -182,13 +183,13 @@ def collect_dataset(out: Path, *extra: str) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The reference collection (uninterrupted), levels reordered by the pilot."""
     return collect_dataset(tmp_path_factory.mktemp("faults") / "data")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A finished one-iteration ``train`` run (tests copy it before changing it)."""
     run_dir = tmp_path_factory.mktemp("trained") / "run"
@@ -196,14 +197,14 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run_dir
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def train_reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp("train") / "reference"
     cli.main([*TRAIN, f"run_dir={run_dir}"])
     return run_dir
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def pretrain_reference(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp("pretrain") / "reference"
     cli.main([*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={run_dir}"])
@@ -290,3 +291,28 @@ def critic_on_a_backbone_with_code(tmp_path: Path, request: pytest.FixtureReques
     backbone = save_tiny(tmp_path / "backbone")
     checkpoint = tiny_vlcm(tmp_path / "checkpoint", backbone=str(backbone))
     return checkpoint, backbone_with_code(backbone, request.param)[1]
+
+
+def clips(directory: Path | str, on_error: str = "raise") -> tuple[list, ClipDataset]:
+    dataset = ClipDataset(str(directory), ClipConfig(horizon=4, clips_per_episode=1, shuffle_buffer=0,
+                                                     on_error=on_error))
+    return list(dataset), dataset
+
+
+def tiny_mlp(directory: Path) -> Path:
+    """A ``pretrain-mlp`` checkpoint (untrained weights) for ``critic=mlp critic.checkpoint=``."""
+    from marl_vlcm.critics.mlp.config import MlpCriticConfig
+    from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+
+    cfg = MlpCriticConfig(inputs="observations", hidden=[16])
+    return save_pretrained(directory, ObservationValueNet(cfg), cfg, {"steps": 0})
+
+
+@pytest.fixture(scope="session")
+def vlcm_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_vlcm(tmp_path_factory.mktemp("vlcm") / "checkpoint")
+
+
+@pytest.fixture(scope="session")
+def mlp_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_mlp(tmp_path_factory.mktemp("mlp") / "checkpoint")

@@ -21,6 +21,8 @@ from marl_vlcm.experiments.compare import CompareConfig, CompareTask, runs
 from marl_vlcm.experiments.compare import config as compare_config
 from marl_vlcm.experiments.compare.config import CompareEnv
 
+from conftest import fails, in_process
+
 
 def test_defaults_are_the_protocol() -> None:
     cfg = CompareConfig(checkpoint="vlcm", mlp_checkpoint="mlp")
@@ -82,12 +84,6 @@ def test_bad_settings_are_refused_before_any_run() -> None:
         compare.validate(CompareConfig(critics=["mlp"], eval_episodes=0))
 
 
-def in_process(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False,
-               **_: object) -> None:
-    """``grid.run_job`` without a subprocess (the same CLI, minus an interpreter start per run)."""
-    cli.main([job, *args])
-
-
 def mlp_checkpoint(path: Path, seed: int) -> Path:
     torch.manual_seed(seed)
     cfg = MlpCriticConfig(inputs="observations", hidden=[16])
@@ -101,7 +97,7 @@ def tiny(root: Path, checkpoint: Path, **kw) -> CompareConfig:
                     critics=["mlp", "mlp-obs", "mlp-pretrained"],
                     seeds=[0, 1, 2], total_frames=80, frames_per_batch=40, env=CompareEnv(num_envs=2, max_steps=10),
                     eval_episodes=2,
-                    eval_points=2, reference_episodes=1, bootstrap_reps=100,
+                    eval_points=2, reference_episodes=1, bootstrap_resamples=100,
                     train_overrides=["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"])
     return CompareConfig(**{**settings, **kw})
 
@@ -449,3 +445,43 @@ def test_eval_points_that_batch_ends_cannot_hold_are_refused() -> None:
                                               {"eval_points": 7, "critics": ["mlp"]}))
     with pytest.raises(ValueError, match="eval_points=7 is invalid for task offroad-3ag-t0"):
         compare.validate(cfg)
+
+
+@pytest.mark.faults
+def test_compare_refuses_a_vlcm_critic_without_its_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``critics=[mlp,vlcm-frozen]`` without ``checkpoint=`` is refused before any work, as
+    ``mlp-pretrained`` without ``mlp_checkpoint=`` is (it would train an untrained VLCM)."""
+    for critic, setting in (("vlcm-frozen", "checkpoint"), ("vlcm-lora", "checkpoint"),
+                            ("mlp-pretrained", "mlp_checkpoint")):
+        fails(["compare", f"critics=[mlp,{critic}]", f"run_dir={tmp_path / critic}", "report_only=true"], capsys,
+              f"critic {critic} needs {setting}=")
+        assert not any((tmp_path / critic).rglob("*"))  # nothing written (Hydra made the folder)
+
+
+@pytest.mark.faults
+@pytest.mark.parametrize("bad, message", [
+    (["frames_per_batch=-40"], r"frames_per_batch=-40 is invalid; valid: a positive integer"),
+    (["env.num_envs=3"],
+     r"frames_per_batch=40 is invalid: it must be a multiple of env.num_envs \* collector.workers = 3"),
+    (["tasks=[{name: x, env: offroad-3agg, split: id}]"], r"offroad-3agg.*(valid|[Aa]vailable)"),
+    (["seeds=[-1]"], r"seeds=\[-1\] is invalid; valid: one or more integers >= 0"),
+    (["total_frames=10"], r"total_frames=10 is invalid: less than one batch"),
+    (["total_frames=100"], r"total_frames=100 is invalid: it must be a multiple of frames_per_batch = 40 .*"
+                           r"nearest valid: 80 or 120"),
+    (["tasks=[{name: x, env: offroad-2ag, split: idd}]"], r"split='idd' is invalid; valid: id, ood"),
+], ids=["negative-batch", "indivisible-envs", "unknown-env", "negative-seed", "under-one-batch", "cut-budget",
+        "misspelt-split"])
+def test_compare_validates_every_argument_and_its_runs_before_the_first_run(tmp_path: Path, bad: list[str],
+                                                                            message: str, capsys: pytest.CaptureFixture,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """each bad argument is refused up front with the bad value and what is valid, not
+    inside a child with "see train.log"."""
+    from marl_vlcm.experiments import grid
+
+    monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
+    tiny = ["critics=[mlp]", "seeds=[0]", "total_frames=80", "frames_per_batch=40", "env.num_envs=2",
+            "env.max_steps=10",
+            "eval_episodes=2", "eval_points=2", "tasks=[{name: t, env: offroad-2ag, split: id}]"]
+    args = [a for a in tiny if a.split("=")[0] not in {b.split("=")[0] for b in bad}] + bad
+    fails(["compare", f"run_dir={tmp_path / 'run'}", *args], capsys, message)
+    assert not any((tmp_path / "run").rglob("*"))  # refused before anything was written (Hydra made the folder)

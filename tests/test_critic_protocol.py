@@ -116,7 +116,7 @@ def test_protocol_runs_end_to_end_at_tiny_scale_and_resumes(protocol, tmp_path: 
     assert partial["other_records"] == {}
     # another recipe in the same root: report mode reports the kept runs as they were made and names what
     # differs (the grid itself would move them aside and rerun them, never reuse them)
-    variant = protocol.run(dataclasses.replace(plan, pretrain_extra=["lr=1e-4"], report=True))
+    variant = protocol.run(dataclasses.replace(plan, pretrain_overrides=["lr=1e-4"], report=True))
     assert set(variant["other_records"]) == set(variant["finished_runs"]) == set(payload["finished_runs"])
     assert all(keys == ["pretrain.lr"] for keys in variant["other_records"].values())
     assert "Kept runs of other settings" in (tmp_path / "out.md").read_text()
@@ -161,7 +161,7 @@ def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
                               episode)
             (run / "summary.json").write_text(json.dumps({"steps": 10}))
     cli.main(["protocol-variants", f"root={tmp_path}", "variant=t", "reference=t", "variant_recipe=td",
-              "reference_recipe=mc", "seeds=[0,1]", "resamples=200", f"out={tmp_path / 'out'}"])
+              "reference_recipe=mc", "seeds=[0,1]", "bootstrap_resamples=200", f"out={tmp_path / 'out'}"])
     payload = json.loads((tmp_path / "out.json").read_text())
     assert (payload["variant"], payload["reference"], payload["recipe"]) == ("t-td", "t-mc", "td vs mc")
     assert payload["results"]["id/w"]["verdict"]["spearman"] == "better" and payload["t-td_steps"] == [10, 10]
@@ -236,10 +236,23 @@ def test_the_protocol_reads_its_split_presets_under_the_cli_and_collects_nothing
 def test_the_scale_fills_only_the_settings_left_unset() -> None:
     """``tiny=true`` takes the tiny scale for what the plan leaves ``None`` (a budget given stays, even the full
     scale's 300), puts the tiny pretrain overrides first, and names the results after the plan."""
-    plan = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(tiny=True, steps=300, pretrain_extra=["lr=1"]))
+    plan = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(tiny=True, steps=300,
+                                                                       pretrain_overrides=["lr=1"]))
     assert (plan.steps, plan.seeds, plan.split_id, plan.max_steps) == (300, [0, 1], "tiny-id", 12)
-    assert plan.pretrain_extra == [*critic_protocol.TINY_PRETRAIN, "lr=1"]
+    assert plan.pretrain_overrides == [*critic_protocol.TINY_PRETRAIN, "lr=1"]
     full = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(clips_kind="causal", tag="t", threads=0))
     assert (full.steps, full.seeds, full.max_steps, full.threads) == (300, [0, 1, 2], None, None)
     assert full.out.endswith("benchmarks/results/critic_protocol_causal_t")
     assert pretrain_budget.reused_tags(["300:a", "600=b"]) == {"300": "a", "600": "b"}
+
+
+def test_a_runs_configs_follow_its_seed_budget_and_data() -> None:
+    """Each run's pretrain config is composed once from the recipe and then takes the run's own settings, its
+    clip stream's seed (an interpolation of ``seed``) included; its evaluation reads the run's checkpoint."""
+    args = critic_protocol.scaled(critic_protocol.CriticProtocolConfig(tiny=True, seeds=[0]))
+    data = {"train": ["t"], "calib": ["c"], "test-id": ["i"], "test-ood": ["o"]}
+    run = critic_protocol.run_config(args, "mc", "on", 3, data, Path("/runs/mc-seed3"))
+    pretrain, evaluate = run["pretrain"], run["evaluate"]
+    assert (run["job"], pretrain.seed, pretrain.data.clip.seed, pretrain.steps) == ("pretrain", 3, 3, 2)
+    assert (pretrain.target, pretrain.data.train, pretrain.run_dir) == ("mc", ["t"], "/runs/mc-seed3")
+    assert (evaluate.checkpoint, evaluate.splits) == ("/runs/mc-seed3/checkpoint", {"id": ["i"], "ood": ["o"]})

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -15,7 +19,7 @@ from marl_vlcm import cli
 from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
 
-from conftest import fails
+from conftest import ROOT, fails
 
 QUICK = ["clips=4", "bootstrap_resamples=10"]
 
@@ -85,3 +89,53 @@ def test_the_checkpoint_names_its_critic(mlp_checkpoint: Path, tiny_dataset, tmp
     fails([*args, f"checkpoint={mlp_checkpoint}", "backbone=tiny", f"run_dir={tmp_path / 'd'}"], capsys,
           r"backbone=tiny is invalid with checkpoint=.*critic 'mlp', which has no backbone")
     assert not any((tmp_path / name).exists() for name in "abcd")
+
+
+def run_on_a_terminal(command: list[str], timeout: float) -> tuple[int | None, str]:
+    """Run ``command`` with a pseudo-terminal as stdin, stdout and stderr (so a library that asks the user
+    would prompt and wait); ``(exit code or None when it was still waiting at timeout, its output)``."""
+    import pty
+    import select
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    controller, terminal = pty.openpty()
+    process = subprocess.Popen(command, stdin=terminal, stdout=terminal, stderr=terminal, env=env, close_fds=True)
+    os.close(terminal)
+    output, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([controller], [], [], 0.2)
+        if ready:
+            try:
+                chunk = os.read(controller, 65536)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            output += chunk
+        elif process.poll() is not None:
+            break
+    try:
+        code = process.wait(timeout=max(1.0, deadline - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+        code = None
+    os.close(controller)
+    return code, output.decode(errors="replace")
+
+
+@pytest.mark.faults
+@pytest.mark.slow
+@pytest.mark.parametrize("critic_on_a_backbone_with_code", ["config", "tokenizer"], indirect=True)
+def test_evaluate_critic_on_a_terminal_runs_no_code_and_never_prompts(
+        critic_on_a_backbone_with_code: tuple[Path, Path], dataset: Path, tmp_path: Path) -> None:
+    checkpoint, marker = critic_on_a_backbone_with_code
+    code, output = run_on_a_terminal(
+        [sys.executable, "-m", "marl_vlcm.cli", "evaluate-critic", f"checkpoint={checkpoint}",
+         "~splits", f"+splits={{id: [{dataset}]}}", "clips=4", "bootstrap_resamples=10", "adapt_episodes=[]",
+         f"run_dir={tmp_path / 'evaluation'}"], timeout=120)
+    assert code is not None, f"still waiting after 120 s (a prompt?):\n{output[-2000:]}"
+    assert code != 0 and "marl-vlcm never runs code from a model" in output, output[-2000:]
+    assert "[y/N]" not in output and not marker.exists()
+    assert not (tmp_path / "evaluation" / "evaluation.json").exists()

@@ -6,14 +6,18 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from marl_vlcm import provenance
 from marl_vlcm.experiments import grid
+
+from conftest import in_process
 
 # a stand-in package: a run imports ``marl_vlcm``, ``.algo`` and ``.util`` (``algo`` imports ``util``), never ``.other``
 PACKAGE = {"__init__.py": '"""The package."""\n',
@@ -297,3 +301,164 @@ def test_children_get_the_thread_count_and_overrides_are_formatted_once() -> Non
     assert grid.override("critic.hidden", [128, 128]) == "critic.hidden=[128, 128]"
     assert grid.override("resume", True) == "resume=true" and grid.override("x", None) == "x=null"
     assert grid.hydra_value([{"name": "a", "kind": "random"}]) == "[{name: a, kind: random}]"
+
+
+GRID_TRAIN = ["algorithm.minibatches=2", "algorithm.epochs=1", "actor.hidden=[16]"]
+
+
+def tiny_compare(root: Path, mlp_checkpoint: Path | None = None, **kw):
+    from marl_vlcm.experiments.compare import CompareConfig, CompareTask
+    from marl_vlcm.experiments.compare.config import CompareEnv
+
+    settings = dict(run_dir=str(root), mlp_checkpoint=None if mlp_checkpoint is None else str(mlp_checkpoint),
+                    tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"],
+                    seeds=[0], total_frames=80, frames_per_batch=40, env=CompareEnv(num_envs=2, max_steps=10),
+                    eval_episodes=2, eval_points=2, reference_episodes=1, bootstrap_resamples=20,
+                    train_overrides=list(GRID_TRAIN))
+    return CompareConfig(**{**settings, **kw})
+
+
+def model_card_checkpoint(path: Path) -> Path:
+    """An MLP critic checkpoint with a model card (``README.md``) beside its weights and config."""
+    from marl_vlcm.critics.mlp.config import MlpCriticConfig
+    from marl_vlcm.critics.mlp.model import ObservationValueNet, save_pretrained
+
+    torch.manual_seed(0)
+    cfg = MlpCriticConfig(inputs="observations", hidden=[16])
+    save_pretrained(path, ObservationValueNet(cfg), cfg, {"note": "untrained"})
+    (path / "README.md").write_text("# model card\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A finished tiny comparison (mlp and mlp-pretrained, seed 0, with evaluation): ``(root, checkpoint)``."""
+    from marl_vlcm.experiments import compare, grid
+
+    root = tmp_path_factory.mktemp("grid-faults")
+    checkpoint = model_card_checkpoint(root / "mlp-checkpoint")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid, "run_job", in_process)
+        compare.run(tiny_compare(root / "run", checkpoint, critics=["mlp", "mlp-pretrained"]))
+    return root, checkpoint
+
+
+def copied(compared: tuple[Path, Path], tmp_path: Path) -> Path:
+    shutil.copytree(compared[0] / "run", tmp_path / "run")
+    return tmp_path / "run"
+
+
+def other_code(run_dir: Path) -> None:
+    """Make a finished run's code record say that other code made it (as an edit of a module it imported
+    would): its train module's digest is no module's of this code."""
+    saved = run_dir / "code.json"
+    code = json.loads(saved.read_text())
+    saved.write_text(json.dumps({**code, "modules": {**code["modules"], "marl_vlcm.jobs.train": "0" * 64}}))
+
+
+@pytest.mark.faults
+def test_compare_reruns_a_run_whose_evaluation_changed(compared, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """the evaluation flipped to sampled actions (``deterministic=False``) with the train metrics of
+    iteration 1 unchanged: the replay covers the evaluation, so the run is rerun, not reused."""
+    import functools
+
+    from marl_vlcm.algorithms import evaluation
+    from marl_vlcm.experiments import compare, grid
+    from marl_vlcm.jobs import train as train_job
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    before = json.loads((run_dir / "summary.json").read_text())
+    other_code(run_dir)
+    monkeypatch.setattr(grid, "run_job", in_process)
+    monkeypatch.setattr(train_job, "evaluate", functools.partial(evaluation.evaluate, deterministic=False))
+    results = compare.run(tiny_compare(run, checkpoint, replay=True))
+    log = (run / "compare.log").read_text()
+    assert "its replay differs in eval/" in log and "train/loss_critic" not in log.split("its replay differs in")[1]
+    assert json.loads((run_dir.with_name("seed0.stale1") / "summary.json").read_text()) == before  # kept
+    after = json.loads((run_dir / "summary.json").read_text())
+    assert [p.get("eval/team_return") for p in after["curve"]] != [p.get("eval/team_return") for p in before["curve"]]
+    assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["final"] == [after["curve"][-1]["eval/team_return"]]
+
+
+@pytest.mark.faults
+def test_stale_runs_get_numbered_folders_and_are_never_replaced(compared, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """code edited (the run moves aside), then reverted (the new run moves aside): both old runs are
+    kept, in ``seed0.stale1`` and ``seed0.stale2``."""
+    from marl_vlcm import provenance
+    from marl_vlcm.experiments import compare, grid
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    original = json.loads((run_dir / "summary.json").read_text())
+    digests = provenance.package_digests
+    train = "marl_vlcm.jobs.train"
+    monkeypatch.setattr(grid, "run_job", in_process)
+    # the edit of a module the run imported (its digest today is another), with no replay: rerun, the original kept
+    imported = provenance.imported_modules
+    monkeypatch.setattr(provenance, "package_digests", lambda root=None: {**digests(root), train: "edited"})
+    monkeypatch.setattr(provenance, "imported_modules", lambda: {**imported(), train: "edited"})
+    compare.run(tiny_compare(run, checkpoint, replay=False))
+    assert "code changed (train: marl_vlcm.jobs.train) and no replay check" in (run / "compare.log").read_text()
+    monkeypatch.setattr(provenance, "package_digests", digests)
+    monkeypatch.setattr(provenance, "imported_modules", imported)
+    compare.run(tiny_compare(run, checkpoint, replay=False))  # the revert: rerun, the edited run kept
+    code = lambda folder: json.loads((run_dir.with_name(folder) / "code.json").read_text())["modules"][train]  # noqa: E731
+    assert json.loads((run_dir.with_name("seed0.stale1") / "summary.json").read_text()) == original
+    assert code("seed0.stale1") == code("seed0") == digests()[train] and code("seed0.stale2") == "edited"
+    assert not run_dir.with_name("seed0.stale3").exists()
+
+
+@pytest.mark.faults
+def test_a_checkpoint_fingerprint_ignores_its_model_card(compared, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``evaluate-critic`` rewriting a checkpoint's model card does not make compare rerun its runs;
+    a change to its weights or config does."""
+    from marl_vlcm.experiments import compare, grid
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    fingerprint = grid.checkpoint_fingerprint(checkpoint)
+    (checkpoint / "README.md").write_text("# model card\n\n| Table II | ... |\n")  # what evaluate-critic writes
+    assert grid.checkpoint_fingerprint(checkpoint) == fingerprint
+    monkeypatch.setattr(grid, "run_job", lambda *a, **k: pytest.fail("a run was started"))
+    compare.run(tiny_compare(run, checkpoint, critics=["mlp", "mlp-pretrained"]))
+    assert not list(run.rglob("*.stale*"))
+    edited = Path(shutil.copytree(checkpoint, tmp_path / "edited"))
+    assert grid.checkpoint_fingerprint(edited) == fingerprint
+    config = json.loads((edited / "config.json").read_text())
+    (edited / "config.json").write_text(json.dumps({**config, "hidden": [32]}))
+    assert grid.checkpoint_fingerprint(edited) != fingerprint
+    (edited / "config.json").write_text(json.dumps(config))
+    (edited / "model.safetensors").write_bytes((edited / "model.safetensors").read_bytes()[:-4] + b"\0\0\0\0")
+    assert grid.checkpoint_fingerprint(edited) != fingerprint
+
+
+@pytest.mark.faults
+def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """a garbled ``summary.json`` is named and counts as not finished: the run resumes from
+    its checkpoint (never "reuse ... finished", never a crash)."""
+    from marl_vlcm.experiments import compare, grid
+
+    root, checkpoint = compared
+    run = copied(compared, tmp_path)
+    run_dir = run / "offroad-2ag" / "mlp" / "seed0"
+    finished = json.loads((run_dir / "summary.json").read_text())
+    (run_dir / "summary.json").write_text('{"curve": [{"frames": 40, "train/team_ret')
+    started = []
+    monkeypatch.setattr(grid, "run_job",
+                        lambda job, args, *a, **k: (started.append(args), in_process(job, args, *a)))
+    with pytest.raises(SystemExit, match="no run of this grid is finished"):
+        compare.run(tiny_compare(run, checkpoint, report_only=True))
+    results = compare.run(tiny_compare(run, checkpoint))
+    log = (run / "compare.log").read_text()
+    assert f"{run_dir / 'summary.json'} is not valid JSON" in log and "counts as not finished" in log
+    assert f"reuse {run_dir}" not in log and f"resume {run_dir}" in log
+    assert len(started) == 1 and "resume=true" in started[0]
+    assert json.loads((run_dir / "summary.json").read_text())["curve"] == finished["curve"]
+    assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0]

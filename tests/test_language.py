@@ -299,7 +299,7 @@ def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> N
         write("vlcm", seed, follows=True)
         write("constant", seed, follows=False)
     payload = report.run(report.LanguageReportConfig(root=str(tmp_path), seeds=[0, 1], critics=["vlcm", "constant"],
-                                                     resamples=200, out=str(tmp_path / "report")))
+                                                     bootstrap_resamples=200, out=str(tmp_path / "report")))
     groups = payload["splits"]["ood"]
     assert set(groups) == {"avoid_rough", "none", "all"} and groups["all"]["clips"] == 80
     difference = groups["all"]["differences"]["vlcm-constant"]

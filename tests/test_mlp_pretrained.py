@@ -17,6 +17,8 @@ from marl_vlcm.critics.mlp.model import ObservationValueNet, load_pretrained, sa
 from marl_vlcm.envs.torchrl_env import make_train_env, world_info
 from marl_vlcm.keys import STATE_VALUE
 
+from conftest import fails, tree
+
 PRETRAIN_MLP = ["target=mc", "steps=300", "batch_size=32", "critic.hidden=[32,32]"]
 
 
@@ -169,3 +171,18 @@ def test_like_copies_the_card_and_the_command_s_own_values_win(tiny_dataset, tmp
     assert (training["gamma"], training["horizon"], training["target"]) == (0.5, 2, "td")
     saved = OmegaConf.load(tmp_path / "given" / "config.yaml")
     assert (saved.gamma, saved.horizon, saved.target) == (0.5, 2, "td")
+
+
+@pytest.mark.faults
+def test_a_finished_pretrain_mlp_run_is_not_overwritten(dataset: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    run_dir = tmp_path / "mlp"
+    job = ["pretrain-mlp", f"data=[{dataset}]", "target=mc", "steps=2", "batch_size=4", "critic.hidden=[8]",
+           f"run_dir={run_dir}"]
+    cli.main(job)
+    before = tree(run_dir)
+    fails([*job, "seed=4"], capsys, r"holds a finished `marl-vlcm pretrain-mlp` run \(summary.json, checkpoint\); "
+                                    r"rerun with overwrite=true")
+    assert tree(run_dir) == before
+    cli.main([*job, "seed=4", "overwrite=true"])
+    assert json.loads((run_dir / "summary.json").read_text())["seed"] == 4

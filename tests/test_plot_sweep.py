@@ -58,3 +58,33 @@ def test_bad_root_or_key_is_refused_before_anything_is_written(tmp_path: Path, c
     fails(["plot-sweep", f"root={root}", "key=eval/nope"], capsys,
           r"key='eval/nope' is invalid: .*valid: train/team_return")
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before  # no config.yaml, no sweep.png
+
+
+@pytest.mark.faults
+def test_plot_sweep_leaves_out_stale_runs_and_splits_settings(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """over a compare folder, ``.stale*`` runs are not averaged in, runs on the same env with other
+    settings (a terrain) are not merged, and a metric key no run logged is refused, naming the logged ones."""
+    from marl_vlcm.experiments import plot_sweep
+
+    def fake_run(folder: Path, terrain: int, gamma: float, value: float) -> None:
+        folder.mkdir(parents=True)
+        curve = [{"frames": 40, "iteration": 1, "train/team_return": value}]
+        (folder / "summary.json").write_text(json.dumps({"label": "offroad-3ag critic=mlp", "curve": curve}))
+        (folder / "config.yaml").write_text(OmegaConf.to_yaml({
+            "seed": int(folder.name[4]), "run_dir": str(folder),
+            "env": {"name": "offroad-3ag", "overrides": {"terrain_seed": terrain}}, "algorithm": {"gamma": gamma}}))
+
+    root = tmp_path / "compare"
+    for seed in (0, 1):
+        fake_run(root / "t0" / "mlp" / f"seed{seed}", 0, 0.9, 1.0)
+        fake_run(root / "t7" / "mlp" / f"seed{seed}", 7, 0.9, 5.0)
+    fake_run(root / "t0" / "mlp" / "seed0.stale1", 0, 0.99, 100.0)
+    groups = plot_sweep.sweep_groups(root)
+    assert {label: sorted(p.relative_to(root).as_posix() for p in runs) for label, runs in groups.items()} == {
+        "offroad-3ag critic=mlp env.overrides.terrain_seed=0": ["t0/mlp/seed0", "t0/mlp/seed1"],
+        "offroad-3ag critic=mlp env.overrides.terrain_seed=7": ["t7/mlp/seed0", "t7/mlp/seed1"]}
+    fails(["plot-sweep", f"root={root}", "key=eval/nope"], capsys,
+          r"key='eval/nope' is invalid: .*valid: train/team_return")
+    assert not (root / "sweep.png").exists()
+    cli.main(["plot-sweep", f"root={root}"])
+    assert (root / "sweep.png").stat().st_size > 0

@@ -41,7 +41,7 @@ TINY = {
     "train": TINY_TRAIN,
     "evaluate-policy": ["episodes=1"],
     "compare": [TINY_TASK, "total_frames=80", "frames_per_batch=40", "env.num_envs=2", "env.max_steps=10", "seeds=[0]",
-                "eval_episodes=1", "eval_points=1", "reference_episodes=1", "bootstrap_reps=20",
+                "eval_episodes=1", "eval_points=1", "reference_episodes=1", "bootstrap_resamples=20",
                 "train_overrides=['actor.hidden=[8]','algorithm.epochs=1','algorithm.minibatches=1']"],
     "plot-sweep": [],
     "pipeline": ["id_split=tiny-id", "ood_split=tiny-ood", "episodes=2", "test_episodes=2", "max_steps=12",

@@ -4,10 +4,19 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import random
 import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zlib
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -18,7 +27,21 @@ from marl_vlcm.critics.mlp.config import MlpCriticConfig
 from marl_vlcm.jobs.train import Trainer, validate
 from marl_vlcm.jobs.train_config import EnvConfig, LoggerConfig, TrainConfig
 
-from conftest import TINY_TRAIN
+from conftest import (
+    COLLECT,
+    LEVELS,
+    PRETRAIN,
+    ROOT,
+    TINY_TRAIN,
+    TRAIN,
+    assert_equal_tensors,
+    critic_tensors,
+    driver,
+    fails,
+    learner,
+    shard_digests,
+    tree,
+)
 
 TINY = TINY_TRAIN
 
@@ -181,3 +204,134 @@ def test_summary_is_strict_json_and_states_the_frames_run(tmp_path: Path) -> Non
     summary = json.loads(text, parse_constant=lambda name: pytest.fail(f"summary.json holds {name}"))
     assert summary["final_eval_return"] is None and summary["final_team_return"] is None
     assert (summary["frames"], summary["iterations"], summary["frames_per_batch"]) == (160, 2, 80)
+
+
+def kill_at_random_time(command: list[str], seed: int, low: float, high: float) -> None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(random.Random(seed).uniform(low, high))
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+
+
+@pytest.mark.faults
+def test_mappo_divergence_stops_before_a_bad_checkpoint(trained: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture) -> None:
+    """The issue's ``actor.lr=critic.lr=1e30``: stopped at the iteration that diverged, naming it and the
+    quantities; no non-finite checkpoint is written, and ``evaluate-policy`` refuses one."""
+    from marl_vlcm.checkpoint import non_finite_tensors
+
+    run_dir = tmp_path / "diverged"
+    fails([*TRAIN, f"run_dir={run_dir}", "actor.lr=1e30", "critic.lr=1e30"], capsys,
+          r"FloatingPointError: non-finite values at iteration 1: loss loss_objective=nan.*"
+          r"non-finite learner tensor.*no checkpoint was written")
+    assert not (run_dir / "checkpoint.pt").exists() and not (run_dir / "summary.json").exists()
+    state = torch.load(trained / "checkpoint.pt", weights_only=True)
+    assert not non_finite_tensors(state["learner"])
+    state["learner"][next(k for k in state["learner"] if k.startswith("actor."))].fill_(float("nan"))
+    torch.save(state, tmp_path / "poisoned.pt")
+    fails(["evaluate-policy", f"checkpoint={tmp_path / 'poisoned.pt'}", "episodes=1", f"run_dir={tmp_path / 'eval'}",
+           "video=false"], capsys, r"poisoned\.pt holds 1 non-finite tensor")
+
+
+@pytest.mark.faults
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["mid", "after"])
+@pytest.mark.parametrize("n", [2, 3, 4])  # config.yaml, then checkpoint.pt after iterations 1, 2, 3
+def test_train_killed_at_a_checkpoint_write_resumes_to_equal_parameters(train_reference: Path, tmp_path: Path,
+                                                                         mode: str, n: int) -> None:
+    run_dir = tmp_path / "killed"
+    driver(mode, str(n), *TRAIN, f"run_dir={run_dir}")
+    resume = f"resume={str((run_dir / 'checkpoint.pt').exists()).lower()}"
+    final = driver("none", "0", *TRAIN, f"run_dir={run_dir}", resume)
+    assert final.returncode == 0, final.stderr[-2000:]
+    assert_equal_tensors(learner(run_dir), learner(train_reference))
+
+
+@pytest.mark.faults
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("job", ["train", "pretrain", "collect"])
+def test_killed_at_a_random_time_resumes_to_equal_results(dataset: Path, train_reference: Path,
+                                                          pretrain_reference: Path, tmp_path: Path, job: str,
+                                                          seed: int) -> None:
+    run_dir = tmp_path / "killed"
+    args = {"train": [*TRAIN, f"run_dir={run_dir}"],
+            "pretrain": [*PRETRAIN, f"data.train=[{dataset}]", f"run_dir={run_dir}"],
+            "collect": [*COLLECT, f"out_dir={run_dir}", "pilot_episodes=2", *LEVELS]}[job]
+    kill_at_random_time([sys.executable, "-m", "marl_vlcm.cli", *args], seed=zlib.crc32(f"{job}/{seed}".encode()),
+                        low=3.0, high=12.0)
+    state = {"train": "checkpoint.pt", "pretrain": "trainer_state.pt", "collect": None}[job]
+    resume = [f"resume={str((run_dir / state).exists()).lower()}"] if state else []
+    final = driver("none", "0", *args, *resume)
+    assert final.returncode == 0, final.stderr[-2000:]
+    if job == "train":
+        assert_equal_tensors(learner(run_dir), learner(train_reference))
+    elif job == "pretrain":
+        assert_equal_tensors(critic_tensors(run_dir), critic_tensors(pretrain_reference))
+    else:
+        assert shard_digests(run_dir) == shard_digests(dataset)
+
+
+@pytest.mark.faults
+@pytest.mark.slow
+@pytest.mark.parametrize("lr", ["actor.lr=1e30", "critic.lr=1e30"])
+def test_mappo_divergence_of_one_network_is_stopped(tmp_path: Path, capsys: pytest.CaptureFixture, lr: str) -> None:
+    from marl_vlcm.checkpoint import non_finite_tensors
+
+    run_dir = tmp_path / "diverged"
+    capsys.readouterr()
+    try:
+        cli.main([*TRAIN, f"run_dir={run_dir}", lr, "total_frames=800"])
+    except SystemExit as exit:
+        assert exit.code != 0 and re.search(r"non-finite values at iteration \d+", capsys.readouterr().err)
+    if (run_dir / "checkpoint.pt").exists():  # whatever was saved is finite, and so is what it reports
+        assert not non_finite_tensors(learner(run_dir))
+    if (run_dir / "summary.json").exists():
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert all(np.isfinite(v) for h in summary["curve"] for k, v in h.items() if k.startswith("train/loss"))
+
+
+@pytest.mark.faults
+def test_a_finished_train_run_is_not_overwritten(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run_dir = Path(shutil.copytree(trained, tmp_path / "finished"))
+    before = tree(run_dir)
+    fails([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80"], capsys,
+          r"holds a finished `marl-vlcm train` run \(summary.json, checkpoint.pt\); "
+          r"rerun with resume=true.*overwrite=true")
+    fails([*TRAIN, f"run_dir={run_dir}", "total_frames=80", "resume=true", "overwrite=true"], capsys,
+          "resume=true and overwrite=true contradict each other")
+    assert tree(run_dir) == before
+    (run_dir / "summary.json").unlink()  # killed after a checkpoint: unfinished, still not replaced silently
+    fails([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80"], capsys,
+          r"holds an unfinished `marl-vlcm train` run \(checkpoint.pt, no summary.json\)")
+    (run_dir / "checkpoints").mkdir()
+    (run_dir / "checkpoints" / "frames_0000000999.pt").write_bytes(b"old run")
+    cli.main([*TRAIN, f"run_dir={run_dir}", "seed=5", "total_frames=80", "overwrite=true"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert (summary["seed"], summary["frames"]) == (5, 80)
+    assert not (run_dir / "checkpoints").exists()  # nothing of the old run passes for the new one's
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["config"]["seed"] == 5
+
+
+@pytest.mark.faults
+@pytest.mark.parametrize("args, pattern", [
+    (["seed=-1"], r"seed=-1 is invalid: expected an int >= 0"),
+    (["env.max_steps=0"], r"env.max_steps=0 is invalid: expected a positive int"),
+    (["checkpoint_every=0"], r"checkpoint_every=0 is invalid: expected a positive int"),
+    (["algorithm.gamma=2"], r"algorithm.gamma=2.0 is invalid: expected a number in \(0, 1\]"),
+    (["actor.lr=-1"], r"actor.lr=-1.0 is invalid: expected a positive learning rate"),
+    (["critic.lr=0"], r"critic.lr=0.0 is invalid: expected a positive learning rate"),
+    (["critic.checkpoint=VLCM"], r"critic.checkpoint=.* is an MA-VLCM checkpoint \(marl-vlcm pretrain\), not a "
+                                 r"pretrain-mlp one: use critic=vlcm"),
+    (["critic=vlcm", "critic.checkpoint=MLP"],
+     r"is a pretrain-mlp checkpoint, not an MA-VLCM one: use it with critic=mlp"),
+])
+def test_train_checks_every_argument_before_writing(args: list[str], pattern: str, vlcm_checkpoint: Path,
+                                                    mlp_checkpoint: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture) -> None:
+    args = [a.replace("VLCM", str(vlcm_checkpoint)).replace("MLP", str(mlp_checkpoint)) for a in args]
+    run_dir = tmp_path / "run"
+    train = [a for a in TRAIN if "critic=vlcm" not in args or not a.startswith("critic.")]  # MLP-only keys
+    fails([*train, f"run_dir={run_dir}", *args], capsys, pattern)
+    assert not run_dir.exists() or not any(run_dir.iterdir())  # nothing written (Hydra makes the folder)

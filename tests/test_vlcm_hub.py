@@ -166,3 +166,15 @@ def test_push_to_hub_uploads_the_saved_folder(monkeypatch: pytest.MonkeyPatch) -
     expected = {"config.json", "model.safetensors", "adapter/adapter_model.safetensors", "README.md"}
     assert expected <= set(uploaded["files"])
 
+
+@pytest.mark.faults
+@pytest.mark.parametrize("critic_on_a_backbone_with_code", ["config", "tokenizer"], indirect=True)
+def test_loading_a_critic_runs_no_code_of_its_backbone(critic_on_a_backbone_with_code: tuple[Path, Path]) -> None:
+    from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, load_critic
+
+    checkpoint, marker = critic_on_a_backbone_with_code
+    for load in (load_critic, VisionLanguageCritic.from_pretrained):
+        with pytest.raises(ValueError, match=r"needs its own Python code to load .*marl-vlcm never runs code from a "
+                                             r"model \(trust_remote_code=False\)"):
+            load(checkpoint)
+    assert not marker.exists()

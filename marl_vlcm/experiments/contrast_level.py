@@ -27,17 +27,17 @@ from marl_vlcm.validation import check_positive
 class ContrastLevelConfig:
     """Attributes:
         sims: simulated contrasts per condition.
-        resamples: bootstrap resamples per contrast.
+        bootstrap_resamples: bootstrap resamples per contrast.
     """
 
     sims: int = 4000
-    resamples: int = 2000
+    bootstrap_resamples: int = 2000
 
 
 def validate(cfg: ContrastLevelConfig) -> None:
     """Refuse counts that are not positive."""
     check_positive("sims", cfg.sims, "int")
-    check_positive("resamples", cfg.resamples, "int")
+    check_positive("bootstrap_resamples", cfg.bootstrap_resamples, "int")
 
 
 DRAWS = {"normal": lambda rng, size: rng.normal(size=size),
@@ -76,7 +76,8 @@ def run(cfg: ContrastLevelConfig) -> dict:
     validate(cfg)
     args = cfg
     rng = np.random.default_rng(0)
-    out: dict = {"machine": machine(), "sims": args.sims, "resamples": args.resamples, "false_positive": {},
+    out: dict = {"machine": machine(), "sims": args.sims, "bootstrap_resamples": args.bootstrap_resamples,
+                 "false_positive": {},
                  "coverage_of_a_mean": {}, "t_test_power": {},
                  "studentised_bootstrap_power": {}}
     for seeds in (3, 5):
@@ -85,8 +86,9 @@ def run(cfg: ContrastLevelConfig) -> dict:
             t_claims = np.array([stats.paired_contrast(row, np.zeros(seeds)).p_value < 0.05 for row in d])
             rates = {"paired t-test": float(t_claims.mean())}
             for method in ("BCa", "percentile"):
-                rates[f"{method} bootstrap"] = float(bootstrap_excludes_zero(d, method, args.resamples, 0).mean())
-            excludes, unbounded = studentised_bootstrap(d, args.resamples, 0)
+                excluded = bootstrap_excludes_zero(d, method, args.bootstrap_resamples, 0)
+                rates[f"{method} bootstrap"] = float(excluded.mean())
+            excludes, unbounded = studentised_bootstrap(d, args.bootstrap_resamples, 0)
             rates["studentised bootstrap"] = float(excludes.mean())
             rates["studentised bootstrap unbounded"] = float(unbounded.mean())
             out["false_positive"][f"{seeds} seeds, {name}"] = rates
@@ -94,7 +96,7 @@ def run(cfg: ContrastLevelConfig) -> dict:
                   + ", ".join(f"{k} {v:.1%}" for k, v in rates.items()))
         scores = rng.normal(size=(args.sims, seeds))
         t_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.t_interval(x)) for x in scores])
-        boot_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.bootstrap_mean(x, args.resamples, k))
+        boot_cover = np.mean([(lambda i: i.low <= 0 <= i.high)(stats.bootstrap_mean(x, args.bootstrap_resamples, k))
                               for k, x in enumerate(scores)])
         out["coverage_of_a_mean"][f"{seeds} seeds"] = {"t-interval": float(t_cover),
                                                        "percentile bootstrap": float(boot_cover)}
@@ -103,7 +105,7 @@ def run(cfg: ContrastLevelConfig) -> dict:
         for effect in (1.0, 2.0):
             d = rng.normal(effect, 1.0, (args.sims, seeds))
             power = float(np.mean([stats.paired_contrast(row, np.zeros(seeds)).p_value < 0.05 for row in d]))
-            boot_t = float(studentised_bootstrap(d, args.resamples, 0)[0].mean())
+            boot_t = float(studentised_bootstrap(d, args.bootstrap_resamples, 0)[0].mean())
             out["t_test_power"][f"{seeds} seeds, {effect:g} sd"] = power
             out["studentised_bootstrap_power"][f"{seeds} seeds, {effect:g} sd"] = boot_t
             print(f"{seeds} seeds: a difference of {effect:g} sd is found {power:.1%} of the time by the t-test, "

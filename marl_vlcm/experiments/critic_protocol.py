@@ -69,9 +69,11 @@ COMMON = ["data.clip.clips_per_episode=32", "lr=1e-3", "logger.wandb=false"]
 # the settings that ``None`` leaves to the scale: the full protocol's, and (``tiny=true``) a minutes-long smoke of
 # the whole protocol (not for results)
 FULL = {"split_id": "id", "split_ood": "ood", "train_episodes": 100, "calib_episodes": 50, "test_episodes": 100,
-        "max_steps": None, "steps": 300, "seeds": [0, 1, 2], "clips": 200, "resamples": 2000, "adapt": [0, 1, 2, 5]}
+        "max_steps": None, "steps": 300, "seeds": [0, 1, 2], "clips": 200, "bootstrap_resamples": 2000,
+        "adapt_episodes": [0, 1, 2, 5]}
 TINY = {"split_id": "tiny-id", "split_ood": "tiny-ood", "train_episodes": 5, "calib_episodes": 5, "test_episodes": 6,
-        "max_steps": 12, "steps": 2, "seeds": [0, 1], "clips": 6, "resamples": 50, "adapt": [0, 1, 2]}
+        "max_steps": 12, "steps": 2, "seeds": [0, 1], "clips": 6, "bootstrap_resamples": 50,
+        "adapt_episodes": [0, 1, 2]}
 TINY_PRETRAIN = ["data.clip.horizon=6", "data.clip.clips_per_episode=4", "data.clip.shuffle_buffer=8",
                  "data.workers=0", "batch_size=4", "micro_batch=2", "model.gat_hidden=32", "model.gat_heads=2",
                  "warmup_steps=1", "stats_clips=16", "calibration_clips_per_episode=2"]
@@ -104,13 +106,13 @@ class CriticProtocolConfig:
             test sets (``None``: 100 / 50 / 100).
         max_steps: episode cap of every collected world (``None``: the worlds' own; 12 with ``tiny``).
         clips: test clips per world (``None``: 200).
-        resamples: bootstrap resamples (``None``: 2000).
-        adapt: the adaptive-conformal ``k`` (``None``: ``[0, 1, 2, 5]``).
-        pretrain_extra: more pretrain overrides (every run).
+        bootstrap_resamples: bootstrap resamples (``None``: 2000), also ``evaluate-critic``'s.
+        adapt_episodes: ``evaluate-critic``'s adaptive-conformal ``k`` (``None``: ``[0, 1, 2, 5]``).
+        pretrain_overrides: more pretrain settings (every run; ``key=value``, merged last).
         tag: a variant of the plan on the same data (another backbone or budget, say): its runs are
             ``<tag>-<recipe>-hint-<h>-seed<s>``, its results ``critic_protocol[_causal]_<tag>.{json,md}``.
         tiny: a minutes-long smoke at tiny scale (not for results): :data:`TINY` for the settings left ``None``,
-            and :data:`TINY_PRETRAIN` (or :data:`TINY_PRETRAIN_MLP`) before ``pretrain_extra``.
+            and :data:`TINY_PRETRAIN` (or :data:`TINY_PRETRAIN_MLP`) before ``pretrain_overrides``.
         report: run nothing: write the results of the runs finished so far (a partial grid).
     """
 
@@ -132,9 +134,9 @@ class CriticProtocolConfig:
     test_episodes: int | None = None
     max_steps: int | None = None
     clips: int | None = None
-    resamples: int | None = None
-    adapt: list[int] | None = None
-    pretrain_extra: list[str] = field(default_factory=list)
+    bootstrap_resamples: int | None = None
+    adapt_episodes: list[int] | None = None
+    pretrain_overrides: list[str] = field(default_factory=list)
     tag: str | None = None
     tiny: bool = False
     report: bool = False
@@ -158,13 +160,13 @@ def scaled(cfg: CriticProtocolConfig) -> CriticProtocolConfig:
     tiny pretrain overrides before its own, ``threads`` 0 as ``None`` and ``out`` resolved."""
     scale = TINY if cfg.tiny else FULL
     values = {k: (v if getattr(cfg, k) is None else getattr(cfg, k)) for k, v in scale.items()}
-    extra = ((TINY_PRETRAIN_MLP if cfg.critic == "mlp" else TINY_PRETRAIN) if cfg.tiny else []) + cfg.pretrain_extra
+    extra = ((TINY_PRETRAIN_MLP if cfg.critic == "mlp" else TINY_PRETRAIN) if cfg.tiny else []) + cfg.pretrain_overrides
     out = cfg.out
     if out is None:
         name = "critic_protocol" + {"runs": "", "runs-causal": "_causal", "runs-mlp": "_mlp"}[
             runs_dir_name(cfg.critic, cfg.clips_kind)]
         out = str(RESULTS / (name + (f"_{cfg.tag}" if cfg.tag else "")))
-    return dataclasses.replace(cfg, **values, pretrain_extra=list(extra), threads=cfg.threads or None, out=out)
+    return dataclasses.replace(cfg, **values, pretrain_overrides=list(extra), threads=cfg.threads or None, out=out)
 
 
 def runs_dir_name(critic: str, clips_kind: str) -> str:
@@ -252,12 +254,12 @@ def collect_data(args: CriticProtocolConfig, root: Path) -> dict[str, dict[str, 
 def run_config(args: CriticProtocolConfig, recipe: str, hint: str, seed: int, data: dict[str, list[str]],
                run_dir: Path) -> dict[str, Any]:
     """One run of the plan: its pretraining job, config and group choices (composed once from the recipe's and
-    the clips' settings, then this run's data, budget and seed and ``pretrain_extra`` merged in, in that order)
+    the clips' settings, then this run's data, budget and seed and ``pretrain_overrides`` merged in, in that order)
     and its evaluation config."""
     from marl_vlcm import configs
     from marl_vlcm.jobs.evaluate_critic import EvaluateCriticConfig
 
-    extra = configs.dotlist(args.pretrain_extra, "pretrain_extra")
+    extra = configs.dotlist(args.pretrain_overrides, "pretrain_overrides")
     if args.critic == "mlp":  # the observation-MLP control: the same training episodes, gamma, horizon and target
         job, (base, choices) = "pretrain-mlp", configs.compose("pretrain-mlp")
         settings = {"data": data["train"], "target": recipe}
@@ -270,7 +272,8 @@ def run_config(args: CriticProtocolConfig, recipe: str, hint: str, seed: int, da
                      **extra})
     evaluate = EvaluateCriticConfig(checkpoint=str(run_dir / "checkpoint"),
                                     splits={"id": data["test-id"], "ood": data["test-ood"]}, clips=args.clips,
-                                    bootstrap_resamples=args.resamples, adapt_episodes=list(args.adapt),
+                                    bootstrap_resamples=args.bootstrap_resamples,
+                                    adapt_episodes=list(args.adapt_episodes),
                                     run_dir=str(run_dir / "evaluation"))
     return {"recipe": recipe, "planner_hint": hint == "on", "seed": seed, "job": job,
             "pretrain": configs.merged(base, settings), "choices": choices, "evaluate": evaluate}
@@ -506,7 +509,7 @@ def run(cfg: CriticProtocolConfig) -> dict[str, Any]:
     runs = {key: run_result(configs[key], root / runs_dir / names[key]) for key in plan if finished[names[key]]}
     if not runs:
         raise SystemExit("report=true: no run of this plan is finished yet")
-    results = aggregate(runs, args.resamples)
+    results = aggregate(runs, args.bootstrap_resamples)
     rows = comparisons(results)
     meta = {"machine": machine(), "command": command, "settings": settings(args),
             "common_overrides": CLIPS[args.clips_kind] + COMMON, "recipes": {r: RECIPES[r] for r in args.recipes},

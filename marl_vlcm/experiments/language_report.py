@@ -54,7 +54,7 @@ class LanguageReportConfig:
         root: the language ablations' runs (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``).
         seeds: the seeds of every critic.
         critics: the critics (:data:`CRITICS`; :data:`REFERENCE` among them).
-        resamples: bootstrap resamples of the test episodes.
+        bootstrap_resamples: bootstrap resamples of the test episodes.
         seed: the bootstrap's seed.
         out: results prefix (``.json``, ``.md`` and ``.png`` are written).
     """
@@ -62,7 +62,7 @@ class LanguageReportConfig:
     root: str = str(CHECKOUT / "runs" / "language")
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     critics: list[str] = field(default_factory=lambda: list(CRITICS))
-    resamples: int = 2000
+    bootstrap_resamples: int = 2000
     seed: int = 0
     out: str = str(RESULTS / "language_ablations")
 
@@ -254,8 +254,8 @@ def run(cfg: LanguageReportConfig) -> dict[str, Any]:
     splits: dict[str, Any] = {}
     for split in dict.fromkeys(rows[REFERENCE][0]["split"].tolist()):
         grouped = {c: [group_rows(r, split, kinds) for r in seeds] for c, seeds in rows.items()}
-        splits[split] = {g: group_report({c: [s[g] for s in grouped[c]] for c in args.critics}, args.resamples,
-                                         args.seed)
+        splits[split] = {g: group_report({c: [s[g] for s in grouped[c]] for c in args.critics},
+                                         args.bootstrap_resamples, args.seed)
                          for g in grouped[REFERENCE][0]}
     payload = {"machine": machine(), "command": command_line("language-report", cfg),
                "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits}

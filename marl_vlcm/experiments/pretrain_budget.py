@@ -65,13 +65,13 @@ class PretrainBudgetConfig:
         critic: ``vlcm``: the MA-VLCM; ``mlp``: the observation-MLP control (``marl-vlcm pretrain-mlp``).
         budgets: optimizer steps of each point of the curve (``None``: :data:`BUDGETS` of the critic).
         reuse: ``BUDGET:TAG`` items: a finished plan of that budget under another tag (``reuse=[300:tiny4tok]``).
-        extra: more pretrain overrides (every run).
+        pretrain_overrides: more pretrain settings (every run; ``key=value``).
         recipe: the protocol's recipe of every run (``td``, ``mc``).
         hint: the Offroad planner-hint setting of every run (``on``, ``off``).
         seeds: the pretraining seeds of every budget.
         clips_kind: the protocol's clips (``forward``, ``causal``).
         parallel: runs at a time.
-        resamples: bootstrap resamples of the budget rule.
+        bootstrap_resamples: bootstrap resamples of the budget rule.
         report: run nothing: the figures of the finished budgets.
         tiny: the protocol's minutes-long smoke scale (not for results).
         out: results prefix (``None``: ``benchmarks/results/pretrain_budget_<tag>`` of the checkout).
@@ -82,13 +82,13 @@ class PretrainBudgetConfig:
     critic: str = "vlcm"
     budgets: list[int] | None = None
     reuse: list[str] = field(default_factory=list)
-    extra: list[str] = field(default_factory=list)
+    pretrain_overrides: list[str] = field(default_factory=list)
     recipe: str = "mc"
     hint: str = "off"
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     clips_kind: str = "causal"
     parallel: int = 1
-    resamples: int = 2000
+    bootstrap_resamples: int = 2000
     report: bool = False
     tiny: bool = False
     out: str | None = None
@@ -122,7 +122,7 @@ def protocol_config(args: PretrainBudgetConfig, budget: int, tag: str,
     return critic_protocol.CriticProtocolConfig(
         root=str(args.root), critic=args.critic, clips_kind=args.clips_kind, recipes=[args.recipe], hints=[args.hint],
         seeds=list(args.seeds), steps=budget, tag=tag, parallel=args.parallel, out=str(out),
-        pretrain_extra=list(args.extra), report=report, tiny=args.tiny)
+        pretrain_overrides=list(args.pretrain_overrides), report=report, tiny=args.tiny)
 
 
 def budget_results(args: PretrainBudgetConfig, budget: int, tag: str) -> dict[str, Any] | None:
@@ -175,7 +175,7 @@ def choose_budget(args: PretrainBudgetConfig, finished: dict[int, str]) -> dict[
     budgets = sorted(finished)
     predictions = {b: protocol_variants.variant_predictions(runs, finished[b], args.recipe, args.hint, args.seeds)
                    for b in budgets}
-    replicates = {b: ood_spearman_replicates(predictions[b], args.resamples) for b in budgets}
+    replicates = {b: ood_spearman_replicates(predictions[b], args.bootstrap_resamples) for b in budgets}
     pairs = [{"from": low, "to": high, **mean_ood_spearman_difference(replicates[high], replicates[low])}
              for i, low in enumerate(budgets) for high in budgets[i + 1:]]
     unbeaten = [b for b in budgets if not any(p["beats"] for p in pairs if p["from"] == b)]
@@ -183,7 +183,7 @@ def choose_budget(args: PretrainBudgetConfig, finished: dict[int, str]) -> dict[
     steps_up = []
     for low, high in zip(budgets, budgets[1:]):
         ood_only = [[{k: v for k, v in seed.items() if k[0] == "ood"} for seed in predictions[x]] for x in (high, low)]
-        diff = protocol_variants.paired_differences(*ood_only, args.resamples)
+        diff = protocol_variants.paired_differences(*ood_only, args.bootstrap_resamples)
         ood = {k: {"difference": v["difference"]["spearman"], "ci": v["ci"]["spearman"],
                    "verdict": v["verdict"]["spearman"]} for k, v in diff.items() if k.startswith("ood/")}
         steps_up.append({"from": low, "to": high, "ood_spearman": ood,

@@ -52,7 +52,7 @@ class ProtocolVariantsConfig:
         reference_recipe: the reference's recipe instead; ``None``: ``recipe``.
         hint: the Offroad planner-hint setting of both (``on``, ``off``).
         seeds: the seeds of both.
-        resamples: bootstrap resamples.
+        bootstrap_resamples: bootstrap resamples.
         metrics: the figures of the Markdown table (the JSON has all).
         out: results prefix (``None``: ``benchmarks/results/protocol_<variant>_vs_<reference>`` of the checkout).
     """
@@ -66,7 +66,7 @@ class ProtocolVariantsConfig:
     reference_recipe: str | None = None
     hint: str = "off"
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    resamples: int = 2000
+    bootstrap_resamples: int = 2000
     metrics: list[str] = field(default_factory=lambda: ["spearman", "mse", "abs_bias", "coverage_error"])
     out: str | None = None
 
@@ -164,11 +164,11 @@ def run(cfg: ProtocolVariantsConfig) -> dict[str, Any]:
               for side in recipes}
     variant = variant_predictions(runs, args.variant, recipes["variant"], args.hint, args.seeds)
     reference = variant_predictions(runs, args.reference, recipes["reference"], args.hint, args.seeds)
-    results = paired_differences(variant, reference, args.resamples)
+    results = paired_differences(variant, reference, args.bootstrap_resamples)
     meta = {"machine": machine(), "command": command_line("protocol-variants", cfg),
             "variant": labels["variant"], "reference": labels["reference"],
             "recipe": " vs ".join(dict.fromkeys(recipes.values())), "hint": args.hint,
-            "seeds": args.seeds, "resamples": args.resamples}
+            "seeds": args.seeds, "bootstrap_resamples": args.bootstrap_resamples}
     for side in recipes:
         summaries = [json.loads((runs / run_name(getattr(args, side), recipes[side], args.hint, s) / "summary.json")
                                 .read_text()) for s in args.seeds]

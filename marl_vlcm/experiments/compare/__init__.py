@@ -11,14 +11,15 @@ own), ``mlp-obs``, ``mlp-pretrained``, ``mlp-pretrained-frozen``, ``vlcm-frozen`
 difference over seeds, paired t-test, Holm-corrected over the report) differs in one thing. ``checkpoints`` /
 ``mlp_checkpoints`` give MAPPO seed k the pretraining seed k mod their length.
 
-Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, run by the grid
-runner (:mod:`marl_vlcm.experiments.grid`, whose docstring states when a finished run is reused, resumed or
-rerun; a rerun one is kept in ``seed<k>.stale<n>``). A run's record (``compare_run.json``) holds its train
-arguments, resolved train config and checkpoint fingerprints, and its ``code.json`` the modules it imported;
+Every run is a ``marl-vlcm train`` subprocess in ``<run_dir>/<task>/<critic>/seed<k>``, started from its
+resolved train config (:func:`config.train_config`, written once as the run's ``config.yaml``) and run by the
+grid runner (:mod:`marl_vlcm.experiments.grid`, whose docstring states when a finished run is reused, resumed
+or rerun; a rerun one is kept in ``seed<k>.stale<n>``). A run's record (``compare_run.json``) holds its
+resolved train config and checkpoint fingerprints, and its ``code.json`` the modules it imported;
 its replay check reruns it up to its first evaluation (:func:`runs.replay_differences`). ``compare.log`` says
 what happened to each run.
 
-The job's modules: :mod:`.config` (tasks, critics, train arguments, validation), :mod:`.runs` (the grid),
+The job's modules: :mod:`.config` (tasks, critics, each run's train config, validation), :mod:`.runs` (the grid),
 :mod:`.references` (expert and random returns), :mod:`marl_vlcm.experiments.stats` (every statistic) and
 :mod:`.report` (``report.md``). Outputs (``run_dir``): ``results.json``; per task a plot of the return (95%
 t-bands over seeds, expert and random lines) beside the critic's on-policy explained variance and
@@ -148,7 +149,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     for task in tasks:
         families.setdefault(world_family(task.env), []).append(task.name)
     results["aggregate"] = stats.family_aggregates(families, results["tasks"], cfg.critics, BASELINE,
-                                                   cfg.bootstrap_reps, MIN_AGGREGATE_RUNS, root)
+                                                   cfg.bootstrap_resamples, MIN_AGGREGATE_RUNS, root)
     text = report(cfg, tasks, results["tasks"], results["aggregate"], pending, MIN_AGGREGATE_RUNS,
                   results["contrast_family"], results["checkpoints"], results["other_records"])
     write_reports(root, text, "marl-vlcm critic comparison")

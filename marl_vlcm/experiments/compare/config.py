@@ -142,7 +142,7 @@ class CompareConfig:
             normalisation: 0 random, 1 expert; the threshold of "frames to 90% of the expert").
         learn_margin: a critic learned on a task when the 95% CI of its final return lies above the random
             policy's return + ``learn_margin`` x (expert - random).
-        bootstrap_reps: bootstrap resamples of every CI.
+        bootstrap_resamples: bootstrap resamples of every CI.
         train_overrides: more ``marl-vlcm train`` settings for every run (``key=value``, merged last).
         logger: the logger settings of every run (wandb off unless ``logger.wandb=true``).
         parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
@@ -175,7 +175,7 @@ class CompareConfig:
     final_points: int = 1
     reference_episodes: int = 16
     learn_margin: float = 0.05
-    bootstrap_reps: int = 2000
+    bootstrap_resamples: int = 2000
     train_overrides: list[str] = field(default_factory=list)
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
     parallel: int = 1
@@ -235,8 +235,7 @@ def train_config(cfg: CompareConfig, task: CompareTask, critic: str, seed: int,
     if critic not in CRITICS:
         raise ValueError(f"critic {critic!r} is invalid; valid: {', '.join(CRITICS)}")
     own = CRITICS[critic]
-    base, choices = configs.compose("train", [f"env={task.env}", f"critic={own.option}"])
-    node = OmegaConf.structured(base)
+    node, choices = configs.compose("train", [f"env={task.env}", f"critic={own.option}"])
     if task.preset is not None:
         preset = OmegaConf.load(preset_path(task.preset))
         if own.option != "mlp":
@@ -258,10 +257,8 @@ def train_config(cfg: CompareConfig, task: CompareTask, critic: str, seed: int,
     settings.update(own.settings)
     settings.update({f"env.overrides.{k}": v for k, v in task.overrides.items()})
     settings.update(configs.dotlist(cfg.train_overrides, "train_overrides"))
-    for key, value in settings.items():
-        OmegaConf.update(node, key, value, merge=True)
     node.logger = OmegaConf.structured(cfg.logger)
-    return OmegaConf.to_object(node), choices
+    return configs.merged(node, settings), choices
 
 
 # compare's checkpoint settings -> the job that writes the checkpoint each takes
@@ -392,7 +389,8 @@ def _check_counts(cfg: CompareConfig) -> None:
         raise ValueError(f"metric={cfg.metric!r} is invalid; valid: {', '.join(METRICS)}")
     if cfg.metric.startswith("eval/") and cfg.eval_episodes <= 0:
         raise ValueError("metric=eval/team_return needs eval_episodes > 0 (or metric=train/team_return)")
-    for name in ("total_frames", "frames_per_batch", "threads", "eval_points", "final_points", "bootstrap_reps"):
+    for name in ("total_frames", "frames_per_batch", "threads", "eval_points", "final_points",
+                 "bootstrap_resamples"):
         _positive(name, getattr(cfg, name))
     for name in ("num_envs", "max_steps"):
         _positive(f"env.{name}", getattr(cfg.env, name))
