@@ -44,6 +44,7 @@ JOBS: dict[str, str] = {
     "pretrain-budget": "marl_vlcm.experiments.pretrain_budget",
     "protocol-variants": "marl_vlcm.experiments.protocol_variants",
     "rware-curves": "marl_vlcm.experiments.rware_curves",
+    "language-ablations": "marl_vlcm.experiments.language_ablations",
     "language-report": "marl_vlcm.experiments.language_report",
     "compare-tables": "marl_vlcm.experiments.compare_tables",
     "contrast-level": "marl_vlcm.experiments.contrast_level",

@@ -39,14 +39,16 @@ def test_demo_writes_videos_and_config(tmp_path: Path, capsys: pytest.CaptureFix
 def test_unknown_job_lists_valid_ones() -> None:
     with pytest.raises(SystemExit,
                        match="valid jobs: check-data, collect, compare, compare-tables, contrast-level, critic-grid, "
-                             "critic-protocol, demo, evaluate-critic, evaluate-policy, keep-runs, language-report, "
+                             "critic-protocol, demo, evaluate-critic, evaluate-policy, keep-runs, language-ablations, "
+                             "language-report, "
                              "pipeline, plot-sweep, pretrain, pretrain-budget, pretrain-mlp, protocol-variants, "
                              "rware-curves, train"):
         cli.main(["dmeo"])
 
 
 @pytest.mark.parametrize("job", ["critic-protocol", "pretrain-budget", "protocol-variants", "rware-curves",
-                                 "language-report", "compare-tables", "contrast-level", "keep-runs"])
+                                 "language-ablations", "language-report", "compare-tables", "contrast-level",
+                                 "keep-runs"])
 def test_research_jobs_show_their_typed_config(job: str, capsys: pytest.CaptureFixture) -> None:
     """Each research job of the experiments wing is a Hydra job: ``--cfg job`` prints its config, whose every
     field the config's docstring describes."""

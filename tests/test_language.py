@@ -4,6 +4,7 @@ ablation switches (one constant prompt, the MLP with a one-hot constraint code).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -309,3 +310,49 @@ def test_language_report_pairs_the_critics_on_one_bootstrap(tmp_path: Path) -> N
     assert vlcm["swap_mse"]["value"] == pytest.approx(np.mean([s["swap_mse"] for s in vlcm["per_seed"]]))
     assert (tmp_path / "report.md").read_text().startswith("# Language ablations")
     assert (tmp_path / "report.png").stat().st_size > 0
+
+
+def test_the_ablations_configs_are_those_of_the_kept_runs() -> None:
+    """``language-ablations`` builds each critic's pretraining as its kept run under ``benchmarks/runs/language``
+    was made (the VLCMs' ``model.mode`` now says ``model.adapters``), so the job keeps those runs."""
+    import dataclasses
+    import json
+
+    from marl_vlcm.checkpoint import flatten
+    from marl_vlcm.experiments.language_ablations import LanguageAblationsConfig, critic_configs
+
+    kept_root = Path(__file__).resolve().parents[1] / "benchmarks" / "runs" / "language"
+    for critic, job in (("vlcm", "pretrain"), ("constant", "pretrain"), ("mlp-code", "pretrain-mlp")):
+        built_job, pretrain, _, evaluate = critic_configs(LanguageAblationsConfig(), Path("runs/language"), critic, 0)
+        built = flatten({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(pretrain))).items()
+                         if k != "defaults"})
+        kept = flatten(OmegaConf.to_container(OmegaConf.load(kept_root / critic / "seed0" / "config.yaml")))
+        differ = {k for k, v in built.items() if kept.get(k, "<absent>") != v} - {"resume"}
+        if job == "pretrain":
+            assert differ == {"model.adapters", "model.mode"} and kept["model.mode"] == built["model.adapters"]
+        else:  # like= fills the target, gamma and horizon from the vlcm card when the job runs
+            assert built["like"] == kept["like"] and built["constraint_code"] is kept["constraint_code"] is True
+        assert built_job == job and evaluate.prompt_swap and set(evaluate.splits) == {"id", "ood", "heldout"}
+
+
+@pytest.mark.slow
+def test_language_ablations_run_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
+    """Every stage at a minutes-long scale (not for results): the four critics of one seed, their prompt-swap
+    evaluations and the report; a rerun runs nothing again."""
+    from marl_vlcm import cli
+
+    tiny = ["seeds=[0]", "steps=2", "mlp_steps=2", "train_episodes=9", "calib_episodes=9", "test_episodes=9",
+            "clips=4", "bootstrap_resamples=20", "collect_overrides=['max_steps=10','pilot_episodes=0']",
+            "pretrain_overrides=['model.gat_hidden=32','model.gat_heads=2','batch_size=4','micro_batch=2',"
+            "'data.workers=0','stats_clips=8','warmup_steps=1','data.clip.horizon=6']", f"root={tmp_path / 'root'}",
+            f"out={tmp_path / 'report'}"]
+    with pytest.raises(SystemExit):  # too few episodes for id-lang's 9 levels: refused before any collection
+        cli.main(["language-ablations", *tiny, "train_episodes=6"])
+    assert not (tmp_path / "root" / "data").exists()
+    cli.main(["language-ablations", *tiny])
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert set(report["splits"]) == {"id", "ood", "heldout"}
+    summary = tmp_path / "root" / "mlp-code" / "seed0" / "summary.json"
+    stamp = summary.stat().st_mtime_ns
+    cli.main(["language-ablations", *tiny, "report=true"])
+    assert summary.stat().st_mtime_ns == stamp

@@ -53,7 +53,8 @@ TINY = {
 
 # the research jobs of marl_vlcm/experiments: they run on the benchmarks' run folders, so the README names them
 # (its map of the repository) rather than giving them a quickstart step
-RESEARCH_JOBS = {"critic-protocol", "pretrain-budget", "rware-curves", "language-report", "protocol-variants",
+RESEARCH_JOBS = {"critic-protocol", "pretrain-budget", "rware-curves", "language-ablations", "language-report",
+                 "protocol-variants",
                  "compare-tables", "contrast-level", "keep-runs"}
 
 

@@ -14,7 +14,7 @@ folder):
   - ``config.yaml``: ``plot-sweep``'s grouping of train runs by their settings;
   - the run record (``protocol.json``, ``compare_run.json``, ``grid_run.json``): the grid runner's reuse rule;
   - ``evaluation/evaluation.json``: ``critic-protocol``'s figures, the done file of its evaluation step and
-    of ``language_ablations.sh``'s;
+    of ``language-ablations``'s;
   - ``evaluation/predictions.csv``: ``critic-protocol``, ``protocol-variants`` and
     ``pretrain-budget`` (their paired, episode-bootstrapped figures);
   - ``evaluation/prompt_swap.csv``: ``language-report``;

@@ -1,7 +1,7 @@
 """``marl-vlcm language-report``: the language ablations' table: does the MA-VLCM's value follow the prompt,
 against critics that know the constraint without words and critics that do not know it?
 
-Reads the runs of ``benchmarks/language_ablations.sh`` (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``,
+Reads the runs of ``marl-vlcm language-ablations`` (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``,
 one row per test clip and prompt of its family: its true prompt, every other constraint of the family and the
 empty prompt, with the exact counterfactual return). Every critic is scored on the same clips, so per split
 (``id``, ``ood``, ``heldout``) and group (each constraint kind of the clips' true constraints, and all clips):
@@ -247,7 +247,7 @@ def run(cfg: LanguageReportConfig) -> dict[str, Any]:
     missing = [str(p) for ps in paths.values() for p in ps
                if not p.is_file() and not p.with_name(p.name + ".gz").is_file()]
     if missing:
-        raise SystemExit(f"{len(missing)} evaluations are not there yet (run benchmarks/language_ablations.sh): "
+        raise SystemExit(f"{len(missing)} evaluations are not there yet (run marl-vlcm language-ablations): "
                          + ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else ""))
     rows = {c: seed_rows(ps) for c, ps in paths.items()}
     kinds = constraint_kinds()
