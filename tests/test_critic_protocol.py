@@ -220,11 +220,11 @@ def test_budget_curve_runs_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
 
 def test_the_protocol_reads_its_split_presets_under_the_cli_and_collects_nothing_in_report_mode(
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    """``marl-vlcm critic-protocol report=true`` on a root with no data: the plan's split presets are composed
-    inside the running CLI (Hydra already initialized), nothing is collected or written, and the error says
-    what to run; a setting out of its choices is refused before that."""
+    """``marl-vlcm critic-protocol report=true`` on a root with no data and no runs: the plan's split presets are
+    composed inside the running CLI (Hydra already initialized), nothing is collected or written, and the error
+    says that no run is finished; a setting out of its choices is refused before that."""
     root = tmp_path / "root"
-    with pytest.raises(SystemExit, match="data sets are not collected yet.*run without report=true first"):
+    with pytest.raises(SystemExit, match="no run of this plan is finished yet"):
         cli.main(["critic-protocol", "tiny=true", f"root={root}", "hints=[on]", "report=true"])
     assert not root.exists() or not any(root.rglob("*.json"))
     capsys.readouterr()

@@ -210,7 +210,8 @@ def run_logged(args: list[str], log: Path, threads: int | None, echo: bool = Tru
 def collect_data(args: CriticProtocolConfig, root: Path) -> dict[str, dict[str, list[str]]]:
     """Collect (or resume) every set; ``{hint: {set: [dataset dirs]}}``. The hint-on directory holds every
     world (only the RWARE ones when just hint off is asked for); the hint-off one the Offroad worlds with
-    ``planner_hint: false``, and hint off reads RWARE from the hint-on directory."""
+    ``planner_hint: false``, and hint off reads RWARE from the hint-on directory. ``report=true`` collects
+    nothing (the report reads the finished runs alone)."""
     sets = {"train": (args.split_id, 0, args.train_episodes), "calib": (args.split_id, 3, args.calib_episodes),
             "test-id": (args.split_id, 1, args.test_episodes), "test-ood": (args.split_ood, 2, args.test_episodes)}
     dirs: dict[str, dict[str, list[str]]] = {hint: {} for hint in args.hints}
@@ -242,9 +243,8 @@ def collect_data(args: CriticProtocolConfig, root: Path) -> dict[str, dict[str, 
         run_logged(command, log, args.threads, echo=args.parallel == 1)  # a killed collection resumes
         done.write_text(json.dumps(command))
 
-    if pending and args.report:
-        raise SystemExit(f"report=true: {len(pending)} data sets are not collected yet (first: "
-                         f"{pending[0][1].parent}); run without report=true first")
+    if args.report:  # the report reads the finished runs alone (their data need not be kept)
+        return dirs
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:  # the collections write disjoint directories
         for future in [pool.submit(collect, *job) for job in pending]:
             future.result()

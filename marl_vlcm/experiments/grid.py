@@ -328,15 +328,26 @@ def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_n
             keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
             reasons.append(f"{key} changed in " + ", ".join(f"{k} ({was.get(k)} -> {now.get(k)})" for k in keys[:4])
                            + (f" and {len(keys) - 4} more" if len(keys) > 4 else ""))
+        elif type(old.get(key)) is not type(new.get(key)) and {type(old.get(key)), type(new.get(key))} & {list, dict}:
+            reasons.append(f"{key} changed its kind ({type(old.get(key)).__name__} -> {type(new.get(key)).__name__}: "
+                           "a record of another version)")
         else:
             reasons.append(f"{key} changed ({old.get(key)} -> {new.get(key)})")
     return reasons
 
 
 def differing_keys(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """The dotted keys in which two records differ (nested dicts flattened; lists compared whole)."""
-    was, now = (_flat({k: v for k, v in r.items() if k not in IGNORED_KEYS}) for r in (old, new))
-    return sorted(k for k in set(was) | set(now) if was.get(k, "<absent>") != now.get(k, "<absent>"))
+    """The dotted keys in which two records differ (nested dicts flattened; lists, and a key whose value
+    changed its kind, compared whole)."""
+    out = []
+    for key in sorted((set(old) | set(new)) - set(IGNORED_KEYS)):
+        was, now = old.get(key, "<absent>"), new.get(key, "<absent>")
+        if isinstance(was, dict) and isinstance(now, dict):
+            was, now = _flat(was, f"{key}."), _flat(now, f"{key}.")
+            out += sorted(k for k in set(was) | set(now) if was.get(k, "<absent>") != now.get(k, "<absent>"))
+        elif was != now:
+            out.append(key)
+    return out
 
 
 def _flat(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
