@@ -12,7 +12,8 @@ Stages, each a ``marl-vlcm`` job of its own (run one alone with the command the 
 
 Finished stages are skipped on a rerun (each stage resumes or reuses its outputs: ``compare`` by the grid
 runner's reuse rule, :mod:`marl_vlcm.experiments.grid`). Every stage is a subprocess run by
-:func:`marl_vlcm.experiments.grid.run_job`; its output shows and goes to ``<run_dir>/pipeline.log``.
+:func:`marl_vlcm.experiments.grid.run_job` from its resolved config, written once to its folder's
+``config.yaml`` (:mod:`marl_vlcm.configs`); its output shows and goes to ``<run_dir>/pipeline.log``.
 ``timings.json`` holds the seconds of each stage's last run: a run of some stages (``stages=[report]``)
 replaces their rows and keeps the others'.
 """
@@ -122,41 +123,64 @@ def validate(cfg: PipelineConfig) -> None:
                        compare.frames_per_batch)
 
 
+# the collected sets: name -> (the pipeline's split setting, collection seed, its episodes setting)
+SETS = {"train": ("id_split", 0, "episodes"), "calib": ("id_split", 3, "test_episodes"),
+        "test": ("id_split", 1, "test_episodes"), "ood": ("ood_split", 2, "test_episodes")}
+
+
+def collect_configs(cfg: PipelineConfig, root: Path) -> dict[str, tuple[Any, dict[str, str]]]:
+    """Each set's ``collect`` config and group choices: its split preset, then its seed, episodes, episode cap,
+    levels and folder."""
+    out = {}
+    for name, (split, seed, episodes) in SETS.items():
+        node, choices = configs.compose("collect", [f"split={getattr(cfg, split)}"])
+        folder = str(root / "data" / name)
+        settings = {"seed": seed, "episodes": getattr(cfg, episodes), "max_steps": cfg.max_steps,
+                    "out_dir": folder, "run_dir": folder, **({"levels": cfg.levels} if cfg.levels else {})}
+        out[name] = (configs.merged(node, settings), choices)
+    return out
+
+
 def stage_configs(cfg: PipelineConfig, root: Path) -> dict[str, Any]:
-    """The pretrain and compare stages' configs: the pipeline's, with the folders and checkpoint it sets."""
+    """The pretrain, evaluate and compare stages' configs: the pipeline's, with the folders and checkpoint it
+    sets."""
+    from marl_vlcm.jobs.evaluate_critic import EvaluateCriticConfig
+
     data, resume = root / "data", (root / "pretrain" / "trainer_state.pt").is_file()
+    checkpoint = str(root / "pretrain" / "checkpoint")
     pretrain = dataclasses.replace(cfg.pretrain, run_dir=str(root / "pretrain"), resume=resume,
                                    data=dataclasses.replace(cfg.pretrain.data, train=[str(data / "train")],
                                                             calibration=[str(data / "calib")]))
-    compare = dataclasses.replace(cfg.compare, checkpoint=str(root / "pretrain" / "checkpoint"),
-                                  run_dir=str(root / "compare"))
-    return {"pretrain": pretrain, "compare": compare}
+    evaluate = EvaluateCriticConfig(checkpoint=checkpoint, clips=cfg.clips, run_dir=str(root / "evaluation"),
+                                    splits={"id": [str(data / "test")], "ood": [str(data / "ood")]})
+    compare = dataclasses.replace(cfg.compare, checkpoint=checkpoint, run_dir=str(root / "compare"))
+    return {"pretrain": pretrain, "evaluate": evaluate, "compare": compare}
 
 
 def run(cfg: PipelineConfig) -> dict[str, Any]:
+    from marl_vlcm.jobs import collect
+
     validate(cfg)
     root = Path(cfg.run_dir).resolve()
+    if "collect" in cfg.stages:  # every collection checked before the first stage
+        for name, (config, _) in collect_configs(cfg, root).items():
+            try:
+                collect.validate(config)
+            except ValueError as error:
+                raise ValueError(f"the {name} set: marl-vlcm collect refuses its config: {error}") from error
     root.mkdir(parents=True, exist_ok=True)
-    data, checkpoint = root / "data", root / "pretrain" / "checkpoint"
     log = root / "pipeline.log"
     timings = read_timings(root)
     for stage in cfg.stages:
         begun = time.perf_counter()
         print(f"\n=== stage {STAGES.index(stage) + 1}/{len(STAGES)}: {stage} ===", flush=True)
         if stage == "collect":
-            levels = [grid.override("levels", cfg.levels)] if cfg.levels else []
-            for name, split, seed, episodes in (("train", cfg.id_split, 0, cfg.episodes),
-                                                ("calib", cfg.id_split, 3, cfg.test_episodes),
-                                                ("test", cfg.id_split, 1, cfg.test_episodes),
-                                                ("ood", cfg.ood_split, 2, cfg.test_episodes)):
-                marl_vlcm(log, "collect", f"split={split}", f"seed={seed}", f"episodes={episodes}",
-                          f"max_steps={cfg.max_steps}", f"out_dir={data / name}", *levels)
+            for config, choices in collect_configs(cfg, root).values():
+                start(log, "collect", config, choices)
         elif stage == "pretrain":
             start(log, "pretrain", stage_configs(cfg, root)["pretrain"], {"critic": "vlcm"})
         elif stage == "evaluate":
-            marl_vlcm(log, "evaluate-critic", f"checkpoint={checkpoint}",
-                      f"+splits={{id: [{data / 'test'}], ood: [{data / 'ood'}]}}", f"clips={cfg.clips}",
-                      f"run_dir={root / 'evaluation'}")
+            start(log, "evaluate-critic", stage_configs(cfg, root)["evaluate"], {})
         elif stage == "compare":
             start(log, "compare", stage_configs(cfg, root)["compare"], {})
         elif stage == "report":
