@@ -16,8 +16,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-# group choices a config file leaves out: their values are already resolved into it (a preset), or Hydra's own
-RESOLVED_GROUPS = ("preset",)
+# group choices a config file leaves out (besides Hydra's own): presets of values, already resolved into it
+RESOLVED_GROUPS = ("preset", "split")
 CONFIG_NAME = "config"  # the file a run writes and a child starts from: ``<run_dir>/config.yaml``
 
 # job name -> module with ``register_configs()`` (stores a config named after the job), ``run(cfg)`` and

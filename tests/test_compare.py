@@ -413,7 +413,7 @@ def test_compare_tables_take_the_report_as_their_bare_argument(capsys: pytest.Ca
 def test_swapped_checkpoints_are_named_by_compare_s_own_keys(tmp_path: Path) -> None:
     """An MLP checkpoint given as ``checkpoint=`` and an MA-VLCM one as ``mlp_checkpoint=``: the error names
     compare's settings, not the ``critic.checkpoint`` of a train run."""
-    from marl_vlcm.hub import FORMAT, FORMAT_VERSION
+    from marl_vlcm.critics.checkpoint import FORMAT, FORMAT_VERSION
 
     mlp = mlp_checkpoint(tmp_path / "mlp", 0)
     vlcm = tmp_path / "vlcm"

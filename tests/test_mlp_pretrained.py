@@ -137,7 +137,7 @@ def test_pretrain_mlp_needs_data_and_observation_inputs() -> None:
 
 def vlcm_card(path: Path, data: Path) -> Path:
     """A folder with an MA-VLCM card (all that ``like=`` reads): trained on ``data``, gamma 0.9, 4 steps, mc."""
-    from marl_vlcm.hub import FORMAT, FORMAT_VERSION
+    from marl_vlcm.critics.checkpoint import FORMAT, FORMAT_VERSION
 
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps({"format": FORMAT, "format_version": FORMAT_VERSION, "gamma": 0.9,

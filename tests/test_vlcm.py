@@ -334,7 +334,7 @@ def test_pretrain_and_evaluate_with_a_backbone_directory_offline(data: Path, bac
     checkpoint names the directory and reloads from it, and ``evaluate-critic`` runs on it."""
     import huggingface_hub
 
-    from marl_vlcm.hub import read_card
+    from marl_vlcm.critics.checkpoint import read_card
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)

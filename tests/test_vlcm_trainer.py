@@ -112,7 +112,7 @@ def test_pretrain_nan_at_any_step_keeps_the_last_good_checkpoint(dataset: Path, 
 @pytest.mark.faults
 def test_pretrain_resume_refuses_other_data_and_a_rerun_keeps_the_run(dataset: Path, tmp_path: Path,
                                                                      capsys: pytest.CaptureFixture) -> None:
-    from marl_vlcm.hub import read_card
+    from marl_vlcm.critics.checkpoint import read_card
 
     data = copy_dataset(dataset, tmp_path / "data")
     old = digest(data / "manifest.json")

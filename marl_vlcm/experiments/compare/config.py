@@ -269,7 +269,7 @@ def checkpoint_kind(path: str) -> str | None:
     """The job that wrote the checkpoint folder ``path``: ``pretrain`` (an MA-VLCM card) or ``pretrain-mlp``
     (an MLP's architecture and training record); ``None`` for anything else (a hub id, a missing folder: the
     train job's own checks name it)."""
-    from marl_vlcm.hub import FORMAT
+    from marl_vlcm.critics.checkpoint import FORMAT
     from marl_vlcm.io import read_json
 
     config = Path(path) / "config.json"

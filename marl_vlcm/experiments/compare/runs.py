@@ -88,8 +88,8 @@ def grid_runs(cfg: CompareConfig, root: Path, configs: list[tuple[Any, dict[str,
 def checkpoint_provenance(cfg: CompareConfig) -> dict[str, list[dict[str, Any]]]:
     """Per checkpoint setting, each pretrained checkpoint the grid loads: its path, the optimizer steps it
     was trained for and reached, its pretraining seed, and the MAPPO seeds that load it."""
+    from marl_vlcm.critics.checkpoint import read_card
     from marl_vlcm.critics.mlp.config import read_checkpoint_config
-    from marl_vlcm.hub import read_card
 
     out: dict[str, list[dict[str, Any]]] = {}
     for setting in ("checkpoint", "mlp_checkpoint"):
