@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from marl_vlcm import cli, hub
+from marl_vlcm import cli
 from marl_vlcm.critics import checkpoint as ckpt
 from marl_vlcm.critics.vlcm.model import VisionLanguageCritic, VlcmModelConfig
 from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
@@ -120,8 +120,8 @@ def test_model_card_names_backbone_data_recipe_and_table(lora_dir, tmp_path: Pat
         assert text in card, text
     copy = tmp_path / "card"
     shutil.copytree(directory, copy)
-    ckpt.write_model_card(copy, hub.read_card(copy), evaluation="| split | world | Spearman |\n| ID | offroad | 0.9 |")
-    ckpt.write_model_card(copy, hub.read_card(copy))  # a rewrite keeps the table
+    ckpt.write_model_card(copy, ckpt.read_card(copy), evaluation="| split | world | Spearman |\n| ID | offroad | 0.9 |")
+    ckpt.write_model_card(copy, ckpt.read_card(copy))  # a rewrite keeps the table
     assert "## Evaluation\n\n| split | world | Spearman |" in (copy / "README.md").read_text()
 
 

@@ -202,7 +202,8 @@ def test_pretrain_without_the_planner_hint_records_its_layout_and_refuses_old_ch
     inputs) is refused with the reason."""
     import json
 
-    from marl_vlcm import cli, hub
+    from marl_vlcm import cli
+    from marl_vlcm.critics import checkpoint as ckpt
     from marl_vlcm.data import ClipConfig, ClipDataset, collate_clips
 
     unhinted = collect(tmp_path / "unhinted", "+overrides.planner_hint=false")
@@ -223,8 +224,8 @@ def test_pretrain_without_the_planner_hint_records_its_layout_and_refuses_old_ch
         assert torch.isfinite(critic(clips)["value"]).all()
         with pytest.raises(ValueError, match="trained on 35.*planner_hint"):
             critic(collate_clips(list(ClipDataset(str(hinted), config))))
-    card = json.loads((run / "checkpoint" / hub.CONFIG).read_text())
-    assert card["format_version"] == hub.FORMAT_VERSION == 3
-    (run / "checkpoint" / hub.CONFIG).write_text(json.dumps({**card, "format_version": 2}))
-    with pytest.raises(hub.CheckpointVersionError, match="format_version 2.*fixed observation slots.*retrain"):
+    card = json.loads((run / "checkpoint" / ckpt.CONFIG).read_text())
+    assert card["format_version"] == ckpt.FORMAT_VERSION == 3
+    (run / "checkpoint" / ckpt.CONFIG).write_text(json.dumps({**card, "format_version": 2}))
+    with pytest.raises(ckpt.CheckpointVersionError, match="format_version 2.*fixed observation slots.*retrain"):
         VisionLanguageCritic.from_pretrained(run / "checkpoint")
