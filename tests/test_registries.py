@@ -179,3 +179,10 @@ def test_a_plugin_critic_is_pretrained_and_evaluated(tiny_dataset, tmp_path, cap
         capsys.readouterr().err
     cli.main([*job, "seed=1", "overwrite=true"])
     assert json.loads((run / "summary.json").read_text())["seed"] == 1
+
+
+def test_a_pretrained_model_that_values_nothing_is_refused_when_defined() -> None:
+    """The contract of ``PretrainedCritic``: a subclass values single states or clips; one that overrides
+    neither is a ``TypeError`` at its definition, not at its first valuation."""
+    with pytest.raises(TypeError, match="Mute implements neither value_states nor value_clips"):
+        type("Mute", (PretrainedCritic,), {"critic_name": "mute"})

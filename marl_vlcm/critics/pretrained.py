@@ -91,6 +91,13 @@ class PretrainedCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
     interval: ClassVar[bool] = False
     reads_frames: ClassVar[bool] = False
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Refuse, when the class is defined, a model that implements neither way of valuing."""
+        super().__init_subclass__(**kwargs)
+        if cls.value_states is PretrainedCritic.value_states and cls.value_clips is PretrainedCritic.value_clips:
+            raise TypeError(f"{cls.__name__} implements neither value_states nor value_clips; a PretrainedCritic "
+                            "values single states (value_states) or clips (value_clips)")
+
     def __init__(self, cfg: Any) -> None:
         super().__init__()
         self.cfg = cfg
@@ -98,9 +105,9 @@ class PretrainedCritic(nn.Module, ModelHubMixin, library_name="marl-vlcm",
 
     # -- valuation -----------------------------------------------------------------------------------------
     def value_states(self, states: TensorDict) -> torch.Tensor:
-        """``[B]`` values of the states of :func:`states_at` (a model that values single states implements this)."""
-        raise NotImplementedError(f"{type(self).__name__} values neither states (value_states) nor clips "
-                                  "(value_clips)")
+        """``[B]`` values of the states of :func:`states_at` (a model that values single states implements this;
+        a clip model, which overrides :meth:`value_clips` instead, has no single-state value)."""
+        raise TypeError(f"{type(self).__name__} values clips (value_clips), not single states")
 
     def value_clips(self, clips: TensorDict) -> dict[str, torch.Tensor]:
         """``{"value", "lower", "upper"}`` (``[B]`` each) of each clip of a collated batch at its valued step;
