@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -11,6 +12,25 @@ from marl_vlcm.envs.info import world_family  # noqa: F401  (re-exported)
 # what MAPPO trains of a VLCM critic (``critic.mode``, :mod:`marl_vlcm.critics.modes`): the backbone never trains
 CRITIC_MODES = ("frozen", "head", "lora")
 ATTENTION = ("sdpa", "eager")
+# the modular backbone's parts (:mod:`marl_vlcm.critics.vlcm.modular`)
+VISION_PARTS = ("backbone", "efficientnet-lite0")
+TEXT_PARTS = ("backbone", "minilm")
+VISION_CUTS = tuple(f"stage{i}" for i in range(1, 8)) + ("head",)
+
+
+def check_parts(vision: str, text: str, vision_cut: str, vision_tokens: int, vision_resolution: int) -> None:
+    """A ``ValueError`` naming a bad part choice and the valid ones."""
+    if vision not in VISION_PARTS:
+        raise ValueError(f"model.vision={vision!r} is invalid; valid: {', '.join(VISION_PARTS)}")
+    if text not in TEXT_PARTS:
+        raise ValueError(f"model.text={text!r} is invalid; valid: {', '.join(TEXT_PARTS)}")
+    if vision_cut not in VISION_CUTS:
+        raise ValueError(f"model.vision_cut={vision_cut!r} is invalid; valid: {', '.join(VISION_CUTS)}")
+    if vision_tokens < 1 or math.isqrt(vision_tokens) ** 2 != vision_tokens:
+        raise ValueError(f"model.vision_tokens={vision_tokens} is invalid; valid: a square number of tokens per "
+                         "frame (1, 4, 9, 16, ...)")
+    if vision_resolution < 16:
+        raise ValueError(f"model.vision_resolution={vision_resolution} is invalid; valid: >= 16 px")
 
 
 @dataclass
@@ -47,6 +67,15 @@ class VlcmModelConfig:
             alone, and the value head has no skip from ``h_t``).
         dtype: ``fp32`` or ``bf16`` weights of the backbone (bf16 on GPU).
         gradient_checkpointing: recompute the LM's activations in backward (saves memory).
+        vision: the vision part (:mod:`marl_vlcm.critics.vlcm.modular`): ``backbone`` (the backbone's own tower)
+            or ``efficientnet-lite0`` (ImageNet weights, frozen, features cached per frame; the
+            ``[pretrained]`` extra).
+        vision_resolution / vision_cut / vision_tokens: ``efficientnet-lite0``'s input side in px, where the
+            tower is cut (``stage1`` .. ``stage7``, or ``head``: all of it, 1,280 channels) and the visual tokens
+            per frame (its map average-pooled to a square grid).
+        text: the text part: ``backbone`` (the backbone's tokenizer and embeddings) or ``minilm`` (a frozen
+            all-MiniLM-L6-v2, token states cached per prompt; the ``[pretrained]`` extra).
+        film: FiLM conditioning of the visual tokens by the prompt (a learned scale and shift per channel).
     """
 
     backbone: str = "tiny"
@@ -70,9 +99,21 @@ class VlcmModelConfig:
     graph: bool = True
     dtype: str = "fp32"
     gradient_checkpointing: bool = False
+    vision: str = "backbone"
+    vision_resolution: int = 32
+    vision_cut: str = "stage5"
+    vision_tokens: int = 4
+    text: str = "backbone"
+    film: bool = False
 
     def __post_init__(self) -> None:
         self.adapters, self.mode = resolve_adapters(self.adapters, self.mode), None
+        check_parts(self.vision, self.text, self.vision_cut, self.vision_tokens, self.vision_resolution)
+        from marl_vlcm.critics.vlcm.parts import PARTS, check_installed
+
+        for key, name in (("model.vision", self.vision), ("model.text", self.text)):
+            if name in PARTS:
+                check_installed(name, key)
         if self.lora_layers is not None and self.lora_layers < 1:
             raise ValueError(f"lora_layers={self.lora_layers} is invalid; valid: a number of layers >= 1, "
                              "or None (all)")

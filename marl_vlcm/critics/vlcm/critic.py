@@ -134,7 +134,8 @@ class VlcmCritic(Critic):
             if cfg.lora_layers is not None:
                 self._merge_adapters(below=self.first_tuned_layer)
             if not self.trains_graph:
-                for part in (self.model.graph, self.model.obs_proj):
+                for part in (self.model.graph, self.model.obs_proj, self.model.visual_adapter, self.model.text_proj,
+                             self.model.film):
                     if part is not None:
                         part.requires_grad_(False)
                 self.model.obs_token.requires_grad_(False)
@@ -354,9 +355,10 @@ class VlcmCritic(Critic):
         return windows
 
     def _frame_tokens(self, frames: torch.Tensor) -> torch.Tensor:
-        """``[N, r, r, 3]`` uint8 frames -> ``[N, k, width]`` visual tokens, ``critic.frame_batch`` at a time."""
+        """``[N, r, r, 3]`` uint8 frames -> ``[N, k, c]`` visual features, ``critic.frame_batch`` at a time (a
+        rollout's frames are new: not kept in the model's feature cache)."""
         size = self.cfg.frame_batch
-        return torch.cat([self.model.backbone.frame_tokens(frames[i:i + size].movedim(-1, -3))
+        return torch.cat([self.model.visual_features(frames[i:i + size].movedim(-1, -3), cache=False)
                           for i in range(0, len(frames), size)])
 
     def _action_features(self, actions: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,7 @@ need no mask: nothing valid attends to them).
 from __future__ import annotations
 
 import functools
+import math
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,6 +39,8 @@ from marl_vlcm.critics.checkpoint import (
 from marl_vlcm.critics.pretrained import PretrainedCritic
 from marl_vlcm.critics.vlcm.backbones import BACKBONES, SPECIAL_TOKENS, is_built, load_backbone
 from marl_vlcm.critics.vlcm.config import VlcmModelConfig, model_config, world_family  # noqa: F401  (re-exported)
+from marl_vlcm.critics.vlcm.modular import FeatureCache, Film, FrozenText, FrozenVision, VisualAdapter, modulate
+from marl_vlcm.critics.vlcm.parts import PARTS
 from marl_vlcm.envs.info import ObservationLayout
 from marl_vlcm.envs.registry import observation_layout
 
@@ -267,6 +270,7 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
         self.backbone = backbone if backbone is not None else load_backbone(
             cfg.backbone, dtype=dtype, revision=cfg.backbone_revision, tokenizer=tokenizer,
             attn_implementation=attn_implementation)
+        attach_parts(self.backbone, cfg)
         self.backbone.requires_grad_(False)
         if cfg.gradient_checkpointing:
             self.backbone.model.gradient_checkpointing_enable()
@@ -289,6 +293,14 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
         self.register_buffer("value_scale", torch.ones(families))
         self.register_buffer("conformal_margin", torch.zeros(families))
         self._prompt_cache: dict[str, torch.Tensor] = {}
+        # the modular parts' trainable modules (none with the backbone's own parts: the same model, and the same
+        # random initialisation, as before they existed)
+        text_width = self.backbone.text_part.width if cfg.text == "minilm" else width
+        self.text_proj = nn.Linear(text_width, width) if cfg.text == "minilm" else None
+        vision = getattr(self.backbone, "vision_part", None) if cfg.vision != "backbone" else None
+        self.visual_adapter = VisualAdapter(vision.channels, width) if vision is not None else None
+        self.film = Film(text_width, width) if cfg.film else None
+        self.feature_cache = FeatureCache() if vision is not None else None
 
     def write_pretrained(self, directory: Path, card: dict[str, Any]) -> None:
         self.write_checkpoint(directory, card)
@@ -313,8 +325,11 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
         write_tensors(directory, state, lora_config)
         if is_built(self.backbone.name):  # built, not downloaded: the tokenizer travels with the checkpoint
             (directory / TOKENIZER).write_text(self.backbone.tokenizer.backend_tokenizer.to_str())
+        parts = {role: PARTS[name].card() for role, name in (("vision", cfg["vision"]), ("text", cfg["text"]))
+                 if name in PARTS}
         write_card(directory, {**card, "critic": self.critic_name, "format": FORMAT, "format_version": FORMAT_VERSION,
-                               "model": cfg, "backbone_fingerprint": backbone_fingerprint(self.backbone)})
+                               "model": cfg, "backbone_fingerprint": backbone_fingerprint(self.backbone),
+                               **({"pretrained_parts": parts} if parts else {})})
         return directory
 
     @classmethod
@@ -356,8 +371,9 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
                 "actions": card.get("actions", "current"), "constant_prompt": card.get("constant_prompt")}
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": f"MA-VLCM {self.cfg.backbone}", "backbone": self.cfg.backbone,
-                "adapters": self.cfg.adapters}
+        cfg = self.cfg
+        return {"kind": f"MA-VLCM {cfg.backbone}", "backbone": cfg.backbone, "adapters": cfg.adapters,
+                "vision": cfg.vision, "text": cfg.text, "film": cfg.film}
 
     def record_evaluation(self, directory: str | Path, table: str) -> None:
         """The evaluation table goes into the checkpoint's model card (``README.md``)."""
@@ -397,9 +413,37 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
             self._prompt_cache[prompt] = self.backbone.tokenizer(prompt, return_tensors="pt").input_ids[0]
         return self._prompt_cache[prompt]
 
-    def prompt_embeddings(self, prompt: str) -> torch.Tensor:
-        """``(P, width)`` embeddings of a prompt."""
+    def prompt_states(self, prompt: str) -> torch.Tensor:
+        """``(P, text width)`` the text part's token states of a prompt: the backbone's embeddings, or the frozen
+        MiniLM's last-layer states (``text=minilm``, cached per prompt)."""
+        if self.text_proj is not None:
+            return self.backbone.text_part(prompt).to(self.obs_token.device)
         return self.backbone.embed(self.prompt_ids(prompt).to(self.obs_token.device))
+
+    def prompt_embeddings(self, prompt: str) -> torch.Tensor:
+        """``(P, width)`` embeddings of a prompt, as the fusion LM reads them."""
+        states = self.prompt_states(prompt)
+        return states if self.text_proj is None else self.text_proj(states)
+
+    def visual_features(self, frames: torch.Tensor, cache: bool = True) -> torch.Tensor:
+        """``(N, 3, r, r)`` uint8 frames -> ``(N, k, channels)``: the vision part's output, a function of each
+        frame alone (so callers may compute it once per frame): the backbone's visual tokens, or the frozen
+        EfficientNet's pooled features (``vision=efficientnet-lite0``, kept by frame content in
+        :attr:`feature_cache` unless ``cache=False``). :meth:`sequence` maps them to the fusion width."""
+        if self.feature_cache is None:
+            return self.backbone.frame_tokens(frames)
+        if not cache:
+            return self.backbone.vision_part(frames)
+        return self.feature_cache(frames.cpu(), self.backbone.vision_part).to(self.obs_token.device)
+
+    def visual_tokens(self, features: torch.Tensor, prompts: list[str]) -> torch.Tensor:
+        """``[B, L, k, width]`` visual tokens the fusion LM reads from :meth:`visual_features` ``[B, L, k, c]``
+        of clips with ``prompts``: through the trainable adapter (a frozen tower's features), FiLM-modulated by
+        each clip's prompt (``film=true``)."""
+        film = self.film([self.prompt_states(p) for p in prompts]) if self.film is not None else None
+        if self.visual_adapter is not None:
+            return self.visual_adapter(features.float(), film)
+        return features if film is None else modulate(features, *film)
 
     def obs_embeddings(self, clip: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
         """``(h [B, L, gat_hidden], e_obs [B, L, width])`` of a clip batch (``h [B, L, 0]`` without the graph)."""
@@ -430,7 +474,9 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
     def sequence(self, clip: TensorDict, frame_tokens: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Input embeddings ``[B, S, width]``, attention mask ``[B, S]``, positions of ``<OBS>_t``
-        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, width]``."""
+        ``[B, L]`` and ``h [B, L, gat_hidden]``. ``frame_tokens``: ``[B, L, k, c]``, the frames'
+        :meth:`visual_features`."""
+        frame_tokens = self.visual_tokens(frame_tokens, list(clip.get_non_tensor("prompt")))
         b, steps, k, width = frame_tokens.shape
         if steps > self.cfg.max_steps:
             raise ValueError(f"a clip of {steps} steps is longer than max_steps={self.cfg.max_steps}")
@@ -461,10 +507,10 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
         return embeds, mask, positions.expand(b, -1), h
 
     def frame_tokens(self, frames: torch.Tensor) -> torch.Tensor:
-        """``[B, L, 3, r, r]`` uint8 -> ``[B, L, k, width]`` visual tokens (each frame independently, so
+        """``[B, L, 3, r, r]`` uint8 -> ``[B, L, k, c]`` :meth:`visual_features` (each frame independently, so
         a caller may compute them once per frame and reuse them across overlapping clips)."""
         b, steps = frames.shape[:2]
-        tokens = self.backbone.frame_tokens(frames.flatten(0, 1))
+        tokens = self.visual_features(frames.flatten(0, 1))
         return tokens.view(b, steps, *tokens.shape[1:])
 
     def forward(self, clip: TensorDict, frame_tokens: torch.Tensor | None = None) -> TensorDict:
@@ -533,6 +579,18 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
                 raise ValueError(f"world {world!r} is of family {family!r}; valid: {', '.join(families)}")
             index.append(families.index(family))
         return torch.tensor(index, device=self.value_shift.device)
+
+
+def attach_parts(backbone, cfg: VlcmModelConfig) -> None:
+    """Hang the frozen pretrained parts ``cfg`` asks for off ``backbone`` (``vision_part``, ``text_part``), unless
+    a reused backbone has them already: like the backbone's own weights, they are never trained nor saved."""
+    if cfg.vision == "efficientnet-lite0":
+        part = getattr(backbone, "vision_part", None)
+        wanted = (cfg.vision_resolution, math.isqrt(cfg.vision_tokens), cfg.vision_cut)
+        if part is None or (part.resolution, part.grid, part.cut) != wanted:
+            backbone.vision_part = FrozenVision(cfg.vision_resolution, cfg.vision_cut, cfg.vision_tokens)
+    if cfg.text == "minilm" and getattr(backbone, "text_part", None) is None:
+        backbone.text_part = FrozenText()
 
 
 def save_critic(directory: str | Path, model: VisionLanguageCritic, card: dict[str, Any]) -> Path:
