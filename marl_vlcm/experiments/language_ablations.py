@@ -41,6 +41,7 @@ SETS = {"train": ("id-lang", 0, "train_episodes"), "calib": ("id-lang", 3, "cali
         "heldout-test": ("heldout-lang-test", 2, "test_episodes")}
 SPLITS = {"id": "id-test", "ood": "ood-test", "heldout": "heldout-test"}  # evaluate-critic's split -> set
 VLCM_CRITICS = ("vlcm", "constant")
+REFERENCE_CRITIC = "vlcm"  # the report pairs every other critic with it
 MLP_CRITICS = {"mlp-code": True, "mlp": False}  # -> constraint_code
 
 
@@ -57,6 +58,13 @@ class LanguageAblationsConfig:
         clips: test clips per world; bootstrap_resamples: of every CI (evaluation and report).
         collect_overrides / pretrain_overrides: more ``collect`` / VLCM ``pretrain`` settings (``key=value``,
             merged last), e.g. a smoke's ``max_steps=10`` / ``batch_size=4``.
+        critics: the ablations to run (:data:`VLCM_CRITICS` and :data:`MLP_CRITICS`; the MLPs copy the
+            ``vlcm`` card, so they need it).
+        variants: more VLCM critics, each trained as ``vlcm`` with its own ``key=value`` pretrain settings
+            merged last (``<root>/<name>/seed<k>``), e.g. ``{parts-film: [model.vision=efficientnet-lite0,
+            model.text=minilm, model.film=true]}``.
+        prompt_file: a paraphrase set every evaluation also values the clips under (``evaluate-critic
+            prompt_file=``; ``None``: none).
         parallel: runs at a time (one core each).
         report: run nothing: the report of the runs finished so far.
         out: the report's path without suffix (``None``: ``benchmarks/results/language_ablations``).
@@ -75,6 +83,9 @@ class LanguageAblationsConfig:
     bootstrap_resamples: int = 2000
     collect_overrides: list[str] = field(default_factory=list)
     pretrain_overrides: list[str] = field(default_factory=list)
+    critics: list[str] = field(default_factory=lambda: [*VLCM_CRITICS, *MLP_CRITICS])
+    variants: dict[str, list[str]] = field(default_factory=dict)
+    prompt_file: str | None = None
     parallel: int = 1
     report: bool = False
     out: str | None = None
@@ -91,6 +102,18 @@ def validate(cfg: LanguageAblationsConfig) -> None:
         raise ValueError("seeds=[] is invalid; valid: one or more seeds")
     configs.dotlist(cfg.collect_overrides, "collect_overrides")
     configs.dotlist(cfg.pretrain_overrides, "pretrain_overrides")
+    from marl_vlcm.experiments.results import check_choices
+
+    check_choices("critics", cfg.critics, (*VLCM_CRITICS, *MLP_CRITICS))
+    for name, overrides in cfg.variants.items():
+        if name in (*VLCM_CRITICS, *MLP_CRITICS, "data", "logs") or "/" in name:
+            raise ValueError(f"variants: the name {name!r} is invalid; valid: a folder name other than "
+                             f"{', '.join((*VLCM_CRITICS, *MLP_CRITICS, 'data', 'logs'))}")
+        configs.dotlist(list(overrides), f"variants.{name}")
+    if cfg.prompt_file is not None:
+        from marl_vlcm.jobs.prompt_swap import read_paraphrases
+
+        read_paraphrases(cfg.prompt_file)
 
 
 def collect_configs(cfg: LanguageAblationsConfig, root: Path) -> dict[str, tuple[Any, dict[str, str]]]:
@@ -114,7 +137,7 @@ def critic_configs(cfg: LanguageAblationsConfig, root: Path, critic: str, seed: 
     from marl_vlcm.jobs.evaluate_critic import EvaluateCriticConfig
 
     run_dir = root / critic / f"seed{seed}"
-    if critic in VLCM_CRITICS:
+    if critic in VLCM_CRITICS or critic in cfg.variants:
         job = "pretrain"
         node, choices = configs.compose("pretrain", [
             "model.adapters=lora", f"model.backbone={cfg.backbone}", "data.clip.convention=causal",
@@ -126,6 +149,7 @@ def critic_configs(cfg: LanguageAblationsConfig, root: Path, critic: str, seed: 
         if critic == "constant":
             settings["data.clip.constant_prompt"] = cfg.constant_prompt
         settings.update(configs.dotlist(cfg.pretrain_overrides, "pretrain_overrides"))
+        settings.update(configs.dotlist(list(cfg.variants.get(critic, [])), f"variants.{critic}"))
     else:
         job = "pretrain-mlp"
         node, choices = configs.compose("pretrain-mlp")
@@ -135,7 +159,7 @@ def critic_configs(cfg: LanguageAblationsConfig, root: Path, critic: str, seed: 
     evaluate = EvaluateCriticConfig(checkpoint=str(run_dir / "checkpoint"),
                                     splits={s: [str(root / "data" / name)] for s, name in SPLITS.items()},
                                     clips=cfg.clips, bootstrap_resamples=cfg.bootstrap_resamples, prompt_swap=True,
-                                    run_dir=str(run_dir / "evaluation"))
+                                    prompt_file=cfg.prompt_file, run_dir=str(run_dir / "evaluation"))
     return job, pretrain, choices, evaluate
 
 
@@ -179,12 +203,15 @@ def run(cfg: LanguageAblationsConfig) -> dict[str, Any]:
             run_job("collect", configs.start_flags(path), root / "logs" / f"collect-{name}.log", echo=True)
         for world in sorted((root / "data").glob("*/*/manifest.json")):
             run_job("check-data", [f"dir={world.parent}"], root / "logs" / "check-data.log")
-    for critics in (VLCM_CRITICS, MLP_CRITICS):  # the MLPs copy the vlcm card's data, gamma, horizon and target
+    vlcms = [c for c in VLCM_CRITICS if c in cfg.critics] + list(cfg.variants)
+    mlps = [c for c in MLP_CRITICS if c in cfg.critics]
+    for critics in (vlcms, mlps):  # the MLPs copy the vlcm card's data, gamma, horizon and target
         run_grid(critic_runs(cfg, root, critics), parallel=cfg.parallel, threads=1, report_only=cfg.report,
                  record_name="grid_run.json", log=log, desc="language ablations")
     out = {} if cfg.out is None else {"out": cfg.out}
     return language_report.run(language_report.LanguageReportConfig(
-        root=str(root), seeds=list(cfg.seeds), bootstrap_resamples=cfg.bootstrap_resamples, **out))
+        root=str(root), seeds=list(cfg.seeds), bootstrap_resamples=cfg.bootstrap_resamples,
+        critics=[*dict.fromkeys([REFERENCE_CRITIC, *cfg.critics, *cfg.variants])], **out))
 
 
 def register_configs() -> None:

@@ -40,7 +40,9 @@ from marl_vlcm.io import read_text
 
 CRITICS = ("vlcm", "constant", "mlp-code", "mlp")
 REFERENCE = "vlcm"
-FIGURES = ("true_spearman", "swap_spearman", "swap_mse", "sign_agreement", "empty_shift")
+FIGURES = ("true_spearman", "swap_spearman", "swap_mse", "sign_agreement", "empty_shift", "within_sign_agreement",
+           "within_spearman")
+PARAPHRASE_FIGURES = ("swap_spearman", "paraphrase_swap_spearman", "paraphrase_gap")
 LOWER_IS_BETTER = ("swap_mse",)
 UNORDERED = ("empty_shift",)  # no direction is better: its difference is "higher" or "lower"
 ALL = "all"
@@ -53,7 +55,10 @@ class LanguageReportConfig:
     Attributes:
         root: the language ablations' runs (``<root>/<critic>/seed<k>/evaluation/prompt_swap.csv``).
         seeds: the seeds of every critic.
-        critics: the critics (:data:`CRITICS`; :data:`REFERENCE` among them).
+        critics: the critics (:data:`CRITICS` or ``language-ablations``' variants: folders under ``root``;
+            :data:`REFERENCE` among them).
+        held_out: the constraints held out of pretraining (``language-ablations``' ``keep_out_west``): the
+            within-kind figures leave out the swaps to them from trained constraints.
         bootstrap_resamples: bootstrap resamples of the test episodes.
         seed: the bootstrap's seed.
         out: results prefix (``.json``, ``.md`` and ``.png`` are written).
@@ -62,14 +67,17 @@ class LanguageReportConfig:
     root: str = str(CHECKOUT / "runs" / "language")
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     critics: list[str] = field(default_factory=lambda: list(CRITICS))
+    held_out: list[str] = field(default_factory=lambda: ["keep_out_west"])
     bootstrap_resamples: int = 2000
     seed: int = 0
     out: str = str(RESULTS / "language_ablations")
 
 
 def validate(cfg: LanguageReportConfig) -> None:
-    """Refuse a critic out of :data:`CRITICS`, and critics without the reference."""
-    check_choices("critics", cfg.critics, CRITICS)
+    """Refuse a critic that is neither of :data:`CRITICS` nor a folder under ``root``, and critics without the
+    reference."""
+    found = sorted(p.name for p in Path(cfg.root).glob("*") if p.is_dir()) if Path(cfg.root).is_dir() else []
+    check_choices("critics", cfg.critics, tuple(dict.fromkeys([*CRITICS, *found])))
     if REFERENCE not in cfg.critics:
         raise SystemExit(f"critics={cfg.critics} lacks {REFERENCE}, the critic the others are compared with")
 
@@ -77,7 +85,7 @@ def validate(cfg: LanguageReportConfig) -> None:
 def read_rows(path: Path) -> dict[str, np.ndarray]:
     """A ``prompt_swap.csv`` (or its ``.gz``, as kept runs store it) as columns (``value`` and ``truth`` as
     floats, the emptied prompt as ``EMPTY``)."""
-    from marl_vlcm.jobs.prompt_swap import CSV_EMPTY, EMPTY
+    from marl_vlcm.jobs.prompt_swap import CANONICAL, CSV_EMPTY, EMPTY
 
     records = list(csv.DictReader(io.StringIO(read_text(path), newline="")))  # or prompt_swap.csv.gz
     if not records:
@@ -86,6 +94,8 @@ def read_rows(path: Path) -> dict[str, np.ndarray]:
     for key in ("value", "truth"):
         columns[key] = columns[key].astype(float)
     columns["constraint"] = np.where(columns["constraint"] == CSV_EMPTY, EMPTY, columns["constraint"])
+    if "phrasing" in columns:  # the paraphrase rows' figures are the evaluation's own (evaluation.json)
+        columns = {k: v[columns["phrasing"].astype(int) == CANONICAL] for k, v in columns.items() if k != "phrasing"}
     return columns
 
 
@@ -100,10 +110,13 @@ def seed_rows(paths: list[Path]) -> list[dict[str, np.ndarray]]:
     return tables
 
 
-def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str]) -> dict[str, np.ndarray]:
+def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str],
+               held_out: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     """The rows of ``split`` for each constraint kind of the clips' true constraints and for ``all``, each
-    with a clip id unique across worlds and its ``world/episode`` cluster, in prompt-swap form."""
-    from marl_vlcm.jobs.prompt_swap import EMPTY, with_true_columns
+    with a clip id unique across worlds and its ``world/episode`` cluster, in prompt-swap form. The
+    within-kind figures leave out the swaps from a trained constraint to a ``held_out`` one (so on the ID and
+    OOD splits they are among the trained variants; the held-out split's clips swap from it to the others)."""
+    from marl_vlcm.jobs.prompt_swap import EMPTY, same_kind, with_true_columns
 
     in_split = rows["split"] == split
     world_clip = np.char.add(np.char.add(rows["world"], "/"), rows["clip"])
@@ -115,7 +128,9 @@ def group_rows(rows: dict[str, np.ndarray], split: str, kind_of: dict[str, str])
     base = {"clip": clip_ids, "episode": np.char.add(np.char.add(rows["world"], "/"), rows["episode"]),
             "constraint": np.array([code[c] for c in rows["constraint"]]),
             "true_constraint": np.array([code[c] for c in rows["true_constraint"]]),
-            "value": rows["value"], "truth": rows["truth"]}
+            "value": rows["value"], "truth": rows["truth"],
+            "same_kind": same_kind(rows["constraint"], rows["true_constraint"], kind_of)
+            & ~(np.isin(rows["constraint"], held_out) & ~np.isin(rows["true_constraint"], held_out))}
     kinds = np.array([kind_of.get(c, c) for c in rows["true_constraint"]])
     out = {}
     for group in (*sorted(set(kinds[in_split])), ALL):
@@ -187,7 +202,8 @@ def markdown(payload: dict[str, Any]) -> str:
     from marl_vlcm.metrics import format_with_ci
 
     names = {"true_spearman": "true-prompt Spearman", "swap_spearman": "swapped Spearman", "swap_mse": "swapped MSE",
-             "sign_agreement": "sign agreement", "empty_shift": "empty-prompt shift"}
+             "sign_agreement": "sign agreement", "empty_shift": "empty-prompt shift",
+             "within_sign_agreement": "within-kind sign agreement", "within_spearman": "within-kind Spearman"}
     lines = ["# Language ablations: the prompt swap", "", f"`{payload['command']}`", "",
              f"Seeds {payload['seeds']} per critic: each seed's critic scored alone, the figures averaged over seeds; "
              "95% CIs from one bootstrap of the test episodes shared by every critic and seed.", ""]
@@ -207,7 +223,37 @@ def markdown(payload: dict[str, Any]) -> str:
                     f"{format_with_ci(figs[f]['value'], figs[f]['ci'], '+.3f')} ({figs[f]['verdict']})"
                     for f in FIGURES) + " |")
         lines.append("")
+    if payload.get("paraphrases"):
+        lines += ["## Paraphrases", "", "Each critic's evaluation under the paraphrase set (`evaluate-critic "
+                  "prompt_file=`): the swapped Spearman with every constraint in its canonical clause and in its "
+                  "paraphrases, and the difference; mean over seeds, then each seed's value [its evaluation's "
+                  "episode-bootstrap CI].", "",
+                  "| split | critic | canonical swapped Spearman | paraphrased swapped Spearman | difference | "
+                  "per seed (difference) |", "|---|---|---|---|---|---|"]
+        for split, critics in payload["paraphrases"].items():
+            for critic, entry in critics.items():
+                seeds = "; ".join(format_with_ci(s["paraphrase_gap"], s["ci"]["paraphrase_gap"], "+.3f")
+                                  for s in entry["per_seed"])
+                lines.append(f"| {split} | {critic} | {entry['swap_spearman']:.3f} | "
+                             f"{entry['paraphrase_swap_spearman']:.3f} | {entry['paraphrase_gap']:+.3f} | {seeds} |")
+        lines.append("")
     return "\n".join(lines)
+
+
+def paraphrase_summary(root: Path, critics: list[str], seeds: list[int]) -> dict[str, Any]:
+    """Per split and critic, the paraphrase figures of its evaluations (``evaluation.json``'s ``paraphrases``)
+    averaged over seeds, with each seed's; critics evaluated without a paraphrase set are left out."""
+    out: dict[str, Any] = {}
+    for critic in critics:
+        runs = [json.loads(read_text(root / critic / f"seed{s}" / "evaluation" / "evaluation.json")) for s in seeds]
+        for split in runs[0]["splits"]:
+            entries = [r["splits"].get(split, {}).get("paraphrases") for r in runs]
+            if not all(entries):
+                continue
+            out.setdefault(split, {})[critic] = {
+                **{f: float(np.mean([e[f] for e in entries])) for f in PARAPHRASE_FIGURES},
+                "per_seed": [{**{f: e[f] for f in PARAPHRASE_FIGURES}, "ci": e["ci"]} for e in entries]}
+    return out
 
 
 def plot(payload: dict[str, Any], path: Path) -> Path:
@@ -253,12 +299,13 @@ def run(cfg: LanguageReportConfig) -> dict[str, Any]:
     kinds = constraint_kinds()
     splits: dict[str, Any] = {}
     for split in dict.fromkeys(rows[REFERENCE][0]["split"].tolist()):
-        grouped = {c: [group_rows(r, split, kinds) for r in seeds] for c, seeds in rows.items()}
+        grouped = {c: [group_rows(r, split, kinds, tuple(args.held_out)) for r in seeds] for c, seeds in rows.items()}
         splits[split] = {g: group_report({c: [s[g] for s in grouped[c]] for c in args.critics},
                                          args.bootstrap_resamples, args.seed)
                          for g in grouped[REFERENCE][0]}
     payload = {"machine": machine(), "command": command_line("language-report", cfg),
-               "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits}
+               "root": str(args.root), "seeds": args.seeds, "critics": args.critics, "splits": splits,
+               "paraphrases": paraphrase_summary(root, list(args.critics), list(args.seeds))}
     out = Path(args.out)
     write_texts(out, ((".json", json.dumps(payload, indent=1)), (".md", markdown(payload))))
     plot(payload, out.with_suffix(".png"))

@@ -36,7 +36,13 @@ import torch
 from omegaconf import MISSING
 
 from marl_vlcm.io import atomic_path, read_json
-from marl_vlcm.jobs.prompt_swap import CSV_EMPTY, prompt_swap_results, prompt_swap_table
+from marl_vlcm.jobs.prompt_swap import (
+    CSV_EMPTY,
+    paraphrase_results,
+    prompt_swap_results,
+    prompt_swap_table,
+    read_paraphrases,
+)
 
 METRICS = ("spearman", "mse", "mae", "bias", "mpiw", "picp")
 
@@ -61,6 +67,9 @@ class EvaluateCriticConfig:
         adapt_clips_per_episode: calibration clips drawn from each of those first episodes.
         prompt_swap: add the prompt-swap figures (per world and per constraint kind) of the worlds whose data
             store decomposed rewards; the others are skipped with a warning.
+        prompt_file: with ``prompt_swap``, a YAML paraphrase set (constraint name -> phrasings of its clause,
+            e.g. ``pkg://marl_vlcm.conf/paraphrases/dev.yaml``'s file): every prompt-swap clip is also valued
+            under each phrasing, and the paraphrase figures are added (:mod:`marl_vlcm.jobs.prompt_swap`).
     """
 
     checkpoint: str = MISSING
@@ -75,6 +84,7 @@ class EvaluateCriticConfig:
     adapt_episodes: list[int] = field(default_factory=lambda: [0, 1, 2, 5])
     adapt_clips_per_episode: int = 16
     prompt_swap: bool = False
+    prompt_file: str | None = None
     run_dir: str = "${checkpoint}/../evaluation"
 
     def __post_init__(self) -> None:
@@ -88,6 +98,12 @@ class EvaluateCriticConfig:
             raise ValueError(f"adapt_episodes={list(self.adapt_episodes)} is invalid: expected distinct ints >= 0")
         if self.adapt_clips_per_episode < 1:
             raise ValueError(f"adapt_clips_per_episode={self.adapt_clips_per_episode} is invalid: expected >= 1")
+        if self.prompt_file is not None:
+            if not self.prompt_swap:
+                raise ValueError(f"prompt_file={self.prompt_file!r} is read with prompt_swap=true only")
+            from marl_vlcm.jobs.prompt_swap import read_paraphrases
+
+            read_paraphrases(self.prompt_file)
 
 
 def value_metrics(pred: np.ndarray, truth: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> dict[str, float]:
@@ -243,10 +259,12 @@ def predict(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size
 
 @torch.no_grad()
 def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int, batch_size: int,
-                        seed: int) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
+                        seed: int, paraphrases: dict[str, list[str]] | None = None
+                        ) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
     """The prompt-swap rows of each world in ``dirs`` whose episodes store decomposed rewards: every test
     clip (the main table's) under every prompt of its family and under an empty prompt, with its exact
-    counterfactual return (``card["gamma"]``) under each constraint. Returns ``(rows per world, the
+    counterfactual return (``card["gamma"]``) under each constraint, and under each of ``paraphrases``'
+    phrasings of the family's constraints (rows with ``phrasing`` >= 0). Returns ``(rows per world, the
     directories skipped for storing no decomposition)``; rows as :data:`marl_vlcm.prompt_swap.ROW_FIELDS`."""
     from marl_vlcm.data import ClipDataset, collate_clips, episode_clips
     from marl_vlcm.data.counterfactual import (
@@ -256,7 +274,7 @@ def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int
         prompt_under,
         recorded_constraint,
     )
-    from marl_vlcm.jobs.prompt_swap import EMPTY, ROW_FIELDS
+    from marl_vlcm.jobs.prompt_swap import CANONICAL, EMPTY, ROW_FIELDS, paraphrased
 
     constant = card.get("constant_prompt")  # a critic pretrained without language reads its constant text only
     worlds, skipped = {}, []
@@ -287,12 +305,16 @@ def predict_prompt_swap(model, card: dict[str, Any], dirs: list[str], clips: int
                 t = int(item["anchor"])
                 for constraint in (*family, EMPTY):
                     prompt = EMPTY if constraint == EMPTY else prompt_under(episode, constraint)
-                    pending.append(({**item, "prompt": prompt if constant is None else constant},
-                                    {"clip": clip_id, "episode": index, "constraint": constraint,
-                                     "true_constraint": true,
-                                     "truth": float("nan") if constraint == EMPTY else float(returns[constraint][t])}))
-                    if len(pending) >= batch_size:
-                        flush()
+                    truth = float("nan") if constraint == EMPTY else float(returns[constraint][t])
+                    phrasings = [(CANONICAL, prompt)] + [
+                        (k, paraphrased(prompt, constraint, text))
+                        for k, text in enumerate((paraphrases or {}).get(constraint, []))]
+                    for k, text in phrasings:
+                        pending.append(({**item, "prompt": text if constant is None else constant},
+                                        {"clip": clip_id, "episode": index, "constraint": constraint,
+                                         "true_constraint": true, "truth": truth, "phrasing": k}))
+                        if len(pending) >= batch_size:
+                            flush()
                 clip_id += 1
         if pending:
             flush()
@@ -413,11 +435,11 @@ def write_outputs(out: Path, results: dict[str, Any], rows: list[tuple], swap_ro
                        + "".join(f"{s},{w},{t:.6g},{p:.6g},{lo:.6g},{hi:.6g},{int(e)}\n"
                                  for s, w, t, p, lo, hi, e in rows))
     if swap_rows:
-        fields = ("clip", "episode", "constraint", "true_constraint", "value", "truth")
+        fields = ("clip", "episode", "constraint", "true_constraint", "value", "truth", "phrasing")
         with atomic_path(out / "prompt_swap.csv") as tmp:
-            tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth\n" + "".join(
-                f"{s},{w},{c},{e},{k or CSV_EMPTY},{t},{v:.6g},{y:.6g}\n" for s, w, r in swap_rows
-                for c, e, k, t, v, y in zip(*(r[f] for f in fields))))
+            tmp.write_text("split,world,clip,episode,constraint,true_constraint,value,truth,phrasing\n" + "".join(
+                f"{s},{w},{c},{e},{k or CSV_EMPTY},{t},{v:.6g},{y:.6g},{p}\n" for s, w, r in swap_rows
+                for c, e, k, t, v, y, p in zip(*(r[f] for f in fields))))
     table = table_ii(results)
     if any("prompt_swap" in entry for entry in results["splits"].values()):
         table += "\n\n" + prompt_swap_table(results)
@@ -441,6 +463,7 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
     interval = model.interval  # a critic without one gives a value only (lower = upper): no PICP, no MPIW
     figures = (lambda m: m) if interval else without_interval
     boot = {"resamples": cfg.bootstrap_resamples, "confidence": cfg.confidence, "seed": cfg.seed}
+    paraphrases = read_paraphrases(cfg.prompt_file) if cfg.prompt_file else None
     results: dict[str, Any] = {"checkpoint": cfg.checkpoint, "critic": model.critic_name, **model.describe(),
                                "convention": card["convention"],
                                "target": card.get("target"), "coverage": coverage, "interval": interval,
@@ -476,13 +499,16 @@ def run(cfg: EvaluateCriticConfig) -> dict[str, Any]:
         for f, v in families.items():
             scatter[f"{split} {f}"] = (np.asarray(v["truth"]), np.asarray(v["pred"]))
         if cfg.prompt_swap:
-            swap_worlds, skipped = predict_prompt_swap(model, card, dirs, cfg.clips, cfg.batch_size, cfg.seed)
+            swap_worlds, skipped = predict_prompt_swap(model, card, dirs, cfg.clips, cfg.batch_size, cfg.seed,
+                                                       paraphrases)
             for directory in skipped:
                 warning = f"{directory}: its episodes store no decomposed rewards: no prompt swap"
                 print(f"warning: {warning}")
                 warnings.append(warning)
             if swap_worlds:
                 results["splits"][split]["prompt_swap"] = prompt_swap_results(swap_worlds, constraint_kinds(), **boot)
+                if paraphrases:
+                    results["splits"][split]["paraphrases"] = paraphrase_results(swap_worlds, paraphrases, **boot)
                 swap_rows += [(split, name, rows) for name, rows in swap_worlds.items()]
     table = write_outputs(Path(cfg.run_dir), results, rows, swap_rows, scatter)
     # the checkpoint keeps its Table II (the MA-VLCM's model card), unless evaluated on another backbone
