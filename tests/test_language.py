@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from marl_vlcm.envs.offroad.constraints import CONSTRAINT_NAMES
+from marl_vlcm.envs.offroad.constraints import CONSTRAINT_NAMES, CONSTRAINTS
 from marl_vlcm.jobs import collect
+
+from conftest import fails
 
 HELD_OUT = "keep_out_west"
 
@@ -202,10 +204,14 @@ def test_prompt_swap_bookkeeping(lang_data: Path, tmp_path: Path) -> None:
     swap = results["splits"]["id"]["prompt_swap"]
     assert set(swap["worlds"]) == set(WORLDS) and set(swap["kinds"]) == {"keep_out", "stay_close"}
     assert set(results["splits"]["ood"]["prompt_swap"]["worlds"]) == {"keep-north"}
-    for group in (*swap["worlds"].values(), *swap["kinds"].values()):
+    groups = [(CONSTRAINTS[WORLDS[n]].kind, g) for n, g in swap["worlds"].items()] + list(swap["kinds"].items())
+    for kind, group in groups:
         assert group["clips"] == 6  # clips=6 per world, one world per kind here
         assert group["swapped"] == group["clips"] * (len(CONSTRAINT_NAMES) - 1)
         for metric in METRICS:
+            if metric.startswith("within_") and kind == "stay_close":  # no other variant of its kind to swap to
+                assert np.isnan(group[metric]), metric
+                continue
             assert np.isfinite(group[metric]) and len(group["ci"][metric]) == 2, metric
         lo, hi = group["ci"]["swap_mse"]
         assert lo <= group["swap_mse"] <= hi
@@ -224,6 +230,61 @@ def test_prompt_swap_bookkeeping(lang_data: Path, tmp_path: Path) -> None:
             tuple(np.flatnonzero(np.isclose(table, float(row["truth"]), rtol=1e-5, atol=1e-5))))
     assert all(set.intersection(*map(set, steps)) for steps in anchors.values())
     assert "Prompt swap" in (tmp_path / "eval" / "table.md").read_text()
+
+
+def test_paraphrases_value_each_clip_under_every_phrasing(lang_data: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    """``prompt_file=``: every prompt-swap clip is also valued under each phrasing of each constraint of its
+    family (its clause replaced in the world's prompt); the canonical figures are those of a run without it,
+    and the paraphrase figures come per split with CIs and per phrasing."""
+    from marl_vlcm import cli
+    from marl_vlcm.jobs.prompt_swap import METRICS
+
+    checkpoint = _save_untrained_vlcm(tmp_path / "ckpt")
+    phrasings = {"keep_out_north": ["avoiding the top half of the field."], "stay_close": ["staying near a friend.",
+                                                                                            "never wandering off."]}
+    prompt_file = tmp_path / "paraphrases.yaml"
+    prompt_file.write_text(OmegaConf.to_yaml(phrasings))
+    plain = _evaluate(checkpoint, lang_data, tmp_path / "plain")
+    cli.main(["evaluate-critic", f"checkpoint={checkpoint}", f"splits={{id: [{lang_data}], ood: []}}", "clips=6",
+              "adapt_episodes=[]", "bootstrap_resamples=50", "prompt_swap=true", f"prompt_file={prompt_file}",
+              f"run_dir={tmp_path / 'para'}"])
+    results = json.loads((tmp_path / "para" / "evaluation.json").read_text())
+    for group in ("worlds", "kinds"):  # the same values (to float error: the paraphrase rows batch differently)
+        for name, figures in plain["splits"]["id"]["prompt_swap"][group].items():
+            got = results["splits"]["id"]["prompt_swap"][group][name]
+            assert {k: got[k] for k in METRICS} == pytest.approx({k: figures[k] for k in METRICS}, rel=1e-5,
+                                                                  nan_ok=True)
+    para = results["splits"]["id"]["paraphrases"]
+    assert {(p["constraint"], p["text"]) for p in para["phrasings"]} == {(c, t) for c, ts in phrasings.items()
+                                                                         for t in ts}
+    assert all(p["clips"] == 12 for p in para["phrasings"])  # both worlds' families hold both constraints
+    assert para["paraphrase_gap"] == pytest.approx(para["paraphrase_swap_spearman"] - para["swap_spearman"])
+    rows = [r for r in _swap_rows(tmp_path / "para") if r["split"] == "id"]
+    assert len(rows) == 12 * (len(CONSTRAINT_NAMES) + 1 + 3)
+    assert "Paraphrases (ID)" in (tmp_path / "para" / "table.md").read_text()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("keep_out_up: [go away]\n")
+    fails(["evaluate-critic", f"checkpoint={checkpoint}", "prompt_swap=true", f"prompt_file={bad}"], capsys,
+          "constraint 'keep_out_up' is invalid; valid: none, avoid_rough")
+
+
+def test_the_development_paraphrases_are_unseen_in_pretraining() -> None:
+    """The shipped paraphrase set phrases every constraint, in words that no world's prompt (what pretraining
+    reads) and not the tiny tokenizer's corpus contain."""
+    from importlib.resources import files
+
+    from marl_vlcm.critics.vlcm.backbones import tiny_corpus
+    from marl_vlcm.envs.offroad.constraints import clause
+    from marl_vlcm.jobs.prompt_swap import read_paraphrases
+
+    path = files("marl_vlcm.conf") / "paraphrases" / "dev.yaml"
+    phrasings = read_paraphrases(str(path))
+    assert set(phrasings) == set(CONSTRAINT_NAMES)
+    seen = "\n".join(tiny_corpus() + [clause(c) for c in CONSTRAINT_NAMES])
+    for constraint, texts in phrasings.items():
+        for text in texts:
+            assert text not in seen and text.rstrip(".") not in seen, (constraint, text)
 
 
 def test_constant_prompt_removes_the_language(lang_data: Path, tmp_path: Path) -> None:

@@ -384,7 +384,14 @@ def write_model_card(directory: str | Path, config: dict[str, Any], evaluation: 
               "- graph module: "
               f"{'GATv2, width ' + str(model['gat_hidden']) if model.get('graph', True) else 'none (ablation)'}",
               f"- clips: {config.get('convention', '?')} convention, horizon {config.get('horizon', '?')}, gamma "
-              f"{config.get('gamma', '?')}, actions {config.get('actions', '?')}", "",
+              f"{config.get('gamma', '?')}, actions {config.get('actions', '?')}"]
+    for role, part in config.get("pretrained_parts", {}).items():  # the modular backbone's frozen parts
+        files = ", ".join(f"`{path}` sha256 `{digest}`" for path, digest in part["sha256"].items())
+        lines.append(f"- {role}: {part['source']}, frozen, from the package `{part['package']}` {part['version']} "
+                     f"({part['licence']}): {files}")
+    if model.get("film"):
+        lines.append("- FiLM: the prompt scales and shifts the visual tokens")
+    lines += ["",
               "## Training data", "",
               f"- worlds: {', '.join(config.get('worlds', [])) or 'not recorded'}",
               f"- datasets: {_datasets(config.get('data', {})) or 'not recorded'}"
