@@ -213,15 +213,27 @@ def time_parts(trainer, timer: PartTimer) -> None:
     model = getattr(critic, "model", None)
     if model is None:  # the MLP critic: its forward is the whole of it
         return
-    timer.wrap(model.backbone, "frame_tokens", "vision tower (preprocessing, tower, projector, pooling)")
+    timer.wrap(model, "visual_features", "vision tower (preprocessing, tower, projector, pooling)")
     if model.graph is not None:
         timer.wrap(model.graph, "forward", "graph module")
     timer.wrap(model.backbone, "hidden_states_at", "language model")
     timer.wrap(model.backbone, "hidden_states_from", "language model")
 
 
+def model_flags(backbone: str | None, model: list[str]) -> list[str]:
+    """The ``critic.model.*`` overrides of an untrained VLCM: its backbone and ``--model`` settings."""
+    return [f"critic.model.backbone={backbone or 'tiny'}", *(f"critic.model.{kv}" for kv in model)]
+
+
+def model_settings(model: list[str]) -> dict:
+    """``--model key=value ...`` as :class:`VlcmModelConfig` fields."""
+    import yaml
+
+    return {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in model)}
+
+
 def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool, run_dir: Path,
-                  names: list[str], backbone: str | None = None) -> tuple[dict, dict]:
+                  names: list[str], backbone: str | None = None, model: list[str] = ()) -> tuple[dict, dict]:
     """The trainers of every mode at ``preset`` (built in this process) and the setup they share."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
@@ -235,7 +247,7 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
     trainers = {}
     for name, critic in ((n, MODES[n]) for n in names):
         extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else (
-            [f"critic.checkpoint={checkpoint}"] if checkpoint else [f"critic.model.backbone={backbone or 'tiny'}"])
+            [f"critic.checkpoint={checkpoint}"] if checkpoint else model_flags(backbone, list(model)))
         shutil.rmtree(run_dir / name, ignore_errors=True)
         with initialize_config_module("marl_vlcm.conf", version_base="1.3"):
             cfg = compose("train", [f"env={setup['world']}", f"run_dir={run_dir / name}",
@@ -248,10 +260,10 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
 
 
 def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int, quick: bool,
-                  names: list[str], backbone: str | None = None) -> dict:
+                  names: list[str], backbone: str | None = None, model: list[str] = ()) -> dict:
     """Per-iteration seconds of each mode's trainer and their pair ratios over the MLP's (module docstring)."""
     trainers, setup = mode_trainers(preset, checkpoint, threads, quick, ROOT / "runs" / "bench_vlcm_critic" / preset,
-                                    names, backbone)
+                                    names, backbone, model)
     timer = PartTimer()
     for trainer in trainers.values():
         time_parts(trainer, timer)
@@ -285,7 +297,7 @@ def compare_modes(preset: str, pairs: int, checkpoint: str | None, threads: int,
 
 
 def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: bool,
-                       backbone: str | None = None) -> dict:
+                       backbone: str | None = None, model_overrides: list[str] = ()) -> dict:
     """``estimate_values`` seconds of the frozen critic with each of :data:`VALUATION_VARIANTS`, on one batch
     of the preset's size (random actions), alternating, and each one's largest value difference to the
     defaults'."""
@@ -295,7 +307,7 @@ def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: b
     critics = {}
     for name, fields in VALUATION_VARIANTS.items():
         torch.manual_seed(0)
-        model = VlcmModelConfig(backbone=backbone or "tiny")
+        model = VlcmModelConfig(backbone=backbone or "tiny", **model_settings(list(model_overrides)))
         critics[name] = make_critic(VlcmCriticConfig(checkpoint=checkpoint, model=model, **fields),
                                     world_info(env, world))
     torch.manual_seed(0)
@@ -314,7 +326,7 @@ def valuation_variants(preset: str, pairs: int, checkpoint: str | None, quick: b
             "max_abs_difference": {name: float((v - values["default"]).abs().max()) for name, v in values.items()}}
 
 
-def full_runs(names: list[str], backbone: str, threads: int, run_root: Path) -> dict:
+def full_runs(names: list[str], backbone: str, threads: int, run_root: Path, model: list[str] = ()) -> dict:
     """One ``marl-vlcm train`` run of :data:`RUN_FRAMES` Offroad frames per mode at ``preset=offroad``'s
     MAPPO settings (no evaluation), each a subprocess on ``threads`` threads, one after the other: its
     wall-clock (the run's own ``wall_s``, and the subprocess's) and the load average around it."""
@@ -323,7 +335,7 @@ def full_runs(names: list[str], backbone: str, threads: int, run_root: Path) -> 
     for name in names:
         run_dir = run_root / name
         shutil.rmtree(run_dir, ignore_errors=True)
-        extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else [f"critic.model.backbone={backbone}"]
+        extra = [f"critic.lr={setup['mlp_lr']}"] if name == "mlp" else model_flags(backbone, list(model))
         args = [sys.executable, "-m", "marl_vlcm.cli", "train", f"env={setup['world']}", f"run_dir={run_dir}",
                 f"total_frames={RUN_FRAMES}", f"frames_per_batch={setup['frames']}", f"env.num_envs={setup['envs']}",
                 "logger.wandb=false", "eval.episodes=0", f"threads={threads}", *setup["overrides"],
@@ -348,29 +360,34 @@ def main_modes(args: argparse.Namespace) -> None:
     backbone = None if checkpoint else args.backbone
     if args.full_runs:
         names = ["mlp", *args.mode_names] if args.with_mlp else list(args.mode_names)
-        runs = full_runs(names, args.backbone, args.threads or 1, ROOT / "runs" / "bench_vlcm_critic" / "614k")
+        runs = full_runs(names, args.backbone, args.threads or 1, ROOT / "runs" / "bench_vlcm_critic" / "614k",
+                         args.model)
         label = "_".join(n.replace("vlcm_", "") for n in names)
-        path = write_results(f"vlcm_critic_runs_{args.backbone}_{label}", {"command": " ".join(sys.argv), "runs": runs})
+        tag = f"_{args.tag}" if args.tag else ""
+        path = write_results(f"vlcm_critic_runs_{args.backbone}{tag}_{label}",
+                             {"command": " ".join(sys.argv), "model": args.model, "runs": runs})
         print(f"wrote {path}")
         return
-    results: dict = {"checkpoint": checkpoint, "backbone": backbone or "tiny", "threads": args.threads or 1,
-                     "quick": args.quick,
+    results: dict = {"checkpoint": checkpoint, "backbone": backbone or "tiny", "model": args.model,
+                     "threads": args.threads or 1, "quick": args.quick,
                      "command": " ".join(sys.argv), "modes": {}, "valuation": {}}
     started = time.perf_counter()
-    for preset in MODE_PRESETS:
+    for preset in args.presets:
         results["modes"][preset] = out = compare_modes(preset, pairs, checkpoint, args.threads or 1, args.quick,
-                                                       ["mlp", *args.mode_names], backbone)
+                                                       ["mlp", *args.mode_names], backbone, args.model)
         for name, m in out["mean"].items():
             ratio = "" if name == "mlp" else (f" = {out['ratio_over_mlp'][name]:.2f}x MLP (pairs "
                                               f"{[round(x, 2) for x in out['pair_ratios'][name]]})")
             print(f"{preset} {name}: iteration {m['iteration_s']:.2f} s (collection {m['collection_s']:.2f}, "
                   f"critic {m['critic_s']:.2f}, update {m['training_s']:.2f}){ratio}")
-    for preset in [] if args.skip_valuation else MODE_PRESETS:
-        results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick, backbone)
+    for preset in [] if args.skip_valuation else args.presets:
+        results["valuation"][preset] = v = valuation_variants(preset, pairs, checkpoint, args.quick, backbone,
+                                                              args.model)
         for name, s in v["mean_s"].items():
             print(f"{preset} valuation {name}: {s:.2f} s (max |difference| {v['max_abs_difference'][name]:.1e})")
     results["wall_s"] = time.perf_counter() - started
     name = "vlcm_critic_modes" + (f"_{backbone}" if backbone and backbone != "tiny" else "")
+    name += f"_{args.tag}" if args.tag else ""
     name += "_quick" if args.quick else ""
     print(f"wrote {write_results(name, results)}")
 
@@ -397,6 +414,12 @@ def main() -> None:
                         help="--modes: one 614,400-frame Offroad train run per mode (--mode-names; --with-mlp adds "
                              "mlp), its wall-clock (results vlcm_critic_runs_<backbone>_<modes>.json)")
     parser.add_argument("--with-mlp", action="store_true", help="--full-runs: also the MLP critic's run")
+    parser.add_argument("--model", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="--modes: more model settings of the untrained VLCM, e.g. vision=efficientnet-lite0 "
+                             "text=minilm film=true vision_resolution=32 (critic.model.KEY=VALUE)")
+    parser.add_argument("--tag", default=None, help="--modes: a suffix of the results file (another --model)")
+    parser.add_argument("--presets", nargs="+", default=list(MODE_PRESETS), choices=list(MODE_PRESETS),
+                        help="--modes: the presets measured")
     parser.add_argument("--backbone", default="tiny", choices=["tiny", "tiny-4tok"],
                         help="--modes without a checkpoint: the VLCM's backbone (results "
                              "vlcm_critic_modes_<backbone>.json for another than tiny)")

@@ -119,7 +119,7 @@ def _symmetric_padding(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("mistake", ["swish activation", "symmetric padding", "stride 1 in stage 4",
-                                     "stride 2 in stage 5", "no skip connections", "stages 4 and 5 swapped"])
+                                     "stride 2 in stage 5", "no skip connections", "two blocks of stage 4 swapped"])
 def test_a_wrong_architecture_fails_the_check(lite0, images, mistake: str, monkeypatch) -> None:
     """Each mistake a port could make (activation, TensorFlow's SAME padding, a stride, the residuals, the
     order of the blocks) makes :func:`imagenet_check` fail, or the recorded probabilities differ."""
@@ -136,7 +136,7 @@ def test_a_wrong_architecture_fails_the_check(lite0, images, mistake: str, monke
     elif mistake == "no skip connections":
         for block in model._blocks:
             block.skip = False
-    else:  # blocks 6 and 7 (stage 4's repeats) moved after stage 5's first block keeps shapes consistent
+    else:  # blocks 6 and 7, two repeats of stage 4 (the same shapes, so the weights still load)
         order = list(range(len(model._blocks)))
         order[6], order[7] = order[7], order[6]
         model._blocks = torch.nn.ModuleList(model._blocks[i] for i in order)
