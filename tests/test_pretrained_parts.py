@@ -284,3 +284,26 @@ def test_a_checkpoint_records_and_reloads_its_parts(batch, tmp_path: Path) -> No
         VlcmModelConfig(vision="resnet")
     with pytest.raises(ValueError, match="model.vision_tokens=3 is invalid; valid: a square number"):
         VlcmModelConfig(vision_tokens=3)
+
+
+def test_mappo_serves_a_critic_of_pretrained_parts() -> None:
+    """``critic=vlcm`` with the parts: the batched valuation (each frame's features once per batch, windows
+    batched) equals the naive one state by state; the MAPPO state dict holds no frozen weight; in ``lora``
+    mode the parts' adapters, which feed the LM's first layer, stay frozen with the graph."""
+    from marl_vlcm.critics import make_critic
+    from marl_vlcm.critics.vlcm.config import VlcmCriticConfig
+    from marl_vlcm.envs.torchrl_env import make_train_env, world_info
+
+    env = make_train_env("offroad-3ag", 2, seed=0, bev_resolution=64, max_steps=6)
+    for mode in ("frozen", "lora"):
+        cfg = VlcmCriticConfig(mode=mode, horizon=4, **({"lora_layers": 1} if mode == "lora" else {}))
+        for key, value in {**SMALL, **PARTS, "adapters": "lora"}.items():
+            setattr(cfg.model, key, value)
+        torch.manual_seed(0)
+        critic = make_critic(cfg, world_info(env, "offroad-3ag", {"max_steps": 6}))
+        rollout = env.rollout(9, break_when_any_done=False)
+        critic.estimate_values(rollout)
+        torch.testing.assert_close(critic.naive_values(rollout), rollout["vlcm", "value"], atol=1e-5, rtol=1e-5)
+        assert not any("vision_part" in k or "text_part" in k for k in critic.state_dict())
+        trainable = {n.split(".")[1] for n, p in critic.named_parameters() if p.requires_grad}
+        assert trainable == (set() if mode == "frozen" else {"backbone", "value_head", "interval_head"})

@@ -155,6 +155,8 @@ class VlcmCritic(Critic):
         # backbone's source again (a real one has 0.9-7B of them)
         self._frozen = {f"model.backbone.{n}" for n, p in self.model.backbone.named_parameters(remove_duplicate=False)
                         if not p.requires_grad}
+        self._frozen |= {f"model.backbone.{n}" for n, _ in self.model.backbone.named_buffers()  # pretrained parts'
+                         if n.startswith(("vision_part.", "text_part."))}  # batch-norm statistics and the like
         self._register_state_dict_hook(VlcmCritic._drop_frozen)
         self.register_load_state_dict_post_hook(VlcmCritic._allow_missing_frozen)
         self._block: int | None = None  # steps per block of whole chunks (``set_sequence_chunks``), lora mode
@@ -382,7 +384,7 @@ class VlcmCritic(Critic):
         batch, their prompts left-padded (masked out): fewer, larger calls than one per prompt length."""
         chosen = rows.tolist()  # only what is read, not a gather of the windows' tensors
         prompts, all_worlds = self._windows.get_non_tensor("prompt"), self._windows.get_non_tensor("world")
-        lengths = torch.tensor([len(self.model.prompt_ids(prompts[j])) for j in chosen])
+        lengths = torch.tensor([self.model.prompt_length(prompts[j]) for j in chosen])
         worlds = [all_worlds[j] for j in chosen]
         steps = self._windows["valid"][rows].sum(1)
         per_step = self._windows["frame_tokens"].shape[2] + 1
@@ -409,7 +411,7 @@ class VlcmCritic(Critic):
         ``keep_features``: also return the heads' features ``[W, H, width + gat_hidden]`` (``[Phi, h]``).
         ``keep_layers``: keep in :attr:`_layers` each window's hidden states entering LM layer
         ``first_tuned_layer`` and its ``h`` (:meth:`_values_from_kept` starts from them)."""
-        lengths = torch.tensor([len(self.model.prompt_ids(p)) for p in windows.get_non_tensor("prompt")])
+        lengths = torch.tensor([self.model.prompt_length(p) for p in windows.get_non_tensor("prompt")])
         steps = windows["valid"].sum(1)
         order = torch.argsort(lengths * (self.horizon + 1) + (self.horizon - steps), stable=True)
         device = self.model.value_shift.device

@@ -413,6 +413,10 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
             self._prompt_cache[prompt] = self.backbone.tokenizer(prompt, return_tensors="pt").input_ids[0]
         return self._prompt_cache[prompt]
 
+    def prompt_length(self, prompt: str) -> int:
+        """Tokens of a prompt in the fusion LM's sequence (the text part's tokenizer)."""
+        return len(self.backbone.text_part(prompt)) if self.text_proj is not None else len(self.prompt_ids(prompt))
+
     def prompt_states(self, prompt: str) -> torch.Tensor:
         """``(P, text width)`` the text part's token states of a prompt: the backbone's embeddings, or the frozen
         MiniLM's last-layer states (``text=minilm``, cached per prompt)."""
