@@ -61,6 +61,12 @@ RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "time_limit_s", "logger", "dev
                      "data.streams")
 
 
+def model_label(model) -> str:
+    """``backbone[+parts][+film]/adapters`` of a model config (the progress bar's name of the run)."""
+    parts = [p for p in (model.vision, model.text) if p != "backbone"] + (["film"] if model.film else [])
+    return "+".join([model.backbone, *parts]) + f"/{model.adapters}"
+
+
 def best_levels(dirs: list[str]) -> dict[str, int]:
     """Per world, the index of its best policy level (the contrastive positives)."""
     best: dict[str, int] = {}
@@ -328,7 +334,7 @@ class VlcmTrainer:
                                         tags=["pretrain", cfg.model.backbone, cfg.model.adapters, f"seed{cfg.seed}"])
         per_step = self.accumulation * self.dist.world_size
         stream = self.micro_batches(skip=self.step * per_step)
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {cfg.model.backbone}/{cfg.model.adapters}",
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {model_label(cfg.model)}",
                    unit="step", disable=self.dist.rank != 0, dynamic_ncols=True)
         self.model.train()
         began = time.perf_counter()
