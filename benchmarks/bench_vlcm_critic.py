@@ -252,6 +252,7 @@ def mode_trainers(preset: str, checkpoint: str | None, threads: int, quick: bool
         with initialize_config_module("marl_vlcm.conf", version_base="1.3"):
             cfg = compose("train", [f"env={setup['world']}", f"run_dir={run_dir / name}",
                                     f"frames_per_batch={setup['frames']}", f"env.num_envs={setup['envs']}",
+                                    f"total_frames={setup['frames'] * 100}",  # a whole number of iterations
                                     "logger.wandb=false", "eval.episodes=0", f"threads={threads}", *overrides,
                                     "algorithm.value_norm=false", *critic, *extra])
         trainers[name] = train.Trainer(OmegaConf.to_object(cfg))

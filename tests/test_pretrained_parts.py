@@ -262,8 +262,10 @@ def test_the_frozen_parts_never_train_and_their_outputs_are_cached(batch) -> Non
     again = model.visual_features(frames)
     assert cache.hits - hits == len(frames)
     torch.testing.assert_close(again, model.visual_features(frames, cache=False))
+    from marl_vlcm.critics.vlcm.modular import segments
+
     text = model.backbone.text_part
-    assert set(text._states) == set(batch.get_non_tensor("prompt"))
+    assert set(text._states) == {s for p in batch.get_non_tensor("prompt") for s in segments(p)}
 
 
 def test_a_checkpoint_records_and_reloads_its_parts(batch, tmp_path: Path) -> None:
@@ -307,3 +309,25 @@ def test_mappo_serves_a_critic_of_pretrained_parts() -> None:
         assert not any("vision_part" in k or "text_part" in k for k in critic.state_dict())
         trainable = {n.split(".")[1] for n, p in critic.named_parameters() if p.requires_grad}
         assert trainable == (set() if mode == "frozen" else {"backbone", "value_head", "interval_head"})
+
+
+def test_minilm_encodes_a_prompt_segment_by_segment() -> None:
+    """The text part encodes each sentence and clause of a prompt on its own and keeps it: two prompts that
+    differ in their goals share the task sentence's states, and a new episode's goals cost only their new
+    clauses; an empty prompt has no token."""
+    from marl_vlcm.critics.vlcm.modular import FrozenText, segments
+
+    task = "Three Jackal robots must each drive to their own goal while staying out of the northern half."
+    first, second = (f"{task} Goals: the red robot to the {a}, the green robot to the {b}."
+                     for a, b in (("centre", "west"), ("west", "centre")))
+    assert segments(first) == [task, "Goals:", "the red robot to the centre,", "the green robot to the west."]
+    text = FrozenText()
+    a, b = text(first), text(second)
+    assert len(text._states) == 6  # the task, "Goals:" and four distinct clauses
+    width = len(text(task))
+    torch.testing.assert_close(a[:width], b[:width])
+    alone = text.tokenizer([task], return_tensors="pt")
+    with torch.no_grad():
+        expected = text.encoder(**alone).last_hidden_state[0, 1:-1]
+    torch.testing.assert_close(text(task), expected)
+    assert text("").shape == (0, 384)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 
 import torch
 import torch.nn.functional as F
@@ -53,22 +54,47 @@ class FrozenVision(nn.Module):
         return features.flatten(2).transpose(1, 2).contiguous()
 
 
-class FrozenText(nn.Module):
-    """all-MiniLM-L6-v2, frozen: a prompt -> its last-layer token states ``(P, 384)`` (``[CLS]`` and ``[SEP]``
-    included), computed once per distinct prompt."""
+SEGMENT_END = re.compile(r"(?<=[.,:;])\s+")
 
-    def __init__(self) -> None:
+
+def segments(prompt: str) -> list[str]:
+    """A prompt's segments: its pieces between sentence and clause punctuation (``.``, ``,``, ``:``, ``;``
+    followed by a space). A world's prompt is a task sentence stating its constraint and a goal sentence
+    that changes every episode (``Goals: the red robot to the centre, ...``); cut at its commas, the goal
+    sentence is a few of a small set of clauses."""
+    return [piece for piece in SEGMENT_END.split(prompt.strip()) if piece]
+
+
+class FrozenText(nn.Module):
+    """all-MiniLM-L6-v2, frozen: a prompt -> token states ``(P, 384)``: its :func:`segments` each encoded on
+    its own (last-layer states, ``[CLS]`` and ``[SEP]`` left out) and concatenated, each segment's states
+    computed once and kept. So a MAPPO rollout, whose every episode states new goals, encodes a few new
+    clauses, not a new prompt per episode (about 15 ms each on one thread). An empty prompt has no tokens."""
+
+    def __init__(self, capacity: int = 100_000) -> None:
         super().__init__()
         self.encoder, self.tokenizer = load_minilm()
         self.width = int(self.encoder.config.hidden_size)
+        self.capacity = capacity
         self._states: dict[str, torch.Tensor] = {}
 
     @torch.no_grad()
     def forward(self, prompt: str) -> torch.Tensor:
-        if prompt not in self._states:
-            batch = self.tokenizer([prompt], truncation=True, return_tensors="pt")
-            self._states[prompt] = self.encoder(**batch).last_hidden_state[0].float()
-        return self._states[prompt]
+        pieces = segments(prompt)
+        new = [p for p in dict.fromkeys(pieces) if p not in self._states]
+        if new:  # one padded batch of the new segments
+            batch = self.tokenizer(new, truncation=True, padding=True, return_tensors="pt")
+            states = self.encoder(**batch).last_hidden_state.float()
+            fresh = {p: states[i, 1:int(batch["attention_mask"][i].sum()) - 1].clone() for i, p in enumerate(new)}
+            if len(self._states) + len(fresh) > self.capacity:
+                self._states.clear()  # a bound on memory: start afresh (the states are recomputed alike)
+            self._states.update(fresh)
+            lookup = {**self._states, **fresh}
+        else:
+            lookup = self._states
+        if not pieces:
+            return torch.zeros(0, self.width)
+        return torch.cat([lookup[p] for p in pieces])
 
 
 class Film(nn.Module):
@@ -87,6 +113,9 @@ class Film(nn.Module):
     def forward(self, states: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         pooled = []
         for s in states:
+            if not len(s):  # an empty prompt (no token) pools to zero
+                pooled.append(self.query.new_zeros(self.query.shape))
+                continue
             keys = self.norm(s)
             weights = torch.softmax(keys @ self.query / math.sqrt(keys.shape[-1]), 0)
             pooled.append(weights @ keys)
