@@ -74,7 +74,8 @@ class VlcmModelConfig:
             tower is cut (``stage1`` .. ``stage7``, or ``head``: all of it, 1,280 channels) and the visual tokens
             per frame (its map average-pooled to a square grid).
         text: the text part: ``backbone`` (the backbone's tokenizer and embeddings) or ``minilm`` (a frozen
-            all-MiniLM-L6-v2, token states cached per prompt; the ``[pretrained]`` extra).
+            all-MiniLM-L6-v2, token states encoded sentence by sentence and clause by clause, each kept; the
+            ``[pretrained]`` extra).
         film: FiLM conditioning of the visual tokens by the prompt (a learned scale and shift per channel).
     """
 

@@ -419,7 +419,7 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
 
     def prompt_states(self, prompt: str) -> torch.Tensor:
         """``(P, text width)`` the text part's token states of a prompt: the backbone's embeddings, or the frozen
-        MiniLM's last-layer states (``text=minilm``, cached per prompt)."""
+        MiniLM's last-layer states (``text=minilm``, encoded segment by segment, each kept)."""
         if self.text_proj is not None:
             return self.backbone.text_part(prompt).to(self.obs_token.device)
         return self.backbone.embed(self.prompt_ids(prompt).to(self.obs_token.device))

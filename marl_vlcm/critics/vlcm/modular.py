@@ -4,7 +4,7 @@
   weights, frozen, at ``vision_resolution``, cut after ``vision_cut``, average-pooled to ``vision_tokens`` per
   frame), followed by a trainable :class:`VisualAdapter` to the fusion width;
 - ``text``: ``backbone`` (the backbone's tokenizer and embeddings) or ``minilm`` (all-MiniLM-L6-v2, frozen: its
-  token states, computed once per distinct prompt, through a trainable projection);
+  token states, each sentence and clause encoded once (:func:`segments`), through a trainable projection);
 - ``fusion``: the backbone's causal language model reads the prompt tokens, the visual tokens and the GATv2
   ``<OBS>_t`` tokens (:mod:`marl_vlcm.critics.vlcm.model`).
 
