@@ -389,7 +389,13 @@ def test_the_ablations_configs_are_those_of_the_kept_runs() -> None:
                          if k != "defaults"})
         kept = flatten(OmegaConf.to_container(OmegaConf.load(kept_root / critic / "seed0" / "config.yaml")))
         differ = {k for k, v in built.items() if kept.get(k, "<absent>") != v} - {"resume"}
+        # the modular parts' fields came later, at defaults that are the model those runs have (its own parts)
+        parts = {"model.vision", "model.vision_resolution", "model.vision_cut", "model.vision_tokens", "model.text",
+                 "model.film"}
         if job == "pretrain":
+            assert parts <= differ and not any(k in kept for k in parts)
+            assert (built["model.vision"], built["model.text"], built["model.film"]) == ("backbone", "backbone", False)
+            differ -= parts
             assert differ == {"model.adapters", "model.mode"} and kept["model.mode"] == built["model.adapters"]
         else:  # like= fills the target, gamma and horizon from the vlcm card when the job runs
             assert built["like"] == kept["like"] and built["constraint_code"] is kept["constraint_code"] is True

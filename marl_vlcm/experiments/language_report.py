@@ -245,7 +245,10 @@ def paraphrase_summary(root: Path, critics: list[str], seeds: list[int]) -> dict
     averaged over seeds, with each seed's; critics evaluated without a paraphrase set are left out."""
     out: dict[str, Any] = {}
     for critic in critics:
-        runs = [json.loads(read_text(root / critic / f"seed{s}" / "evaluation" / "evaluation.json")) for s in seeds]
+        paths = [root / critic / f"seed{s}" / "evaluation" / "evaluation.json" for s in seeds]
+        if not all(p.is_file() for p in paths):
+            continue
+        runs = [json.loads(read_text(p)) for p in paths]
         for split in runs[0]["splits"]:
             entries = [r["splits"].get(split, {}).get("paraphrases") for r in runs]
             if not all(entries):
