@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
 import re
@@ -129,3 +130,12 @@ def read_text(path: str | os.PathLike) -> str:
     if not path.exists() and path.with_name(path.name + ".gz").exists():
         return gzip.decompress(path.with_name(path.name + ".gz").read_bytes()).decode()
     return path.read_text()
+
+
+def sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from marl_vlcm.io import sha256  # noqa: F401  (re-exported: the shards' and manifests' hashes)
+
 SCHEMA_VERSION = 1
 ARRAY_KEYS = ("obs", "mask", "actions", "rewards", "adjacency", "terminated", "truncated")
 OPTIONAL_ARRAY_KEYS = ("reward_terms",)  # stored only by worlds with task constraints
@@ -203,14 +205,6 @@ def read_samples(url: str) -> Iterator[dict[str, Any]]:
     except Exception as exc:
         where = f"after sample {key!r}" if key else "at its first sample"
         raise DataError(f"shard {url}: unreadable {where}: {type(exc).__name__}: {exc}") from exc
-
-
-def sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def sample_digest(sample: dict[str, Any]) -> str:

@@ -14,9 +14,10 @@ the package runs), and each file's sha256 is checked against :data:`PARTS` befor
 from __future__ import annotations
 
 import functools
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+
+from marl_vlcm.io import sha256
 
 EXTRA = "pretrained"
 
@@ -55,14 +56,6 @@ PARTS: dict[str, Part] = {
          f"{MINILM_DIR}/vocab.txt": "07eced375cec144d27c900241f3e339478dec958f92fddbc551f295c992038a3"},
         "Apache-2.0 (model), MIT (packaging)", "sentence-transformers/all-MiniLM-L6-v2"),
 }
-
-
-def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def part_files(name: str, check: bool = True) -> dict[str, Path]:
