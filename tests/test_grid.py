@@ -462,3 +462,19 @@ def test_a_garbled_summary_is_named_and_the_run_is_not_reused(compared, tmp_path
     assert len(started) == 1 and "resume=true" in started[0]
     assert json.loads((run_dir / "summary.json").read_text())["curve"] == finished["curve"]
     assert results["tasks"]["offroad-2ag"]["critics"]["mlp"]["seeds"] == [0]
+
+
+def test_a_setting_added_since_a_run_was_made_reads_as_its_default(jobs: FakeJobs, tmp_path: Path) -> None:
+    """A saved record without a key the grid's record now has is reused when the grid asks for that key's
+    default, and rerun when it asks for another value."""
+    old = {"pretrain": {"model": {"film": False}}}
+    run = one_run(tmp_path, record=old)
+    assert grid.run_grid([run], log=lambda _: None) == {"seed0": True} and len(jobs.calls) == 1
+    defaults = {"pretrain": {"model": {"film": False, "film_obs": False}}}
+    logged: list[str] = []
+    for film_obs, calls in ((False, 1), (True, 2)):
+        run = one_run(tmp_path, record={"pretrain": {"model": {"film": False, "film_obs": film_obs}}})
+        run.defaults = defaults
+        grid.run_grid([run], log=logged.append)
+        assert len(jobs.calls) == calls, logged
+    assert "pretrain changed in model.film_obs (False -> True)" in "\n".join(logged)

@@ -245,6 +245,32 @@ def test_film_starts_as_the_identity_and_learns_to_follow_the_prompt(batch) -> N
     assert (a - b).abs().max() > 1e-3
 
 
+def test_film_of_the_agent_features_starts_as_the_identity_and_makes_the_values_follow_the_prompt(batch) -> None:
+    """``film_obs=true`` gives the first values of the same model without it (the same seed); trained a few steps
+    on a loss that asks two prompts for different values, it makes the values of one clip depend on its prompt,
+    through the graph features alone; without the graph it is refused."""
+    plain, film = critic(text="minilm"), critic(text="minilm", film_obs=True)
+    with torch.no_grad():
+        torch.testing.assert_close(film(batch)["value"], plain(batch)["value"])
+    one = batch[:1]
+    swapped = [one.clone(), one.clone()]
+    for clip, prompt in zip(swapped, ["Keep every robot out of the northern half.",
+                                      "Keep every robot out of the southern half."]):
+        clip.set_non_tensor("prompt", [prompt])
+    optimizer = torch.optim.Adam(film.film_obs.parameters(), lr=1e-2)
+    for _ in range(5):
+        north, south = (film(c)["value"][:, -1] for c in swapped)
+        loss = (north - south - 1.0).pow(2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        north, south = (film(c)["value"][:, -1] for c in swapped)
+        assert (north - south).abs().item() > 1e-3
+    with pytest.raises(ValueError, match="film_obs"):
+        VlcmModelConfig(graph=False, film_obs=True)
+
+
 def test_the_frozen_parts_never_train_and_their_outputs_are_cached(batch) -> None:
     """Frozen towers: no gradient, not in the checkpoint, their features computed once per frame (the
     cache's values equal a fresh computation); the prompt's MiniLM states are computed once per prompt."""

@@ -288,12 +288,16 @@ def grid_run(config: dict[str, Any], run_dir: Path):
 
     log, job, evaluation = run_dir / "run.log", config["job"], run_dir / "evaluation"
     resume = run_dir / "trainer_state.pt" if job == "pretrain" else None  # pretrain-mlp takes a minute
+    evaluate_skip = (*configs.NOT_RESULTS, "checkpoint")
     record = {"recipe": config["recipe"], "planner_hint": config["planner_hint"], "seed": config["seed"],
               "pretrain": configs.resolved(config["pretrain"]),
-              "evaluate": configs.resolved(config["evaluate"], (*configs.NOT_RESULTS, "checkpoint"))}
+              "evaluate": configs.resolved(config["evaluate"], evaluate_skip)}
+    defaults = {"pretrain": configs.resolved(type(config["pretrain"])()),
+                "evaluate": configs.resolved(type(config["evaluate"])(), evaluate_skip)}
     return GridRun(run_dir.name, run_dir, [
         Step.of(job, config["pretrain"], config["choices"], run_dir / "summary.json", log, resume),
-        Step.of("evaluate-critic", config["evaluate"], {}, evaluation / "evaluation.json", log)], record=record)
+        Step.of("evaluate-critic", config["evaluate"], {}, evaluation / "evaluation.json", log)], record=record,
+        defaults=defaults)
 
 
 def run_result(config: dict[str, Any], run_dir: Path) -> dict[str, Any]:

@@ -17,7 +17,8 @@ file or :attr:`Step.code`); it *shows a change* when a recorded module's code is
 today (:func:`marl_vlcm.provenance.code_changes`: a module moved or renamed, its importers updated, shows
 none; an edit to a module the run never imported shows none) or when a finished step has no code record (a
 run kept from before code records existed). A saved record's ``code`` and ``replayed`` keys (older
-versions') are ignored when records are compared.
+versions') are ignored when records are compared, and a key it lacks (a setting added since the run was made)
+reads as that setting's default (:attr:`GridRun.defaults`), which is what the run ran.
 
 1. *reused*: every step is finished (its done file holds valid JSON), the saved record equals this one and
    no step's code record shows a change;
@@ -271,8 +272,10 @@ class Step:
 
 @dataclass
 class GridRun:
-    """A run of a grid: ``name`` (shown in logs), its folder, its steps, its record (``None``: none) and
-    the replay check of rule 2 (differences found; empty: this code reproduces the run)."""
+    """A run of a grid: ``name`` (shown in logs), its folder, its steps, its record (``None``: none), the
+    replay check of rule 2 (differences found; empty: this code reproduces the run) and ``defaults``: the
+    record of a run with every setting at its default (``None``: none), which fills a saved record's missing
+    keys (:func:`with_defaults`)."""
 
     name: str
     run_dir: Path
@@ -280,6 +283,21 @@ class GridRun:
     record: dict[str, Any] | None = None
     replay: Callable[[GridRun], list[str]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    defaults: dict[str, Any] | None = None
+
+
+def with_defaults(old: dict[str, Any] | None, defaults: dict[str, Any] | None) -> dict[str, Any] | None:
+    """``old`` with each key it lacks, at any depth, set to its value in ``defaults``: a setting added since a
+    run was made reads as its default."""
+    if old is None or defaults is None:
+        return old
+    out = dict(old)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(out[key], dict) and isinstance(value, dict):
+            out[key] = with_defaults(out[key], value)
+    return out
 
 
 def _finished(run: GridRun, log: Callable[[str], None]) -> tuple[bool, bool]:
@@ -326,6 +344,8 @@ def record_differences(old: dict[str, Any] | None, new: dict[str, Any], record_n
         elif isinstance(old.get(key), dict) and isinstance(new.get(key), dict):
             was, now = _flat(old[key]), _flat(new[key])
             keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+            if not keys:
+                continue
             reasons.append(f"{key} changed in " + ", ".join(f"{k} ({was.get(k)} -> {now.get(k)})" for k in keys[:4])
                            + (f" and {len(keys) - 4} more" if len(keys) > 4 else ""))
         elif type(old.get(key)) is not type(new.get(key)) and {type(old.get(key)), type(new.get(key))} & {list, dict}:
@@ -442,7 +462,7 @@ def decide(run: GridRun, record_name: str, report_only: bool, log: Callable[[str
             log(f"rerun {run.run_dir}: nothing to resume from (the old run moved to {move_to_stale(run.run_dir)})")
         run.run_dir.mkdir(parents=True, exist_ok=True)
         return "resume" if resumable else "start"
-    old = portable(_saved_record(run, record_name, log))
+    old = with_defaults(portable(_saved_record(run, record_name, log)), portable(run.defaults))
     reasons = record_differences(old, record, record_name) if run.run_dir.exists() else []
     if finished and not reasons:
         changed = code_differences(run)

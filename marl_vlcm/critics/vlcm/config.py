@@ -77,6 +77,9 @@ class VlcmModelConfig:
             all-MiniLM-L6-v2, token states encoded sentence by sentence and clause by clause, each kept; the
             ``[pretrained]`` extra).
         film: FiLM conditioning of the visual tokens by the prompt (a learned scale and shift per channel).
+        film_obs: FiLM of the graph's per-step agent features by the prompt too, which the ``<OBS>_t`` tokens
+            and the heads read (so the prompt's words can act on where the agents are, as a constraint code
+            concatenated to an MLP's input does); needs ``graph=true``.
     """
 
     backbone: str = "tiny"
@@ -106,6 +109,7 @@ class VlcmModelConfig:
     vision_tokens: int = 4
     text: str = "backbone"
     film: bool = False
+    film_obs: bool = False
 
     def __post_init__(self) -> None:
         self.adapters, self.mode = resolve_adapters(self.adapters, self.mode), None
@@ -120,6 +124,9 @@ class VlcmModelConfig:
                              "or None (all)")
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype={self.dtype!r} is invalid; valid: fp32, bf16")
+        if self.film_obs and not self.graph:
+            raise ValueError("model.film_obs=true needs the graph's agent features; valid with model.graph=false: "
+                             "model.film_obs=false")
 
 
 @dataclass

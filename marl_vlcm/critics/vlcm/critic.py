@@ -135,7 +135,7 @@ class VlcmCritic(Critic):
                 self._merge_adapters(below=self.first_tuned_layer)
             if not self.trains_graph:
                 for part in (self.model.graph, self.model.obs_proj, self.model.visual_adapter, self.model.text_proj,
-                             self.model.film):
+                             self.model.film, self.model.film_obs):
                     if part is not None:
                         part.requires_grad_(False)
                 self.model.obs_token.requires_grad_(False)

@@ -300,6 +300,7 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
         vision = getattr(self.backbone, "vision_part", None) if cfg.vision != "backbone" else None
         self.visual_adapter = VisualAdapter(vision.channels, width) if vision is not None else None
         self.film = Film(text_width, width) if cfg.film else None
+        self.film_obs = Film(text_width, cfg.gat_hidden) if cfg.film_obs else None
         self.feature_cache = FeatureCache() if vision is not None else None
 
     def write_pretrained(self, directory: Path, card: dict[str, Any]) -> None:
@@ -373,7 +374,8 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
     def describe(self) -> dict[str, Any]:
         cfg = self.cfg
         return {"kind": f"MA-VLCM {cfg.backbone}", "backbone": cfg.backbone, "adapters": cfg.adapters,
-                "vision": cfg.vision, "text": cfg.text, "film": cfg.film}
+                "vision": cfg.vision, "text": cfg.text, "film": cfg.film,
+                "film_obs": cfg.film_obs}
 
     def record_evaluation(self, directory: str | Path, table: str) -> None:
         """The evaluation table goes into the checkpoint's model card (``README.md``)."""
@@ -457,6 +459,8 @@ class VisionLanguageCritic(PretrainedCritic, library_name="marl-vlcm",
             e = (self.obs_token + self.time_embedding(steps)).expand(valid.shape[0], -1, -1)
             return e.new_zeros(*valid.shape, 0), e
         h = self.graph(self.graph_inputs(clip))
+        if self.film_obs is not None:
+            h = modulate(h, *self.film_obs([self.prompt_states(p) for p in clip.get_non_tensor("prompt")]))
         e = self.obs_proj(h) + self.obs_token + self.time_embedding(steps)
         return h, e
 

@@ -63,7 +63,8 @@ RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "time_limit_s", "logger", "dev
 
 def model_label(model) -> str:
     """``backbone[+parts][+film]/adapters`` of a model config (the progress bar's name of the run)."""
-    parts = [p for p in (model.vision, model.text) if p != "backbone"] + (["film"] if model.film else [])
+    parts = [p for p in (model.vision, model.text) if p != "backbone"]
+    parts += [name for name, on in (("film", model.film), ("film-obs", model.film_obs)) if on]
     return "+".join([model.backbone, *parts]) + f"/{model.adapters}"
 
 
