@@ -9,6 +9,7 @@ Every env built here carries the same keys, so MAPPO and the critics never ask w
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -19,6 +20,7 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from marl_vlcm.envs.base import MultiAgentWorld
 from marl_vlcm.envs.info import WorldInfo
 from marl_vlcm.envs.registry import make, make_config, names, observation_layout
+from marl_vlcm.envs.seeding import Seed
 from marl_vlcm.keys import AGENTS, EPISODE_RETURN, OBSERVATION, REWARD, STATE
 
 AGENTS_GROUP = AGENTS
@@ -96,7 +98,7 @@ class TeamReward(Transform):
         return tensordict_reset
 
 
-def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | None = None,
+def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: Seed = None,
                    team_reward: bool = True, bev_resolution: int | None = None, backend: str = "batched",
                    **overrides: Any) -> EnvBase:
     """A batched TorchRL env of ``num_envs`` copies of world ``name`` for MAPPO.
@@ -105,7 +107,8 @@ def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | No
         name: a registered world or ``vmas/<task>`` (``balance``, ``navigation``).
         num_envs: parallel copies (batch size of the env).
         device: torch device of the env's tensors.
-        seed: seeds the env (``None``: fresh entropy).
+        seed: seeds the env (``None``: fresh entropy); a list seeds equal blocks of the copies, each as an env
+            of its own would be (:mod:`marl_vlcm.envs.seeding`; the batched marl-vlcm worlds only).
         team_reward: train on the mean reward over agents (the paper's team reward).
         bev_resolution: also emit ``"frame"``, ``"adjacency"`` and ``"world_seed"`` (BEV frames of this
             size) for critics that read them; marl-vlcm worlds only.
@@ -114,6 +117,9 @@ def make_train_env(name: str, num_envs: int, device: str = "cpu", seed: int | No
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} is invalid: expected one of {list(BACKENDS)}")
+    if isinstance(seed, Sequence) and (name.startswith(VMAS_PREFIX) or backend != "batched"):
+        raise ValueError(f"seed={list(seed)} (one per block of copies) needs a batched marl-vlcm world; "
+                         f"env={name!r} with backend={backend!r} takes one seed")
     if bev_resolution is not None and name.startswith(VMAS_PREFIX):
         raise ValueError(f"env={name!r} renders no BEV frames; critics that read frames need a marl-vlcm world")
     if name.startswith(VMAS_PREFIX):

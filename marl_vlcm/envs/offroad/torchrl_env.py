@@ -12,9 +12,9 @@ from marl_vlcm.envs.base import distance_adjacency
 from marl_vlcm.envs.offroad.config import OffroadConfig
 from marl_vlcm.envs.offroad.env import DISCRETE_ACTIONS
 from marl_vlcm.envs.offroad.world import OBS_BOUND, OffroadBatch
+from marl_vlcm.envs.seeding import EpisodeSeeds, Seed
 from marl_vlcm.keys import AGENTS
 
-_SEED_LIMIT = 2**31  # per-world seeds lie in [0, _SEED_LIMIT)
 
 
 def visual_specs(num_envs: int, n_agents: int, resolution: int, device) -> dict:
@@ -39,7 +39,8 @@ class OffroadTorchEnv(EnvBase):
         config: the world settings.
         num_envs: number of worlds.
         device: device of the tensors.
-        seed: seed of the per-world seed generator (``None``: fresh entropy).
+        seed: seed of the per-world seed generator (``None``: fresh entropy), or a list: one generator per
+            block of worlds (:mod:`marl_vlcm.envs.seeding`: the envs of several runs in one).
         team_reward: give every robot the mean reward of its world (the paper's team reward) instead
             of its own.
         bev_resolution: also emit each world's BEV ``"frame"`` ``[B, r, r, 3]`` uint8, its ``"adjacency"``
@@ -47,7 +48,7 @@ class OffroadTorchEnv(EnvBase):
     """
 
     def __init__(self, config: OffroadConfig, num_envs: int, device: str | torch.device = "cpu",
-                 seed: int | None = None, team_reward: bool = True, bev_resolution: int | None = None) -> None:
+                 seed: Seed = None, team_reward: bool = True, bev_resolution: int | None = None) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config
         self.bev_resolution = bev_resolution
@@ -55,7 +56,7 @@ class OffroadTorchEnv(EnvBase):
         self.batch = OffroadBatch(config, n_worlds=num_envs)
         self.n_agents = n = config.n_agents
         self.world_seeds = np.zeros(num_envs, np.int64)
-        self._rng = np.random.default_rng(seed)
+        self.episode_seeds = EpisodeSeeds(num_envs, seed)
         self._discrete = config.action_type == "discrete"
         agents_shape = (num_envs, n)
         self.observation_spec = Composite(
@@ -88,9 +89,9 @@ class OffroadTorchEnv(EnvBase):
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(),
                                    shape=self.batch_size, device=self.device)
 
-    def _set_seed(self, seed: int | None) -> None:
-        """Re-seed the generator of the per-world episode seeds."""
-        self._rng = np.random.default_rng(seed)
+    def _set_seed(self, seed: Seed) -> None:
+        """Re-seed the generator(s) of the per-world episode seeds (:class:`EpisodeSeeds`)."""
+        self.episode_seeds.reseed(seed)
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         """``array`` as a tensor on the env's device."""
@@ -119,7 +120,7 @@ class OffroadTorchEnv(EnvBase):
         mask = np.ones(self.batch.n_worlds, bool)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(-1).cpu().numpy()
-        self.world_seeds[mask] = self._rng.integers(_SEED_LIMIT, size=int(mask.sum()))
+        self.world_seeds[mask] = self.episode_seeds.draw(mask)
         obs = self.batch.reset(self.world_seeds, mask=mask)
         if self.bev_resolution is not None:
             self.renderer.reset(mask)

@@ -14,9 +14,9 @@ from torchrl.envs import EnvBase
 
 from marl_vlcm.envs.rware.batch import N_ACTIONS, RwareBatch
 from marl_vlcm.envs.rware.config import RwareConfig
+from marl_vlcm.envs.seeding import EpisodeSeeds, Seed
 from marl_vlcm.keys import AGENTS
 
-_SEED_LIMIT = 2**31  # per-world episode seeds lie in [0, _SEED_LIMIT)
 _DONE_KEYS = ("done", "terminated", "truncated")
 
 
@@ -34,7 +34,8 @@ class RwareTorchEnv(EnvBase):
         config: the task (its ``resolution`` sizes the frames).
         num_envs: number of warehouses.
         device: device of the tensors.
-        seed: seed of the per-world seed generator (``None``: fresh entropy).
+        seed: seed of the per-world seed generator (``None``: fresh entropy), or a list: one generator per
+            block of worlds (:mod:`marl_vlcm.envs.seeding`: the envs of several runs in one).
         team_reward: give every agent the mean reward of its world (the paper's team reward) instead of
             its own.
         frames: also emit each world's BEV ``"frame"`` ``[B, r, r, 3]`` uint8, its ``"adjacency"``
@@ -42,13 +43,13 @@ class RwareTorchEnv(EnvBase):
     """
 
     def __init__(self, config: RwareConfig, num_envs: int, device: str | torch.device = "cpu",
-                 seed: int | None = None, team_reward: bool = True, frames: bool = False) -> None:
+                 seed: Seed = None, team_reward: bool = True, frames: bool = False) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config, self.team_reward, self.frames = config, team_reward, frames
         self.batch = RwareBatch(config, num_envs)
         self.n_agents = n = config.n_agents
         self.world_seeds = np.zeros(num_envs, np.int64)
-        self._rng = np.random.default_rng(seed)
+        self.episode_seeds = EpisodeSeeds(num_envs, seed)
         agents_shape = (num_envs, n)
         device = self.device
         self.observation_spec = Composite(
@@ -76,9 +77,9 @@ class RwareTorchEnv(EnvBase):
                                device=device)},
             shape=self.batch_size, device=device)
 
-    def _set_seed(self, seed: int | None) -> None:
-        """Re-seed the generator of the per-world episode seeds."""
-        self._rng = np.random.default_rng(seed)
+    def _set_seed(self, seed: Seed) -> None:
+        """Re-seed the generator(s) of the per-world episode seeds (:class:`EpisodeSeeds`)."""
+        self.episode_seeds.reseed(seed)
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device)
@@ -111,7 +112,7 @@ class RwareTorchEnv(EnvBase):
                 mask = tensordict.get("_reset").reshape(self.batch.num_worlds, -1).any(-1).cpu().numpy()
             elif (AGENTS, "_reset") in keys:
                 mask = tensordict.get((AGENTS, "_reset")).reshape(self.batch.num_worlds, -1).any(-1).cpu().numpy()
-        self.world_seeds[mask] = self._rng.integers(_SEED_LIMIT, size=int(mask.sum()))
+        self.world_seeds[mask] = self.episode_seeds.draw(mask)
         obs = self.batch.reset(self.world_seeds.tolist(), mask=mask)
         return self._observe(obs, np.zeros(self.batch.num_worlds, bool))
 
