@@ -1,0 +1,106 @@
+"""Several runs in one process (:mod:`marl_vlcm.algorithms.seeds`): each run's random stream, and stacked
+actors that act for their blocks as each actor alone does."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from marl_vlcm.algorithms.actor import ActorConfig, make_actor
+from marl_vlcm.algorithms.seeds import SeedStreams, StackedActor
+from marl_vlcm.envs.torchrl_env import make_train_env
+from marl_vlcm.keys import ACTION, AGENTS
+
+SEEDS = [3, 11, 5]
+
+
+def test_interleaved_streams_draw_what_each_seed_draws_alone() -> None:
+    streams = SeedStreams.of_seeds(SEEDS)
+    torch.manual_seed(99)
+    before = torch.rand(1)
+    drawn = {k: [] for k in range(len(SEEDS))}
+    for _ in range(3):
+        for k in range(len(SEEDS)):
+            with streams.run(k):
+                drawn[k].append(torch.rand(4))
+    after = torch.rand(1)
+    torch.manual_seed(99)
+    assert torch.equal(torch.cat([before, after]), torch.rand(2))  # the caller's stream went on as if alone
+    for k, seed in enumerate(SEEDS):
+        torch.manual_seed(seed)
+        assert torch.equal(torch.cat(drawn[k]), torch.rand(12))
+
+
+@pytest.mark.parametrize("world", ["offroad-3ag", "rware-tiny-2ag"])
+def test_stacked_actors_act_for_their_blocks_as_each_actor_alone(world: str) -> None:
+    n = 4
+    env = make_train_env(world, len(SEEDS) * n, seed=SEEDS)
+    actors = []
+    for seed in SEEDS:
+        torch.manual_seed(seed)
+        actors.append(make_actor(ActorConfig(hidden=[32, 32]), env))
+    stacked = StackedActor(actors, SeedStreams.of_seeds([s + 100 for s in SEEDS]))
+    td = env.reset()
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = stacked(td.clone())
+        for k, (seed, actor) in enumerate(zip(SEEDS, actors)):
+            torch.manual_seed(seed + 100)
+            alone = actor(td[k * n:(k + 1) * n].clone())
+            block = out[k * n:(k + 1) * n]
+            for key in (ACTION, (AGENTS, "action_log_prob")):
+                torch.testing.assert_close(block[key], alone[key], rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="cannot be split into 3 runs"):
+        stacked(td[:5].clone())
+
+
+def small_trainers(tmp_path, seeds, world: str = "offroad-3ag", *overrides: str):
+    from marl_vlcm import configs
+    from marl_vlcm.jobs.train import Trainer
+
+    out = []
+    for seed in seeds:
+        node, _ = configs.compose("train", [f"env={world}", f"seed={seed}", f"run_dir={tmp_path / str(seed)}",
+                                            "env.num_envs=8", "frames_per_batch=400", "algorithm.minibatches=2",
+                                            "algorithm.epochs=2", "actor.hidden=[32,32]", "critic.hidden=[32,32]",
+                                            "logger.wandb=false", "eval.episodes=0", *overrides])
+        out.append(Trainer(configs.merged(node, {})))
+    return out
+
+
+@pytest.mark.parametrize("world", ["offroad-3ag", "rware-tiny-2ag"])
+def test_a_stacked_update_is_each_learners_own_update(tmp_path, world: str) -> None:
+    """One update of 3 stacked learners gives each learner's losses, gradient norms, parameters and PopArt
+    statistics of its update alone, to 1e-5 relative (the vmapped matmuls may sum in another order), with
+    every step's gradients clipped."""
+    import copy
+
+    from marl_vlcm.algorithms.seeds import StackedMappo
+
+    # a gradient-norm bound every step exceeds, so that the clipping is each learner's own
+    overrides = ["algorithm.max_grad_norm=0.05"] + (["algorithm.entropy_coef=0"] if world.startswith("offroad") else [])
+    trainers = small_trainers(tmp_path, SEEDS, world, *overrides)
+    batches = []
+    for trainer in trainers:
+        batch = trainer._collect()
+        trainer.learner.advantages(batch)
+        batches.append(batch)
+    stacked = StackedMappo([copy.deepcopy(t.learner) for t in trainers])
+    together = stacked.update(batches, [torch.Generator().manual_seed(s) for s in SEEDS])
+    stacked.sync()
+    for k, (trainer, batch) in enumerate(zip(trainers, batches)):
+        alone = trainer.learner.update(batch, torch.Generator().manual_seed(SEEDS[k]))
+        assert alone.keys() == together[k].keys() and alone["actor_grad_norm"] > 0.05
+        for key, value in alone.items():
+            assert together[k][key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
+        mine = dict(stacked.learners[k].state_dict())
+        for name, tensor in trainer.learner.state_dict().items():
+            torch.testing.assert_close(mine[name], tensor, rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_learners_whose_loss_draws_random_numbers_are_refused(tmp_path) -> None:
+    from marl_vlcm.algorithms.seeds import StackedMappo
+
+    trainers = small_trainers(tmp_path, SEEDS[:2], "offroad-3ag", "algorithm.entropy_coef=0.01")
+    with pytest.raises(ValueError, match="algorithm.entropy_coef=0.01 with TanhNormal actions"):
+        StackedMappo([t.learner for t in trainers])
