@@ -111,8 +111,9 @@ class StackedMappo:
         first = learners[0]
         if first.sequences:
             raise ValueError("stacked learners need a feed-forward actor (actor.rnn=false)")
-        if first.cfg.entropy_coef > 0 and first.actor.module[-1].distribution_class is not torch.distributions.Categorical:
-            raise ValueError(f"algorithm.entropy_coef={first.cfg.entropy_coef} with {first.actor.module[-1].distribution_class.__name__} "
+        distribution = first.actor.module[-1].distribution_class
+        if first.cfg.entropy_coef > 0 and distribution is not torch.distributions.Categorical:
+            raise ValueError(f"algorithm.entropy_coef={first.cfg.entropy_coef} with {distribution.__name__} "
                              "actions: the entropy is then a Monte-Carlo estimate, whose noise stacked learners would "
                              "draw for all runs at once; valid: algorithm.entropy_coef=0 or discrete actions")
         if type(first.critic).minibatch_groups is not Critic.minibatch_groups:
@@ -148,7 +149,8 @@ class StackedMappo:
                         if key in out.keys() and key not in metrics})
         return TensorDict(metrics, [])
 
-    def update(self, batches: Sequence[TensorDictBase], generators: Sequence[torch.Generator]) -> list[dict[str, float]]:
+    def update(self, batches: Sequence[TensorDictBase],
+               generators: Sequence[torch.Generator]) -> list[dict[str, float]]:
         """Each learner's :meth:`Mappo.update` on its batch with its generator, as one; per learner, the mean
         of each loss metric."""
         learners = self.learners

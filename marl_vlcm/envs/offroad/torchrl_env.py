@@ -16,7 +16,6 @@ from marl_vlcm.envs.seeding import EpisodeSeeds, Seed
 from marl_vlcm.keys import AGENTS
 
 
-
 def visual_specs(num_envs: int, n_agents: int, resolution: int, device) -> dict:
     """Specs of the visual keys a world emits for critics that read them (``bev_resolution``)."""
     lead = (num_envs,) if num_envs else ()
