@@ -104,3 +104,42 @@ def test_learners_whose_loss_draws_random_numbers_are_refused(tmp_path) -> None:
     trainers = small_trainers(tmp_path, SEEDS[:2], "offroad-3ag", "algorithm.entropy_coef=0.01")
     with pytest.raises(ValueError, match="algorithm.entropy_coef=0.01 with TanhNormal actions"):
         StackedMappo([t.learner for t in trainers])
+
+
+def train_configs(tmp_path, seeds, *overrides: str):
+    from marl_vlcm import configs
+
+    out = []
+    for seed in seeds:
+        node, _ = configs.compose("train", [
+            "env=offroad-3ag", f"seed={seed}", f"run_dir={tmp_path / f'seed{seed}'}", "env.num_envs=8",
+            "frames_per_batch=400", "total_frames=800", "algorithm.minibatches=2", "algorithm.epochs=2",
+            "algorithm.entropy_coef=0", "actor.hidden=[32,32]", "critic.hidden=[32,32]", "logger.wandb=false",
+            "eval.episodes=2", "eval.sampled=true", "eval.video=false", "env.max_steps=30", *overrides])
+        out.append(configs.merged(node, {}))
+    return out
+
+
+def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
+    """Three seeds trained together: each seed's first iteration (its losses, gradient norms, value quality
+    and episodes) and its parameters after it are its run's alone, to 1e-5 relative; later iterations may part
+    by the floating-point order of the vmapped sums only."""
+    from marl_vlcm.checkpoint import load_checkpoint
+    from marl_vlcm.jobs.train import StackedTrainer, Trainer
+
+    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, "total_frames=400")).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, "total_frames=400")):
+        alone = Trainer(cfg).train()
+        first, mine = alone["curve"][0], together[k]["curve"][0]
+        assert first.keys() == mine.keys()
+        for key in first:
+            if not key.startswith("time/"):
+                assert mine[key] == pytest.approx(first[key], rel=1e-5, abs=1e-6), key
+        ours = load_checkpoint(tmp_path / "together" / f"seed{cfg.seed}" / "checkpoint.pt")
+        theirs = load_checkpoint(tmp_path / "alone" / f"seed{cfg.seed}" / "checkpoint.pt")
+        for name, tensor in theirs["learner"].items():
+            torch.testing.assert_close(ours["learner"][name], tensor, rtol=1e-5, atol=1e-6, msg=name)
+        for i, state in theirs["optimizer"]["state"].items():
+            for key, value in state.items():
+                torch.testing.assert_close(ours["optimizer"]["state"][i][key], value, rtol=1e-5, atol=1e-6)
+        assert torch.equal(ours["torch_rng"], theirs["torch_rng"]) and ours["iteration"] == 1

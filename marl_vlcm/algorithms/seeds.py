@@ -62,19 +62,22 @@ def stacked_parameters(modules: Sequence[torch.nn.Module]) -> TensorDict:
 
 
 class StackedActor(TensorDictModuleBase):
-    """``K`` actors of one architecture acting for a batch of ``K`` equal blocks, block ``k`` for run ``k``.
+    """``K`` actors of one architecture acting for a batch of ``K`` equal blocks, block ``k`` for run ``k``
+    (``params``: their networks' stacked parameters, by default stacked from ``actors``).
 
     The actors' networks run as one, vmapped over their stacked parameters; each block's actions are then
     drawn from its distribution on its run's stream (:class:`SeedStreams`), so that every run's actions are
     the ones its actor alone draws from that stream.
     """
 
-    def __init__(self, actors: Sequence[ProbabilisticActor], streams: SeedStreams) -> None:
+    def __init__(self, actors: Sequence[ProbabilisticActor], streams: SeedStreams,
+                 params: TensorDictBase | None = None) -> None:
         super().__init__()
         if len(actors) != len(streams):
             raise ValueError(f"{len(actors)} actors and {len(streams)} random streams; valid: one stream per actor")
         self.network, self.distribution = actors[0].module[0], actors[0].module[1]
-        self.params = stacked_parameters([actor.module[0] for actor in actors])
+        # the networks' parameters stacked, or stacked ones given (a stacked learner's, trained in place)
+        self.params = stacked_parameters([actor.module[0] for actor in actors]) if params is None else params
         self.streams = streams
         self.in_keys, self.out_keys = list(actors[0].in_keys), list(actors[0].out_keys)
 
@@ -126,16 +129,13 @@ class StackedMappo:
         # categorical's entropy from finite logits is finite, so the stacked loss takes it as it is
         self.loss._get_entropy = _analytic_entropy
         self.params = stacked_parameters([learner.loss for learner in learners])
-        actor = {id(p) for p in first.actor.parameters()}
-        names = dict(first.loss.named_parameters())
-        groups: dict[str, list[torch.Tensor]] = {"actor": [], "critic": []}
-        for key, value in self.params.items(True, True):
-            name = ".".join(key) if isinstance(key, tuple) else key
-            if name in names and value.requires_grad:
-                groups["actor" if id(names[name]) in actor else "critic"].append(value)
-        lrs = [group["lr"] for group in first.optimizer.param_groups]
-        self.groups = [groups["actor"]] + ([groups["critic"]] if groups["critic"] else [])
-        self.optimizer = torch.optim.Adam([{"params": g, "lr": lr} for g, lr in zip(self.groups, lrs)],
+        # the optimizer's groups hold the stacked parameters in the order of one learner's, so that a slice of
+        # its state is that learner's optimizer state (:meth:`write_optimizer_state`)
+        names = {id(p): tuple(name.split(".")) for name, p in first.loss.named_parameters()}
+        self.groups = [[self.params.get(names[id(p)]) for p in group["params"]]
+                       for group in first.optimizer.param_groups]
+        self.optimizer = torch.optim.Adam([{"params": g, "lr": group["lr"]} for g, group
+                                           in zip(self.groups, first.optimizer.param_groups)],
                                           eps=self.cfg.adam_eps, fused=True)
 
     def _losses(self, params: TensorDictBase, minibatch: TensorDictBase) -> TensorDictBase:
@@ -189,6 +189,35 @@ class StackedMappo:
                 g.mul_(scale.view(-1, *(1,) * (g.dim() - 1)))
             norms.append(norm.detach())
         return norms
+
+    def actor_parameters(self) -> TensorDictBase:
+        """The stacked parameters of the actors' networks (what :class:`StackedActor` runs on)."""
+        return self.params["actor_network", "module", "0"]
+
+    def load_optimizer_states(self, states: Sequence[dict]) -> None:
+        """Stack the learners' optimizer states (``state_dict()`` s, all at one step; empty: fresh) into the
+        stacked optimizer's."""
+        if not any(state["state"] for state in states):
+            return
+        steps = {float(state["state"][0]["step"]) for state in states if state["state"]}
+        if len(steps) != 1 or not all(state["state"] for state in states):
+            raise ValueError(f"stacked learners must resume from one optimizer step; got steps {sorted(steps)}")
+        flat = [p for group in self.groups for p in group]
+        for i, param in enumerate(flat):
+            first = states[0]["state"][i]
+            self.optimizer.state[param] = {"step": first["step"].clone(),
+                                           **{key: torch.stack([state["state"][i][key] for state in states])
+                                              for key in ("exp_avg", "exp_avg_sq")}}
+
+    def write_optimizer_state(self, k: int, optimizer: torch.optim.Optimizer) -> None:
+        """Learner ``k``'s slice of the stacked optimizer state, as ``optimizer``'s (the learner's own, whose
+        parameters are in the same order), so that its checkpoint holds it as a run alone would."""
+        for stacked, group in zip(self.groups, optimizer.param_groups):
+            for param, own in zip(stacked, group["params"]):
+                state = self.optimizer.state.get(param)
+                if state:
+                    optimizer.state[own] = {"step": state["step"].clone(),
+                                            **{key: state[key][k].clone() for key in ("exp_avg", "exp_avg_sq")}}
 
     @torch.no_grad()
     def sync(self) -> None:

@@ -242,31 +242,46 @@ class Trainer:
                    unit="frame", unit_scale=True, desc=f"train {cfg.env.name} critic={cfg.critic.name}")
         while self.iteration < self.n_iters:
             metrics = self._iteration()
-            self.history.append(metrics)
-            self.logger.log(metrics, step=metrics["frames"])
+            self._keep(metrics)
             bar.update(cfg.frames_per_batch)
             bar.set_postfix(fps=f"{metrics['time/fps']:.0f}", ret=f"{metrics.get('train/team_return', np.nan):.2f}")
-            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == self.n_iters:
-                self._save()
         bar.close()
         self.collector.shutdown()
         return self._finish()
 
+    def _keep(self, metrics: dict[str, float]) -> None:
+        """An iteration's metrics into the history and the logs, and a checkpoint when one is due."""
+        self.history.append(metrics)
+        self.logger.log(metrics, step=metrics["frames"])
+        if self.iteration % self.cfg.checkpoint_every == 0 or self.iteration == self.n_iters:
+            self._save()
+
     def _iteration(self) -> dict[str, float]:
-        cfg, start = self.cfg, time.perf_counter()
-        batch = self._collect().to(cfg.device)
+        start = time.perf_counter()
+        batch = self._collect().to(self.cfg.device)
         collected = time.perf_counter()
-        self.learner.advantages(batch)
-        valued = time.perf_counter()
-        # the critic's values against the returns this policy realised (episodes ending in the batch)
-        quality = value_quality(batch, cfg.algorithm.gamma) if batch.batch_dims == 2 else {}
-        quality["time/value_quality_s"] = time.perf_counter() - valued
+        quality = self._value(batch)
         valued = time.perf_counter()
         losses = self.learner.update(batch, self.generator)
         self._check_finite(losses)
         if not isinstance(self.collector, Collector):
             self.collector.update_policy_weights_()
-        trained = time.perf_counter()
+        return self._record(batch, losses, quality, start, collected, valued, time.perf_counter())
+
+    def _value(self, batch) -> dict[str, float]:
+        """GAE's values and advantages of a batch, in place, and the critic's values against the returns this
+        policy realised (episodes ending in the batch)."""
+        self.learner.advantages(batch)
+        valued = time.perf_counter()
+        quality = value_quality(batch, self.cfg.algorithm.gamma) if batch.batch_dims == 2 else {}
+        quality["time/value_quality_s"] = time.perf_counter() - valued
+        return quality
+
+    def _record(self, batch, losses: dict[str, float], quality: dict[str, float], start: float, collected: float,
+                valued: float, trained: float) -> dict[str, float]:
+        """One iteration done: its metrics (and an evaluation when one is due), from its batch, losses, value
+        quality and the times its collection, valuation and update ended."""
+        cfg = self.cfg
         self.iteration += 1
         frames = self.iteration * cfg.frames_per_batch
         metrics = {"iteration": self.iteration, "frames": frames, **episode_metrics(batch),
@@ -355,6 +370,85 @@ class Trainer:
         self.logger.log_artifact(self.run_dir / CHECKPOINT, "model")
         self.logger.close()
         return summary
+
+
+class StackedTrainer:
+    """Runs of one config but their seeds, trained in one process, each as it would be alone.
+
+    Each seed has its :class:`Trainer`, built as alone (its modules initialised from its seed), which holds
+    what is per run: its history, logs, evaluation, checkpoints and summary. What costs per call is done for
+    all at once: one env holds every run's copies (a block per run, each seeded as the run's own env,
+    :mod:`marl_vlcm.envs.seeding`), the actors act together (:class:`StackedActor`) and the updates are one
+    (:class:`StackedMappo`). Random numbers are drawn on each run's own stream (:class:`SeedStreams`).
+    """
+
+    def __init__(self, cfgs: list[TrainConfig]) -> None:
+        from marl_vlcm.algorithms.seeds import SeedStreams, StackedActor, StackedMappo
+
+        self.trainers, states = [], []
+        for cfg in cfgs:
+            trainer = Trainer(cfg)
+            states.append(torch.get_rng_state())  # where the run alone begins its first rollout
+            if not isinstance(trainer.collector, Collector):
+                raise ValueError("runs of several seeds in one process collect in it: collector.backend=local "
+                                 f"with collector.workers=1 (got {cfg.collector.backend}, {cfg.collector.workers})")
+            trainer.collector.shutdown()
+            self.trainers.append(trainer)
+        first = self.trainers[0]
+        self.learner = StackedMappo([t.learner for t in self.trainers])
+        self.learner.load_optimizer_states([t.learner.optimizer.state_dict() for t in self.trainers])
+        cfg = first.cfg
+        self.n_envs = cfg.env.num_envs
+        env = make_train_env(cfg.env.name, len(cfgs) * self.n_envs, seed=[c.seed for c in cfgs],
+                             **first.collect_kwargs)
+        self.actor = StackedActor([t.actor for t in self.trainers], SeedStreams(states),
+                                  params=self.learner.actor_parameters())
+        add_actor_inputs(env, first.actor)
+        streams = self.actor.streams
+        self.actor.streams = SeedStreams(states)  # what building the collector draws is no run's
+        self.collector = make_collector(cfg.collector, lambda: env, self.actor, len(cfgs) * cfg.frames_per_batch,
+                                        device=cfg.device, env=env)
+        self.actor.streams = streams
+
+    def train(self) -> list[dict[str, Any]]:
+        """Run every seed's remaining iterations; returns their summaries."""
+        first = self.trainers[0]
+        bar = tqdm(total=first.n_iters * first.cfg.frames_per_batch * len(self.trainers),
+                   initial=first.iteration * first.cfg.frames_per_batch * len(self.trainers), unit="frame",
+                   unit_scale=True, desc=f"train {first.cfg.env.name} critic={first.cfg.critic.name} "
+                                         f"x{len(self.trainers)} seeds")
+        while first.iteration < first.n_iters:
+            runs = self._iteration()
+            bar.update(first.cfg.frames_per_batch * len(self.trainers))
+            bar.set_postfix(fps=f"{len(runs) * runs[0]['time/fps']:.0f}")
+        bar.close()
+        self.collector.shutdown()
+        return [trainer._finish() for trainer in self.trainers]
+
+    def _iteration(self) -> list[dict[str, float]]:
+        start, trainers, n = time.perf_counter(), self.trainers, self.n_envs
+        iteration = trainers[0].iteration
+        with torch_threads(trainers[0].cfg.collector.threads):
+            # each block from (its seed, the iteration), as each run alone seeds its batch
+            self.collector.set_seed([t.cfg.seed * 1_000_003 + iteration for t in trainers], static_seed=True)
+            batch = self.collector.rollout().clone()
+        batches = [batch[k * n:(k + 1) * n] for k in range(len(trainers))]
+        collected = time.perf_counter()
+        qualities = [trainer._value(b) for trainer, b in zip(trainers, batches)]
+        valued = time.perf_counter()
+        losses = self.learner.update(batches, [t.generator for t in trainers])
+        for trainer, run_losses in zip(trainers, losses):
+            trainer._check_finite(run_losses)
+        self.learner.sync()
+        trained = time.perf_counter()
+        out = []
+        for k, trainer in enumerate(trainers):
+            with self.actor.streams.run(k):
+                metrics = trainer._record(batches[k], losses[k], qualities[k], start, collected, valued, trained)
+                self.learner.write_optimizer_state(k, trainer.learner.optimizer)
+                trainer._keep(metrics)
+            out.append(metrics)
+        return out
 
 
 def finite_or_none(value: float | None) -> float | None:
