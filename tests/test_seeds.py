@@ -79,14 +79,15 @@ def test_a_stacked_update_is_each_learners_own_update(tmp_path, world: str) -> N
 
     # a gradient-norm bound every step exceeds, so that the clipping is each learner's own
     overrides = ["algorithm.max_grad_norm=0.05"] + (["algorithm.entropy_coef=0"] if world.startswith("offroad") else [])
-    trainers = small_trainers(tmp_path, SEEDS, world, *overrides)
+    trainers = small_trainers(tmp_path / "alone", SEEDS, world, *overrides)
+    twins = small_trainers(tmp_path / "together", SEEDS, world, *overrides)  # the same learners, built again
     batches = []
     for trainer in trainers:
         batch = trainer._collect()
         trainer.learner.advantages(batch)
         batches.append(batch)
-    stacked = StackedMappo([copy.deepcopy(t.learner) for t in trainers])
-    together = stacked.update(batches, [torch.Generator().manual_seed(s) for s in SEEDS])
+    stacked = StackedMappo([t.learner for t in twins])
+    together = stacked.update([b.clone() for b in batches], [torch.Generator().manual_seed(s) for s in SEEDS])
     stacked.sync()
     for k, (trainer, batch) in enumerate(zip(trainers, batches)):
         alone = trainer.learner.update(batch, torch.Generator().manual_seed(SEEDS[k]))
@@ -121,25 +122,27 @@ def train_configs(tmp_path, seeds, *overrides: str):
 
 
 def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
-    """Three seeds trained together: each seed's first iteration (its losses, gradient norms, value quality
-    and episodes) and its parameters after it are its run's alone, to 1e-5 relative; later iterations may part
-    by the floating-point order of the vmapped sums only."""
+    """Three seeds trained together for two iterations: each seed's first iteration (its losses, gradient norms,
+    value quality and episodes), its parameters and optimizer state after it are its run's alone, to 1e-5
+    relative (later iterations may part by the floating-point order of the vmapped sums only), and its random
+    stream is its run's exactly, through the evaluation (of sampled actions too) that ends the run."""
     from marl_vlcm.checkpoint import load_checkpoint
     from marl_vlcm.jobs.train import StackedTrainer, Trainer
 
-    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, "total_frames=400")).train()
-    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, "total_frames=400")):
+    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, "keep_checkpoints=true", "checkpoint_every=1")).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, "keep_checkpoints=true", "checkpoint_every=1")):
         alone = Trainer(cfg).train()
         first, mine = alone["curve"][0], together[k]["curve"][0]
-        assert first.keys() == mine.keys()
+        assert first.keys() == mine.keys() and len(together[k]["curve"]) == 2
         for key in first:
             if not key.startswith("time/"):
                 assert mine[key] == pytest.approx(first[key], rel=1e-5, abs=1e-6), key
-        ours = load_checkpoint(tmp_path / "together" / f"seed{cfg.seed}" / "checkpoint.pt")
-        theirs = load_checkpoint(tmp_path / "alone" / f"seed{cfg.seed}" / "checkpoint.pt")
+        runs = [tmp_path / side / f"seed{cfg.seed}" / "checkpoints" for side in ("together", "alone")]
+        ours, theirs = (load_checkpoint(run / "frames_0000000400.pt") for run in runs)
         for name, tensor in theirs["learner"].items():
             torch.testing.assert_close(ours["learner"][name], tensor, rtol=1e-5, atol=1e-6, msg=name)
         for i, state in theirs["optimizer"]["state"].items():
             for key, value in state.items():
                 torch.testing.assert_close(ours["optimizer"]["state"][i][key], value, rtol=1e-5, atol=1e-6)
-        assert torch.equal(ours["torch_rng"], theirs["torch_rng"]) and ours["iteration"] == 1
+        ours, theirs = (load_checkpoint(run / "frames_0000000800.pt") for run in runs)
+        assert torch.equal(ours["torch_rng"], theirs["torch_rng"]) and ours["iteration"] == 2

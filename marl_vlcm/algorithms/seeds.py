@@ -90,7 +90,9 @@ class StackedActor(TensorDictModuleBase):
         if tensordict.shape[0] % runs:
             raise ValueError(f"a batch of {tensordict.shape[0]} cannot be split into {runs} runs' blocks")
         blocks = tensordict.select(*self.network.in_keys).reshape(runs, -1, *tensordict.shape[1:])
-        blocks = torch.vmap(self._network, (0, 0))(self.params, blocks)
+        # detached: acting needs no gradient, and a detached copy is not part of a stacked learner's locked
+        # parameters, which to_module could not restore
+        blocks = torch.vmap(self._network, (0, 0))(self.params.detach(), blocks)
         drawn = []
         for k in range(runs):
             with self.streams.run(k):
