@@ -73,7 +73,6 @@ def test_a_stacked_update_is_each_learners_own_update(tmp_path, world: str) -> N
     """One update of 3 stacked learners gives each learner's losses, gradient norms, parameters and PopArt
     statistics of its update alone, to 1e-5 relative (the vmapped matmuls may sum in another order), with
     every step's gradients clipped."""
-    import copy
 
     from marl_vlcm.algorithms.seeds import StackedMappo
 
