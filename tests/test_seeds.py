@@ -128,8 +128,9 @@ def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
     from marl_vlcm.checkpoint import load_checkpoint
     from marl_vlcm.jobs.train import StackedTrainer, Trainer
 
-    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, "keep_checkpoints=true", "checkpoint_every=1")).train()
-    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, "keep_checkpoints=true", "checkpoint_every=1")):
+    kept = ("keep_checkpoints=true", "checkpoint_every=1")
+    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, *kept)).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, *kept)):
         alone = Trainer(cfg).train()
         first, mine = alone["curve"][0], together[k]["curve"][0]
         assert first.keys() == mine.keys() and len(together[k]["curve"]) == 2
