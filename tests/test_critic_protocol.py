@@ -5,6 +5,7 @@ runners at tiny scale (slow)."""
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 from pathlib import Path
 
@@ -149,7 +150,8 @@ def test_protocol_variants_pair_clip_by_clip(tmp_path: Path) -> None:
 
 def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
     """``variant_recipe=td reference_recipe=mc``: TD against MC runs of the same tag, labelled by recipe (on the
-    command line: the job writes no config of its own, its results name the command)."""
+    command line: the job writes no config of its own, its results name the command); the reference runs are
+    kept ones, their predictions compressed."""
     rng = np.random.default_rng(1)
     episode = np.repeat(np.arange(30), 4)
     truth = rng.normal(0, 1, 30)[episode]
@@ -157,8 +159,11 @@ def test_protocol_variants_pairs_two_recipes_of_one_tag(tmp_path: Path) -> None:
         for seed in (0, 1):
             run = tmp_path / "runs-causal" / variants.run_name("t", recipe, "off", seed)
             (run / "evaluation").mkdir(parents=True)
-            write_predictions(run / "evaluation" / "predictions.csv", truth, truth + rng.normal(0, noise, truth.size),
-                              episode)
+            path = Path(write_predictions(run / "evaluation" / "predictions.csv", truth,
+                                          truth + rng.normal(0, noise, truth.size), episode))
+            if recipe == "mc":  # as keep-runs stores a kept run's
+                path.with_name(path.name + ".gz").write_bytes(gzip.compress(path.read_bytes()))
+                path.unlink()
             (run / "summary.json").write_text(json.dumps({"steps": 10}))
     cli.main(["protocol-variants", f"root={tmp_path}", "variant=t", "reference=t", "variant_recipe=td",
               "reference_recipe=mc", "seeds=[0,1]", "bootstrap_resamples=200", f"out={tmp_path / 'out'}"])

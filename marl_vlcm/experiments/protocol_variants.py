@@ -88,7 +88,7 @@ def variant_predictions(runs: Path, tag: str, recipe: str, hint: str, seeds: lis
     out = []
     for seed in seeds:
         path = runs / run_name(tag, recipe, hint, seed) / "evaluation" / "predictions.csv"
-        if not path.exists():
+        if not path.exists() and not path.with_name(path.name + ".gz").exists():  # a kept run's is compressed
             raise SystemExit(f"{path} does not exist: run marl-vlcm critic-protocol tag={tag} first")
         out.append(read_predictions(str(path)))
     return out
