@@ -69,6 +69,27 @@ def _config_file(flags: list[str]) -> Path | None:
     return (Path(given["dir"]) / f"{given['name'].removesuffix('.yaml')}.yaml").resolve()
 
 
+def _write_run_files(job: str, node, name: str, started_from: Path | None, several: bool) -> None:
+    """A run's ``config.yaml`` (unless it was started from it) and ``overrides.yaml`` (Hydra's own, as on the
+    command line; for one of ``several`` seeds' runs, as that seed's own command would have them)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    from marl_vlcm import configs
+    from marl_vlcm.io import atomic_path
+
+    run_dir = Path(node.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if started_from is None or started_from != (run_dir / name).resolve():
+        configs.write(run_dir / name, job, node, HydraConfig.get().runtime.choices)
+    overrides = list(HydraConfig.get().overrides.task)
+    if several:
+        overrides = [o for o in overrides if not o.lstrip("+~").startswith(("seeds=", "seed="))]
+        overrides.append(f"seed={node.seed}")
+    with atomic_path(run_dir / name.replace("config.yaml", "overrides.yaml")) as tmp:
+        tmp.write_text(OmegaConf.to_yaml(overrides))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Dispatch to a job; unknown jobs exit with the list of valid ones."""
     argv = sys.argv[1:] if argv is None else argv
@@ -81,10 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     if job in POSITIONAL and overrides and "=" not in overrides[0] and not overrides[0].startswith("-"):
         overrides = [f"{POSITIONAL[job]}={overrides[0]}", *overrides[1:]]
     import hydra
-    from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    from marl_vlcm import configs
     from marl_vlcm.io import atomic_path
     from marl_vlcm.plugins import load_plugins
     from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir, config_name
@@ -98,31 +117,37 @@ def main(argv: list[str] | None = None) -> None:
     # such as ``compare critics=[...]``.
     @hydra.main(version_base="1.3", config_path=PRESETS, config_name=job)
     def _entry(cfg) -> None:
+        # the runs the command asks for: one, or (``train seeds=[...]``) one per seed, each in its own folder
+        runs = module.expand(cfg) if hasattr(module, "expand") else [cfg]
         # validate before writing anything: a rejected command must not overwrite a run's config.yaml
-        job_cfg = OmegaConf.to_object(cfg)
-        if hasattr(module, "validate"):
-            module.validate(job_cfg)
-        if job in OWNING_JOBS:  # another job's outputs, or a run that neither resume nor overwrite asks for
-            check_run_dir(job, cfg.run_dir, resume=bool(getattr(job_cfg, "resume", False)),
-                          overwrite=bool(getattr(job_cfg, "overwrite", False)))
+        job_cfgs = [OmegaConf.to_object(node) for node in runs]
+        for node, job_cfg in zip(runs, job_cfgs):
+            if hasattr(module, "validate"):
+                module.validate(job_cfg)
+            if job in OWNING_JOBS:  # another job's outputs, or a run that neither resume nor overwrite asks for
+                check_run_dir(job, node.run_dir, resume=bool(getattr(job_cfg, "resume", False)),
+                              overwrite=bool(getattr(job_cfg, "overwrite", False)))
+        if len(runs) > 1:
+            module.check_stacked(job_cfgs)
         # a job's hold on its folders (a second collect into one is refused), taken before anything is written
-        with module.hold(job_cfg) if hasattr(module, "hold") else contextlib.nullcontext():
+        with module.hold(job_cfgs[0]) if hasattr(module, "hold") else contextlib.nullcontext():
             if "run_dir" not in cfg:  # a research job of the wing: its results record its settings (see JOBS)
-                module.run(job_cfg)
+                module.run(job_cfgs[0])
                 return
-            name = config_name(job, cfg.run_dir)  # another job's config.yaml stays as it is
-            Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-            if started_from is None or started_from != (Path(cfg.run_dir) / name).resolve():
-                configs.write(Path(cfg.run_dir) / name, job, cfg, HydraConfig.get().runtime.choices)
-            overrides_name = name.replace("config.yaml", "overrides.yaml")
-            with atomic_path(Path(cfg.run_dir) / overrides_name) as tmp:  # Hydra's own, as on the command line
-                tmp.write_text(OmegaConf.to_yaml(list(HydraConfig.get().overrides.task)))
-            module.run(job_cfg)
+            names = [config_name(job, node.run_dir) for node in runs]  # another job's config.yaml stays as it is
+            for node, name in zip(runs, names):
+                _write_run_files(job, node, name, started_from, several=len(runs) > 1)
+            if len(runs) > 1:
+                module.run_together(job_cfgs)
+            else:
+                module.run(job_cfgs[0])
             if job in CODE_RECORDED:  # the modules this run imported, by which a grid decides its reuse
                 from marl_vlcm.provenance import code_record
 
-                with atomic_path(Path(cfg.run_dir) / name.replace("config.yaml", "code.json")) as tmp:
-                    tmp.write_text(json.dumps(code_record(), indent=1))
+                record = json.dumps(code_record(), indent=1)
+                for node, name in zip(runs, names):
+                    with atomic_path(Path(node.run_dir) / name.replace("config.yaml", "code.json")) as tmp:
+                        tmp.write_text(record)
 
     flags, overrides = _split_flags(overrides)
     # a child started from its run's config file (``-cd RUN_DIR -cn config``, :mod:`marl_vlcm.configs`) keeps it

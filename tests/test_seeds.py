@@ -146,3 +146,43 @@ def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
                 torch.testing.assert_close(ours["optimizer"]["state"][i][key], value, rtol=1e-5, atol=1e-6)
         ours, theirs = (load_checkpoint(run / "frames_0000000800.pt") for run in runs)
         assert torch.equal(ours["torch_rng"], theirs["torch_rng"]) and ours["iteration"] == 2
+
+
+def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, monkeypatch, capsys) -> None:
+    """``marl-vlcm train seeds=[1,2]``: one folder per seed, each with the config, overrides, code record,
+    summary and checkpoint of ``train seed=<it>``; a repeated seed, one folder for several seeds and settings
+    that do not stack are refused before anything is written."""
+    from omegaconf import OmegaConf
+
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+
+    from conftest import TINY_TRAIN, fails
+
+    monkeypatch.chdir(tmp_path)
+    args = [*TINY_TRAIN, "algorithm.entropy_coef=0", "run_dir=runs/s${seed}"]
+    cli.main(["train", "seeds=[1,2]", *args])
+    for seed in (1, 2):
+        run = tmp_path / "runs" / f"s{seed}"
+        config = OmegaConf.load(run / "config.yaml")
+        assert (config.seed, list(config.seeds)) == (seed, [])
+        assert OmegaConf.load(run / "overrides.yaml")[-1] == f"seed={seed}"
+        assert "seeds=[1,2]" not in OmegaConf.load(run / "overrides.yaml")
+        assert (run / "code.json").is_file() and (run / "summary.json").is_file()
+        assert load_checkpoint(run / "checkpoint.pt")["config"]["seed"] == seed
+    # stopped after one iteration and resumed: every seed's run is the one trained through
+    half = [a for a in args if not a.startswith("total_frames=")]
+    cli.main(["train", "seeds=[1,2]", *half, "total_frames=80", "run_dir=runs/r${seed}"])
+    cli.main(["train", "seeds=[1,2]", *half, "total_frames=160", "run_dir=runs/r${seed}", "resume=true"])
+    for seed in (1, 2):
+        through, resumed = (load_checkpoint(tmp_path / "runs" / f"{p}{seed}" / "checkpoint.pt") for p in "sr")
+        assert torch.equal(resumed["torch_rng"], through["torch_rng"]) and resumed["history"][-1]["frames"] == 160
+        for name, tensor in through["learner"].items():
+            assert torch.equal(resumed["learner"][name], tensor), name
+        for i, state in through["optimizer"]["state"].items():
+            assert all(torch.equal(resumed["optimizer"]["state"][i][k], v) for k, v in state.items())
+    for bad, pattern in ((["seeds=[1,1]"], "repeats a seed"), (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
+                         (["seeds=[3,4]", "actor.rnn=true"], "actor.rnn=true"),
+                         (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1")):
+        fails(["train", *args, *bad], capsys, pattern)
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1", "r2", "s1", "s2"]

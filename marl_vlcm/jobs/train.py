@@ -482,6 +482,55 @@ def episode_metrics(batch) -> dict[str, float]:
     return metrics
 
 
+def expand(cfg):
+    """The runs a train config asks for, as config nodes: with ``seeds``, one per seed (its ``seed`` set, so
+    that its ``run_dir`` resolves with it, and no seed list); else the config itself. Refuses a seed list that
+    repeats a seed, or settings that runs in one process cannot share, before any work."""
+    from omegaconf import OmegaConf
+
+    seeds = list(cfg.seeds)
+    if not seeds:
+        return [cfg]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds={seeds} repeats a seed; valid: distinct seeds")
+    runs = []
+    for seed in seeds:
+        node = cfg.copy()
+        node.seed, node.seeds = seed, []
+        runs.append(node)
+    dirs = [OmegaConf.to_container(node, resolve=True)["run_dir"] for node in runs]
+    if len(set(dirs)) != len(dirs):
+        raise ValueError(f"seeds={seeds}: run_dir={cfg.run_dir!r} names one folder for several seeds; valid: a "
+                         "run_dir with ${seed} in it (the default has)")
+    return runs
+
+
+def check_stacked(cfgs: list[TrainConfig]) -> None:
+    """Refuse, naming the setting, runs that one process cannot train together (:class:`StackedTrainer`)."""
+    cfg = cfgs[0]
+    if cfg.collector.backend != "local" or cfg.collector.workers != 1:
+        raise ValueError("seeds=[...] trains in this process: valid with collector.backend=local and "
+                         f"collector.workers=1 (got {cfg.collector.backend}, {cfg.collector.workers})")
+    if cfg.actor.rnn:
+        raise ValueError("seeds=[...] stacks feed-forward actors; with actor.rnn=true train one seed per process")
+    if cfg.env.backend != "batched" or cfg.env.name.startswith("vmas/"):
+        raise ValueError(f"seeds=[...] seeds blocks of one batched marl-vlcm world; env={cfg.env.name} with "
+                         f"env.backend={cfg.env.backend} takes one seed: train one seed per process")
+    if cfg.critic.name not in STACKED_CRITICS:
+        raise ValueError(f"seeds=[...] with critic={cfg.critic.name}: valid critics {', '.join(STACKED_CRITICS)}; "
+                         "train one seed per process")
+
+
+# critics whose learners stack (they value states one by one): every MLP critic, pretrained or not, in any mode
+STACKED_CRITICS = ("mlp",)
+
+
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; returns its summary."""
     return Trainer(cfg).train()
+
+
+def run_together(cfgs: list[TrainConfig]) -> list[dict[str, Any]]:
+    """Train (or resume) the runs of several seeds in one process; returns their summaries."""
+    check_stacked(cfgs)
+    return StackedTrainer(cfgs).train()
