@@ -16,6 +16,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,14 +32,14 @@ PRESETS = {"offroad": ["env=offroad-3ag", "preset=offroad"]}
 def run(args: list[str], threads: int) -> tuple[float, float]:
     """A ``marl-vlcm train`` subprocess: its wall-clock (s) and its peak resident memory (MiB)."""
     start = time.perf_counter()
-    child = subprocess.Popen([sys.executable, "-m", "marl_vlcm.cli", "train", *args], cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    _, status, usage = os.wait4(child.pid, 0)  # this child's own resource use (its peak memory, KiB)
-    wall = time.perf_counter() - start
-    child.returncode = os.waitstatus_to_exitcode(status)
-    if child.returncode:
-        raise RuntimeError(f"marl-vlcm train {' '.join(args)} failed: {child.stderr.read().decode()[-2000:]}")
+    with tempfile.TemporaryFile() as log:  # a file, not a pipe: the child's progress bars would fill a pipe
+        child = subprocess.Popen([sys.executable, "-m", "marl_vlcm.cli", "train", *args], cwd=ROOT,
+                                 stdout=log, stderr=log, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+        _, status, usage = os.wait4(child.pid, 0)  # this child's own resource use (its peak memory, KiB)
+        wall = time.perf_counter() - start
+        if os.waitstatus_to_exitcode(status):
+            log.seek(0)
+            raise RuntimeError(f"marl-vlcm train {' '.join(args)} failed: {log.read().decode()[-2000:]}")
     return wall, usage.ru_maxrss / 1024
 
 
