@@ -90,6 +90,18 @@ def _write_run_files(job: str, node, name: str, started_from: Path | None, sever
         tmp.write_text(OmegaConf.to_yaml(overrides))
 
 
+def _record_code(runs: list) -> None:
+    """Each finished run's ``code.json`` (``runs``: its config node and config file name), the modules this
+    process imported (:mod:`marl_vlcm.provenance`)."""
+    from marl_vlcm.io import atomic_path
+    from marl_vlcm.provenance import code_record
+
+    record = json.dumps(code_record(), indent=1)
+    for node, name in runs:
+        with atomic_path(Path(node.run_dir) / name.replace("config.yaml", "code.json")) as tmp:
+            tmp.write_text(record)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Dispatch to a job; unknown jobs exit with the list of valid ones."""
     argv = sys.argv[1:] if argv is None else argv
@@ -104,7 +116,6 @@ def main(argv: list[str] | None = None) -> None:
     import hydra
     from omegaconf import OmegaConf
 
-    from marl_vlcm.io import atomic_path
     from marl_vlcm.plugins import load_plugins
     from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir, config_name
 
@@ -137,17 +148,16 @@ def main(argv: list[str] | None = None) -> None:
             names = [config_name(job, node.run_dir) for node in runs]  # another job's config.yaml stays as it is
             for node, name in zip(runs, names):
                 _write_run_files(job, node, name, started_from, several=len(runs) > 1)
+            failed = {}  # of seeds trained together: those that stopped on non-finite values (the others finished)
             if len(runs) > 1:
-                module.run_together(job_cfgs)
+                failed = module.run_together(job_cfgs)
             else:
                 module.run(job_cfgs[0])
-            if job in CODE_RECORDED:  # the modules this run imported, by which a grid decides its reuse
-                from marl_vlcm.provenance import code_record
-
-                record = json.dumps(code_record(), indent=1)
-                for node, name in zip(runs, names):
-                    with atomic_path(Path(node.run_dir) / name.replace("config.yaml", "code.json")) as tmp:
-                        tmp.write_text(record)
+            if job in CODE_RECORDED:  # the modules these runs imported, by which a grid decides their reuse
+                _record_code([(node, name) for node, name in zip(runs, names)
+                              if len(runs) == 1 or node.seed not in failed])
+            if failed:
+                raise FloatingPointError("; ".join(f"seed {seed}: {error}" for seed, error in failed.items()))
 
     flags, overrides = _split_flags(overrides)
     # a child started from its run's config file (``-cd RUN_DIR -cn config``, :mod:`marl_vlcm.configs`) keeps it

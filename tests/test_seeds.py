@@ -186,3 +186,23 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
                          (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1")):
         fails(["train", *args, *bad], capsys, pattern)
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1", "r2", "s1", "s2"]
+
+
+def test_a_seed_whose_values_go_non_finite_stops_and_the_others_go_on(tmp_path) -> None:
+    """A seed whose actor is broken (its weights NaN) stops at its first update with the error its run alone
+    gives, writing nothing more; the other seeds finish, each as its run alone."""
+    from marl_vlcm.jobs.train import StackedTrainer, Trainer
+
+    stacked = StackedTrainer(train_configs(tmp_path / "together", SEEDS))
+    with torch.no_grad():
+        for value in stacked.learner.actor_parameters().values(True, True):
+            value[1].fill_(float("nan"))
+    summaries = stacked.train()
+    assert list(stacked.failed) == [SEEDS[1]] and "non-finite values at iteration 1" in stacked.failed[SEEDS[1]]
+    assert not (tmp_path / "together" / f"seed{SEEDS[1]}" / "summary.json").exists()
+    assert [s["seed"] for s in summaries] == [SEEDS[0], SEEDS[2]]
+    for summary in summaries:
+        alone = Trainer(train_configs(tmp_path / "alone", [summary["seed"]])[0]).train()
+        assert summary["curve"][0]["train/loss_critic"] == pytest.approx(alone["curve"][0]["train/loss_critic"],
+                                                                         rel=1e-5)
+        assert len(summary["curve"]) == 2

@@ -383,9 +383,10 @@ class StackedTrainer:
     """
 
     def __init__(self, cfgs: list[TrainConfig]) -> None:
-        from marl_vlcm.algorithms.seeds import SeedStreams, StackedActor, StackedMappo
+        from marl_vlcm.algorithms.seeds import SeedStreams
 
         self.trainers, states = [], []
+        self.failed: dict[int, str] = {}  # seed -> why it stopped
         for cfg in cfgs:
             trainer = Trainer(cfg)
             states.append(torch.get_rng_state())  # where the run alone begins its first rollout
@@ -394,21 +395,30 @@ class StackedTrainer:
                                  f"with collector.workers=1 (got {cfg.collector.backend}, {cfg.collector.workers})")
             trainer.collector.shutdown()
             self.trainers.append(trainer)
-        first = self.trainers[0]
-        self.learner = StackedMappo([t.learner for t in self.trainers])
-        self.learner.load_optimizer_states([t.learner.optimizer.state_dict() for t in self.trainers])
+        iterations = {t.cfg.seed: t.iteration for t in self.trainers}
+        if len(set(iterations.values())) > 1:
+            raise ValueError(f"the seeds' checkpoints are at different iterations ({iterations}); valid: seeds that "
+                             "resume from one iteration (resume the others alone)")
+        self._stack(SeedStreams(states))
+
+    def _stack(self, streams) -> None:
+        """Stack the trainers' learners, actors and envs (again after a seed stopped): the learners from their
+        modules and optimizer states, the actors on ``streams``."""
+        from marl_vlcm.algorithms.seeds import SeedStreams, StackedActor, StackedMappo
+
+        trainers, first = self.trainers, self.trainers[0]
+        self.learner = StackedMappo([t.learner for t in trainers])
+        self.learner.load_optimizer_states([t.learner.optimizer.state_dict() for t in trainers])
         cfg = first.cfg
         self.n_envs = cfg.env.num_envs
-        env = make_train_env(cfg.env.name, len(cfgs) * self.n_envs, seed=[c.seed for c in cfgs],
+        env = make_train_env(cfg.env.name, len(trainers) * self.n_envs, seed=[t.cfg.seed for t in trainers],
                              **first.collect_kwargs)
-        self.actor = StackedActor([t.actor for t in self.trainers], SeedStreams(states),
+        self.actor = StackedActor([t.actor for t in trainers], SeedStreams(streams.states),
                                   params=self.learner.actor_parameters())
         add_actor_inputs(env, first.actor)
-        streams = self.actor.streams
-        self.actor.streams = SeedStreams(states)  # what building the collector draws is no run's
-        self.collector = make_collector(cfg.collector, lambda: env, self.actor, len(cfgs) * cfg.frames_per_batch,
+        self.collector = make_collector(cfg.collector, lambda: env, self.actor, len(trainers) * cfg.frames_per_batch,
                                         device=cfg.device, env=env)
-        self.actor.streams = streams
+        self.actor.streams = streams  # what building the collector drew was no run's
 
     def train(self) -> list[dict[str, Any]]:
         """Run every seed's remaining iterations; returns their summaries."""
@@ -417,10 +427,11 @@ class StackedTrainer:
                    initial=first.iteration * first.cfg.frames_per_batch * len(self.trainers), unit="frame",
                    unit_scale=True, desc=f"train {first.cfg.env.name} critic={first.cfg.critic.name} "
                                          f"x{len(self.trainers)} seeds")
-        while first.iteration < first.n_iters:
+        while self.trainers and self.trainers[0].iteration < first.n_iters:
             runs = self._iteration()
-            bar.update(first.cfg.frames_per_batch * len(self.trainers))
-            bar.set_postfix(fps=f"{len(runs) * runs[0]['time/fps']:.0f}")
+            bar.update(first.cfg.frames_per_batch * len(runs))
+            if runs:
+                bar.set_postfix(fps=f"{len(runs) * runs[0]['time/fps']:.0f}")
         bar.close()
         self.collector.shutdown()
         return [trainer._finish() for trainer in self.trainers]
@@ -437,17 +448,33 @@ class StackedTrainer:
         qualities = [trainer._value(b) for trainer, b in zip(trainers, batches)]
         valued = time.perf_counter()
         losses = self.learner.update(batches, [t.generator for t in trainers])
-        for trainer, run_losses in zip(trainers, losses):
-            trainer._check_finite(run_losses)
+        stopped = []
+        for k, (trainer, run_losses) in enumerate(zip(trainers, losses)):
+            try:
+                trainer._check_finite(run_losses)
+            except FloatingPointError as error:  # this seed stops, as its run alone would; the others go on
+                self.failed[trainer.cfg.seed] = str(error)
+                print(f"seed {trainer.cfg.seed} stopped: {error}", flush=True)
+                stopped.append(k)
         self.learner.sync()
         trained = time.perf_counter()
         out = []
         for k, trainer in enumerate(trainers):
+            if k in stopped:
+                continue
             with self.actor.streams.run(k):
                 metrics = trainer._record(batches[k], losses[k], qualities[k], start, collected, valued, trained)
                 self.learner.write_optimizer_state(k, trainer.learner.optimizer)
                 trainer._keep(metrics)
             out.append(metrics)
+        if stopped:
+            from marl_vlcm.algorithms.seeds import SeedStreams
+
+            streams = SeedStreams([s for k, s in enumerate(self.actor.streams.states) if k not in stopped])
+            self.collector.shutdown()
+            self.trainers = [t for k, t in enumerate(trainers) if k not in stopped]
+            if self.trainers:
+                self._stack(streams)
         return out
 
 
@@ -530,7 +557,10 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
     return Trainer(cfg).train()
 
 
-def run_together(cfgs: list[TrainConfig]) -> list[dict[str, Any]]:
-    """Train (or resume) the runs of several seeds in one process; returns their summaries."""
+def run_together(cfgs: list[TrainConfig]) -> dict[int, str]:
+    """Train (or resume) the runs of several seeds in one process; returns the seeds that stopped on
+    non-finite values, each with its error (the others finished)."""
     check_stacked(cfgs)
-    return StackedTrainer(cfgs).train()
+    trainer = StackedTrainer(cfgs)
+    trainer.train()
+    return trainer.failed
