@@ -87,6 +87,29 @@ def _episodes(directory: Path) -> list:
     return [episode for _, episode in dataset.episodes()]
 
 
+def test_relabelled_clips_carry_another_constraints_prompt_and_exact_returns(lang_data: Path) -> None:
+    """``relabel=true``: each clip takes a constraint of its family but the excluded one, with its prompt and
+    its exact return; only a clip that keeps the episode's own constraint keeps its level."""
+    from marl_vlcm.data import ClipConfig
+    from marl_vlcm.data.clips import episode_clips
+    from marl_vlcm.data.counterfactual import clip_return, constraint_family, prompt_under
+
+    cfg = ClipConfig(convention="causal", frames=False, bootstrap=False, clips_per_episode=14, relabel=True,
+                     relabel_exclude=["keep_out_west"], gamma=GAMMA)
+    drawn = set()
+    for episode in _episodes(lang_data / "keep-north"):
+        prompts = {prompt_under(episode, c): c for c in constraint_family(episode)}
+        for clip in episode_clips(episode, cfg, anchor_seed=1):
+            constraint = prompts[clip["prompt"]]
+            drawn.add(constraint)
+            assert float(clip["mc_return"]) == pytest.approx(clip_return(episode, int(clip["anchor"]), constraint,
+                                                                         GAMMA), abs=1e-4)
+            assert (clip["level"] == episode.meta["level"]) == (constraint == "keep_out_north")
+    assert "keep_out_west" not in drawn and len(drawn) >= 4
+    plain = episode_clips(episode, ClipConfig(convention="causal", frames=False, bootstrap=False, gamma=GAMMA), 1)
+    assert {clip["prompt"] for clip in plain} == {episode.meta["prompt"]}
+
+
 def test_shards_store_rewards_decomposed_by_constraint_exactly(lang_data: Path) -> None:
     """Replaying an episode's actions in the same world under each other constraint earns exactly the
     counterfactual rewards the shard's decomposition gives (the trajectory does not depend on it)."""

@@ -49,6 +49,13 @@ import torch
 import torch.nn.functional as F
 from tensordict import NonTensorStack, TensorDict
 
+from marl_vlcm.data.counterfactual import (
+    constraint_family,
+    discounted_returns_under,
+    has_reward_terms,
+    prompt_under,
+    recorded_constraint,
+)
 from marl_vlcm.data.episodes import (
     DataError,
     Episode,
@@ -95,6 +102,11 @@ class ClipConfig:
             it is the baseline of, so the MAPPO critic is trained on ``previous``.
         constant_prompt: give every clip this prompt instead of its episode's (``None``: the episode's): the
             ablation with the language removed, since one constant text carries nothing about the task.
+        relabel: give each clip of an episode that stores its reward terms a constraint drawn from its
+            world's family (:mod:`marl_vlcm.data.counterfactual`), with that constraint's prompt and exact
+            returns (hindsight relabelling: the same trajectory under every prompt of its family); a clip
+            relabelled to another constraint than the episode's has no optimality level (``-1``).
+        relabel_exclude: constraints never drawn (a held-out one).
         shuffle_buffer: clips held for shuffling (``0``: stream order).
         seed: seeds shard order, anchors and shuffling (with the epoch).
         on_error: ``raise`` on bad data, or ``skip`` it (logged and counted in :attr:`ClipDataset.skipped`):
@@ -114,6 +126,8 @@ class ClipConfig:
     bootstrap: bool = True
     actions: str = "current"
     constant_prompt: str | None = None
+    relabel: bool = False
+    relabel_exclude: list[str] = field(default_factory=list)
     shuffle_buffer: int = 256
     seed: int = 0
     on_error: str = "raise"
@@ -346,16 +360,26 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
     """The clips of one episode (anchors ``at``, or drawn by :func:`anchors`), frames decoded once."""
     steps, horizon = episode.steps, cfg.horizon
     rewards = episode.team_rewards()
-    mc = discounted_returns(rewards, cfg.gamma)
+    recorded = discounted_returns(rewards, cfg.gamma)
     at = anchors(steps, cfg, anchor_seed, world_family(episode.meta["world"])) if at is None else list(at)
+    constraints = relabel_choices(episode, cfg)
+    returns: dict[str, np.ndarray] = {}
     frame_cache: dict[int, torch.Tensor] = {}
     clips = []
     for t in at:
         if not 0 <= t < steps:
             raise IndexError(f"anchor {t} outside the episode's {steps} steps")
+        constraint = random.Random(f"{anchor_seed}/{t}").choice(constraints) if constraints else None
+        if constraint is not None and constraint not in returns:
+            returns[constraint] = np.append(discounted_returns_under(episode, constraint, cfg.gamma), 0.0)
+        mc = recorded if constraint is None else returns[constraint]
         start = t if cfg.convention == "forward" else max(0, t - horizon + 1)
         end = t + horizon  # first step after the H-step return window
         clip = window(episode, start, horizon, mc, frame_cache, cfg)
+        if constraint is not None:
+            clip["prompt"] = prompt_under(episode, constraint)
+            if constraint != recorded_constraint(episode):
+                clip["level"] = -1
         clip["value_index"] = torch.tensor(min(horizon, steps - t) - 1 if cfg.convention == "forward" else t - start)
         clip["return_h"] = torch.tensor(mc[t] - cfg.gamma ** horizon * mc[min(end, steps)], dtype=torch.float32)
         clip["terminal"] = torch.tensor(end >= steps)
@@ -370,6 +394,13 @@ def episode_clips(episode: Episode, cfg: ClipConfig, anchor_seed: int = 0,
         clip["anchor"] = torch.tensor(t)
         clips.append(clip)
     return clips
+
+
+def relabel_choices(episode: Episode, cfg: ClipConfig) -> list[str]:
+    """The constraints a clip of ``episode`` may be relabelled to (none: it keeps its own)."""
+    if not cfg.relabel or not has_reward_terms(episode) or cfg.constant_prompt is not None:
+        return []
+    return [c for c in constraint_family(episode) if c not in cfg.relabel_exclude]
 
 
 @functools.lru_cache(maxsize=256)
