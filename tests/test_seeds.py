@@ -206,3 +206,20 @@ def test_a_seed_whose_values_go_non_finite_stops_and_the_others_go_on(tmp_path) 
         assert summary["curve"][0]["train/loss_critic"] == pytest.approx(alone["curve"][0]["train/loss_critic"],
                                                                          rel=1e-5)
         assert len(summary["curve"]) == 2
+
+
+@pytest.mark.parametrize("critic", ["observations", "pretrained-full", "pretrained-head", "pretrained-frozen"])
+def test_every_mlp_critic_stacks(tmp_path, mlp_checkpoint, critic: str) -> None:
+    """The observation MLP and a pretrained MLP in every mode: each seed's first iteration is its run's alone."""
+    from marl_vlcm.jobs.train import StackedTrainer, Trainer
+
+    settings = (["critic.inputs=observations"] if critic == "observations" else
+                [f"critic.checkpoint={mlp_checkpoint}", f"critic.mode={critic.split('-')[1]}", "critic.hidden=[16]",
+                 "algorithm.value_norm=false",
+                 "critic.inputs=observations"])
+    seeds = SEEDS[:2]
+    together = StackedTrainer(train_configs(tmp_path / "together", seeds, "total_frames=400", *settings)).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", seeds, "total_frames=400", *settings)):
+        alone = Trainer(cfg).train()
+        for key in ("train/loss_objective", "train/loss_critic", "train/actor_grad_norm"):
+            assert together[k]["curve"][0][key] == pytest.approx(alone["curve"][0][key], rel=1e-5, abs=1e-7), key
