@@ -218,8 +218,9 @@ def test_every_mlp_critic_stacks(tmp_path, mlp_checkpoint, critic: str) -> None:
                  "algorithm.value_norm=false",
                  "critic.inputs=observations"])
     seeds = SEEDS[:2]
-    together = StackedTrainer(train_configs(tmp_path / "together", seeds, "total_frames=400", *settings)).train()
-    for k, cfg in enumerate(train_configs(tmp_path / "alone", seeds, "total_frames=400", *settings)):
+    settings += ["total_frames=400", "eval.episodes=0"]
+    together = StackedTrainer(train_configs(tmp_path / "together", seeds, *settings)).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", seeds, *settings)):
         alone = Trainer(cfg).train()
         for key in ("train/loss_objective", "train/loss_critic", "train/actor_grad_norm"):
             assert together[k]["curve"][0][key] == pytest.approx(alone["curve"][0][key], rel=1e-5, abs=1e-7), key
