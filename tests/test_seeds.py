@@ -181,6 +181,12 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
             assert torch.equal(resumed["learner"][name], tensor), name
         for i, state in through["optimizer"]["state"].items():
             assert all(torch.equal(resumed["optimizer"]["state"][i][k], v) for k, v in state.items())
+    from marl_vlcm.jobs import train
+
+    monkeypatch.setattr(train, "available_memory", lambda: 2**20)  # 1 MiB free: K seeds' batches do not fit
+    fails(["train", *args, "seeds=[3,4]"], capsys, r"needs about .* GiB for its batches, more than 80% of the 0.0 GiB")
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
     for bad, pattern in ((["seeds=[1,1]"], "repeats a seed"), (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
                          (["seeds=[3,4]", "actor.rnn=true"], "actor.rnn=true"),
                          (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1")):

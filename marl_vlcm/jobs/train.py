@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -546,6 +547,37 @@ def check_stacked(cfgs: list[TrainConfig]) -> None:
     if cfg.critic.name not in STACKED_CRITICS:
         raise ValueError(f"seeds=[...] with critic={cfg.critic.name}: valid critics {', '.join(STACKED_CRITICS)}; "
                          "train one seed per process")
+    need, free = batch_memory(cfg) * len(cfgs), available_memory()
+    if need > MEMORY_SHARE * free:
+        raise ValueError(f"seeds=[...] with {len(cfgs)} seeds of frames_per_batch={cfg.frames_per_batch} "
+                         f"(env.num_envs={cfg.env.num_envs}) needs about {need / 2**30:.1f} GiB for its batches, more "
+                         f"than {MEMORY_SHARE:.0%} of the {free / 2**30:.1f} GiB available; valid: fewer seeds per "
+                         "process or a smaller frames_per_batch")
+
+
+MEMORY_SHARE = 0.8  # of the available memory, at most, for the batches of seeds trained together
+BATCH_COPIES = 6  # a batch is held about this many times over: rollout, its clone, the training view, minibatches
+
+
+def batch_memory(cfg: TrainConfig) -> int:
+    """Bytes one seed's batches take in an iteration: a frame's tensors (root and next, from the env's specs)
+    times ``frames_per_batch``, times :data:`BATCH_COPIES`."""
+    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
+    frame = env.fake_tensordict().bytes()
+    env.close()
+    return int(frame * cfg.frames_per_batch * BATCH_COPIES)
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new process (``MemAvailable`` of /proc/meminfo; where it is missing,
+    the physical memory)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
 # critics whose learners stack (they value states one by one): every MLP critic, pretrained or not, in any mode
