@@ -1,4 +1,4 @@
-"""Several MAPPO runs in one process: each run's random stream, and its actor among the stacked ones.
+"""Several MAPPO runs in one process: each run's random stream, and the runs' actors and learners stacked.
 
 Runs of different seeds share a process by stacking: their networks' parameters are stacked along a first
 dim of size ``K`` and run under ``torch.vmap`` (tensordict's ensemble pattern:
