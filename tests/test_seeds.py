@@ -106,13 +106,13 @@ def test_learners_whose_loss_draws_random_numbers_are_refused(tmp_path) -> None:
         StackedMappo([t.learner for t in trainers])
 
 
-def train_configs(tmp_path, seeds, *overrides: str):
+def train_configs(tmp_path, seeds, *overrides: str, world: str = "offroad-3ag"):
     from marl_vlcm import configs
 
     out = []
     for seed in seeds:
         node, _ = configs.compose("train", [
-            "env=offroad-3ag", f"seed={seed}", f"run_dir={tmp_path / f'seed{seed}'}", "env.num_envs=8",
+            f"env={world}", f"seed={seed}", f"run_dir={tmp_path / f'seed{seed}'}", "env.num_envs=8",
             "frames_per_batch=400", "total_frames=800", "algorithm.minibatches=2", "algorithm.epochs=2",
             "algorithm.entropy_coef=0", "actor.hidden=[32,32]", "critic.hidden=[32,32]", "logger.wandb=false",
             "eval.episodes=2", "eval.sampled=true", "eval.video=false", "env.max_steps=30", *overrides])
@@ -120,7 +120,8 @@ def train_configs(tmp_path, seeds, *overrides: str):
     return out
 
 
-def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
+@pytest.mark.parametrize("world", ["offroad-3ag", "rware-tiny-2ag"])
+def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path, world: str) -> None:
     """Three seeds trained together for two iterations: each seed's first iteration (its losses, gradient norms,
     value quality and episodes), its parameters and optimizer state after it are its run's alone, to 1e-5
     relative (later iterations may part by the floating-point order of the vmapped sums only), and its random
@@ -129,8 +130,8 @@ def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path) -> None:
     from marl_vlcm.jobs.train import StackedTrainer, Trainer
 
     kept = ("keep_checkpoints=true", "checkpoint_every=1")
-    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, *kept)).train()
-    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, *kept)):
+    together = StackedTrainer(train_configs(tmp_path / "together", SEEDS, *kept, world=world)).train()
+    for k, cfg in enumerate(train_configs(tmp_path / "alone", SEEDS, *kept, world=world)):
         alone = Trainer(cfg).train()
         first, mine = alone["curve"][0], together[k]["curve"][0]
         assert first.keys() == mine.keys() and len(together[k]["curve"]) == 2
