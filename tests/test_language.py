@@ -414,11 +414,15 @@ def test_the_ablations_configs_are_those_of_the_kept_runs() -> None:
         differ = {k for k, v in built.items() if kept.get(k, "<absent>") != v} - {"resume"}
         # the modular parts' fields came later, at defaults that are the model those runs have (its own parts)
         parts = {"model.vision", "model.vision_resolution", "model.vision_cut", "model.vision_tokens", "model.text",
-                 "model.film"}
+                 "model.film", "model.film_obs"}
+        # and hindsight relabelling, off: those runs' clips keep their own prompts
+        relabel = {"data.clip.relabel": False, "data.clip.relabel_exclude": []}
         if job == "pretrain":
             assert parts <= differ and not any(k in kept for k in parts)
-            assert (built["model.vision"], built["model.text"], built["model.film"]) == ("backbone", "backbone", False)
-            differ -= parts
+            assert (built["model.vision"], built["model.text"], built["model.film"], built["model.film_obs"]) == (
+                "backbone", "backbone", False, False)
+            assert {k: built[k] for k in relabel} == relabel and not any(k in kept for k in relabel)
+            differ -= parts | set(relabel)
             assert differ == {"model.adapters", "model.mode"} and kept["model.mode"] == built["model.adapters"]
         else:  # like= fills the target, gamma and horizon from the vlcm card when the job runs
             assert built["like"] == kept["like"] and built["constraint_code"] is kept["constraint_code"] is True
