@@ -120,7 +120,7 @@ def train_configs(tmp_path, seeds, *overrides: str, world: str = "offroad-3ag"):
     return out
 
 
-@pytest.mark.parametrize("world", ["offroad-3ag", "rware-tiny-2ag"])
+@pytest.mark.parametrize("world", ["offroad-3ag", pytest.param("rware-tiny-2ag", marks=pytest.mark.slow)])
 def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path, world: str) -> None:
     """Three seeds trained together for two iterations: each seed's first iteration (its losses, gradient norms,
     value quality and episodes), its parameters and optimizer state after it are its run's alone, to 1e-5
