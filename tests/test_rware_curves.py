@@ -22,6 +22,6 @@ def test_a_kept_runs_config_is_the_one_the_grid_builds() -> None:
     assert built["actor.rnn"] is True and built["frames_per_batch"] == 16_000 and built["run_dir"] == str(run.run_dir)
     # fields added since the runs were made, at their defaults (the deprecated ``critic.frozen``: unset)
     since = {"critic.constraints": [], "critic.mode": "full", "eval.sampled": False, "overwrite": False,
-             "critic.frozen": None, "seeds": []}
+             "critic.frozen": None, "seeds": None}
     # and run_dir, which names the checkout the run was made in (a clone elsewhere continues the same run)
     assert {k: v for k, v in built.items() if kept.get(k, "<absent>") != v and k != "run_dir"} == since

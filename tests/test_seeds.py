@@ -166,7 +166,7 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
     for seed in (1, 2):
         run = tmp_path / "runs" / f"s{seed}"
         config = OmegaConf.load(run / "config.yaml")
-        assert (config.seed, list(config.seeds)) == (seed, [])
+        assert (config.seed, config.seeds) == (seed, None)
         assert OmegaConf.load(run / "overrides.yaml")[-1] == f"seed={seed}"
         assert "seeds=[1,2]" not in OmegaConf.load(run / "overrides.yaml")
         assert (run / "code.json").is_file() and (run / "summary.json").is_file()
@@ -188,7 +188,8 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
     fails(["train", *args, "seeds=[3,4]"], capsys, r"needs about .* GiB for its batches, more than 80% of the 0.0 GiB")
     monkeypatch.undo()
     monkeypatch.chdir(tmp_path)
-    for bad, pattern in ((["seeds=[1,1]"], "repeats a seed"), (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
+    for bad, pattern in ((["seeds=[]"], r"seeds=\[\] is invalid"), (["seeds=[1,1]"], "repeats a seed"),
+                         (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
                          (["seeds=[3,4]", "actor.rnn=true"], "actor.rnn=true"),
                          (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1")):
         fails(["train", *args, *bad], capsys, pattern)

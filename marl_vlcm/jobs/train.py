@@ -512,19 +512,21 @@ def episode_metrics(batch) -> dict[str, float]:
 
 def expand(cfg):
     """The runs a train config asks for, as config nodes: with ``seeds``, one per seed (its ``seed`` set, so
-    that its ``run_dir`` resolves with it, and no seed list); else the config itself. Refuses a seed list that
-    repeats a seed, or settings that runs in one process cannot share, before any work."""
+    that its ``run_dir`` resolves with it, and no seed list); else the config itself. Refuses an empty seed
+    list, one that repeats a seed, or one folder for several seeds, before any work."""
     from omegaconf import OmegaConf
 
+    if cfg.seeds is None:
+        return [cfg]
     seeds = list(cfg.seeds)
     if not seeds:
-        return [cfg]
+        raise ValueError("seeds=[] is invalid; valid: one or more distinct seeds, or no seeds= (the one run of seed)")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds={seeds} repeats a seed; valid: distinct seeds")
     runs = []
     for seed in seeds:
         node = cfg.copy()
-        node.seed, node.seeds = seed, []
+        node.seed, node.seeds = seed, None
         runs.append(node)
     dirs = [OmegaConf.to_container(node, resolve=True)["run_dir"] for node in runs]
     if len(set(dirs)) != len(dirs):

@@ -80,7 +80,7 @@ class TrainConfig:
         seed: seeds torch, the envs and the minibatch order.
         seeds: train these seeds at once, in one process (:class:`marl_vlcm.jobs.train.StackedTrainer`), each
             seed's run as the run of ``seed=<it>`` would be, in its own folder (``run_dir`` with that seed);
-            empty: the one run of ``seed``.
+            ``None``: the one run of ``seed``.
         total_frames: env frames to train on (a frame is one env step of one env copy).
         frames_per_batch: frames per MAPPO iteration; divisible by ``env.num_envs * collector.workers``
             and by ``algorithm.minibatches``.
@@ -111,7 +111,7 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     seed: int = 0
-    seeds: list[int] = field(default_factory=list)
+    seeds: list[int] | None = None
     total_frames: int = 300_000
     frames_per_batch: int = 6_400
     run_dir: str = "runs/train/${env.name}/${critic.name}/seed${seed}"
