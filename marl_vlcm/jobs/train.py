@@ -434,7 +434,8 @@ class StackedTrainer:
             if runs:
                 bar.set_postfix(fps=f"{len(runs) * runs[0]['time/fps']:.0f}")
         bar.close()
-        self.collector.shutdown()
+        if self.collector is not None:  # none when every seed stopped
+            self.collector.shutdown()
         return [trainer._finish() for trainer in self.trainers]
 
     def _iteration(self) -> list[dict[str, float]]:
@@ -473,6 +474,7 @@ class StackedTrainer:
 
             streams = SeedStreams([s for k, s in enumerate(self.actor.streams.states) if k not in stopped])
             self.collector.shutdown()
+            self.collector = None
             self.trainers = [t for k, t in enumerate(trainers) if k not in stopped]
             if self.trainers:
                 self._stack(streams)
