@@ -132,6 +132,12 @@ def read_text(path: str | os.PathLike) -> str:
     return path.read_text()
 
 
+def text_exists(path: str | os.PathLike) -> bool:
+    """Whether :func:`read_text` finds ``path``: the file, or its ``.gz``."""
+    path = Path(path)
+    return path.is_file() or path.with_name(path.name + ".gz").is_file()
+
+
 def sha256(path: str | Path) -> str:
     """Hex sha256 of a file's bytes, read in 1 MiB blocks."""
     digest = hashlib.sha256()

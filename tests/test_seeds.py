@@ -191,7 +191,8 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
     for bad, pattern in ((["seeds=[]"], r"seeds=\[\] is invalid"), (["seeds=[1,1]"], "repeats a seed"),
                          (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
                          (["seeds=[3,4]", "actor.rnn=true"], "actor.rnn=true"),
-                         (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1")):
+                         (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1"),
+                         (["seeds=[3,4]", "algorithm.entropy_coef=0.01"], "entropy by sampling inside the loss")):
         fails(["train", *args, *bad], capsys, pattern)
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1", "r2", "s1", "s2"]
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from marl_vlcm.experiments.grid import CHECKOUT
 from marl_vlcm.experiments.results import RESULTS, check_choices, command_line, machine, write_texts
-from marl_vlcm.io import read_text
+from marl_vlcm.io import read_text, text_exists
 
 CRITICS = ("vlcm", "constant", "mlp-code", "mlp")
 REFERENCE = "vlcm"
@@ -293,8 +293,7 @@ def run(cfg: LanguageReportConfig) -> dict[str, Any]:
     root = Path(args.root)
     paths = {c: [root / c / f"seed{s}" / "evaluation" / "prompt_swap.csv" for s in args.seeds]
              for c in args.critics}
-    missing = [str(p) for ps in paths.values() for p in ps
-               if not p.is_file() and not p.with_name(p.name + ".gz").is_file()]
+    missing = [str(p) for ps in paths.values() for p in ps if not text_exists(p)]
     if missing:
         raise SystemExit(f"{len(missing)} evaluations are not there yet (run marl-vlcm language-ablations): "
                          + ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else ""))

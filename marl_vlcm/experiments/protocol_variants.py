@@ -30,6 +30,7 @@ from omegaconf import MISSING
 from marl_vlcm.experiments.critic_protocol import METRICS, read_predictions
 from marl_vlcm.experiments.grid import CHECKOUT
 from marl_vlcm.experiments.results import RESULTS, check_choice, check_choices, command_line, machine, write_texts
+from marl_vlcm.io import text_exists
 
 # metrics where the variant is better when the difference is below zero; |bias| and coverage error are
 # compared as distances from their ideal (0, and the intervals' nominal 0.9)
@@ -88,7 +89,7 @@ def variant_predictions(runs: Path, tag: str, recipe: str, hint: str, seeds: lis
     out = []
     for seed in seeds:
         path = runs / run_name(tag, recipe, hint, seed) / "evaluation" / "predictions.csv"
-        if not path.exists() and not path.with_name(path.name + ".gz").exists():  # a kept run's is compressed
+        if not text_exists(path):  # the file, or a kept run's compressed one
             raise SystemExit(f"{path} does not exist: run marl-vlcm critic-protocol tag={tag} first")
         out.append(read_predictions(str(path)))
     return out

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 from torchrl.collectors import Collector
+from torchrl.data import Categorical, OneHot
 from tqdm import tqdm
 
 from marl_vlcm.algorithms.actor import add_actor_inputs, make_actor
@@ -42,7 +43,7 @@ from marl_vlcm.critics.registry import critic_env_kwargs
 from marl_vlcm.envs.torchrl_env import BACKENDS, episode_limit, make_train_env, train_env_names, world_info
 from marl_vlcm.io import atomic_path, remove_stale_temps
 from marl_vlcm.jobs.train_config import TrainConfig, register_configs  # noqa: F401  (the CLI's hook)
-from marl_vlcm.keys import DONE, EPISODE_RETURN
+from marl_vlcm.keys import ACTION, DONE, EPISODE_RETURN
 from marl_vlcm.metrics_logger import MetricsLogger
 from marl_vlcm.nn import autocast_dtype, check_device
 from marl_vlcm.plots import plot_run
@@ -386,14 +387,12 @@ class StackedTrainer:
     def __init__(self, cfgs: list[TrainConfig]) -> None:
         from marl_vlcm.algorithms.seeds import SeedStreams
 
+        check_stacked(cfgs)
         self.trainers, states = [], []
         self.failed: dict[int, str] = {}  # seed -> why it stopped
         for cfg in cfgs:
             trainer = Trainer(cfg)
             states.append(torch.get_rng_state())  # where the run alone begins its first rollout
-            if not isinstance(trainer.collector, Collector):
-                raise ValueError("runs of several seeds in one process collect in it: collector.backend=local "
-                                 f"with collector.workers=1 (got {cfg.collector.backend}, {cfg.collector.workers})")
             trainer.collector.shutdown()
             self.trainers.append(trainer)
         iterations = {t.cfg.seed: t.iteration for t in self.trainers}
@@ -551,7 +550,16 @@ def check_stacked(cfgs: list[TrainConfig]) -> None:
     if cfg.critic.name not in STACKED_CRITICS:
         raise ValueError(f"seeds=[...] with critic={cfg.critic.name}: valid critics {', '.join(STACKED_CRITICS)}; "
                          "train one seed per process")
-    need, free = batch_memory(cfg) * len(cfgs), available_memory()
+    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
+    continuous = not isinstance(env.full_action_spec[ACTION], (Categorical, OneHot))
+    frame = env.fake_tensordict().bytes()  # a frame's tensors, root and next
+    env.close()
+    if continuous and cfg.algorithm.entropy_coef > 0:
+        raise ValueError(f"seeds=[...] with algorithm.entropy_coef={cfg.algorithm.entropy_coef} and continuous "
+                         f"actions (env={cfg.env.name}): TorchRL then estimates the entropy by sampling inside the "
+                         "loss, which stacked runs cannot draw each on its own stream; valid: algorithm.entropy_coef=0 "
+                         "or one seed per process")
+    need, free = frame * cfg.frames_per_batch * BATCH_COPIES * len(cfgs), available_memory()
     if need > MEMORY_SHARE * free:
         raise ValueError(f"seeds=[...] with {len(cfgs)} seeds of frames_per_batch={cfg.frames_per_batch} "
                          f"(env.num_envs={cfg.env.num_envs}) needs about {need / 2**30:.1f} GiB for its batches, more "
@@ -560,27 +568,18 @@ def check_stacked(cfgs: list[TrainConfig]) -> None:
 
 
 MEMORY_SHARE = 0.8  # of the available memory, at most, for the batches of seeds trained together
-BATCH_COPIES = 6  # a batch is held about this many times over: rollout, its clone, the training view, minibatches
-
-
-def batch_memory(cfg: TrainConfig) -> int:
-    """Bytes one seed's batches take in an iteration: a frame's tensors (root and next, from the env's specs)
-    times ``frames_per_batch``, times :data:`BATCH_COPIES`."""
-    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
-    frame = env.fake_tensordict().bytes()
-    env.close()
-    return int(frame * cfg.frames_per_batch * BATCH_COPIES)
+# a seed's batch is held about this many times over (rollout, its clone, the training view, minibatches): its
+# memory is this times frames_per_batch times a frame's tensors (from the env's specs)
+BATCH_COPIES = 6
 
 
 def available_memory() -> int:
     """Bytes of memory available to a new process (``MemAvailable`` of /proc/meminfo; where it is missing,
     the physical memory)."""
-    try:
+    with contextlib.suppress(OSError):  # no /proc (not Linux): the physical memory below
         for line in Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemAvailable:"):
                 return int(line.split()[1]) * 1024
-    except OSError:
-        pass
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
@@ -596,7 +595,6 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
 def run_together(cfgs: list[TrainConfig]) -> dict[int, str]:
     """Train (or resume) the runs of several seeds in one process; returns the seeds that stopped on
     non-finite values, each with its error (the others finished)."""
-    check_stacked(cfgs)
     trainer = StackedTrainer(cfgs)
     trainer.train()
     return trainer.failed
