@@ -5,7 +5,11 @@ other), alternating, ``--pairs`` times, each on ``--threads`` threads. The figur
 the training loops (K x frames over the loop's wall-clock, the runs' ``wall_s``; start-up is reported apart)
 and the peak resident memory of the process (``ru_maxrss`` of the child). Writes ``results/seeds.json``.
 
-``OMP_NUM_THREADS=1 python benchmarks/bench_seeds.py --ks 2 4 8 16 --preset offroad`` (quiet machine).
+Also each phase's seconds per seed and iteration (collection, critic values, the PPO update), which show
+where the gain comes from and what bounds it.
+
+``OMP_NUM_THREADS=1 python benchmarks/bench_seeds.py --ks 2 4 8 16 --preset offroad`` (quiet machine; also
+``--preset rware``).
 """
 
 from __future__ import annotations
@@ -26,7 +30,11 @@ from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
-PRESETS = {"offroad": ["env=offroad-3ag", "preset=offroad"]}
+# preset -> (train overrides, frames per iteration). RWARE's preset trains a GRU actor, which runs do not stack:
+# its feed-forward variant is measured.
+PRESETS = {"offroad": (["env=offroad-3ag", "preset=offroad"], 19_200),
+           "rware": (["env=rware-tiny-2ag", "preset=rware", "actor.rnn=false"], 16_000)}
+PHASES = ("collection", "critic", "training")
 
 
 def run(args: list[str], threads: int) -> tuple[float, float]:
@@ -47,6 +55,15 @@ def loop_seconds(run_dir: Path) -> float:
     return json.loads((run_dir / "summary.json").read_text())["wall_s"]
 
 
+def phase_seconds(run_dir: Path) -> dict[str, float]:
+    """A run's mean seconds per iteration in each phase (its ``time/<phase>_s`` log)."""
+    out = {}
+    for phase in PHASES:
+        rows = (run_dir / "csv" / "scalars" / "time" / f"{phase}_s.csv").read_text().split()
+        out[phase] = float(np.mean([float(row.split(",")[-1]) for row in rows]))
+    return out
+
+
 def measure(k: int, common: list[str], root: Path, threads: int) -> dict:
     """One pair: K seeds in one process, then K processes of one seed each."""
     shutil.rmtree(root, ignore_errors=True)
@@ -54,14 +71,19 @@ def measure(k: int, common: list[str], root: Path, threads: int) -> dict:
     together, peak = run([*common, f"seeds={seeds}".replace(" ", ""), f"run_dir={root}/together/seed${{seed}}"],
                          threads)
     together_loop = loop_seconds(root / "together" / "seed0")
-    alone_wall, alone_loop, alone_peak = 0.0, 0.0, 0.0
+    alone_wall, alone_loop, alone_peak, alone_phases = 0.0, 0.0, 0.0, []
     for seed in seeds:
         wall, peak_one = run([*common, f"seed={seed}", f"run_dir={root}/alone/seed{seed}"], threads)
         alone_wall, alone_loop = alone_wall + wall, alone_loop + loop_seconds(root / "alone" / f"seed{seed}")
         alone_peak = max(alone_peak, peak_one)
+        alone_phases.append(phase_seconds(root / "alone" / f"seed{seed}"))
+    # per seed and iteration: a stacked iteration's phases serve all K seeds
+    together_phases = {phase: s / k for phase, s in phase_seconds(root / "together" / "seed0").items()}
     return {"together_loop_s": together_loop, "together_process_s": together, "alone_loop_s": alone_loop,
             "alone_process_s": alone_wall, "loop_ratio": alone_loop / together_loop,
-            "process_ratio": alone_wall / together, "together_peak_mib": peak}
+            "process_ratio": alone_wall / together, "together_peak_mib": peak, "alone_peak_mib": alone_peak,
+            "together_phase_s_per_seed": together_phases,
+            "alone_phase_s_per_seed": {phase: float(np.mean([p[phase] for p in alone_phases])) for phase in PHASES}}
 
 
 def main() -> None:
@@ -72,8 +94,9 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    frames = 19_200 * args.iterations
-    common = [*PRESETS[args.preset], f"total_frames={frames}", "eval.episodes=0", "logger.wandb=false",
+    overrides, per_iteration = PRESETS[args.preset]
+    frames = per_iteration * args.iterations
+    common = [*overrides, f"total_frames={frames}", "eval.episodes=0", "logger.wandb=false",
               f"threads={args.threads}", "checkpoint_every=1000"]
     out = {"command": " ".join(sys.argv), "preset": args.preset, "frames_per_seed": frames,
            "threads": args.threads, "load_before": os.getloadavg(), "ks": {}}
@@ -83,10 +106,16 @@ def main() -> None:
         out["ks"][k] = {"pairs": pairs, "loop_ratio_mean": float(np.mean(ratios)),
                         "aggregate_fps_together": k * frames / float(np.mean([p["together_loop_s"] for p in pairs])),
                         "aggregate_fps_alone": k * frames / float(np.mean([p["alone_loop_s"] for p in pairs])),
-                        "peak_mib": max(p["together_peak_mib"] for p in pairs)}
+                        "peak_mib": max(p["together_peak_mib"] for p in pairs),
+                        "alone_peak_mib": max(p["alone_peak_mib"] for p in pairs)}
+        split = {side: {phase: float(np.mean([p[f"{side}_phase_s_per_seed"][phase] for p in pairs]))
+                        for phase in PHASES} for side in ("together", "alone")}
+        out["ks"][k]["phase_s_per_seed"] = split
         print(f"K={k}: {out['ks'][k]['aggregate_fps_together']:.0f} frames/s together, "
               f"{out['ks'][k]['aggregate_fps_alone']:.0f} alone: {np.mean(ratios):.2f}x (pairs "
-              f"{[round(r, 2) for r in ratios]}), peak {out['ks'][k]['peak_mib']:.0f} MiB", flush=True)
+              f"{[round(r, 2) for r in ratios]}), peak {out['ks'][k]['peak_mib']:.0f} MiB (one seed "
+              f"{out['ks'][k]['alone_peak_mib']:.0f}); s per seed-iteration together/alone: "
+              + ", ".join(f"{ph} {split['together'][ph]:.2f}/{split['alone'][ph]:.2f}" for ph in PHASES), flush=True)
     out["load_after"] = os.getloadavg()
     print(f"wrote {write_results(f'seeds_{args.preset}', out)}")
 

@@ -335,3 +335,14 @@ def test_train_checks_every_argument_before_writing(args: list[str], pattern: st
     train = [a for a in TRAIN if "critic=vlcm" not in args or not a.startswith("critic.")]  # MLP-only keys
     fails([*train, f"run_dir={run_dir}", *args], capsys, pattern)
     assert not run_dir.exists() or not any(run_dir.iterdir())  # nothing written (Hydra makes the folder)
+
+
+@pytest.mark.parametrize("preset, world", [("offroad", "offroad-3ag"), ("rware", "rware-tiny-2ag"),
+                                           ("benchmarl", "vmas/balance")])
+def test_every_train_preset_is_valid_on_its_world(preset: str, world: str) -> None:
+    """A shipped preset passes the checks a run makes before any work (its budgets divide evenly, ...)."""
+    from marl_vlcm import configs
+    from marl_vlcm.jobs.train import validate
+
+    node, _ = configs.compose("train", [f"env={world}", f"preset={preset}"])
+    validate(configs.merged(node, {}))

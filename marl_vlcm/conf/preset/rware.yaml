@@ -15,7 +15,8 @@
 # - MLP critic [128, 128] Tanh (EPyMARL's hidden size 128) on the global state.
 # - agent ids appended to the observations: agents share one network but can specialise.
 # - GAE lambda 0.95 and value normalisation (EPyMARL standardises RWARE rewards instead).
-# - 20M frames (the learning-curve budget), deterministic evaluation every 1M frames on 16 episodes.
+# - 20M frames (the learning-curve budget), deterministic evaluation every 63 iterations (1,008,000 frames)
+#   on 16 episodes.
 env:
   num_envs: 32
 frames_per_batch: 16000
@@ -39,7 +40,7 @@ critic:
   lr: 5.0e-4
 checkpoint_every: 10
 eval:
-  every_frames: 1000000
+  every_frames: 1008000
   episodes: 16
   video: false
 logger:
