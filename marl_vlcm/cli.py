@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -69,6 +70,15 @@ def _config_file(flags: list[str]) -> Path | None:
     return (Path(given["dir"]) / f"{given['name'].removesuffix('.yaml')}.yaml").resolve()
 
 
+def _task_overrides() -> list[str]:
+    """The command's overrides as given (``run_dir=runs/s${seed}`` stays so: reading Hydra's list item by item
+    would resolve the interpolation against the job's config)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    return list(OmegaConf.to_container(HydraConfig.get().overrides.task, resolve=False))
+
+
 def _write_run_files(job: str, node, name: str, started_from: Path | None, several: bool) -> None:
     """A run's ``config.yaml`` (unless it was started from it) and ``overrides.yaml`` (Hydra's own, as on the
     command line; for one of ``several`` seeds' runs, as that seed's own command would have them)."""
@@ -82,12 +92,42 @@ def _write_run_files(job: str, node, name: str, started_from: Path | None, sever
     run_dir.mkdir(parents=True, exist_ok=True)
     if started_from is None or started_from != (run_dir / name).resolve():
         configs.write(run_dir / name, job, node, HydraConfig.get().runtime.choices)
-    overrides = list(HydraConfig.get().overrides.task)
+    overrides = _task_overrides()
     if several:
         overrides = [o for o in overrides if not o.lstrip("+~").startswith(("seeds=", "seed="))]
         overrides.append(f"seed={node.seed}")
     with atomic_path(run_dir / name.replace("config.yaml", "overrides.yaml")) as tmp:
         tmp.write_text(OmegaConf.to_yaml(overrides))
+
+
+def _run(module, job: str, runs: list, job_cfgs: list, started_from: Path | None) -> None:
+    """Write the runs' files, then run them: one, or several seeds trained together; record their code."""
+    from marl_vlcm.run_dir import config_name
+
+    names = [config_name(job, node.run_dir) for node in runs]  # another job's config.yaml stays as it is
+    for node, name in zip(runs, names):
+        _write_run_files(job, node, name, started_from, several=len(runs) > 1)
+    failed = {}  # of seeds trained together: those that stopped on non-finite values (the others finished)
+    if len(runs) > 1:
+        failed = module.run_together(job_cfgs)
+    else:
+        module.run(job_cfgs[0])
+    if job in CODE_RECORDED:  # the modules these runs imported, by which a grid decides their reuse
+        _record_code([(node, name) for node, name in zip(runs, names) if len(runs) == 1 or node.seed not in failed])
+    if failed:
+        raise FloatingPointError("; ".join(f"seed {seed}: {error}" for seed, error in failed.items()))
+
+
+def _train_apart(job: str, seeds: list[int], flags: list[str]) -> dict[int, int]:
+    """``marl-vlcm <job> seed=<s>`` for each seed, one process after another, each with this command's flags
+    and overrides but its seed (a failed seed does not stop the others); returns the failed seeds' exit codes."""
+    overrides = [o for o in _task_overrides() if not o.lstrip("+~").startswith(("seeds=", "seed="))]
+    failed = {}
+    for seed in seeds:
+        command = [sys.executable, "-m", "marl_vlcm.cli", job, *flags, *overrides, f"seed={seed}"]
+        if code := subprocess.run(command).returncode:
+            failed[seed] = code
+    return failed
 
 
 def _record_code(runs: list) -> None:
@@ -117,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     from omegaconf import OmegaConf
 
     from marl_vlcm.plugins import load_plugins
-    from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir, config_name
+    from marl_vlcm.run_dir import OWNING_JOBS, check_run_dir
 
     load_plugins()  # the user's own critics and worlds, before the job registers its config groups
     module = importlib.import_module(JOBS[job])
@@ -138,26 +178,23 @@ def main(argv: list[str] | None = None) -> None:
             if job in OWNING_JOBS:  # another job's outputs, or a run that neither resume nor overwrite asks for
                 check_run_dir(job, node.run_dir, resume=bool(getattr(job_cfg, "resume", False)),
                               overwrite=bool(getattr(job_cfg, "overwrite", False)))
+        apart = None  # why the seeds of ``train seeds=[...]`` are trained one process each, when they are
         if len(runs) > 1:
-            module.check_stacked(job_cfgs)
+            apart = module.stacking_obstacle(job_cfgs)
+            if apart is None:
+                module.check_stacked(job_cfgs)
         # a job's hold on its folders (a second collect into one is refused), taken before anything is written
         with module.hold(job_cfgs[0]) if hasattr(module, "hold") else contextlib.nullcontext():
             if "run_dir" not in cfg:  # a research job of the wing: its results record its settings (see JOBS)
                 module.run(job_cfgs[0])
                 return
-            names = [config_name(job, node.run_dir) for node in runs]  # another job's config.yaml stays as it is
-            for node, name in zip(runs, names):
-                _write_run_files(job, node, name, started_from, several=len(runs) > 1)
-            failed = {}  # of seeds trained together: those that stopped on non-finite values (the others finished)
-            if len(runs) > 1:
-                failed = module.run_together(job_cfgs)
-            else:
-                module.run(job_cfgs[0])
-            if job in CODE_RECORDED:  # the modules these runs imported, by which a grid decides their reuse
-                _record_code([(node, name) for node, name in zip(runs, names)
-                              if len(runs) == 1 or node.seed not in failed])
-            if failed:
-                raise FloatingPointError("; ".join(f"seed {seed}: {error}" for seed, error in failed.items()))
+            if apart:
+                seeds = [node.seed for node in runs]
+                print(f"seeds={seeds}: {apart}; training one process per seed, one after another", flush=True)
+                if failed := _train_apart(job, seeds, flags):
+                    raise RuntimeError("; ".join(f"seed {seed} failed ({code})" for seed, code in failed.items()))
+                return
+            _run(module, job, runs, job_cfgs, started_from)
 
     flags, overrides = _split_flags(overrides)
     # a child started from its run's config file (``-cd RUN_DIR -cn config``, :mod:`marl_vlcm.configs`) keeps it

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -262,6 +263,81 @@ def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
         with pytest.raises(RuntimeError, match="train failed"):
             compare.run(tiny(tmp_path / "run", mlp_checkpoint(tmp_path / "mlp", 0)))
     assert len(started) == 1  # of 12 runs, one at a time: the failed one only
+
+
+@pytest.mark.e2e
+def test_seeds_of_a_cell_train_in_one_process_each_reused_and_resumed_as_its_own_run(smoke, tmp_path) -> None:
+    """``seeds_per_process=3``: a cell's three seeds train in one ``train seeds=[0,1,2]`` process, each the run
+    the grid trains alone (the smoke grid's, to 1e-5); a finished seed is reused, and two whose summaries are
+    gone resume together from their checkpoints; a bad count is refused."""
+    root, checkpoint, _ = smoke
+    calls = []
+
+    def recorded(job, args, log, threads=None, echo=False, **_):
+        calls.append(args)
+        in_process(job, args, log)
+
+    one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"],
+               seeds_per_process=3)
+    run = tmp_path / "run"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid, "run_job", recorded)
+        compare.run(tiny(run, checkpoint, **one))
+        assert len(calls) == 1 and "seeds=[0,1,2]" in calls[0] and "resume=true" not in calls[0]
+        for seed in range(3):
+            mine, alone = (json.loads((r / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").read_text())
+                           for r in (run, root / "run"))
+            for key in ("train/loss_critic", "train/loss_objective", "train/team_return"):
+                assert mine["curve"][0][key] == pytest.approx(alone["curve"][0][key], rel=1e-5, abs=1e-7), key
+        compare.run(tiny(run, checkpoint, **one))
+        assert len(calls) == 1  # every seed finished: reused
+        for seed in (1, 2):
+            (run / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").unlink()
+        compare.run(tiny(run, checkpoint, **one))
+        assert len(calls) == 2 and "seeds=[1,2]" in calls[1] and "resume=true" in calls[1]
+    with pytest.raises(ValueError, match="seeds_per_process=0 is invalid"):
+        compare.validate(CompareConfig(critics=["mlp"], seeds_per_process=0))
+
+
+@pytest.mark.e2e
+def test_a_grid_started_on_submitit_continues_on_ray_then_locally(smoke, tmp_path) -> None:
+    """Seed 0 trained as a job of submitit's local executor, seed 1 added as a task of a local Ray instance
+    (seed 0 reused), then the local launcher reuses both; each seed is the smoke grid's run."""
+    pytest.importorskip("submitit")
+    ray = pytest.importorskip("ray")
+    root, checkpoint, _ = smoke
+    one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
+    run = tmp_path / "run"
+    compare.run(tiny(run, checkpoint, seeds=[0], launcher="submitit",
+                     launcher_options={"cluster": "local", "timeout_min": 10}, **one))
+    assert list((run / ".submitit").rglob("*_log.out"))  # submitit ran it
+    try:
+        compare.run(tiny(run, checkpoint, seeds=[0, 1], launcher="ray",
+                         launcher_options={"num_cpus": 1, "include_dashboard": False}, **one))
+    finally:
+        ray.shutdown()
+    summaries = [run / "offroad-2ag" / "mlp" / f"seed{s}" / "summary.json" for s in (0, 1)]
+    made = [p.stat().st_mtime_ns for p in summaries]
+    compare.run(tiny(run, checkpoint, seeds=[0, 1], **one))
+    assert [p.stat().st_mtime_ns for p in summaries] == made
+    log = (run / "compare.log").read_text()
+    assert log.count(f"reuse {summaries[0].parent}") == 2 and log.count(f"reuse {summaries[1].parent}") == 1
+    for seed, path in enumerate(summaries):
+        alone = json.loads((root / "run" / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").read_text())
+        assert json.loads(path.read_text())["curve"][0]["train/loss_critic"] == pytest.approx(
+            alone["curve"][0]["train/loss_critic"], rel=1e-6)
+
+
+def test_an_unknown_launcher_or_a_missing_extra_is_refused(monkeypatch) -> None:
+    from marl_vlcm.experiments import launchers
+
+    with pytest.raises(ValueError, match="launcher='slurm' is invalid; valid: local, submitit, ray"):
+        compare.validate(CompareConfig(critics=["mlp"], launcher="slurm"))
+    with pytest.raises(ValueError, match="launcher=local takes no launcher_options"):
+        launchers.check_launcher("local", {"cluster": "local"})
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
+    with pytest.raises(ValueError, match=r"launcher=ray needs ray: pip install 'marl-vlcm\[distributed\]'"):
+        launchers.check_launcher("ray", {})
 
 
 def test_threads_are_passed_but_not_recorded() -> None:

@@ -3,8 +3,13 @@ actors that act for their blocks as each actor alone does."""
 
 from __future__ import annotations
 
+import json
+import re
+import signal
+
 import pytest
 import torch
+import yaml
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_vlcm.algorithms.actor import ActorConfig, make_actor
@@ -151,8 +156,8 @@ def test_seeds_trained_in_one_process_are_the_runs_alone(tmp_path, world: str) -
 
 def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, monkeypatch, capsys) -> None:
     """``marl-vlcm train seeds=[1,2]``: one folder per seed, each with the config, overrides, code record,
-    summary and checkpoint of ``train seed=<it>``; a repeated seed, one folder for several seeds and settings
-    that do not stack are refused before anything is written."""
+    summary and checkpoint of ``train seed=<it>``; a repeated seed, one folder for several seeds and batches
+    too large for memory are refused before anything is written."""
     from omegaconf import OmegaConf
 
     from marl_vlcm import cli
@@ -167,8 +172,9 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
         run = tmp_path / "runs" / f"s{seed}"
         config = OmegaConf.load(run / "config.yaml")
         assert (config.seed, config.seeds) == (seed, None)
-        assert OmegaConf.load(run / "overrides.yaml")[-1] == f"seed={seed}"
-        assert "seeds=[1,2]" not in OmegaConf.load(run / "overrides.yaml")
+        overrides = yaml.safe_load((run / "overrides.yaml").read_text())  # as given: ${seed} is not resolved
+        assert overrides[-1] == f"seed={seed}" and "seeds=[1,2]" not in overrides
+        assert "run_dir=runs/s${seed}" in overrides
         assert (run / "code.json").is_file() and (run / "summary.json").is_file()
         assert load_checkpoint(run / "checkpoint.pt")["config"]["seed"] == seed
     # stopped after one iteration and resumed: every seed's run is the one trained through
@@ -189,12 +195,34 @@ def test_train_seeds_writes_each_seeds_run_as_its_own_command_would(tmp_path, mo
     monkeypatch.undo()
     monkeypatch.chdir(tmp_path)
     for bad, pattern in ((["seeds=[]"], r"seeds=\[\] is invalid"), (["seeds=[1,1]"], "repeats a seed"),
-                         (["seeds=[3,4]", "run_dir=runs/one"], "one folder"),
-                         (["seeds=[3,4]", "actor.rnn=true"], "actor.rnn=true"),
-                         (["seeds=[3,4]", "collector.workers=2"], "collector.workers=1"),
-                         (["seeds=[3,4]", "algorithm.entropy_coef=0.01"], "entropy by sampling inside the loss")):
+                         (["seeds=[3,4]", "run_dir=runs/one"], "one folder")):
         fails(["train", *args, *bad], capsys, pattern)
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1", "r2", "s1", "s2"]
+
+
+def test_seeds_that_do_not_stack_train_one_process_each_and_say_why(tmp_path, monkeypatch, capfd) -> None:
+    """Settings that one process cannot stack name themselves, and ``train seeds=[...]`` with them trains
+    each seed in its own process, as ``train seed=<it>``: the same run, bit for bit."""
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+    from marl_vlcm.jobs.train import stacking_obstacle
+
+    from conftest import TINY_TRAIN
+
+    for setting, pattern in (("actor.rnn=true", "actor.rnn=true"), ("collector.workers=2", "collector.workers=1"),
+                             ("algorithm.entropy_coef=0.01", "entropy by sampling inside the loss")):
+        assert re.search(pattern, stacking_obstacle(train_configs(tmp_path / "x", SEEDS[:2], setting)))
+    assert stacking_obstacle(train_configs(tmp_path / "x", SEEDS[:2])) is None
+    monkeypatch.chdir(tmp_path)
+    args = [*TINY_TRAIN, "algorithm.entropy_coef=0", "actor.rnn=true", "actor.hidden=[8]"]
+    cli.main(["train", "seeds=[1,2]", *args, "run_dir=runs/s${seed}"])
+    assert "training one process per seed" in capfd.readouterr().out
+    cli.main(["train", "seed=2", *args, "run_dir=runs/alone"])
+    apart, alone = (load_checkpoint(tmp_path / "runs" / name / "checkpoint.pt") for name in ("s2", "alone"))
+    assert torch.equal(apart["torch_rng"], alone["torch_rng"])
+    for name, tensor in alone["learner"].items():
+        assert torch.equal(apart["learner"][name], tensor), name
+    assert (tmp_path / "runs" / "s1" / "code.json").is_file()
 
 
 def test_a_seed_whose_values_go_non_finite_stops_and_the_others_go_on(tmp_path) -> None:
@@ -233,3 +261,87 @@ def test_every_mlp_critic_stacks(tmp_path, mlp_checkpoint, critic: str) -> None:
         alone = Trainer(cfg).train()
         for key in ("train/loss_objective", "train/loss_critic", "train/actor_grad_norm"):
             assert together[k]["curve"][0][key] == pytest.approx(alone["curve"][0][key], rel=1e-5, abs=1e-7), key
+
+
+FOUR = [0, 1, 2, 3]
+FOUR_ARGS = ["train", "seeds=[0,1,2,3]", "env=offroad-3ag", "env.num_envs=4", "frames_per_batch=120",
+             "total_frames=360", "env.max_steps=30", "algorithm.epochs=2", "algorithm.minibatches=2",
+             "algorithm.entropy_coef=0", "actor.hidden=[16]", "critic.hidden=[16]", "logger.wandb=false",
+             "eval.episodes=4", "checkpoint_every=1"]
+
+
+@pytest.mark.faults
+def test_four_seeds_killed_while_writing_their_checkpoints_resume_exactly(tmp_path, monkeypatch) -> None:
+    """``train seeds=[0,1,2,3]`` killed halfway through writing the third seed's checkpoint of iteration 2 (seeds
+    0 and 1 have written theirs, seeds 2 and 3 have those of iteration 1), resumed: seeds 0 and 1 go back to
+    the checkpoints they kept, and every seed's parameters, optimizer state and random stream are those of the
+    four seeds trained through, bit for bit."""
+    from marl_vlcm.checkpoint import load_checkpoint
+
+    from conftest import driver
+
+    through = driver("none", "0", *FOUR_ARGS, f"run_dir={tmp_path}/through/seed${{seed}}")
+    assert through.returncode == 0, through.stderr[-2000:]
+    monkeypatch.setenv("KILL_WRITES_OF", "checkpoint.pt")  # the 7th: seed 2's of iteration 2
+    killed = driver("mid", "7", *FOUR_ARGS, f"run_dir={tmp_path}/killed/seed${{seed}}")
+    monkeypatch.delenv("KILL_WRITES_OF")
+    assert killed.returncode == -signal.SIGKILL
+    at = [load_checkpoint(tmp_path / "killed" / f"seed{s}" / "checkpoint.pt")["iteration"] for s in FOUR]
+    assert at == [2, 2, 1, 1] and (tmp_path / "killed" / "seed0" / "checkpoint.prev.pt").is_file()
+    resumed = driver("none", "0", *FOUR_ARGS, f"run_dir={tmp_path}/killed/seed${{seed}}", "resume=true")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    for seed in FOUR:
+        ours, theirs = (load_checkpoint(tmp_path / side / f"seed{seed}" / "checkpoint.pt")
+                        for side in ("killed", "through"))
+        assert ours["iteration"] == theirs["iteration"] == 3
+        assert not (tmp_path / "killed" / f"seed{seed}" / "checkpoint.prev.pt").exists()
+        assert torch.equal(ours["torch_rng"], theirs["torch_rng"])
+        for name, tensor in theirs["learner"].items():
+            assert torch.equal(ours["learner"][name], tensor), (seed, name)
+        for i, state in theirs["optimizer"]["state"].items():
+            assert all(torch.equal(ours["optimizer"]["state"][i][k], v) for k, v in state.items())
+        summaries = [json.loads((tmp_path / side / f"seed{seed}" / "summary.json").read_text())
+                     for side in ("killed", "through")]
+        assert summaries[0]["final_eval_return"] == summaries[1]["final_eval_return"]
+
+
+def test_four_seeds_together_end_inside_the_spread_of_four_runs_alone(tmp_path) -> None:
+    """A sanity check, not a statistical test: the final evaluations of four seeds trained together lie inside
+    the spread of the same four seeds trained one process each, and each is its own run's to 1e-3."""
+    from marl_vlcm import cli
+
+    cli.main([*FOUR_ARGS, f"run_dir={tmp_path}/together/seed${{seed}}"])
+    alone = []
+    for seed in FOUR:
+        cli.main([a for a in FOUR_ARGS if not a.startswith("seeds=")] + [f"seed={seed}",
+                                                                        f"run_dir={tmp_path}/alone/seed{seed}"])
+        alone.append(json.loads((tmp_path / "alone" / f"seed{seed}" / "summary.json").read_text()))
+    together = [json.loads((tmp_path / "together" / f"seed{s}" / "summary.json").read_text()) for s in FOUR]
+    low, high = min(s["final_eval_return"] for s in alone), max(s["final_eval_return"] for s in alone)
+    for mine, own in zip(together, alone):
+        assert low - 1e-3 <= mine["final_eval_return"] <= high + 1e-3
+        assert mine["final_eval_return"] == pytest.approx(own["final_eval_return"], rel=1e-3, abs=1e-3)
+
+
+def test_seeds_at_different_iterations_without_earlier_checkpoints_catch_up(tmp_path) -> None:
+    """Seeds that resume from different iterations with no earlier checkpoint to go back to (seed 1 set back
+    to its checkpoint of iteration 1): the one behind trains alone until it reaches the other, then both go
+    on together; each ends as the seeds trained through, to the floating-point order of the stacked sums."""
+    import shutil
+
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+
+    two = [a.replace("seeds=[0,1,2,3]", "seeds=[0,1]") for a in FOUR_ARGS] + ["keep_checkpoints=true"]
+    for side in ("through", "behind"):
+        budget = ["total_frames=240"] if side == "behind" else []
+        cli.main([*two, f"run_dir={tmp_path}/{side}/seed${{seed}}", *budget])
+    behind = tmp_path / "behind" / "seed1"
+    shutil.copy(behind / "checkpoints" / "frames_0000000120.pt", behind / "checkpoint.pt")
+    cli.main([*two, f"run_dir={tmp_path}/behind/seed${{seed}}", "resume=true"])
+    for seed in (0, 1):
+        ours, theirs = (load_checkpoint(tmp_path / side / f"seed{seed}" / "checkpoint.pt")
+                        for side in ("behind", "through"))
+        assert ours["iteration"] == theirs["iteration"] == 3
+        for name, tensor in theirs["learner"].items():
+            torch.testing.assert_close(ours["learner"][name], tensor, rtol=1e-5, atol=1e-6, msg=name)

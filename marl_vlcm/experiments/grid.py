@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_vlcm.experiments.launchers import Launcher
 from marl_vlcm.io import GarbledFileError, atomic_path, read_json
 
 # the model card of a checkpoint folder: rewritten by ``evaluate-critic``, read by no model
@@ -192,25 +193,30 @@ def git_commit() -> str:
 
 # -- child jobs -------------------------------------------------------------------------------------------
 
+def thread_env(threads: int | None) -> dict[str, str]:
+    """What a child job's environment sets over its parent's: ``threads`` OpenMP/MKL threads when given."""
+    return {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else {}
+
+
 def child_env(threads: int | None) -> dict[str, str]:
     """The environment of a child job: this one's, with ``threads`` OpenMP/MKL threads when given."""
-    env = dict(os.environ)
-    if threads:
-        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    return env
+    return {**os.environ, **thread_env(threads)}
 
 
 def run_job(job: str, args: list[str], log: Path, threads: int | None = None, echo: bool = False, *,
-            keep_fds: Sequence[int] = ()) -> None:
-    """``marl-vlcm <job> <args>`` in a subprocess (its memory is freed after it), its output appended to
-    ``log`` and, with ``echo``, shown too; a failure raises ``RuntimeError`` naming the log. The child
-    inherits ``keep_fds`` (a run's lock, so it stays held while the child lives)."""
+            keep_fds: Sequence[int] = (), launcher: Launcher | None = None) -> None:
+    """``marl-vlcm <job> <args>`` in a subprocess (its memory is freed after it), or a job of ``launcher``
+    (:mod:`marl_vlcm.experiments.launchers`; ``None``: a local subprocess), its output appended to ``log`` and,
+    locally with ``echo``, shown too; a failure raises ``RuntimeError`` naming the log. A local child inherits
+    ``keep_fds`` (a run's lock, so it stays held while the child lives)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "marl_vlcm.cli", job, *args]
     with open(log, "ab") as handle:
         handle.write(f"\n$ marl-vlcm {job} {' '.join(args)}\n".encode())
         handle.flush()
-        if not echo:
+        if launcher is not None:
+            code = launcher.run(command, log, thread_env(threads))
+        elif not echo:
             code = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=child_env(threads),
                                   pass_fds=tuple(keep_fds)).returncode
         else:
@@ -273,9 +279,10 @@ class Step:
 @dataclass
 class GridRun:
     """A run of a grid: ``name`` (shown in logs), its folder, its steps, its record (``None``: none), the
-    replay check of rule 2 (differences found; empty: this code reproduces the run) and ``defaults``: the
+    replay check of rule 2 (differences found; empty: this code reproduces the run), ``defaults``: the
     record of a run with every setting at its default (``None``: none), which fills a saved record's missing
-    keys (:func:`with_defaults`)."""
+    keys (:func:`with_defaults`), and ``cell``: runs of one cell (one ``train`` config but its seed, each in
+    ``<one folder>/seed<seed>``) may train in one process (:func:`run_grid`'s ``seeds_per_process``)."""
 
     name: str
     run_dir: Path
@@ -284,6 +291,7 @@ class GridRun:
     replay: Callable[[GridRun], list[str]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     defaults: dict[str, Any] | None = None
+    cell: str | None = None
 
 
 def with_defaults(old: dict[str, Any] | None, defaults: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -546,43 +554,102 @@ def _step_done(step: Step) -> bool:
         return False
 
 
-def execute(run: GridRun, threads: int | None = None, echo: bool = False, keep_fds: Sequence[int] = ()) -> None:
+def execute(run: GridRun, threads: int | None = None, echo: bool = False, keep_fds: Sequence[int] = (),
+            launcher: Launcher | None = None) -> None:
     """Run the unfinished steps of ``run`` in order, each with ``resume=true`` when its marker exists (each
-    child inherits ``keep_fds``)."""
+    child inherits ``keep_fds``), as jobs of ``launcher`` (``None``: local subprocesses)."""
     for step in run.steps:
         if _step_done(step):
             continue
         resume = step.resume_marker is not None and step.resume_marker.exists()
-        run_job(step.job, step.command(resume), step.log, threads, echo, keep_fds=keep_fds)
+        run_job(step.job, step.command(resume), step.log, threads, echo, keep_fds=keep_fds, launcher=launcher)
+
+
+def execute_together(runs: Sequence[GridRun], resume: bool, threads: int | None = None, echo: bool = False,
+                     keep_fds: Sequence[int] = (), launcher: Launcher | None = None) -> None:
+    """Train the runs of one cell (:attr:`GridRun.cell`, each a single unfinished ``train`` step) in one
+    ``marl-vlcm train seeds=[...]`` process, started from the first run's config file; each run's config file
+    is written first, as :func:`execute` writes it. Its output goes to the first run's log, which the others'
+    name."""
+    steps = [run.steps[0] for run in runs]
+    flags = [step.command(False) for step in steps][0]
+    seeds = [step.config.seed for step in steps]
+    folder = runs[0].run_dir.parent
+    args = [*flags, f"seeds=[{','.join(map(str, seeds))}]", f"run_dir={folder}/seed${{seed}}",
+            *(["resume=true"] if resume else [])]
+    for step in steps[1:]:
+        step.log.parent.mkdir(parents=True, exist_ok=True)
+        with open(step.log, "a") as handle:
+            handle.write(f"\ntrained in one process with seeds {seeds}: see {steps[0].log}\n")
+    run_job("train", args, steps[0].log, threads, echo, keep_fds=keep_fds, launcher=launcher)
+
+
+def _groups(runs: Sequence[GridRun], size: int) -> list[list[GridRun]]:
+    """The runs in groups of at most ``size`` runs of one cell (in the grid's order; a run of no cell alone)."""
+    cells: dict[str, list[list[GridRun]]] = {}
+    out: list[list[GridRun]] = []
+    for run in runs:
+        if run.cell is None or size == 1:
+            out.append([run])
+            continue
+        chunks = cells.setdefault(run.cell, [])
+        if not chunks or len(chunks[-1]) == size:
+            chunks.append([])
+            out.append(chunks[-1])
+        chunks[-1].append(run)
+    return out
+
+
+def _stackable(runs: Sequence[GridRun]) -> bool:
+    """Whether these runs (of one cell) can train together: each one ``train`` step from a config, in
+    ``<one folder>/seed<its seed>``, with distinct seeds."""
+    steps = [run.steps[0] for run in runs]
+    return (all(len(run.steps) == 1 and step.job == "train" and step.config is not None
+                for run, step in zip(runs, steps))
+            and len({run.run_dir.parent for run in runs}) == 1
+            and all(run.run_dir.name == f"seed{step.config.seed}" for run, step in zip(runs, steps))
+            and len({step.config.seed for step in steps}) == len(steps))
 
 
 def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None = None, report_only: bool = False,
              record_name: str = "grid_run.json", log: Callable[[str], None] = print, desc: str = "grid",
-             echo: bool = False) -> dict[str, bool]:
-    """Reuse, resume or run every run of a grid (the reuse rule: module docstring), ``parallel`` at a time,
-    each child with ``threads`` OpenMP threads; a failed run starts no other (the running ones finish) and
-    its error is raised, as is a run another process holds (:func:`run_lock`). ``report_only``: run nothing
-    and take no lock. Returns ``{name: finished}``."""
+             echo: bool = False, seeds_per_process: int = 1, launcher: Launcher | None = None) -> dict[str, bool]:
+    """Reuse, resume or run every run of a grid (the reuse rule: module docstring), ``parallel`` processes at
+    a time, each child with ``threads`` OpenMP threads; a failed run starts no other (the running ones finish)
+    and its error is raised, as is a run another process holds (:func:`run_lock`). ``report_only``: run
+    nothing and take no lock. ``seeds_per_process``: up to this many runs of one cell that start (or resume)
+    train in one process (:func:`execute_together`); each is still decided, locked, reused and resumed on its
+    own. ``launcher``: where the processes run (``None``: local subprocesses). Returns ``{name: finished}``."""
     from tqdm import tqdm
 
     if parallel < 1:
         raise ValueError(f"parallel={parallel} is invalid; valid: a positive number of runs at a time")
+    if seeds_per_process < 1:
+        raise ValueError(f"seeds_per_process={seeds_per_process} is invalid; valid: a positive number of seeds")
     folders = [r.run_dir.resolve() for r in runs]
     if len(set(folders)) != len(folders) or len({r.name for r in runs}) != len(runs):
         raise ValueError("the runs of a grid need distinct names and folders")
     failed = threading.Event()
 
-    def one(run: GridRun) -> bool:
+    def group(members: list[GridRun]) -> dict[str, bool]:
         if failed.is_set():
-            return False
+            return {run.name: False for run in members}
         try:
             if report_only:
-                return decide(run, record_name, report_only, log) != "pending"
-            with run_lock(run.run_dir) as lock:
-                kind = decide(run, record_name, report_only, log)
-                if kind in ("start", "resume"):
-                    execute(run, threads, echo and parallel == 1, keep_fds=(lock,))
-            return True
+                return {run.name: decide(run, record_name, report_only, log) != "pending" for run in members}
+            with contextlib.ExitStack() as held:
+                locks = [held.enter_context(run_lock(run.run_dir)) for run in members]
+                kinds = [decide(run, record_name, report_only, log) for run in members]
+                for kind in ("start", "resume"):
+                    todo = [(run, lock) for run, lock, k in zip(members, locks, kinds) if k == kind]
+                    if len(todo) > 1 and _stackable([run for run, _ in todo]):
+                        execute_together([run for run, _ in todo], kind == "resume", threads,
+                                         echo and parallel == 1, keep_fds=[lock for _, lock in todo],
+                                         launcher=launcher)
+                        continue
+                    for run, lock in todo:
+                        execute(run, threads, echo and parallel == 1, keep_fds=(lock,), launcher=launcher)
+            return {run.name: True for run in members}
         except BaseException:
             failed.set()
             raise
@@ -590,12 +657,13 @@ def run_grid(runs: Sequence[GridRun], *, parallel: int = 1, threads: int | None 
     done: dict[str, bool] = {}
     with ThreadPoolExecutor(max_workers=parallel) as pool, \
             tqdm(total=len(runs), desc=desc, unit="run", dynamic_ncols=True, disable=len(runs) < 2) as bar:
-        futures = {pool.submit(one, run): run for run in runs}  # each run is a subprocess: threads suffice
-        try:
+        futures = [pool.submit(group, members) for members in _groups(runs, seeds_per_process)]
+        try:  # each group is a subprocess: threads suffice
             for future in as_completed(futures):
-                done[futures[future].name] = future.result()
-                bar.set_postfix_str(futures[future].name)
-                bar.update()
+                finished = future.result()
+                done.update(finished)
+                bar.set_postfix_str(next(iter(finished)))
+                bar.update(len(finished))
         except BaseException:
             failed.set()
             raise

@@ -52,6 +52,8 @@ from marl_vlcm.run_dir import check_run_dir, clear_for_overwrite
 from marl_vlcm.validation import check_interval, check_multiple, check_non_negative, check_positive, check_seed
 
 CHECKPOINT = "checkpoint.pt"
+# a stacked seed's checkpoint of the iteration before, kept while the seeds' new checkpoints are written
+PREVIOUS = "checkpoint.prev.pt"
 # Config fields a resumed run may change (a longer run, other logging or evaluation, another device or
 # directory; ``precision`` only to one that runs in the checkpoint's, see ``check_resume``); every other
 # field must equal the checkpoint's, or the resumed run is not the one it continues.
@@ -385,60 +387,78 @@ class StackedTrainer:
     """
 
     def __init__(self, cfgs: list[TrainConfig]) -> None:
-        from marl_vlcm.algorithms.seeds import SeedStreams
-
+        if obstacle := stacking_obstacle(cfgs):
+            raise ValueError(f"seeds={[c.seed for c in cfgs]} cannot be trained in one process: {obstacle}")
         check_stacked(cfgs)
-        self.trainers, states = [], []
+        if cfgs[0].resume:
+            align_checkpoints([Path(cfg.run_dir) for cfg in cfgs])
+        self.trainers: list[Trainer] = []  # the seeds still training
+        self.streams: dict[int, torch.Tensor] = {}  # seed -> its random stream, while it is not stacked
         self.failed: dict[int, str] = {}  # seed -> why it stopped
         for cfg in cfgs:
             trainer = Trainer(cfg)
-            states.append(torch.get_rng_state())  # where the run alone begins its first rollout
+            self.streams[cfg.seed] = torch.get_rng_state()  # where the run alone begins its next rollout
             trainer.collector.shutdown()
             self.trainers.append(trainer)
-        iterations = {t.cfg.seed: t.iteration for t in self.trainers}
-        if len(set(iterations.values())) > 1:
-            raise ValueError(f"the seeds' checkpoints are at different iterations ({iterations}); valid: seeds that "
-                             "resume from one iteration (resume the others alone)")
-        self._stack(SeedStreams(states))
+        self.stacked: list[Trainer] = []  # the seeds of the stacked learner, actor and env below
+        self.collector = None
+        lowest = min(t.iteration for t in self.trainers)
+        self._stack([t for t in self.trainers if t.iteration == lowest])
 
-    def _stack(self, streams) -> None:
-        """Stack the trainers' learners, actors and envs (again after a seed stopped): the learners from their
-        modules and optimizer states, the actors on ``streams``."""
+    def _stack(self, trainers: list[Trainer]) -> None:
+        """Stack ``trainers``' learners (from their modules and optimizer states), actors (on their random
+        streams) and envs; the seeds stacked before keep their streams."""
         from marl_vlcm.algorithms.seeds import SeedStreams, StackedActor, StackedMappo
 
-        trainers, first = self.trainers, self.trainers[0]
+        self._unstack()
+        first = trainers[0]
         self.learner = StackedMappo([t.learner for t in trainers])
         self.learner.load_optimizer_states([t.learner.optimizer.state_dict() for t in trainers])
         cfg = first.cfg
         self.n_envs = cfg.env.num_envs
         env = make_train_env(cfg.env.name, len(trainers) * self.n_envs, seed=[t.cfg.seed for t in trainers],
                              **first.collect_kwargs)
+        streams = SeedStreams([self.streams.pop(t.cfg.seed) for t in trainers])
         self.actor = StackedActor([t.actor for t in trainers], SeedStreams(streams.states),
                                   params=self.learner.actor_parameters())
         add_actor_inputs(env, first.actor)
         self.collector = make_collector(cfg.collector, lambda: env, self.actor, len(trainers) * cfg.frames_per_batch,
                                         device=cfg.device, env=env)
         self.actor.streams = streams  # what building the collector drew was no run's
+        self.stacked = list(trainers)
+
+    def _unstack(self) -> None:
+        """Keep the stacked seeds' random streams and shut their env down."""
+        for k, trainer in enumerate(self.stacked):
+            self.streams[trainer.cfg.seed] = self.actor.streams.states[k]
+        if self.collector is not None:
+            self.collector.shutdown()
+        self.stacked, self.collector = [], None
 
     def train(self) -> list[dict[str, Any]]:
-        """Run every seed's remaining iterations; returns their summaries."""
+        """Run every seed's remaining iterations; returns the summaries of the seeds that finished. Seeds that
+        resume from different iterations (a process killed while it wrote their checkpoints) are trained
+        together from the furthest behind: those at its iteration until they reach the next seeds', and so on."""
         first = self.trainers[0]
-        bar = tqdm(total=first.n_iters * first.cfg.frames_per_batch * len(self.trainers),
-                   initial=first.iteration * first.cfg.frames_per_batch * len(self.trainers), unit="frame",
-                   unit_scale=True, desc=f"train {first.cfg.env.name} critic={first.cfg.critic.name} "
-                                         f"x{len(self.trainers)} seeds")
-        while self.trainers and self.trainers[0].iteration < first.n_iters:
+        total = first.n_iters * first.cfg.frames_per_batch * len(self.trainers)
+        done = sum(t.iteration for t in self.trainers) * first.cfg.frames_per_batch
+        bar = tqdm(total=total, initial=done, unit="frame", unit_scale=True,
+                   desc=f"train {first.cfg.env.name} critic={first.cfg.critic.name} x{len(self.trainers)} seeds")
+        while behind := [t for t in self.trainers if t.iteration < t.n_iters]:
+            lowest = min(t.iteration for t in behind)
+            group = [t for t in behind if t.iteration == lowest]
+            if group != self.stacked:
+                self._stack(group)
             runs = self._iteration()
             bar.update(first.cfg.frames_per_batch * len(runs))
             if runs:
                 bar.set_postfix(fps=f"{len(runs) * runs[0]['time/fps']:.0f}")
         bar.close()
-        if self.collector is not None:  # none when every seed stopped
-            self.collector.shutdown()
+        self._unstack()
         return [trainer._finish() for trainer in self.trainers]
 
     def _iteration(self) -> list[dict[str, float]]:
-        start, trainers, n = time.perf_counter(), self.trainers, self.n_envs
+        start, trainers, n = time.perf_counter(), self.stacked, self.n_envs
         iteration = trainers[0].iteration
         with torch_threads(trainers[0].cfg.collector.threads):
             # each block from (its seed, the iteration), as each run alone seeds its batch
@@ -460,6 +480,10 @@ class StackedTrainer:
         self.learner.sync()
         trained = time.perf_counter()
         out = []
+        # the seeds' checkpoints are written one after another: until all are, each keeps its last one, so that
+        # a process killed among them resumes every seed from one iteration (align_checkpoints)
+        for trainer in trainers:
+            keep_previous(trainer.run_dir)
         for k, trainer in enumerate(trainers):
             if k in stopped:
                 continue
@@ -468,16 +492,35 @@ class StackedTrainer:
                 self.learner.write_optimizer_state(k, trainer.learner.optimizer)
                 trainer._keep(metrics)
             out.append(metrics)
-        if stopped:
-            from marl_vlcm.algorithms.seeds import SeedStreams
-
-            streams = SeedStreams([s for k, s in enumerate(self.actor.streams.states) if k not in stopped])
-            self.collector.shutdown()
-            self.collector = None
-            self.trainers = [t for k, t in enumerate(trainers) if k not in stopped]
-            if self.trainers:
-                self._stack(streams)
+        for trainer in trainers:
+            (trainer.run_dir / PREVIOUS).unlink(missing_ok=True)
+        if stopped:  # restacked without them at the next iteration
+            self._unstack()
+            self.trainers = [t for t in self.trainers if t.cfg.seed not in self.failed]
         return out
+
+
+def keep_previous(run_dir: Path) -> None:
+    """``run_dir``'s checkpoint also as :data:`PREVIOUS` (a hard link: the checkpoint's next atomic write
+    replaces the name, not the file)."""
+    (run_dir / PREVIOUS).unlink(missing_ok=True)
+    if (run_dir / CHECKPOINT).exists():
+        os.link(run_dir / CHECKPOINT, run_dir / PREVIOUS)
+
+
+def align_checkpoints(run_dirs: list[Path]) -> None:
+    """Seeds trained together and killed while their checkpoints were written one after another: each seed
+    already at the later iteration goes back to its :data:`PREVIOUS` one, so that all resume from one iteration
+    (as they would have gone on together). Where a seed has no such checkpoint, the seeds resume from their
+    own iterations (:meth:`StackedTrainer.train`)."""
+    at = {d: load_checkpoint(d / CHECKPOINT)["iteration"] for d in run_dirs if (d / CHECKPOINT).exists()}
+    lowest = min(at.values(), default=0)
+    for run_dir, iteration in at.items():
+        previous = run_dir / PREVIOUS
+        if iteration > lowest and previous.exists() and load_checkpoint(previous)["iteration"] == lowest:
+            os.replace(previous, run_dir / CHECKPOINT)
+    for run_dir in run_dirs:
+        (run_dir / PREVIOUS).unlink(missing_ok=True)
 
 
 def finite_or_none(value: float | None) -> float | None:
@@ -536,29 +579,37 @@ def expand(cfg):
     return runs
 
 
-def check_stacked(cfgs: list[TrainConfig]) -> None:
-    """Refuse, naming the setting, runs that one process cannot train together (:class:`StackedTrainer`)."""
+def stacking_obstacle(cfgs: list[TrainConfig]) -> str | None:
+    """Why one process cannot train these runs together (:class:`StackedTrainer`), naming the setting; ``None``
+    when it can. The CLI then trains one process per seed instead (:func:`marl_vlcm.cli.main`)."""
     cfg = cfgs[0]
     if cfg.collector.backend != "local" or cfg.collector.workers != 1:
-        raise ValueError("seeds=[...] trains in this process: valid with collector.backend=local and "
-                         f"collector.workers=1 (got {cfg.collector.backend}, {cfg.collector.workers})")
+        return ("seeds trained together collect in their process: collector.backend=local and collector.workers=1 "
+                f"(got {cfg.collector.backend}, {cfg.collector.workers})")
     if cfg.actor.rnn:
-        raise ValueError("seeds=[...] stacks feed-forward actors; with actor.rnn=true train one seed per process")
+        return "seeds trained together stack feed-forward actors (got actor.rnn=true)"
     if cfg.env.backend != "batched" or cfg.env.name.startswith("vmas/"):
-        raise ValueError(f"seeds=[...] seeds blocks of one batched marl-vlcm world; env={cfg.env.name} with "
-                         f"env.backend={cfg.env.backend} takes one seed: train one seed per process")
+        return (f"seeds trained together are blocks of one batched marl-vlcm world; env={cfg.env.name} with "
+                f"env.backend={cfg.env.backend} takes one seed")
     if cfg.critic.name not in STACKED_CRITICS:
-        raise ValueError(f"seeds=[...] with critic={cfg.critic.name}: valid critics {', '.join(STACKED_CRITICS)}; "
-                         "train one seed per process")
+        return f"critic={cfg.critic.name} does not stack (critics that do: {', '.join(STACKED_CRITICS)})"
     env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
     continuous = not isinstance(env.full_action_spec[ACTION], (Categorical, OneHot))
-    frame = env.fake_tensordict().bytes()  # a frame's tensors, root and next
     env.close()
     if continuous and cfg.algorithm.entropy_coef > 0:
-        raise ValueError(f"seeds=[...] with algorithm.entropy_coef={cfg.algorithm.entropy_coef} and continuous "
-                         f"actions (env={cfg.env.name}): TorchRL then estimates the entropy by sampling inside the "
-                         "loss, which stacked runs cannot draw each on its own stream; valid: algorithm.entropy_coef=0 "
-                         "or one seed per process")
+        return (f"algorithm.entropy_coef={cfg.algorithm.entropy_coef} with continuous actions (env={cfg.env.name}): "
+                "TorchRL then estimates the entropy by sampling inside the loss, which seeds trained together "
+                "cannot draw each on its own stream")
+    return None
+
+
+def check_stacked(cfgs: list[TrainConfig]) -> None:
+    """Refuse, before any work, seeds whose batches one process cannot hold (runs that stack at all:
+    :func:`stacking_obstacle`)."""
+    cfg = cfgs[0]
+    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
+    frame = env.fake_tensordict().bytes()  # a frame's tensors, root and next
+    env.close()
     need, free = frame * cfg.frames_per_batch * BATCH_COPIES * len(cfgs), available_memory()
     if need > MEMORY_SHARE * free:
         raise ValueError(f"seeds=[...] with {len(cfgs)} seeds of frames_per_batch={cfg.frames_per_batch} "

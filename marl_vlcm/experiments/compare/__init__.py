@@ -96,6 +96,7 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     from marl_vlcm.envs.info import world_family
     from marl_vlcm.experiments import stats
     from marl_vlcm.experiments.compare.report import report
+    from marl_vlcm.experiments.launchers import make_launcher
     from marl_vlcm.experiments.report import write_reports
     from marl_vlcm.plots import plot_bands
 
@@ -109,8 +110,10 @@ def run(cfg: CompareConfig) -> dict[str, Any]:
     code = grid.code_version()
     log(f"compare: code {code}")
     runs = grid_runs(cfg, root, configs)
+    launcher = None if cfg.report_only else make_launcher(cfg.launcher, dict(cfg.launcher_options), root)
     finished = grid.run_grid(runs, parallel=cfg.parallel, threads=cfg.threads, report_only=cfg.report_only,
-                             record_name=RECORD, log=log, desc="compare")
+                             record_name=RECORD, log=log, desc="compare", seeds_per_process=cfg.seeds_per_process,
+                             launcher=launcher)
     summaries = {run.name: grid.read_json(run.steps[0].done) for run in runs if finished[run.name]}
     pending = [run.name for run in runs if not finished[run.name]]
     by_task: dict[str, dict[str, list[dict]]] = {

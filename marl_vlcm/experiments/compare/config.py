@@ -145,9 +145,19 @@ class CompareConfig:
         bootstrap_resamples: bootstrap resamples of every CI.
         train_overrides: more ``marl-vlcm train`` settings for every run (``key=value``, merged last).
         logger: the logger settings of every run (wandb off unless ``logger.wandb=true``).
-        parallel: runs at a time (each a ``marl-vlcm train`` subprocess; give each a core).
-        threads: torch and OpenMP threads of every run (``None``: torch's default); not part of a run's
-            record, so a grid can be continued with another ``parallel`` / ``threads``.
+        parallel: processes at a time (each a ``marl-vlcm train`` subprocess; give each a core).
+        seeds_per_process: up to this many seeds of one task and critic train in one process
+            (``train seeds=[...]``: stacked where they stack, else one after another), each decided, reused
+            and resumed as its own run.
+        threads: torch and OpenMP threads of every process (``None``: torch's default); not part of a run's
+            record, nor are ``parallel``, ``seeds_per_process`` and the launcher, so a grid can be continued
+            with others.
+        launcher: where the processes run: ``local`` (subprocesses), ``submitit`` (Slurm jobs, or local ones with
+            ``launcher_options={cluster: local}``; ``marl-vlcm[sweeps]``) or ``ray`` (tasks on a Ray cluster,
+            ``launcher_options={address: auto}``; ``marl-vlcm[distributed]``): :mod:`marl_vlcm.experiments.launchers`.
+        launcher_options: the launcher's settings (submitit: ``cluster``, ``folder`` and its executor's
+            parameters such as ``timeout_min``, ``slurm_partition``, ``cpus_per_task``; ray: ``address``,
+            ``cpus_per_task`` and, for a local instance, ``ray.init`` settings such as ``num_cpus``).
         replay: ``false`` (the default): a finished run made by other code (a module it imported changed) is rerun.
             ``true``: it is replayed up to its first evaluation and reused when this code reproduces every
             metric the statistics read there; an edit whose effect begins later passes that check, so use
@@ -179,7 +189,10 @@ class CompareConfig:
     train_overrides: list[str] = field(default_factory=list)
     logger: LoggerConfig = field(default_factory=lambda: LoggerConfig(wandb=False))
     parallel: int = 1
+    seeds_per_process: int = 1
     threads: int | None = None
+    launcher: str = "local"
+    launcher_options: dict[str, Any] = field(default_factory=dict)
     replay: bool = False
     report_only: bool = False
     run_dir: str = "runs/compare"
@@ -382,7 +395,10 @@ def _check_critics(cfg: CompareConfig) -> None:
 
 
 def _check_counts(cfg: CompareConfig) -> None:
-    """The metric, and every count, budget and share in its range."""
+    """The metric, the launcher, and every count, budget and share in its range."""
+    from marl_vlcm.experiments.launchers import check_launcher
+
+    check_launcher(cfg.launcher, dict(cfg.launcher_options))
     if cfg.parallel < 1:
         raise ValueError(f"parallel={cfg.parallel} is invalid; valid: a positive number of runs at a time")
     if cfg.metric not in METRICS:
@@ -390,7 +406,7 @@ def _check_counts(cfg: CompareConfig) -> None:
     if cfg.metric.startswith("eval/") and cfg.eval_episodes <= 0:
         raise ValueError("metric=eval/team_return needs eval_episodes > 0 (or metric=train/team_return)")
     for name in ("total_frames", "frames_per_batch", "threads", "eval_points", "final_points",
-                 "bootstrap_resamples"):
+                 "bootstrap_resamples", "seeds_per_process"):
         _positive(name, getattr(cfg, name))
     for name in ("num_envs", "max_steps"):
         _positive(f"env.{name}", getattr(cfg.env, name))

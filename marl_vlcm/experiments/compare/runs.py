@@ -5,6 +5,7 @@ check."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tempfile
 from pathlib import Path
@@ -70,6 +71,13 @@ def replay_differences(run: grid.GridRun) -> list[str]:
     return differ
 
 
+def cell_key(config: Any) -> str:
+    """What the seeds of one cell share: the run's resolved train config but its seed and folder (a critic
+    checkpoint chosen by seed puts seeds of one task and critic in different cells)."""
+    values = configs.resolved(config, skip=("seed", "run_dir"))
+    return json.dumps(values, sort_keys=True)
+
+
 def grid_runs(cfg: CompareConfig, root: Path, configs: list[tuple[Any, dict[str, str]]]) -> list[grid.GridRun]:
     """The grid of ``cfg`` under ``root``: per run its train step (started from the run's ``config.yaml``,
     resumed from ``checkpoint.pt``), record and replay check (``cfg.replay``); ``configs``: the resolved train
@@ -81,7 +89,8 @@ def grid_runs(cfg: CompareConfig, root: Path, configs: list[tuple[Any, dict[str,
         step = grid.Step.of("train", config, choices, run_dir / "summary.json", run_dir / "train.log",
                             run_dir / "checkpoint.pt")
         out.append(grid.GridRun(run_key(task, critic, seed), run_dir, [step], record(critic, config),
-                                replay_differences if cfg.replay else None, extra={"threads": cfg.threads}))
+                                replay_differences if cfg.replay else None, extra={"threads": cfg.threads},
+                                cell=cell_key(config)))
     return out
 
 
