@@ -45,3 +45,24 @@ def test_fixed_seeds_give_the_recorded_figures_in_bf16(tmp_path: Path) -> None:
     assert not found, "\n".join(found)
     fp32 = json.loads((ROOT / "tests" / "data" / "reference_results.json").read_text())
     assert differences({k: fp32[k] for k in got}, got), "the bf16 runs gave the fp32 figures: autocast did not run"
+
+
+def test_one_seed_in_a_seed_list_is_the_run_of_that_seed_bit_for_bit(tmp_path: Path) -> None:
+    """``train seeds=[0]`` is the run of ``seed=0`` (one seed trains as today, unstacked): the same curve and
+    parameters exactly, not to a tolerance, and the recorded figures."""
+    import torch
+
+    from marl_vlcm import cli
+    from marl_vlcm.checkpoint import load_checkpoint
+
+    world = reference_results.WORLDS[0]
+    cli.main(["train", f"env={world}", "seeds=[0]", f"run_dir={tmp_path}/seed${{seed}}", *reference_results.TRAIN])
+    cli.main(["train", f"env={world}", "seed=0", f"run_dir={tmp_path}/alone", *reference_results.TRAIN])
+    listed, alone = (json.loads((tmp_path / name / "summary.json").read_text())["curve"] for name in ("seed0", "alone"))
+    assert [{k: v for k, v in p.items() if not k.startswith("time/")} for p in listed] == [
+        {k: v for k, v in p.items() if not k.startswith("time/")} for p in alone]
+    ours, theirs = (load_checkpoint(tmp_path / name / "checkpoint.pt")["learner"] for name in ("seed0", "alone"))
+    assert all(torch.equal(ours[name], tensor) for name, tensor in theirs.items())
+    expected = json.loads((ROOT / "tests" / "data" / "reference_results.json").read_text())[f"train/{world}"]
+    got = [{k: point[k] for k in reference_results.TRAIN_KEYS if k in point} for point in listed]
+    assert not differences(expected, got), "\n".join(differences(expected, got))
