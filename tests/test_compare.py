@@ -265,30 +265,47 @@ def test_a_failed_run_starts_no_other(tmp_path: Path) -> None:
     assert len(started) == 1  # of 12 runs, one at a time: the failed one only
 
 
+OFFROAD_MLP = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory: pytest.TempPathFactory, smoke) -> Path:
+    """The offroad-2ag MLP cell of the tiny grid, seeds 0-2, each run in its own process (no other test
+    reruns it, unlike the smoke grid's)."""
+    root = tmp_path_factory.mktemp("alone") / "run"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid, "run_job", in_process)
+        compare.run(tiny(root, smoke[1], **OFFROAD_MLP))
+    return root
+
+
+def same_first_iteration(run: Path, alone: Path, seed: int) -> None:
+    mine, theirs = (json.loads((r / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").read_text())
+                    for r in (run, alone))
+    for key in ("train/loss_critic", "train/loss_objective", "train/team_return"):
+        assert mine["curve"][0][key] == pytest.approx(theirs["curve"][0][key], rel=1e-5, abs=1e-7), key
+
+
 @pytest.mark.e2e
-def test_seeds_of_a_cell_train_in_one_process_each_reused_and_resumed_as_its_own_run(smoke, tmp_path) -> None:
+def test_seeds_of_a_cell_train_in_one_process_each_reused_and_resumed_as_its_own_run(smoke, alone, tmp_path) -> None:
     """``seeds_per_process=3``: a cell's three seeds train in one ``train seeds=[0,1,2]`` process, each the run
-    the grid trains alone (the smoke grid's, to 1e-5); a finished seed is reused, and two whose summaries are
-    gone resume together from their checkpoints; a bad count is refused."""
-    root, checkpoint, _ = smoke
+    the grid trains alone (to 1e-5); a finished seed is reused, and two whose summaries are gone resume
+    together from their checkpoints; a bad count is refused."""
+    checkpoint = smoke[1]
     calls = []
 
     def recorded(job, args, log, threads=None, echo=False, **_):
         calls.append(args)
         in_process(job, args, log)
 
-    one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"],
-               seeds_per_process=3)
+    one = dict(OFFROAD_MLP, seeds_per_process=3)
     run = tmp_path / "run"
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(grid, "run_job", recorded)
         compare.run(tiny(run, checkpoint, **one))
         assert len(calls) == 1 and "seeds=[0,1,2]" in calls[0] and "resume=true" not in calls[0]
         for seed in range(3):
-            mine, alone = (json.loads((r / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").read_text())
-                           for r in (run, root / "run"))
-            for key in ("train/loss_critic", "train/loss_objective", "train/team_return"):
-                assert mine["curve"][0][key] == pytest.approx(alone["curve"][0][key], rel=1e-5, abs=1e-7), key
+            same_first_iteration(run, alone, seed)
         compare.run(tiny(run, checkpoint, **one))
         assert len(calls) == 1  # every seed finished: reused
         for seed in (1, 2):
@@ -300,13 +317,12 @@ def test_seeds_of_a_cell_train_in_one_process_each_reused_and_resumed_as_its_own
 
 
 @pytest.mark.e2e
-def test_a_grid_started_on_submitit_continues_on_ray_then_locally(smoke, tmp_path) -> None:
+def test_a_grid_started_on_submitit_continues_on_ray_then_locally(smoke, alone, tmp_path) -> None:
     """Seed 0 trained as a job of submitit's local executor, seed 1 added as a task of a local Ray instance
-    (seed 0 reused), then the local launcher reuses both; each seed is the smoke grid's run."""
+    (seed 0 reused), then the local launcher reuses both; each seed is the run of the local launcher."""
     pytest.importorskip("submitit")
     ray = pytest.importorskip("ray")
-    root, checkpoint, _ = smoke
-    one = dict(tasks=[CompareTask("offroad-2ag", "offroad-2ag", "id", {"map_size": 24})], critics=["mlp"])
+    checkpoint, one = smoke[1], OFFROAD_MLP
     run = tmp_path / "run"
     compare.run(tiny(run, checkpoint, seeds=[0], launcher="submitit",
                      launcher_options={"cluster": "local", "timeout_min": 10}, **one))
@@ -322,10 +338,8 @@ def test_a_grid_started_on_submitit_continues_on_ray_then_locally(smoke, tmp_pat
     assert [p.stat().st_mtime_ns for p in summaries] == made
     log = (run / "compare.log").read_text()
     assert log.count(f"reuse {summaries[0].parent}") == 2 and log.count(f"reuse {summaries[1].parent}") == 1
-    for seed, path in enumerate(summaries):
-        alone = json.loads((root / "run" / "offroad-2ag" / "mlp" / f"seed{seed}" / "summary.json").read_text())
-        assert json.loads(path.read_text())["curve"][0]["train/loss_critic"] == pytest.approx(
-            alone["curve"][0]["train/loss_critic"], rel=1e-6)
+    for seed in (0, 1):
+        same_first_iteration(run, alone, seed)
 
 
 def test_an_unknown_launcher_or_a_missing_extra_is_refused(monkeypatch) -> None:

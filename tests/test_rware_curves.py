@@ -23,5 +23,8 @@ def test_a_kept_runs_config_is_the_one_the_grid_builds() -> None:
     # fields added since the runs were made, at their defaults (the deprecated ``critic.frozen``: unset)
     since = {"critic.constraints": [], "critic.mode": "full", "eval.sampled": False, "overwrite": False,
              "critic.frozen": None, "seeds": None}
+    # the preset's evaluation interval: the runs evaluated every 1,000,000 frames, which the budget check now
+    # refuses (not a multiple of the 16,000-frame batch); the preset evaluates every 1,008,000
+    since["eval.every_frames"] = 1_008_000
     # and run_dir, which names the checkout the run was made in (a clone elsewhere continues the same run)
     assert {k: v for k, v in built.items() if kept.get(k, "<absent>") != v and k != "run_dir"} == since
