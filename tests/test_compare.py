@@ -343,7 +343,13 @@ def test_a_grid_started_on_submitit_continues_on_ray_then_locally(smoke, alone, 
 
 
 def test_an_unknown_launcher_or_a_missing_extra_is_refused(monkeypatch) -> None:
+    """The launcher's options come from the command line as docs/scaling.md gives them; a bad launcher or
+    one whose extra is missing is refused, naming the valid ones or the extra."""
+    from marl_vlcm import configs
     from marl_vlcm.experiments import launchers
+
+    node, _ = configs.compose("compare", ["launcher=submitit", "+launcher_options={cluster: slurm, timeout_min: 720}"])
+    assert OmegaConf.to_object(node).launcher_options == {"cluster": "slurm", "timeout_min": 720}
 
     with pytest.raises(ValueError, match="launcher='slurm' is invalid; valid: local, submitit, ray"):
         compare.validate(CompareConfig(critics=["mlp"], launcher="slurm"))
