@@ -502,10 +502,16 @@ class StackedTrainer:
 
 def keep_previous(run_dir: Path) -> None:
     """``run_dir``'s checkpoint also as :data:`PREVIOUS` (a hard link: the checkpoint's next atomic write
-    replaces the name, not the file)."""
+    replaces the name, not the file; a copy where the filesystem has no hard links)."""
+    import shutil
+
     (run_dir / PREVIOUS).unlink(missing_ok=True)
     if (run_dir / CHECKPOINT).exists():
-        os.link(run_dir / CHECKPOINT, run_dir / PREVIOUS)
+        try:
+            os.link(run_dir / CHECKPOINT, run_dir / PREVIOUS)
+        except OSError:
+            with atomic_path(run_dir / PREVIOUS) as tmp:
+                shutil.copyfile(run_dir / CHECKPOINT, tmp)
 
 
 def align_checkpoints(run_dirs: list[Path]) -> None:
