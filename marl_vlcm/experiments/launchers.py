@@ -27,6 +27,8 @@ def run_command(command: list[str], log: str, env: dict[str, str]) -> int:
 
 
 class Launcher(Protocol):
+    """What :func:`marl_vlcm.experiments.grid.run_job` hands a command to when it does not run it itself."""
+
     def run(self, command: list[str], log: Path, env: dict[str, str]) -> int:
         """Run ``command`` to its end (:func:`run_command`); its exit code."""
 
