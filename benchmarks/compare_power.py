@@ -15,7 +15,9 @@ give 80% power
 by the noncentral t distribution; also at the upper 90% confidence bound of ``sd`` (an sd from 5 seeds is
 itself uncertain). Writes ``benchmarks/results/compare_power.json``.
 
-``python benchmarks/compare_power.py`` (reads ``benchmarks/runs/compare-paper``).
+``python benchmarks/compare_power.py`` (reads ``benchmarks/runs/compare-paper``); ``--plateaus FILE`` (JSON,
+task -> return) puts 1 at each task's reference plateau instead of its expert, as the pre-registered
+comparison normalises (``docs/compare.md``).
 """
 
 from __future__ import annotations
@@ -82,12 +84,16 @@ def main() -> None:
     parser.add_argument("--delta", type=float, default=0.05)
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--contrasts", type=int, default=4)
+    parser.add_argument("--plateaus", type=Path, default=None, help="JSON: task -> the return that scores 1")
     args = parser.parse_args()
     results = json.loads(args.results.read_text())
     tasks = [t for t, entry in results["tasks"].items() if entry["env"].startswith("offroad")]
+    plateaus = json.loads(args.plateaus.read_text()) if args.plateaus else {}
+    if missing := [t for t in tasks if args.plateaus and t not in plateaus]:
+        raise SystemExit(f"--plateaus {args.plateaus} has no plateau for {', '.join(missing)}")
     level = args.alpha / args.contrasts
     out = {"command": " ".join(sys.argv), "tasks": tasks, "delta": args.delta, "alpha": args.alpha,
-           "level": level, "endpoints": {}}
+           "level": level, "scored_1_at": plateaus or "expert", "endpoints": {}}
     for name, key in ENDPOINTS.items():
         scores: dict[str, np.ndarray] = {}
         for critic in {c for pair in CONTRASTS for c in pair}:
@@ -95,8 +101,9 @@ def main() -> None:
             for task in tasks:
                 refs = results["tasks"][task]["references"]
                 seeds = sorted(p.name for p in (args.runs / task / critic).glob("seed*"))
+                top = plateaus.get(task, refs["expert"])
                 rows.append([normalised_auc(read_summary(args.runs / task / critic / s)["curve"], key,
-                                            refs["random"], refs["expert"]) for s in seeds])
+                                            refs["random"], top) for s in seeds])
             scores[critic] = np.array(rows)  # [task, seed]
         entry = {}
         for a, b in CONTRASTS:
@@ -115,7 +122,7 @@ def main() -> None:
                   f"({row['seeds_superiority_at_sd_upper90']}), TOST {row['seeds_tost']} "
                   f"({row['seeds_tost_at_sd_upper90']})")
         out["endpoints"][name] = entry
-    print(f"wrote {write_results('compare_power', out)}")
+    print(f"wrote {write_results('compare_power' + ('_plateaus' if plateaus else ''), out)}")
 
 
 if __name__ == "__main__":
