@@ -572,7 +572,7 @@ def execute_together(runs: Sequence[GridRun], resume: bool, threads: int | None 
     is written first, as :func:`execute` writes it. Its output goes to the first run's log, which the others'
     name."""
     steps = [run.steps[0] for run in runs]
-    flags = [step.command(False) for step in steps][0]
+    flags = [step.command(False) for step in steps][0]  # writes each run's config file; starts from the first
     seeds = [step.config.seed for step in steps]
     folder = runs[0].run_dir.parent
     args = [*flags, f"seeds=[{','.join(map(str, seeds))}]", f"run_dir={folder}/seed${{seed}}",

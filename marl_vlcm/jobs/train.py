@@ -257,8 +257,12 @@ class Trainer:
         """An iteration's metrics into the history and the logs, and a checkpoint when one is due."""
         self.history.append(metrics)
         self.logger.log(metrics, step=metrics["frames"])
-        if self.iteration % self.cfg.checkpoint_every == 0 or self.iteration == self.n_iters:
+        if self._checkpoint_due(self.iteration):
             self._save()
+
+    def _checkpoint_due(self, iteration: int) -> bool:
+        """Whether the run saves its checkpoint once it has finished ``iteration``."""
+        return iteration % self.cfg.checkpoint_every == 0 or iteration == self.n_iters
 
     def _iteration(self) -> dict[str, float]:
         start = time.perf_counter()
@@ -482,7 +486,8 @@ class StackedTrainer:
         out = []
         # the seeds' checkpoints are written one after another: until all are, each keeps its last one, so that
         # a process killed among them resumes every seed from one iteration (align_checkpoints)
-        for trainer in trainers:
+        saving = [t for t in trainers if t._checkpoint_due(t.iteration + 1)]
+        for trainer in saving:
             keep_previous(trainer.run_dir)
         for k, trainer in enumerate(trainers):
             if k in stopped:
@@ -492,7 +497,7 @@ class StackedTrainer:
                 self.learner.write_optimizer_state(k, trainer.learner.optimizer)
                 trainer._keep(metrics)
             out.append(metrics)
-        for trainer in trainers:
+        for trainer in saving:
             (trainer.run_dir / PREVIOUS).unlink(missing_ok=True)
         if stopped:  # restacked without them at the next iteration
             self._unstack()
@@ -585,6 +590,15 @@ def expand(cfg):
     return runs
 
 
+def _world_facts(cfg: TrainConfig) -> tuple[bool, int]:
+    """Whether ``cfg``'s world acts continuously, and the bytes of one frame's tensors (root and next)."""
+    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
+    continuous = not isinstance(env.full_action_spec[ACTION], (Categorical, OneHot))
+    frame = env.fake_tensordict().bytes()
+    env.close()
+    return continuous, frame
+
+
 def stacking_obstacle(cfgs: list[TrainConfig]) -> str | None:
     """Why one process cannot train these runs together (:class:`StackedTrainer`), naming the setting; ``None``
     when it can. The CLI then trains one process per seed instead (:func:`marl_vlcm.cli.main`)."""
@@ -599,9 +613,7 @@ def stacking_obstacle(cfgs: list[TrainConfig]) -> str | None:
                 f"env.backend={cfg.env.backend} takes one seed")
     if cfg.critic.name not in STACKED_CRITICS:
         return f"critic={cfg.critic.name} does not stack (critics that do: {', '.join(STACKED_CRITICS)})"
-    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
-    continuous = not isinstance(env.full_action_spec[ACTION], (Categorical, OneHot))
-    env.close()
+    continuous, _ = _world_facts(cfg)
     if continuous and cfg.algorithm.entropy_coef > 0:
         return (f"algorithm.entropy_coef={cfg.algorithm.entropy_coef} with continuous actions (env={cfg.env.name}): "
                 "TorchRL then estimates the entropy by sampling inside the loss, which seeds trained together "
@@ -613,9 +625,7 @@ def check_stacked(cfgs: list[TrainConfig]) -> None:
     """Refuse, before any work, seeds whose batches one process cannot hold (runs that stack at all:
     :func:`stacking_obstacle`)."""
     cfg = cfgs[0]
-    env = make_train_env(cfg.env.name, 1, **cfg.env.world_overrides())
-    frame = env.fake_tensordict().bytes()  # a frame's tensors, root and next
-    env.close()
+    _, frame = _world_facts(cfg)
     need, free = frame * cfg.frames_per_batch * BATCH_COPIES * len(cfgs), available_memory()
     if need > MEMORY_SHARE * free:
         raise ValueError(f"seeds=[...] with {len(cfgs)} seeds of frames_per_batch={cfg.frames_per_batch} "
