@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as sps
 
+from marl_vlcm.experiments.stats import area_under_curve, normalise
+
 from common import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,11 +51,11 @@ def read_summary(run: Path) -> dict:
 
 
 def normalised_auc(curve: list[dict], key: str, random: float, expert: float) -> float:
-    """The trapezoidal mean of ``key`` over the curve's evaluation points, 0 at ``random``, 1 at ``expert``."""
+    """The trapezoidal mean of ``key`` over the curve's evaluation points (the comparison's AUC), 0 at
+    ``random``, 1 at ``expert``."""
     points = [(p["frames"], p[key]) for p in curve if key in p]
     frames, values = np.array([f for f, _ in points], float), np.array([v for _, v in points], float)
-    area = np.trapezoid(values, frames) / (frames[-1] - frames[0])
-    return float((area - random) / (expert - random))
+    return float(normalise(area_under_curve(frames, values), random, expert)[0])
 
 
 def paired_t_power(n: int, effect: float, alpha: float) -> float:
